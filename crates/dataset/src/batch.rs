@@ -1,0 +1,1 @@
+//! Padded batches with padding masks, as DETR's NestedTensor.

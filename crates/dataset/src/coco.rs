@@ -1,0 +1,1 @@
+//! The COCO+pose dataset reader with validation that names the bad annotation.

@@ -1,0 +1,1 @@
+//! Image loading, aspect-preserving resize and ImageNet normalisation.

@@ -1,0 +1,1 @@
+//! Linear sum assignment (Hungarian) on a plain f32 cost matrix, by the lsap crate (SciPy's algorithm).

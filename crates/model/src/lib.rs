@@ -1,0 +1,8 @@
+//! DETR-POSE-2D in burn: a DETR (backbone, sine position encoding, post-norm transformer, class and box
+//! heads) with a rotation head (unit long-axis vector in the image) and a visibility head.
+#![warn(missing_docs)]
+
+pub mod assignment;
+pub mod box_ops;
+pub mod matcher;
+pub mod rotation;

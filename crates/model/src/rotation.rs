@@ -1,0 +1,1 @@
+//! 2-D direction vectors: flip symmetry, angle error.

@@ -1,0 +1,1 @@
+//! The BOP dataset layout writer.

@@ -1,0 +1,1 @@
+//! The COCO+pose annotations.json writer.

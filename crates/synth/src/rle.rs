@@ -1,0 +1,1 @@
+//! COCO run-length encoding of binary masks, byte-identical to pycocotools.

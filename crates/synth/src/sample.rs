@@ -1,0 +1,1 @@
+//! Scene sampling: every random choice of a scene from (seed, image index).

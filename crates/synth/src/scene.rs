@@ -1,0 +1,212 @@
+//! What a scene is: the bin, the objects with their shapes, poses and materials, the lights and the camera.
+//!
+//! A [`Scene`] is fully determined by `(seed, image index)` and the [`SceneConfig`]: every random choice
+//! (bin size, object dimensions, drop poses, materials, lights, camera) is made while sampling it, so the
+//! renderer and the annotator are pure functions of the scene.
+//!
+//! Frames and units: the world frame has its origin at the centre of the bin floor, z up, metres.
+//! Object frames have their origin at the object's bounding-box centre and z along the long axis
+//! (towards the neck for bottles), as DESIGN.md fixes for the `pose` annotation.
+
+use parry3d::math::{Pose, Vector};
+use serde::{Deserialize, Serialize};
+
+/// Object classes with their COCO category ids (DESIGN.md: bottle 1, can 2, box 3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObjectClass {
+    /// A bottle: body, shoulder, neck and cap; the direction points from base to neck.
+    Bottle,
+    /// A can: a cylinder; its direction has either sign (`flip` symmetry).
+    Can,
+    /// A box: a cuboid; long axis along its longest side, either sign (`flip` symmetry).
+    Box,
+}
+
+/// Rotational symmetry of a class as it matters for the 2-D direction (DESIGN.md category `symmetry`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Symmetry {
+    /// The direction is signed: v and -v differ.
+    None,
+    /// v and -v describe the same object.
+    Flip,
+}
+
+impl ObjectClass {
+    /// Every class, in category-id order.
+    pub const ALL: [ObjectClass; 3] = [ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box];
+
+    /// COCO category id.
+    pub fn category_id(self) -> u32 {
+        match self {
+            ObjectClass::Bottle => 1,
+            ObjectClass::Can => 2,
+            ObjectClass::Box => 3,
+        }
+    }
+
+    /// Category name as written in annotations.json and accepted by `--classes`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObjectClass::Bottle => "bottle",
+            ObjectClass::Can => "can",
+            ObjectClass::Box => "box",
+        }
+    }
+
+    /// Parses a `--classes` entry.
+    pub fn from_name(name: &str) -> Option<ObjectClass> {
+        ObjectClass::ALL.into_iter().find(|c| c.name() == name)
+    }
+
+    /// Symmetry of the class's direction.
+    pub fn symmetry(self) -> Symmetry {
+        match self {
+            ObjectClass::Bottle => Symmetry::None,
+            ObjectClass::Can | ObjectClass::Box => Symmetry::Flip,
+        }
+    }
+}
+
+/// Dimensions of one object, metres. The object frame's z is the long axis.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ObjectShape {
+    /// Bottle along +z from base (z = -total/2) to cap (z = +total/2).
+    Bottle {
+        /// Radius of the cylindrical body.
+        body_radius: f32,
+        /// Height of the cylindrical body.
+        body_height: f32,
+        /// Height of the shoulder, a frustum from body radius to neck radius.
+        shoulder_height: f32,
+        /// Radius of the neck.
+        neck_radius: f32,
+        /// Height of the neck.
+        neck_height: f32,
+        /// Radius of the cap (slightly larger than the neck).
+        cap_radius: f32,
+        /// Height of the cap.
+        cap_height: f32,
+    },
+    /// Upright cylinder centred on the origin, axis z.
+    Can {
+        /// Radius.
+        radius: f32,
+        /// Height along z.
+        height: f32,
+    },
+    /// Cuboid centred on the origin; `half_extents.z` is the largest.
+    Box {
+        /// Half sizes along x, y, z.
+        half_extents: Vector,
+    },
+}
+
+/// Surface appearance of one part, in linear RGB [0, 1].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Material {
+    /// Diffuse albedo.
+    pub albedo: [f32; 3],
+    /// Specular reflectance (0 = matte).
+    pub specular: f32,
+    /// Blinn-Phong exponent.
+    pub shininess: f32,
+    /// Optional label band (bottles, cans): colour and its z range in the object frame, metres.
+    pub label: Option<Label>,
+}
+
+/// A coloured band around a bottle body or a can, between two heights of the object frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Label {
+    /// Label albedo.
+    pub albedo: [f32; 3],
+    /// Lower z of the band, object frame, metres.
+    pub z_min: f32,
+    /// Upper z of the band, object frame, metres.
+    pub z_max: f32,
+    /// Number of stripes drawn around the band (0 = plain), so the label has texture.
+    pub stripes: u32,
+}
+
+/// One object after the physics drop.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlacedObject {
+    /// Class.
+    pub class: ObjectClass,
+    /// Dimensions.
+    pub shape: ObjectShape,
+    /// Settled pose: object frame -> world frame (metres).
+    pub world_from_object: Pose,
+    /// Main material (bottle body, can wall, box faces).
+    pub material: Material,
+    /// Cap / lid material (bottles: the cap; cans: the end discs).
+    pub accent: Material,
+}
+
+/// The open-topped bin: a floor at z = 0 and four walls, inner dimensions in metres.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bin {
+    /// Inner half size along world x.
+    pub half_x: f32,
+    /// Inner half size along world y.
+    pub half_y: f32,
+    /// Wall height above the floor.
+    pub wall_height: f32,
+    /// Wall thickness.
+    pub wall_thickness: f32,
+    /// Floor and wall material.
+    pub material: Material,
+    /// Checker size of the floor texture, metres (0 = plain).
+    pub texture_cell: f32,
+}
+
+/// A point light that casts shadows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Light {
+    /// Position, world frame, metres.
+    pub position_world: Vector,
+    /// Linear RGB intensity (multiplies the shading).
+    pub color: [f32; 3],
+}
+
+/// Pinhole intrinsics in pixels (OpenCV convention: x right, y down, z forward).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Intrinsics {
+    /// Focal length x, pixels.
+    pub fx: f32,
+    /// Focal length y, pixels.
+    pub fy: f32,
+    /// Principal point x, pixels.
+    pub cx: f32,
+    /// Principal point y, pixels.
+    pub cy: f32,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+}
+
+/// The camera: intrinsics and where it sits.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    /// Intrinsics.
+    pub intrinsics: Intrinsics,
+    /// OpenCV camera frame (x right, y down, z forward) -> world frame.
+    pub world_from_camera: Pose,
+}
+
+/// A complete scene, ready to render.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    /// The bin.
+    pub bin: Bin,
+    /// Settled objects; their index is the instance id (0-based) in renders and annotations.
+    pub objects: Vec<PlacedObject>,
+    /// Lights (at least one).
+    pub lights: Vec<Light>,
+    /// Ambient light, linear RGB.
+    pub ambient: [f32; 3],
+    /// Camera.
+    pub camera: Camera,
+}
