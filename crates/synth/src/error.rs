@@ -1,1 +1,26 @@
-//! Errors of the synth crate.
+//! Errors of the synth crate. Each variant carries what the user needs to fix the problem: the flag and
+//! its bad value, or the path that failed.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while generating a dataset.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SynthError {
+    /// A configuration value is out of range (`--objects 0`, width 0, an unknown class, ...).
+    #[error("invalid {what}: {problem}")]
+    InvalidConfig {
+        /// The flag or setting, as the user wrote it (`--objects`).
+        what: &'static str,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+}
