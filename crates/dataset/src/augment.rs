@@ -13,6 +13,7 @@
 //!
 //! All randomness comes from the caller's RNG, so a seeded run is reproducible.
 
+use crate::image::{ResizeConfig, resize_bilinear, resized_size};
 use image::{RgbImage, imageops};
 use rand::Rng;
 
@@ -154,36 +155,20 @@ pub fn hflip(sample: Sample) -> Sample {
     Sample { image, targets }
 }
 
-/// Output size of DETR's aspect-preserving resize (`get_size_with_aspect_ratio`): the short side becomes
-/// `short_side` unless the long side would then exceed `max_size`, in which case the short side shrinks
-/// so the long side fits; sizes truncate to integers as DETR's `int(...)` does. Returns (width, height).
-pub fn resized_size(width: u32, height: u32, short_side: u32, max_size: u32) -> (u32, u32) {
-    let (w, h) = (width as f64, height as f64);
-    let (min_side, max_side) = (w.min(h), w.max(h));
-    let mut size = short_side as f64;
-    if max_side / min_side * size > max_size as f64 {
-        size = (max_size as f64 * min_side / max_side).round();
-    }
-    if (w <= h && w == size) || (h <= w && h == size) {
-        return (width, height);
-    }
-    if w < h {
-        (size as u32, (size * h / w) as u32)
-    } else {
-        ((size * w / h) as u32, size as u32)
-    }
-}
-
-/// Aspect-preserving resize (bilinear); boxes scale with the image, directions are unchanged.
+/// Aspect-preserving resize by DETR's rule ([`resized_size`]), Pillow-exact bilinear; boxes scale with the image, directions are unchanged.
 pub fn resize(sample: Sample, short_side: u32, max_size: u32) -> Sample {
     let (width, height) = sample.image.dimensions();
-    let (new_w, new_h) = resized_size(width, height, short_side, max_size);
-    if (new_w, new_h) == (width, height) {
+    let rule = ResizeConfig {
+        short_side: short_side as usize,
+        max_long_side: Some(max_size as usize),
+    };
+    let [new_h, new_w] = resized_size(width as usize, height as usize, &rule);
+    if (new_w as u32, new_h as u32) == (width, height) {
         return sample;
     }
     let sx = new_w as f32 / width as f32;
     let sy = new_h as f32 / height as f32;
-    let image = imageops::resize(&sample.image, new_w, new_h, imageops::FilterType::Triangle);
+    let image = resize_bilinear(&sample.image, new_w, new_h);
     let targets = sample
         .targets
         .into_iter()
@@ -296,18 +281,6 @@ mod tests {
         // Flipping twice is the identity.
         let back = hflip(flipped);
         assert_eq!(back.targets[0], sample().targets[0]);
-    }
-
-    #[test]
-    fn resized_size_follows_detr_rule() {
-        // 640x480 -> short side 800, long 1066 (int(800 * 640 / 480)).
-        assert_eq!(resized_size(640, 480, 800, 1333), (1066, 800));
-        // A very wide image is limited by max_size: 2000x500 -> long side 1333.
-        assert_eq!(resized_size(2000, 500, 800, 1333), (1332, 333));
-        // Portrait.
-        assert_eq!(resized_size(480, 640, 160, 1333), (160, 213));
-        // Already the right size.
-        assert_eq!(resized_size(200, 160, 160, 1333), (200, 160));
     }
 
     #[test]
