@@ -1,1 +1,387 @@
 //! Object geometry: parts of bottles, cans and boxes as parry3d shapes, shared by physics and renderer.
+//!
+//! Every object is a union of convex parts (cylinders, a convex-hull frustum, a cuboid) placed in the
+//! object frame: origin at the bounding-box centre, z along the long axis, bottles from base (-z) to
+//! cap (+z). parry3d's cylinders stand along their own y axis, so each cylinder part's pose carries
+//! a +90 degree rotation about x that turns part y into object z. The bin is a floor and four walls
+//! ([`bin_parts`]), world frame, floor top at z = 0.
+
+use parry3d::math::{Pose, Rotation, Vector};
+use parry3d::shape::SharedShape;
+
+use crate::scene::{Bin, ObjectShape};
+
+/// Segments around the circle of the shoulder frustum's convex hull (its vertices lie on the circles).
+const FRUSTUM_SEGMENTS: usize = 32;
+
+/// Which of an object's two materials a part is drawn with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PartKind {
+    /// [`crate::PlacedObject::material`]: bottle body, shoulder and neck; can wall; box.
+    Main,
+    /// [`crate::PlacedObject::accent`]: bottle cap; can end discs.
+    Accent,
+}
+
+/// One convex part of an object.
+#[derive(Clone)]
+pub struct ShapePart {
+    /// Material the part is drawn with.
+    pub kind: PartKind,
+    /// Part frame -> object frame (metres).
+    pub object_from_part: Pose,
+    /// The convex shape in the part frame.
+    pub shape: SharedShape,
+}
+
+impl std::fmt::Debug for ShapePart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShapePart")
+            .field("kind", &self.kind)
+            .field("object_from_part", &self.object_from_part)
+            .field("shape", &self.shape.shape_type())
+            .finish()
+    }
+}
+
+/// A z-axis cylinder part of the given radius between object heights `z_min` and `z_max` (metres).
+fn cylinder_z(kind: PartKind, radius: f32, z_min: f32, z_max: f32) -> ShapePart {
+    let half_height = 0.5 * (z_max - z_min);
+    let centre = Vector::new(0.0, 0.0, 0.5 * (z_min + z_max));
+    // parry cylinders stand on y; rotate part y onto object z.
+    let y_to_z = Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2);
+    ShapePart {
+        kind,
+        object_from_part: Pose::from_parts(centre, y_to_z),
+        shape: SharedShape::cylinder(half_height, radius),
+    }
+}
+
+/// The convex hull of two z-axis circles: radius `r_low` at `z_min`, `r_high` at `z_max` (object
+/// frame, metres). Vertices lie on the circles, so the hull is inscribed in the true frustum.
+fn frustum_z(kind: PartKind, r_low: f32, r_high: f32, z_min: f32, z_max: f32) -> ShapePart {
+    let half_height = 0.5 * (z_max - z_min);
+    let mut points = Vec::with_capacity(2 * FRUSTUM_SEGMENTS);
+    for i in 0..FRUSTUM_SEGMENTS {
+        let angle = std::f32::consts::TAU * i as f32 / FRUSTUM_SEGMENTS as f32;
+        let (s, c) = angle.sin_cos();
+        points.push(Vector::new(r_low * c, r_low * s, -half_height));
+        points.push(Vector::new(r_high * c, r_high * s, half_height));
+    }
+    let shape = SharedShape::convex_hull(&points)
+        .expect("two distinct, non-degenerate circles always have a 3-D convex hull");
+    ShapePart {
+        kind,
+        object_from_part: Pose::from_translation(Vector::new(0.0, 0.0, 0.5 * (z_min + z_max))),
+        shape,
+    }
+}
+
+/// Thickness of a can's end discs (the accent-coloured lids), metres, for a can of `height`.
+pub fn can_end_thickness(height: f32) -> f32 {
+    (0.04 * height).clamp(0.002, 0.005)
+}
+
+/// The convex parts of an object, object frame. Bottles: body, shoulder frustum, neck (Main) and cap
+/// (Accent), stacked from z = -total/2 up to z = +total/2. Cans: the wall (Main) between two end discs
+/// (Accent). Boxes: one cuboid (Main).
+pub fn parts(shape: &ObjectShape) -> Vec<ShapePart> {
+    match *shape {
+        ObjectShape::Bottle {
+            body_radius,
+            body_height,
+            shoulder_height,
+            neck_radius,
+            neck_height,
+            cap_radius,
+            cap_height,
+        } => {
+            let base = -half_length(shape);
+            let body_top = base + body_height;
+            let shoulder_top = body_top + shoulder_height;
+            let neck_top = shoulder_top + neck_height;
+            let cap_top = neck_top + cap_height;
+            vec![
+                cylinder_z(PartKind::Main, body_radius, base, body_top),
+                frustum_z(
+                    PartKind::Main,
+                    body_radius,
+                    neck_radius,
+                    body_top,
+                    shoulder_top,
+                ),
+                cylinder_z(PartKind::Main, neck_radius, shoulder_top, neck_top),
+                cylinder_z(PartKind::Accent, cap_radius, neck_top, cap_top),
+            ]
+        }
+        ObjectShape::Can { radius, height } => {
+            let half = 0.5 * height;
+            let end = can_end_thickness(height);
+            vec![
+                cylinder_z(PartKind::Accent, radius, -half, -half + end),
+                cylinder_z(PartKind::Main, radius, -half + end, half - end),
+                cylinder_z(PartKind::Accent, radius, half - end, half),
+            ]
+        }
+        ObjectShape::Box { half_extents } => vec![ShapePart {
+            kind: PartKind::Main,
+            object_from_part: Pose::IDENTITY,
+            shape: SharedShape::cuboid(half_extents.x, half_extents.y, half_extents.z),
+        }],
+    }
+}
+
+/// Half extent of the object along its object-frame z (the long axis), metres.
+pub fn half_length(shape: &ObjectShape) -> f32 {
+    match *shape {
+        ObjectShape::Bottle {
+            body_height,
+            shoulder_height,
+            neck_height,
+            cap_height,
+            ..
+        } => 0.5 * (body_height + shoulder_height + neck_height + cap_height),
+        ObjectShape::Can { height, .. } => 0.5 * height,
+        ObjectShape::Box { half_extents } => half_extents.z,
+    }
+}
+
+/// Radius of a sphere about the object-frame origin that encloses the whole object, metres.
+pub fn bounding_radius(shape: &ObjectShape) -> f32 {
+    let half = half_length(shape);
+    match *shape {
+        // The body is the widest part and reaches the base, so its bottom rim is the farthest point
+        // (the cap is narrower than the body).
+        ObjectShape::Bottle {
+            body_radius,
+            cap_radius,
+            ..
+        } => half.hypot(body_radius.max(cap_radius)),
+        ObjectShape::Can { radius, .. } => half.hypot(radius),
+        ObjectShape::Box { half_extents } => half_extents.length(),
+    }
+}
+
+/// The bin as fixed cuboids, world frame (metres): the floor (top face at z = 0, `wall_thickness`
+/// thick) first, then the walls at -x, +x, -y, +y, from z = 0 to `wall_height`, standing outside the
+/// inner footprint `[-half_x, half_x] x [-half_y, half_y]`. The floor spans the walls' outer extent.
+pub fn bin_parts(bin: &Bin) -> Vec<(Pose, SharedShape)> {
+    let t = bin.wall_thickness;
+    let h = bin.wall_height;
+    let floor = (
+        Pose::from_translation(Vector::new(0.0, 0.0, -0.5 * t)),
+        SharedShape::cuboid(bin.half_x + t, bin.half_y + t, 0.5 * t),
+    );
+    let wall_x = SharedShape::cuboid(0.5 * t, bin.half_y + t, 0.5 * h);
+    let wall_y = SharedShape::cuboid(bin.half_x, 0.5 * t, 0.5 * h);
+    let x = bin.half_x + 0.5 * t;
+    let y = bin.half_y + 0.5 * t;
+    vec![
+        floor,
+        (
+            Pose::from_translation(Vector::new(-x, 0.0, 0.5 * h)),
+            wall_x.clone(),
+        ),
+        (Pose::from_translation(Vector::new(x, 0.0, 0.5 * h)), wall_x),
+        (
+            Pose::from_translation(Vector::new(0.0, -y, 0.5 * h)),
+            wall_y.clone(),
+        ),
+        (Pose::from_translation(Vector::new(0.0, y, 0.5 * h)), wall_y),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::Material;
+    use parry3d::bounding_volume::{Aabb, BoundingVolume};
+    use parry3d::query::Ray;
+
+    fn bottle() -> ObjectShape {
+        ObjectShape::Bottle {
+            body_radius: 0.035,
+            body_height: 0.16,
+            shoulder_height: 0.04,
+            neck_radius: 0.014,
+            neck_height: 0.03,
+            cap_radius: 0.016,
+            cap_height: 0.015,
+        }
+    }
+
+    fn all_shapes() -> Vec<ObjectShape> {
+        vec![
+            bottle(),
+            ObjectShape::Can {
+                radius: 0.033,
+                height: 0.12,
+            },
+            ObjectShape::Box {
+                half_extents: Vector::new(0.03, 0.05, 0.08),
+            },
+        ]
+    }
+
+    /// Union of the parts' AABBs in the object frame.
+    fn object_aabb(shape: &ObjectShape) -> Aabb {
+        let mut aabb = Aabb::new_invalid();
+        for part in parts(shape) {
+            aabb.merge(&part.shape.compute_aabb(&part.object_from_part));
+        }
+        aabb
+    }
+
+    #[test]
+    fn parts_span_half_length_along_z_centred_on_origin() {
+        for shape in all_shapes() {
+            let aabb = object_aabb(&shape);
+            let half = half_length(&shape);
+            assert!((aabb.maxs.z - half).abs() < 1e-5, "{shape:?}: {aabb:?}");
+            assert!((aabb.mins.z + half).abs() < 1e-5, "{shape:?}: {aabb:?}");
+            // The bounding-box centre is the origin in x and y too.
+            assert!((aabb.mins.x + aabb.maxs.x).abs() < 1e-5, "{shape:?}");
+            assert!((aabb.mins.y + aabb.maxs.y).abs() < 1e-5, "{shape:?}");
+        }
+        assert!((half_length(&bottle()) - 0.1225).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bounding_radius_encloses_every_part_tightly() {
+        for shape in all_shapes() {
+            let radius = bounding_radius(&shape);
+            let aabb = object_aabb(&shape);
+            let parts = parts(&shape);
+            let inside = |p: Vector| {
+                parts
+                    .iter()
+                    .any(|part| part.shape.contains_point(&part.object_from_part, p))
+            };
+            // A 21^3 grid over the AABB: every point inside a part lies within the radius, and the
+            // farthest such point is close to it (the radius is tight, not merely safe).
+            let steps = 20;
+            let mut farthest = 0.0f32;
+            for i in 0..=steps {
+                for j in 0..=steps {
+                    for k in 0..=steps {
+                        let t = Vector::new(i as f32, j as f32, k as f32) / steps as f32;
+                        let p = aabb.mins + (aabb.maxs - aabb.mins) * t;
+                        if inside(p) {
+                            assert!(p.length() <= radius + 1e-5, "{shape:?}: {p:?}");
+                            farthest = farthest.max(p.length());
+                        }
+                    }
+                }
+            }
+            assert!(
+                farthest > 0.97 * radius,
+                "{shape:?}: {farthest} vs {radius}"
+            );
+        }
+    }
+
+    #[test]
+    fn bottle_cap_is_the_accent_at_plus_z() {
+        let shape = bottle();
+        let parts = parts(&shape);
+        assert_eq!(parts.len(), 4);
+        let accents: Vec<_> = parts
+            .iter()
+            .filter(|p| p.kind == PartKind::Accent)
+            .collect();
+        assert_eq!(accents.len(), 1);
+        let cap = accents[0].shape.compute_aabb(&accents[0].object_from_part);
+        assert!((cap.maxs.z - half_length(&shape)).abs() < 1e-5);
+        assert!((cap.mins.z - (half_length(&shape) - 0.015)).abs() < 1e-5);
+        assert!((cap.maxs.x - 0.016).abs() < 1e-5);
+        // A ray down the axis from above hits the cap first, at the top; one from below hits the
+        // body's base, which is Main.
+        let hit = |origin: Vector, dir: Vector| {
+            parts
+                .iter()
+                .filter_map(|p| {
+                    p.shape
+                        .cast_ray(&p.object_from_part, &Ray::new(origin, dir), 1.0, true)
+                        .map(|toi| (toi, p.kind))
+                })
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .expect("the axis ray hits the bottle")
+        };
+        let (toi, kind) = hit(Vector::new(0.0, 0.0, 0.5), Vector::new(0.0, 0.0, -1.0));
+        assert_eq!(kind, PartKind::Accent);
+        assert!((0.5 - toi - half_length(&shape)).abs() < 1e-5);
+        let (_, kind) = hit(Vector::new(0.0, 0.0, -0.5), Vector::new(0.0, 0.0, 1.0));
+        assert_eq!(kind, PartKind::Main);
+    }
+
+    #[test]
+    fn shoulder_narrows_from_body_to_neck() {
+        let parts = parts(&bottle());
+        let shoulder = &parts[1];
+        // Halfway up the shoulder the radius is the mean of body and neck radii (hull vertices on the
+        // circles: inscribed, so at most cos(pi/32) smaller).
+        let z_mid = -half_length(&bottle()) + 0.16 + 0.02;
+        let expected = 0.5 * (0.035 + 0.014);
+        let inside = Vector::new(expected * 0.99, 0.0, z_mid);
+        let outside = Vector::new(expected * 1.01, 0.0, z_mid);
+        assert!(
+            shoulder
+                .shape
+                .contains_point(&shoulder.object_from_part, inside)
+        );
+        assert!(
+            !shoulder
+                .shape
+                .contains_point(&shoulder.object_from_part, outside)
+        );
+    }
+
+    #[test]
+    fn can_has_accent_ends_and_main_wall() {
+        let can = ObjectShape::Can {
+            radius: 0.03,
+            height: 0.1,
+        };
+        let kinds: Vec<_> = parts(&can).iter().map(|p| p.kind).collect();
+        assert_eq!(
+            kinds,
+            vec![PartKind::Accent, PartKind::Main, PartKind::Accent]
+        );
+        let top = &parts(&can)[2];
+        let aabb = top.shape.compute_aabb(&top.object_from_part);
+        assert!((aabb.maxs.z - 0.05).abs() < 1e-6);
+        assert!((aabb.maxs.z - aabb.mins.z - can_end_thickness(0.1)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bin_parts_enclose_the_inner_footprint() {
+        let bin = Bin {
+            half_x: 0.3,
+            half_y: 0.2,
+            wall_height: 0.15,
+            wall_thickness: 0.01,
+            material: Material {
+                albedo: [0.5; 3],
+                specular: 0.0,
+                shininess: 1.0,
+                label: None,
+            },
+            texture_cell: 0.0,
+        };
+        let parts = bin_parts(&bin);
+        assert_eq!(parts.len(), 5);
+        let floor = parts[0].1.compute_aabb(&parts[0].0);
+        assert!(floor.maxs.z.abs() < 1e-6);
+        // Points just inside the footprint are free; points just past each inner wall face are not.
+        let free = |p: Vector| !parts.iter().any(|(pose, s)| s.contains_point(pose, p));
+        assert!(free(Vector::new(0.299, 0.199, 0.001)));
+        assert!(free(Vector::new(-0.299, -0.199, 0.149)));
+        assert!(!free(Vector::new(0.301, 0.0, 0.1)));
+        assert!(!free(Vector::new(-0.301, 0.0, 0.1)));
+        assert!(!free(Vector::new(0.0, 0.201, 0.1)));
+        assert!(!free(Vector::new(0.0, -0.201, 0.1)));
+        assert!(!free(Vector::new(0.0, 0.0, -0.001)));
+        // Above the walls is open.
+        assert!(free(Vector::new(0.305, 0.0, 0.151)));
+    }
+}
