@@ -3,6 +3,13 @@
 #![warn(missing_docs)]
 
 pub mod assignment;
+pub mod backbone;
 pub mod box_ops;
+pub mod config;
+pub mod detr;
+pub mod error;
+pub mod heads;
 pub mod matcher;
+pub mod position_encoding;
 pub mod rotation;
+pub mod transformer;

@@ -1,0 +1,259 @@
+//! The DETR-POSE-2D network: DETR (facebookresearch/detr `models/detr.py`, `DETR`) plus a rotation head
+//! and a visibility head on the decoder output, every decoder layer producing predictions (the last
+//! is the output, the earlier ones the auxiliary-loss outputs).
+//!
+//! Names follow DETR's (`backbone`, `input_proj`, `query_embed`, `transformer`, `class_embed`,
+//! `bbox_embed`) so import reads line for line; the new heads are `rotation_head`, `visibility_head`.
+//! The padding mask is brought to the feature map by nearest interpolation, exactly as PyTorch's
+//! `F.interpolate(mask.float(), size).bool()` picks rows and columns.
+
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::sigmoid;
+
+use crate::backbone::ResNet;
+use crate::config::{BackboneConfig, DetrPoseConfig};
+use crate::heads::{MlpHead, MlpHeadConfig};
+use crate::position_encoding::sine_position_encoding;
+use crate::transformer::{Transformer, TransformerConfig};
+
+/// One decoder layer's predictions.
+#[derive(Clone, Debug)]
+pub struct LayerOutput {
+    /// Class logits `[batch, queries, num_classes + 1]`; the last index = no object.
+    pub logits: Tensor<3>,
+    /// Boxes `[batch, queries, 4]`: (cx, cy, w, h) in [0, 1] of the unpadded image (sigmoid).
+    pub boxes: Tensor<3>,
+    /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes (x right,
+    /// y down); `None` without the rotation head.
+    pub rotation: Option<Tensor<3>>,
+    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid); `None` without the visibility head.
+    pub visibility: Option<Tensor<3>>,
+}
+
+/// The network's output: the last decoder layer's predictions and the earlier layers' (`aux`).
+#[derive(Clone, Debug)]
+pub struct DetrPoseOutput {
+    /// Class logits `[batch, queries, num_classes + 1]`; the last index = no object.
+    pub logits: Tensor<3>,
+    /// Boxes `[batch, queries, 4]`: (cx, cy, w, h) in [0, 1] of the unpadded image (sigmoid).
+    pub boxes: Tensor<3>,
+    /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes.
+    pub rotation: Option<Tensor<3>>,
+    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid).
+    pub visibility: Option<Tensor<3>>,
+    /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses).
+    pub aux: Vec<LayerOutput>,
+}
+
+/// DETR-POSE-2D.
+#[derive(Module, Debug)]
+pub struct DetrPose {
+    /// ResNet body (stride 32).
+    pub backbone: ResNet,
+    /// 1x1 convolution `backbone channels -> d_model`, with bias.
+    pub input_proj: Conv2d,
+    /// Learnt query positions `[queries, d_model]` (`query_embed.weight`).
+    pub query_embed: Embedding,
+    /// Encoder + decoder.
+    pub transformer: Transformer,
+    /// Class head `d_model -> num_classes + 1`.
+    pub class_embed: Linear,
+    /// Box MLP `d_model -> 4` (3 layers), sigmoid applied in `forward`.
+    pub bbox_embed: MlpHead,
+    /// Rotation MLP `d_model -> 2` (3 layers), no activation.
+    pub rotation_head: Option<MlpHead>,
+    /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
+    pub visibility_head: Option<MlpHead>,
+}
+
+impl DetrPoseConfig {
+    /// The transformer part of this config.
+    pub fn transformer(&self) -> TransformerConfig {
+        TransformerConfig {
+            d_model: self.d_model,
+            heads: self.heads,
+            encoder_layers: self.encoder_layers,
+            decoder_layers: self.decoder_layers,
+            ffn: self.ffn,
+            dropout: self.dropout,
+        }
+    }
+
+    /// Builds the network with burn's default initialisation (seed the device first for
+    /// reproducible weights). Panics on an invalid config (see [`DetrPoseConfig::validate`]).
+    pub fn init(&self, device: &Device) -> DetrPose {
+        if let Err(reason) = self.validate() {
+            panic!("invalid DetrPoseConfig: {reason}");
+        }
+        let backbone = match &self.backbone {
+            BackboneConfig::ResNet(resnet) => resnet.init(device),
+        };
+        let d = self.d_model;
+        DetrPose {
+            backbone,
+            input_proj: Conv2dConfig::new([self.backbone.out_channels(), d], [1, 1]).init(device),
+            query_embed: EmbeddingConfig::new(self.queries, d).init(device),
+            transformer: self.transformer().init(device),
+            class_embed: LinearConfig::new(d, self.num_classes + 1).init(device),
+            bbox_embed: MlpHeadConfig::three_layers(d, 4).init(device),
+            rotation_head: self
+                .with_rotation
+                .then(|| MlpHeadConfig::three_layers(d, 2).init(device)),
+            visibility_head: self
+                .with_visibility
+                .then(|| MlpHeadConfig::three_layers(d, 1).init(device)),
+        }
+    }
+}
+
+/// Nearest-neighbour resize of a padding mask, as PyTorch's `F.interpolate(mode="nearest")` picks
+/// source indices: `min(floor(i * (in / out)), in - 1)` with the scale in f32.
+///
+/// `[batch, H, W]` -> `[batch, h, w]`, true = padding.
+pub fn downsample_mask(mask: Tensor<3, Bool>, h: usize, w: usize) -> Tensor<3, Bool> {
+    let [_, in_h, in_w] = mask.dims();
+    let device = mask.device();
+    let indices = |input: usize, output: usize| -> Tensor<1, Int> {
+        let scale = input as f32 / output as f32;
+        let idx: Vec<i64> = (0..output)
+            .map(|i| {
+                if input == output {
+                    i as i64
+                } else {
+                    ((i as f32 * scale).floor() as i64).min(input as i64 - 1)
+                }
+            })
+            .collect();
+        Tensor::from_data(TensorData::new(idx, [output]), &device)
+    };
+    mask.int()
+        .select(1, indices(in_h, h))
+        .select(2, indices(in_w, w))
+        .equal_elem(1)
+}
+
+impl DetrPose {
+    /// Runs the network.
+    ///
+    /// # Shapes
+    /// - `images`: `[batch, 3, H, W]`, ImageNet-normalised, images top-left in the padded canvas.
+    /// - `padding_mask`: `[batch, H, W]`, true = padding.
+    /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR).
+    pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
+        let [batch, channels, height, width] = images.dims();
+        assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
+        assert_eq!(
+            padding_mask.dims(),
+            [batch, height, width],
+            "mask must be [batch, H, W]"
+        );
+        let features = self.backbone.forward(images); // [batch, C, h, w]
+        let [_, _, h, w] = features.dims();
+        let mask = downsample_mask(padding_mask, h, w); // [batch, h, w]
+        let d_model = self.query_embed.weight.dims()[1];
+        let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
+        let src = self.input_proj.forward(features); // [batch, d, h, w]
+        let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
+        let padding = mask.reshape([batch, h * w]);
+        let hidden = self.transformer.forward(
+            tokens(src),
+            tokens(pos),
+            padding,
+            self.query_embed.weight.val(),
+        );
+        let mut layers: Vec<LayerOutput> = hidden.into_iter().map(|x| self.heads(x)).collect();
+        let last = layers.pop().expect("at least one decoder layer");
+        DetrPoseOutput {
+            logits: last.logits,
+            boxes: last.boxes,
+            rotation: last.rotation,
+            visibility: last.visibility,
+            aux: layers,
+        }
+    }
+
+    /// All heads on one decoder layer's output `[batch, queries, d_model]`.
+    pub fn heads(&self, hidden: Tensor<3>) -> LayerOutput {
+        LayerOutput {
+            logits: self.class_embed.forward(hidden.clone()),
+            boxes: sigmoid(self.bbox_embed.forward(hidden.clone())),
+            rotation: self
+                .rotation_head
+                .as_ref()
+                .map(|head| head.forward(hidden.clone())),
+            visibility: self
+                .visibility_head
+                .as_ref()
+                .map(|head| sigmoid(head.forward(hidden))),
+        }
+    }
+
+    /// Inference form: the backbone's frozen batch norms folded into its convolutions (same outputs
+    /// to float rounding, fewer operations). A folded model cannot be saved as a checkpoint.
+    pub fn fold_batch_norm(mut self) -> Self {
+        self.backbone = self.backbone.fold_batch_norm();
+        self
+    }
+
+    /// Whether [`DetrPose::fold_batch_norm`] was applied.
+    pub fn is_folded(&self) -> bool {
+        self.backbone.is_folded()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn nearest_mask_matches_pytorch_indices() {
+        let device = Device::flex();
+        // 1 x 5 x 7 mask with padding from column 5 and row 4; to 2 x 3: rows floor(i * 2.5) = 0, 2;
+        // columns floor(j * 7/3) = 0, 2, 4 -> no padding visible in rows/cols picked.
+        let mut rows = vec![];
+        for y in 0..5 {
+            let row: Vec<bool> = (0..7).map(|x| x >= 5 || y >= 4).collect();
+            rows.push(row);
+        }
+        let flat: Vec<bool> = rows.concat();
+        let mask = Tensor::<3, Bool>::from_data(TensorData::new(flat, [1, 5, 7]), &device);
+        let small: Vec<bool> = downsample_mask(mask.clone(), 2, 3)
+            .into_data()
+            .try_to_vec()
+            .expect("bool");
+        assert_eq!(small, vec![false; 6]);
+        // To 5 x 4: columns floor(j * 1.75) = 0, 1, 3, 5 -> the last column is padding.
+        let small: Vec<bool> = downsample_mask(mask, 5, 4)
+            .into_data()
+            .try_to_vec()
+            .expect("bool");
+        let want: Vec<bool> = (0..5)
+            .flat_map(|y| (0..4).map(move |x| x == 3 || y == 4))
+            .collect();
+        assert_eq!(small, want);
+    }
+
+    #[test]
+    fn tiny_forward_shapes_and_ranges() {
+        let device = Device::flex();
+        device.seed(11);
+        let config = DetrPoseConfig::tiny();
+        let model = config.init(&device);
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        assert_eq!(out.logits.dims(), [2, 20, 5]);
+        assert_eq!(out.boxes.dims(), [2, 20, 4]);
+        assert_eq!(out.rotation.as_ref().map(|t| t.dims()), Some([2, 20, 2]));
+        assert_eq!(out.visibility.as_ref().map(|t| t.dims()), Some([2, 20, 1]));
+        assert_eq!(out.aux.len(), config.decoder_layers - 1);
+        let boxes: Vec<f32> = out.boxes.into_data().try_to_vec().expect("f32");
+        assert!(boxes.iter().all(|b| (0.0..=1.0).contains(b)));
+    }
+}
