@@ -6,6 +6,7 @@ pub mod assignment;
 pub mod backbone;
 pub mod box_ops;
 pub mod config;
+pub mod criterion;
 pub mod detr;
 pub mod error;
 pub mod heads;
