@@ -1,0 +1,7 @@
+//! Training DETR-POSE-2D: the dataset as training samples with background loading ([`data`]), the
+//! optimiser groups, gradient clipping and step schedule ([`optim`]), and the loop with its run folder,
+//! checkpoints and logs ([`trainer`]).
+#![warn(missing_docs)]
+
+pub mod data;
+pub mod error;
