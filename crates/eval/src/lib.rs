@@ -1,3 +1,20 @@
 //! Evaluation of DETR-POSE-2D predictions: the paper's Table 1 metrics and Fig. 5/6, COCO AP,
 //! orientation-aware AP, the PCA baseline, figures and the report.
+//!
+//! Detections (the prediction file of [`predictions`]) and a dataset (`detr_pose_dataset::coco`) go in;
+//! [`evaluate`] returns a [`Metrics`] (metrics.json), [`write_report`] writes a report folder
+//! (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG). The pieces:
+//! [`paper`] (Hungarian-matched pairs: angle, centre, class and visibility errors, Fig. 5/6 data),
+//! [`coco_ap`] (hotcoco), [`greedy`] (COCO-style greedy matching, orientation AP, pick),
+//! [`plot`] (figures with an embedded font), [`baseline`] (direction by PCA of image edges).
 #![warn(missing_docs)]
+
+pub mod coco_ap;
+pub mod error;
+pub mod greedy;
+pub mod paper;
+pub mod predictions;
+
+pub use coco_ap::{CocoMetrics, coco_ap};
+pub use error::EvalError;
+pub use predictions::{Detection, read_predictions, write_predictions};

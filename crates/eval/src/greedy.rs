@@ -1,0 +1,370 @@
+//! COCO-style greedy matching by score, the orientation-aware AP built on it, and the `pick` metric.
+//!
+//! **Greedy matching** (pycocotools' `evaluateImg` at one IoU threshold, all areas, no crowds): per image
+//! and class, the class's detections are taken in decreasing score (the first [`MAX_DETECTIONS`]), and each
+//! one claims, among the objects of that class not yet claimed, the one with the largest similarity not
+//! under the threshold; a detection that claims none is a false positive.
+//!
+//! **Orientation-aware AP at angle threshold θ**: the greedy matching above with similarity
+//! `IoU(detection, object)` when the symmetry-aware angle error is under θ, or when the object's angle is
+//! undefined (`axis_px` < `axis_px_min`: it counts on the box alone), and 0 otherwise, at threshold 0.5.
+//! Per class, all images' detections are sorted by score, precision and recall are accumulated, the
+//! precision is made monotone (its running maximum from the right) and sampled at the 101 recall points
+//! 0, 0.01, ..., 1 (COCO's interpolation: the precision at the first recall not under the point, 0 past
+//! the last), and AP is their mean. The result is the mean over the classes that have objects. With θ
+//! = 180 degrees it is COCO's AP50.
+//!
+//! **Pick** (what a robot would grasp): per image, of the detections with score at least
+//! [`PickSettings::score_min`], the `k` with the highest predicted visibility (highest score when the
+//! detections carry none); each is matched to an object by the greedy matching above at IoU 0.5 without the
+//! angle condition; over the picks that matched, the mean true visibility and the mean angle error.
+
+use std::collections::BTreeMap;
+
+use detr_pose_dataset::coco::{Annotation, Dataset};
+use detr_pose_model::box_ops::iou_xyxy;
+
+use crate::paper::{angle_error_deg, mean};
+use crate::predictions::Detection;
+
+/// Detections per image and class considered, as COCO's `maxDets` 100.
+pub const MAX_DETECTIONS: usize = 100;
+/// The IoU threshold of orientation AP and pick.
+pub const IOU_THRESHOLD: f64 = 0.5;
+
+/// IoU of two `[x, y, w, h]` pixel boxes.
+fn iou_xywh(a: [f64; 4], b: [f64; 4]) -> f64 {
+    let xyxy = |v: [f64; 4]| {
+        [
+            v[0] as f32,
+            v[1] as f32,
+            (v[0] + v[2]) as f32,
+            (v[1] + v[3]) as f32,
+        ]
+    };
+    f64::from(iou_xyxy(xyxy(a), xyxy(b)))
+}
+
+/// For every detection, the index in `dataset.file.annotations` of the object it claims (or `None`).
+///
+/// `angle_threshold_deg`: `None` matches on IoU alone; `Some(θ)` also requires an angle error under θ
+/// for objects whose angle is defined (`axis_px >= axis_px_min`).
+pub fn greedy_match(
+    dataset: &Dataset,
+    detections: &[Detection],
+    angle_threshold_deg: Option<f64>,
+    axis_px_min: f64,
+) -> Vec<Option<usize>> {
+    let mut claims = vec![None; detections.len()];
+    let ann_index: BTreeMap<u64, usize> = dataset
+        .file
+        .annotations
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a.id, i))
+        .collect();
+    for ((_, _), det_indices) in cells(detections) {
+        let image_id = detections[det_indices[0]].image_id;
+        let category_id = detections[det_indices[0]].category_id;
+        let objects: Vec<&Annotation> = dataset
+            .annotations_of(image_id)
+            .into_iter()
+            .filter(|a| a.category_id == category_id)
+            .collect();
+        let mut claimed = vec![false; objects.len()];
+        for &d in det_indices.iter().take(MAX_DETECTIONS) {
+            let det = &detections[d];
+            let mut best: Option<usize> = None;
+            let mut best_similarity = IOU_THRESHOLD.min(1.0 - 1e-10);
+            for (g, object) in objects.iter().enumerate() {
+                if claimed[g] {
+                    continue;
+                }
+                let angle_ok = match angle_threshold_deg {
+                    None => true,
+                    Some(threshold) => angle_error_deg(dataset, det, object, axis_px_min)
+                        .is_none_or(|err| err < threshold),
+                };
+                let similarity = if angle_ok {
+                    iou_xywh(det.bbox, object.bbox)
+                } else {
+                    0.0
+                };
+                if similarity < best_similarity {
+                    continue;
+                }
+                best_similarity = similarity;
+                best = Some(g);
+            }
+            if let Some(g) = best {
+                claimed[g] = true;
+                claims[d] = Some(ann_index[&objects[g].id]);
+            }
+        }
+    }
+    claims
+}
+
+/// Detections grouped by (image, category), each group sorted by decreasing score (stable).
+fn cells(detections: &[Detection]) -> BTreeMap<(u64, u64), Vec<usize>> {
+    let mut cells: BTreeMap<(u64, u64), Vec<usize>> = BTreeMap::new();
+    for (i, det) in detections.iter().enumerate() {
+        cells
+            .entry((det.image_id, det.category_id))
+            .or_default()
+            .push(i);
+    }
+    for indices in cells.values_mut() {
+        indices.sort_by(|&a, &b| detections[b].score.total_cmp(&detections[a].score));
+    }
+    cells
+}
+
+/// 101-point interpolated AP from detections sorted by decreasing score (`true` = TP) and the number
+/// of objects; `None` when there are no objects.
+fn average_precision(tp_sorted: &[bool], n_objects: usize) -> Option<f64> {
+    if n_objects == 0 {
+        return None;
+    }
+    let mut precision = Vec::with_capacity(tp_sorted.len());
+    let mut recall = Vec::with_capacity(tp_sorted.len());
+    let (mut tp, mut fp) = (0usize, 0usize);
+    for &is_tp in tp_sorted {
+        if is_tp {
+            tp += 1;
+        } else {
+            fp += 1;
+        }
+        precision.push(tp as f64 / (tp + fp) as f64);
+        recall.push(tp as f64 / n_objects as f64);
+    }
+    for i in (1..precision.len()).rev() {
+        precision[i - 1] = precision[i - 1].max(precision[i]);
+    }
+    let mut sum = 0.0;
+    for step in 0..=100 {
+        let r = step as f64 / 100.0;
+        let idx = recall.partition_point(|&x| x < r);
+        sum += precision.get(idx).copied().unwrap_or(0.0);
+    }
+    Some(sum / 101.0)
+}
+
+/// Orientation-aware AP (see the module doc) at one angle threshold in degrees, in [0, 1]; `None` when
+/// the dataset has no objects.
+pub fn orientation_ap(
+    dataset: &Dataset,
+    detections: &[Detection],
+    angle_threshold_deg: f64,
+    axis_px_min: f64,
+) -> Option<f64> {
+    let claims = greedy_match(dataset, detections, Some(angle_threshold_deg), axis_px_min);
+    let cells = cells(detections);
+    let mut per_class = Vec::new();
+    for category in dataset.categories() {
+        let n_objects = dataset
+            .file
+            .annotations
+            .iter()
+            .filter(|a| a.category_id == category.id)
+            .count();
+        // Images in dataset order, each image's first MAX_DETECTIONS by score, then a stable sort.
+        let mut scored: Vec<(f64, bool)> = Vec::new();
+        for image in dataset.images() {
+            if let Some(indices) = cells.get(&(image.id, category.id)) {
+                for &d in indices.iter().take(MAX_DETECTIONS) {
+                    scored.push((detections[d].score, claims[d].is_some()));
+                }
+            }
+        }
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let tp: Vec<bool> = scored.iter().map(|s| s.1).collect();
+        if let Some(ap) = average_precision(&tp, n_objects) {
+            per_class.push(ap);
+        }
+    }
+    mean(per_class)
+}
+
+/// Settings of [`pick`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PickSettings {
+    /// Detections under this score are not candidates (default 0.5).
+    pub score_min: f64,
+    /// Objects with a shorter axis have no angle (as in the pair metrics).
+    pub axis_px_min: f64,
+}
+
+/// The `pick` numbers for one `k`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PickStats {
+    /// Detections picked (at most k per image).
+    pub n_picked: usize,
+    /// Picks that matched an object at IoU 0.5.
+    pub n_matched: usize,
+    /// Mean true visibility of the matched picks.
+    pub true_visibility: Option<f64>,
+    /// Mean angle error (degrees) of the matched picks with a defined angle.
+    pub angle_error_deg: Option<f64>,
+    /// Matched picks whose object's angle is undefined.
+    pub n_angle_excluded: usize,
+}
+
+/// metrics.json's `pick`: the most visible 1 and 3 predictions per image.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Pick {
+    /// What ranked the candidates: `visibility` (predicted) or `score` (detections without visibility).
+    pub ranked_by: String,
+    /// The top prediction of each image.
+    pub top1: PickStats,
+    /// The top three predictions of each image.
+    pub top3: PickStats,
+}
+
+/// The pick metric (see the module doc).
+pub fn pick(dataset: &Dataset, detections: &[Detection], settings: &PickSettings) -> Pick {
+    let claims = greedy_match(dataset, detections, None, settings.axis_px_min);
+    let by_visibility = detections.iter().all(|d| d.visibility.is_some());
+    let key = |d: &Detection| {
+        if by_visibility {
+            d.visibility.unwrap_or(0.0)
+        } else {
+            d.score
+        }
+    };
+    let mut by_image: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
+    for (i, det) in detections.iter().enumerate() {
+        if det.score >= settings.score_min {
+            by_image.entry(det.image_id).or_default().push(i);
+        }
+    }
+    for indices in by_image.values_mut() {
+        indices.sort_by(|&a, &b| key(&detections[b]).total_cmp(&key(&detections[a])));
+    }
+    let stats = |k: usize| {
+        let picked: Vec<usize> = by_image
+            .values()
+            .flat_map(|v| v.iter().take(k).copied())
+            .collect();
+        let matched: Vec<(usize, &Annotation)> = picked
+            .iter()
+            .filter_map(|&d| claims[d].map(|a| (d, &dataset.file.annotations[a])))
+            .collect();
+        let angles: Vec<Option<f64>> = matched
+            .iter()
+            .map(|(d, a)| angle_error_deg(dataset, &detections[*d], a, settings.axis_px_min))
+            .collect();
+        PickStats {
+            n_picked: picked.len(),
+            n_matched: matched.len(),
+            true_visibility: mean(matched.iter().map(|(_, a)| a.visibility)),
+            angle_error_deg: mean(angles.iter().flatten().copied()),
+            n_angle_excluded: angles.iter().filter(|a| a.is_none()).count(),
+        }
+    };
+    Pick {
+        ranked_by: if by_visibility { "visibility" } else { "score" }.to_string(),
+        top1: stats(1),
+        top3: stats(3),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::paper::tests::{ann, dataset_with, perfect};
+    use serde_json::json;
+
+    fn rotate(det: &mut Detection, deg: f64) {
+        let (s, c) = deg.to_radians().sin_cos();
+        let [x, y] = det.rotation;
+        det.rotation = [c * x - s * y, s * x + c * y];
+    }
+
+    #[test]
+    fn ap_of_a_known_ranking() {
+        // TP, FP, TP over 2 objects: precision 1, 1/2, 2/3 -> envelope 1, 2/3, 2/3;
+        // recall 0.5 after the first, 1 after the third: 51 points at 1, 50 at 2/3.
+        let ap = average_precision(&[true, false, true], 2).expect("objects");
+        assert!((ap - (51.0 + 50.0 * 2.0 / 3.0) / 101.0).abs() < 1e-12);
+        assert_eq!(average_precision(&[], 3), Some(0.0));
+        assert_eq!(average_precision(&[true], 0), None);
+    }
+
+    #[test]
+    fn perfect_predictions_give_orientation_ap_one() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.5),
+        ]));
+        let dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        for threshold in [5.0, 10.0, 20.0] {
+            assert_eq!(orientation_ap(&data, &dets, threshold, 10.0), Some(1.0));
+        }
+    }
+
+    #[test]
+    fn angle_threshold_turns_a_hit_into_a_miss() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.5),
+            ann(3, 3, [10.0, 60.0, 30.0, 20.0], [1.0, 0.0], 5.0, 0.7),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        rotate(&mut dets[0], 7.0); // bottle 7 degrees off
+        rotate(&mut dets[2], 80.0); // box: axis 5 px, angle undefined -> counts on the box alone
+        let ap5 = orientation_ap(&data, &dets, 5.0, 10.0).expect("objects");
+        let ap10 = orientation_ap(&data, &dets, 10.0, 10.0).expect("objects");
+        // at 5 degrees the bottle class has AP 0, the can and box classes 1
+        assert!((ap5 - 2.0 / 3.0).abs() < 1e-12, "{ap5}");
+        assert_eq!(ap10, 1.0);
+    }
+
+    #[test]
+    fn duplicates_and_low_iou_are_false_positives() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 1, [60.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        let mut duplicate = dets[0].clone();
+        duplicate.score = 0.9;
+        let mut shifted = dets[1].clone();
+        shifted.score = 0.95;
+        shifted.bbox[0] += 15.0; // IoU 5/35 with object 2
+        dets[1].score = 0.8;
+        dets.push(duplicate);
+        dets.push(shifted);
+        // by score: det0 (TP), shifted (FP), duplicate (FP), det1 (TP): precision 1, 1/2, 1/3, 1/2
+        let claims = greedy_match(&data, &dets, None, 10.0);
+        assert_eq!(claims, vec![Some(0), Some(1), None, None]);
+        let ap = orientation_ap(&data, &dets, 180.0, 10.0).expect("objects");
+        assert!((ap - (51.0 + 50.0 * 0.5) / 101.0).abs() < 1e-12, "{ap}");
+    }
+
+    #[test]
+    fn pick_takes_the_most_visible_predictions() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.3),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.9),
+            ann(3, 3, [10.0, 60.0, 30.0, 20.0], [1.0, 0.0], 20.0, 0.6),
+            ann(4, 3, [60.0, 60.0, 30.0, 20.0], [1.0, 0.0], 20.0, 0.5),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        dets[0].visibility = Some(0.95); // the bottle is believed most visible; its angle 12 degrees off
+        rotate(&mut dets[0], 12.0);
+        dets[1].visibility = Some(0.8);
+        dets[2].visibility = Some(0.7);
+        dets[3].score = 0.4; // under score_min: never picked
+        dets[3].visibility = Some(1.0);
+        let settings = PickSettings { score_min: 0.5, axis_px_min: 10.0 };
+        let p = pick(&data, &dets, &settings);
+        assert_eq!(p.ranked_by, "visibility");
+        assert_eq!((p.top1.n_picked, p.top1.n_matched), (1, 1));
+        assert!((p.top1.true_visibility.expect("vis") - 0.3).abs() < 1e-12);
+        assert!((p.top1.angle_error_deg.expect("angle") - 12.0).abs() < 1e-3);
+        assert_eq!(p.top3.n_picked, 3);
+        assert!((p.top3.true_visibility.expect("vis") - 0.6).abs() < 1e-12);
+        assert!((p.top3.angle_error_deg.expect("angle") - 4.0).abs() < 1e-3);
+    }
+}

@@ -1,0 +1,221 @@
+//! The prediction file: COCO results plus the pose fields, its reader, writer and validation.
+//!
+//! A prediction file is a JSON array of detections, the COCO results format with extra keys:
+//!
+//! ```json
+//! [{"image_id": 1, "category_id": 2, "bbox": [x, y, w, h], "score": 0.97,
+//!   "rotation": [dx, dy], "visibility": 0.81, "probs": [p0, p1, p2, p3, p_no_object]}]
+//! ```
+//!
+//! - `image_id`, `category_id`, `bbox` (pixels, top-left x, y, width, height), `score`: COCO results, so
+//!   pycocotools and hotcoco read the file as it is;
+//! - `rotation`: the predicted long-axis vector, image axes (x right, y down); need not be unit length
+//!   (only its direction is scored); required;
+//! - `visibility`: predicted visible fraction in [0, 1]; optional (a method without a visibility estimate,
+//!   such as the PCA baseline, leaves it out, and the visibility metrics and Fig. 6 are then empty);
+//! - `probs`: optional full class distribution of the query, `num_classes + 1` numbers indexed by category
+//!   id (index 0 unused, as in DETR), the last being no-object; when absent, the matcher and the class error
+//!   use `score` for `category_id`, `1 - score` for no-object and 0 for the other classes.
+//!
+//! For the paper's metrics (Hungarian matching over every query) a model's file holds every query of
+//! every image with its `probs`; for COCO AP it may hold fewer (at most 100 per image are scored).
+
+use std::path::{Path, PathBuf};
+
+use detr_pose_dataset::coco::Dataset;
+use serde::{Deserialize, Serialize};
+
+use crate::error::EvalError;
+
+/// One detection (one query of the model, or one output of a baseline).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    /// The image it belongs to.
+    pub image_id: u64,
+    /// Predicted category id (argmax class).
+    pub category_id: u64,
+    /// `[x, y, w, h]` pixels.
+    pub bbox: [f64; 4],
+    /// Confidence in [0, 1] (the probability of `category_id` for a DETR query).
+    pub score: f64,
+    /// Predicted long-axis vector `[dx, dy]`, image axes; any non-zero length.
+    pub rotation: [f64; 2],
+    /// Predicted visibility in [0, 1], when the method estimates it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visibility: Option<f64>,
+    /// Full class distribution `[num_classes + 1]`, last = no object, when available.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probs: Option<Vec<f64>>,
+}
+
+impl Detection {
+    /// The box centre `(cx, cy)` in pixels.
+    pub fn center_px(&self) -> [f64; 2] {
+        [
+            self.bbox[0] + self.bbox[2] / 2.0,
+            self.bbox[1] + self.bbox[3] / 2.0,
+        ]
+    }
+
+    /// The class distribution `[num_classes + 1]`: `probs`, or one built from `score` and `category_id`.
+    pub fn class_probs(&self, num_classes: usize) -> Vec<f64> {
+        if let Some(probs) = &self.probs {
+            return probs.clone();
+        }
+        let mut probs = vec![0.0; num_classes + 1];
+        if let Some(p) = probs.get_mut(self.category_id as usize) {
+            *p = self.score;
+        }
+        probs[num_classes] = 1.0 - self.score;
+        probs
+    }
+}
+
+/// Reads a prediction file (a JSON array of [`Detection`]).
+///
+/// # Errors
+/// [`EvalError::Io`] when unreadable, [`EvalError::Json`] (with line and column) when malformed.
+pub fn read_predictions(path: &Path) -> Result<Vec<Detection>, EvalError> {
+    let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| EvalError::json(path, &e))
+}
+
+/// Writes detections as a prediction file, through a temporary name renamed into place.
+///
+/// # Errors
+/// [`EvalError::Io`] when the file cannot be written.
+pub fn write_predictions(path: &Path, detections: &[Detection]) -> Result<(), EvalError> {
+    let text = serde_json::to_string(detections).expect("detections always serialise");
+    write_atomic(path, text.as_bytes())
+}
+
+/// Writes `bytes` to `path` via `path.tmp` and a rename, so no partial file is left behind.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).map_err(|e| EvalError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| EvalError::io(path, e))
+}
+
+/// Checks detections against the dataset: known image and category, finite numbers, non-negative box
+/// size, `score` and `visibility` in [0, 1], `probs` of length `num_classes + 1`. `path` names the
+/// source in errors.
+///
+/// # Errors
+/// [`EvalError::Detection`] for the first detection that breaks a rule.
+pub fn validate_detections(
+    path: &Path,
+    detections: &[Detection],
+    dataset: &Dataset,
+    num_classes: usize,
+) -> Result<(), EvalError> {
+    for (index, det) in detections.iter().enumerate() {
+        let fail = |problem: String| EvalError::Detection {
+            path: path.to_path_buf(),
+            index,
+            problem,
+        };
+        if dataset.image(det.image_id).is_none() {
+            return Err(fail(format!("image_id {} is not in the dataset", det.image_id)));
+        }
+        if dataset.category(det.category_id).is_none() {
+            return Err(fail(format!("unknown category_id {}", det.category_id)));
+        }
+        let numbers = det.bbox.iter().chain(&det.rotation).chain([&det.score]);
+        if numbers.into_iter().any(|v| !v.is_finite()) {
+            return Err(fail("bbox, rotation or score is not finite".into()));
+        }
+        if det.bbox[2] < 0.0 || det.bbox[3] < 0.0 {
+            return Err(fail(format!("bbox {:?} has a negative size", det.bbox)));
+        }
+        if !(0.0..=1.0).contains(&det.score) {
+            return Err(fail(format!("score {} is outside [0, 1]", det.score)));
+        }
+        if let Some(v) = det.visibility
+            && !(v.is_finite() && (0.0..=1.0).contains(&v))
+        {
+            return Err(fail(format!("visibility {v} is outside [0, 1]")));
+        }
+        if let Some(probs) = &det.probs {
+            if probs.len() != num_classes + 1 {
+                return Err(fail(format!(
+                    "probs has {} values, expected num_classes + 1 = {}",
+                    probs.len(),
+                    num_classes + 1
+                )));
+            }
+            if probs.iter().any(|p| !p.is_finite()) {
+                return Err(fail("probs has a non-finite value".into()));
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_keeps_every_field_and_omits_absent_ones() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("predictions.json");
+        let dets = vec![
+            Detection {
+                image_id: 3,
+                category_id: 2,
+                bbox: [1.0, 2.0, 3.0, 4.0],
+                score: 0.5,
+                rotation: [0.0, 1.0],
+                visibility: Some(0.25),
+                probs: Some(vec![0.0, 0.1, 0.5, 0.1, 0.3]),
+            },
+            Detection {
+                image_id: 3,
+                category_id: 1,
+                bbox: [0.0, 0.0, 1.0, 1.0],
+                score: 0.9,
+                rotation: [1.0, 0.0],
+                visibility: None,
+                probs: None,
+            },
+        ];
+        write_predictions(&path, &dets).expect("write");
+        let text = std::fs::read_to_string(&path).expect("read");
+        assert_eq!(text.matches("visibility").count(), 1);
+        assert_eq!(read_predictions(&path).expect("read back"), dets);
+        assert!(!dir.path().join("predictions.json.tmp").exists());
+    }
+
+    #[test]
+    fn class_probs_from_score_when_absent() {
+        let det = Detection {
+            image_id: 1,
+            category_id: 2,
+            bbox: [0.0; 4],
+            score: 0.8,
+            rotation: [1.0, 0.0],
+            visibility: None,
+            probs: None,
+        };
+        let probs = det.class_probs(4);
+        assert_eq!(probs.len(), 5);
+        assert!((probs[2] - 0.8).abs() < 1e-12 && (probs[4] - 0.2).abs() < 1e-12);
+        assert_eq!(probs[1], 0.0);
+        assert_eq!(det.center_px(), [0.0, 0.0]);
+    }
+
+    #[test]
+    fn malformed_file_names_file_and_line() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("bad.json");
+        std::fs::write(&path, "[\n{\"image_id\": 1,\n \"bbox\": oops}]").expect("write");
+        let message = read_predictions(&path).expect_err("malformed").to_string();
+        assert!(message.contains("bad.json: malformed JSON at line 3"), "{message}");
+        std::fs::write(&path, "[{\"image_id\": 1, \"category_id\": 1, \"bbox\": [0,0,1,1], \"score\": 1}]")
+            .expect("write");
+        let message = read_predictions(&path).expect_err("no rotation").to_string();
+        assert!(message.contains("missing field `rotation`"), "{message}");
+    }
+}
