@@ -13,6 +13,7 @@ use detr_pose_dataset::augment::{AugmentConfig, Sample, Target, augment};
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::{Dataset, Symmetry};
 use detr_pose_dataset::image::{load_rgb, normalize_imagenet};
+use detr_pose_model::criterion::ImageTargets;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -104,54 +105,25 @@ impl TrainSet {
     }
 }
 
-/// The targets of one image of a batch, in the form the matcher and the criterion take.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct ImageTargets {
-    /// Class index per object (= category id).
-    pub labels: Vec<usize>,
-    /// Boxes (cx, cy, w, h) normalised by the unpadded image size, as DETR's targets.
-    pub boxes_cxcywh: Vec<[f32; 4]>,
-    /// Unit directions, image axes (x right, y down).
-    pub rotation: Vec<[f32; 2]>,
-    /// Visible fractions in [0, 1].
-    pub visibility: Vec<f32>,
-    /// `flip` symmetry per object.
-    pub flip: Vec<bool>,
-    /// Whether each direction is defined (long enough axis).
-    pub angle_defined: Vec<bool>,
-}
-
-impl ImageTargets {
-    /// Converts pixel targets of an image `width` x `height`.
-    pub fn from_targets(targets: &[Target], width: u32, height: u32) -> Self {
-        let (w, h) = (width as f32, height as f32);
-        let mut out = ImageTargets::default();
-        for t in targets {
-            let [x0, y0, x1, y1] = t.box_xyxy_px;
-            out.labels.push(t.label);
-            out.boxes_cxcywh.push([
-                (x0 + x1) / 2.0 / w,
-                (y0 + y1) / 2.0 / h,
-                (x1 - x0) / w,
-                (y1 - y0) / h,
-            ]);
-            out.rotation.push(t.rotation);
-            out.visibility.push(t.visibility);
-            out.flip.push(t.flip);
-            out.angle_defined.push(t.angle_defined);
-        }
-        out
+/// Converts the pixel targets of an image `width` x `height` into the criterion's form: boxes (cx, cy, w, h)
+/// normalised by the unpadded image size, as DETR's targets.
+pub fn image_targets(targets: &[Target], width: u32, height: u32) -> ImageTargets {
+    let (w, h) = (width as f32, height as f32);
+    let mut out = ImageTargets::default();
+    for t in targets {
+        let [x0, y0, x1, y1] = t.box_xyxy_px;
+        out.labels.push(t.label);
+        out.boxes.extend([
+            (x0 + x1) / 2.0 / w,
+            (y0 + y1) / 2.0 / h,
+            (x1 - x0) / w,
+            (y1 - y0) / h,
+        ]);
+        out.rotation.extend(t.rotation);
+        out.visibility.push(t.visibility);
+        out.flip.push(t.flip);
     }
-
-    /// Number of objects.
-    pub fn len(&self) -> usize {
-        self.labels.len()
-    }
-
-    /// Whether the image has no objects.
-    pub fn is_empty(&self) -> bool {
-        self.labels.is_empty()
-    }
+    out
 }
 
 /// A padded image batch with its targets.
@@ -161,6 +133,8 @@ pub struct TrainBatch {
     pub images: ImageBatch,
     /// Targets per image, normalised by each image's unpadded size.
     pub targets: Vec<ImageTargets>,
+    /// Per image and object: whether its direction is defined (axis long enough in the image).
+    pub angle_defined: Vec<Vec<bool>>,
     /// Indices into the [`TrainSet`] of the images.
     pub indices: Vec<usize>,
 }
@@ -218,17 +192,20 @@ pub fn make_batch(
 ) -> Result<TrainBatch, TrainError> {
     let mut normalized = Vec::with_capacity(indices.len());
     let mut targets = Vec::with_capacity(indices.len());
+    let mut angle_defined = Vec::with_capacity(indices.len());
     for &index in indices {
         let mut rng = sample_rng(seed, epoch, index);
         let sample = load_sample(&set.items[index], augment, &mut rng)?;
         let (width, height) = sample.image.dimensions();
-        targets.push(ImageTargets::from_targets(&sample.targets, width, height));
+        targets.push(image_targets(&sample.targets, width, height));
+        angle_defined.push(sample.targets.iter().map(|t| t.angle_defined).collect());
         normalized.push(normalize_imagenet(&sample.image));
     }
     let images = ImageBatch::from_images(&normalized)?;
     Ok(TrainBatch {
         images,
         targets,
+        angle_defined,
         indices: indices.to_vec(),
     })
 }
@@ -381,9 +358,9 @@ mod tests {
 
     #[test]
     fn targets_are_normalised_by_the_unpadded_size() {
-        let t = ImageTargets::from_targets(&write_set_targets(), 40, 30);
+        let t = image_targets(&write_set_targets(), 40, 30);
         assert_eq!(
-            t.boxes_cxcywh[0],
+            t.boxes[..4],
             [7.0 / 40.0, 13.0 / 30.0, 10.0 / 40.0, 20.0 / 30.0]
         );
         assert_eq!(t.labels, vec![1]);
