@@ -27,6 +27,9 @@ use crate::box_ops::{cxcywh_to_xyxy_tensor, generalized_iou_elementwise};
 use crate::detr::{DetrPoseOutput, LayerOutput};
 use crate::matcher::{BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch};
 
+/// Per image, the `(query, target)` pairs of one layer's matching, sorted by query.
+pub type Matches = Vec<Vec<(usize, usize)>>;
+
 /// Loss weights and the no-object weight. Defaults are DETR's for CE, box L1 and GIoU (1, 5, 2;
 /// eos_coef 0.1; auxiliary losses on).
 ///
@@ -254,7 +257,7 @@ pub struct CriterionOutput {
     /// The earlier layers' terms, first to last-but-one (empty when `aux` is off).
     pub aux: Vec<LayerLosses>,
     /// The final layer's matches, per image: `(query, target)` sorted by query.
-    pub matches: Vec<Vec<(usize, usize)>>,
+    pub matches: Matches,
     /// N: target boxes in the batch, clamped >= 1 (the box, rotation and visibility divisor).
     pub num_boxes: f32,
 }
@@ -387,7 +390,7 @@ impl Criterion {
         layer: LayerPredictions<'_>,
         targets: &[ImageTargets],
         num_boxes: f32,
-    ) -> Result<(LayerLosses, Vec<Vec<(usize, usize)>>), CriterionError> {
+    ) -> Result<(LayerLosses, Matches), CriterionError> {
         let [batch, queries, classes] = layer.logits.dims();
         if classes != self.config.num_classes + 1 {
             return Err(CriterionError::Classes {

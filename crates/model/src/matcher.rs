@@ -261,11 +261,7 @@ pub fn cost_matrix(
     let queries = prediction.queries();
     let n = targets.len();
     check_len("boxes", prediction.boxes.len(), queries * 4)?;
-    let classes = if queries == 0 {
-        0
-    } else {
-        prediction.probs.len() / queries
-    };
+    let classes = prediction.probs.len().checked_div(queries).unwrap_or(0);
     check_len("probs", prediction.probs.len(), queries * classes)?;
     check_len("target boxes", targets.boxes.len(), n * 4)?;
     if queries > 0
@@ -513,7 +509,7 @@ mod tests {
             let rotation: Vec<f32> = (0..queries * 2).map(|_| rng.range(-1.2, 1.2)).collect();
             let t_rotation: Vec<f32> = (0..n)
                 .flat_map(|_| {
-                    let a = rng.range(-3.14, 3.14);
+                    let a = rng.range(-std::f32::consts::PI, std::f32::consts::PI);
                     [a.cos(), a.sin()]
                 })
                 .collect();
@@ -817,8 +813,8 @@ mod tests {
         assert_eq!((p.batch, p.queries, p.classes), (1, 2, 3));
         let e = [1.0f32, 1f32.exp(), 2f32.exp()];
         let s: f32 = e.iter().sum();
-        for k in 0..3 {
-            assert!((p.probs[k] - e[k] / s).abs() < 1e-6);
+        for (k, ek) in e.iter().enumerate() {
+            assert!((p.probs[k] - ek / s).abs() < 1e-6);
             assert!((p.probs[3 + k] - 1.0 / 3.0).abs() < 1e-6);
         }
         let img = p.image(0);

@@ -76,7 +76,7 @@ pub fn angle_error_rad(pred: [f32; 2], truth: [f32; 2], flip: bool) -> f32 {
     let worst = if flip { FRAC_PI_2 } else { PI };
     let pred_len = pred[0].hypot(pred[1]);
     let truth_len = truth[0].hypot(truth[1]);
-    if !(pred_len > 0.0 && truth_len > 0.0) || !pred_len.is_finite() || !truth_len.is_finite() {
+    if !(pred_len > 0.0 && truth_len > 0.0 && pred_len.is_finite() && truth_len.is_finite()) {
         return worst;
     }
     // atan2(|p x t|, p . t) is accurate near 0 and pi, unlike acos of the dot product.
