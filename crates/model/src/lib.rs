@@ -5,6 +5,7 @@
 pub mod assignment;
 pub mod backbone;
 pub mod box_ops;
+pub mod checkpoint;
 pub mod config;
 pub mod criterion;
 pub mod detr;
@@ -12,6 +13,7 @@ pub mod device;
 pub mod error;
 pub mod heads;
 pub mod input;
+pub mod import;
 pub mod matcher;
 pub mod position_encoding;
 pub mod postprocess;

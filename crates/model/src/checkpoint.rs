@@ -1,0 +1,143 @@
+//! The project's checkpoint: one safetensors file holding every parameter of [`DetrPose`] (frozen
+//! batch-norm statistics included) under its burn module path, f32 in burn's layout, with the
+//! [`DetrPoseConfig`] as JSON in the metadata (`format` = [`FORMAT`], `config` = the JSON). It loads back
+//! bit-exact. Written atomically (temporary file + rename).
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use burn::store::ModuleSnapshot;
+use burn::tensor::DType;
+use safetensors::tensor::TensorView;
+
+use crate::config::DetrPoseConfig;
+use crate::detr::DetrPose;
+use crate::error::ModelError;
+use crate::import::Source;
+use crate::import::huggingface::read_safetensors_with_metadata;
+
+/// The metadata `format` value marking our checkpoints.
+pub const FORMAT: &str = "detr-pose-checkpoint-v1";
+/// Metadata key of the format marker.
+const FORMAT_KEY: &str = "format";
+/// Metadata key of the config JSON.
+const CONFIG_KEY: &str = "config";
+
+/// Writes `model` and `config` to `path` (tmp file + rename, so a crash leaves no partial file).
+/// A model whose batch norms are folded is refused ([`ModelError::Folded`]).
+pub fn save_checkpoint(
+    model: &DetrPose,
+    config: &DetrPoseConfig,
+    path: &Path,
+) -> Result<(), ModelError> {
+    if model.is_folded() {
+        return Err(ModelError::Folded {
+            path: path.to_path_buf(),
+        });
+    }
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| ModelError::Io { path: p, source }
+    };
+    let mut stored: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for tensor in model.collect(None, None, false) {
+        if tensor.dtype != DType::F32 {
+            return Err(ModelError::DType {
+                path: path.to_path_buf(),
+                key: tensor.name.clone(),
+                dtype: format!("{:?}", tensor.dtype),
+            });
+        }
+        let shape = tensor.shape.as_slice().to_vec();
+        let name = tensor.name.clone();
+        let bytes = tensor.to_bytes().map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("reading parameter `{name}`: {e}"),
+        })?;
+        stored.push((name, shape, bytes.to_vec()));
+    }
+    let views = stored
+        .iter()
+        .map(|(name, shape, bytes)| {
+            TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                .map(|view| (name.clone(), view))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("building the safetensors view: {e}"),
+        })?;
+    let json = serde_json::to_string(config).map_err(|source| ModelError::Config {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let metadata = HashMap::from([
+        (FORMAT_KEY.to_string(), FORMAT.to_string()),
+        (CONFIG_KEY.to_string(), json),
+    ]);
+    let bytes =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("serialising: {e}"),
+        })?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// Whether `path` is a safetensors file with our `format` marker (reads the header only).
+pub fn is_own_checkpoint(path: &Path) -> Result<bool, ModelError> {
+    let io = |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io)?;
+    let len = u64::from_le_bytes(len);
+    let file_len = file.metadata().map_err(io)?.len();
+    if len > 100_000_000 || len + 8 > file_len {
+        return Err(ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!(
+                "safetensors header of {len} bytes does not fit a {file_len}-byte file"
+            ),
+        });
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    let Ok(json) = serde_json::from_slice::<serde_json::Value>(&header) else {
+        return Ok(false);
+    };
+    let format = json
+        .get("__metadata__")
+        .and_then(|m| m.get(FORMAT_KEY))
+        .and_then(|f| f.as_str());
+    Ok(format == Some(FORMAT))
+}
+
+/// Reads our checkpoint: its tensors (burn paths and layouts) and its config.
+pub fn read_checkpoint(path: &Path) -> Result<(Source, DetrPoseConfig), ModelError> {
+    let (source, metadata) = read_safetensors_with_metadata(path)?;
+    if metadata.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
+        return Err(ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("safetensors without the `{FORMAT}` marker"),
+        });
+    }
+    let json = metadata
+        .get(CONFIG_KEY)
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "no config in the metadata".to_string(),
+        })?;
+    let config: DetrPoseConfig =
+        serde_json::from_str(json).map_err(|source| ModelError::Config {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    Ok((source, config))
+}
