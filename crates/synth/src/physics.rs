@@ -76,6 +76,11 @@ pub struct DropConfig {
     /// Default 60, twice rapier's: softer contacts let the pile's weight press objects millimetres
     /// into each other; stiffer ones (100 Hz and up) jitter and take longer to come to rest.
     pub contact_hz: f32,
+    /// Deepest penetration (metres) a settled object may have into a neighbour or the bin, on the
+    /// true geometry; a deeper one is dropped again like an object outside the bin. Default 0.003.
+    pub max_penetration_m: f32,
+    /// Damping ratio of contacts. Default 10, rapier's (overdamped: piles come to rest sooner).
+    pub contact_damping_ratio: f32,
 }
 
 impl Default for DropConfig {
@@ -95,6 +100,8 @@ impl Default for DropConfig {
             linear_damping: 0.1,
             solver_iterations: 8,
             contact_hz: 60.0,
+            contact_damping_ratio: 10.0,
+            max_penetration_m: 0.003,
         }
     }
 }
@@ -124,6 +131,12 @@ impl DropConfig {
         if !(self.contact_hz.is_finite() && self.contact_hz > 0.0) {
             return invalid(format!("contact_hz {}; expected > 0", self.contact_hz));
         }
+        if !(self.contact_damping_ratio.is_finite() && self.contact_damping_ratio > 0.0) {
+            return invalid(format!(
+                "contact_damping_ratio {}; expected > 0",
+                self.contact_damping_ratio
+            ));
+        }
         let coefficients = [
             self.rest_linear_mps,
             self.rest_angular_rps,
@@ -132,6 +145,7 @@ impl DropConfig {
             self.restitution,
             self.angular_damping,
             self.linear_damping,
+            self.max_penetration_m,
         ];
         if coefficients.iter().any(|c| !(c.is_finite() && *c >= 0.0)) || self.restitution > 1.0 {
             return invalid("thresholds, friction, damping must be >= 0, restitution <= 1".into());
@@ -308,22 +322,37 @@ fn penetration(pose_a: &Pose, a: &SharedShape, pose_b: &Pose, b: &SharedShape) -
 /// Convex parts placed in the world frame.
 type WorldParts = Vec<(Pose, SharedShape)>;
 
-/// Deepest penetration (metres, >= 0) between any two objects of `scene`, or between an object and
-/// the bin, by parry contact queries on the convex parts.
-pub fn max_penetration_m(scene: &Scene) -> f32 {
+/// One penetration between placed objects, or between an object and the bin.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Penetration {
+    /// Index of the first object.
+    pub first: usize,
+    /// Index of the second object, `None` for the bin.
+    pub second: Option<usize>,
+    /// Depth, metres (> 0).
+    pub depth_m: f32,
+}
+
+/// Every penetration deeper than `min_depth_m` (metres) among objects of the given shapes at the
+/// given world poses (`world_from_object`) in `bin`, by the true (rendered) parts: object pairs
+/// whose bounding spheres meet, and each object against the floor and walls.
+pub fn penetrations(
+    bin: &Bin,
+    objects: &[(&crate::scene::ObjectShape, Pose)],
+    min_depth_m: f32,
+) -> Vec<Penetration> {
     // Per object: its parts in the world frame, its centre and its bounding radius.
-    let placed: Vec<(WorldParts, Vector, f32)> = scene
-        .objects
+    let placed: Vec<(WorldParts, Vector, f32)> = objects
         .iter()
-        .map(|object| {
-            let world_parts = parts(&object.shape)
+        .map(|(shape, world_from_object)| {
+            let world_parts = parts(shape)
                 .into_iter()
-                .map(|p| (object.world_from_object * p.object_from_part, p.shape))
+                .map(|p| (*world_from_object * p.object_from_part, p.shape))
                 .collect();
             (
                 world_parts,
-                object.world_from_object.translation,
-                bounding_radius(&object.shape),
+                world_from_object.translation,
+                bounding_radius(shape),
             )
         })
         .collect();
@@ -336,17 +365,45 @@ pub fn max_penetration_m(scene: &Scene) -> f32 {
         }
         depth
     };
-    let bin = bin_parts(&scene.bin);
-    let mut depth = 0.0f32;
+    let bin = bin_parts(bin);
+    let mut found = Vec::new();
     for (i, (parts_i, centre_i, radius_i)) in placed.iter().enumerate() {
-        depth = depth.max(deepest(parts_i, &bin));
-        for (parts_j, centre_j, radius_j) in &placed[i + 1..] {
+        let depth_m = deepest(parts_i, &bin);
+        if depth_m > min_depth_m {
+            found.push(Penetration {
+                first: i,
+                second: None,
+                depth_m,
+            });
+        }
+        for (j, (parts_j, centre_j, radius_j)) in placed.iter().enumerate().skip(i + 1) {
             if (*centre_i - *centre_j).length() < radius_i + radius_j {
-                depth = depth.max(deepest(parts_i, parts_j));
+                let depth_m = deepest(parts_i, parts_j);
+                if depth_m > min_depth_m {
+                    found.push(Penetration {
+                        first: i,
+                        second: Some(j),
+                        depth_m,
+                    });
+                }
             }
         }
     }
-    depth
+    found
+}
+
+/// Deepest penetration (metres, >= 0) between any two objects of `scene`, or between an object and
+/// the bin, on the true (rendered) parts; see [`penetrations`].
+pub fn max_penetration_m(scene: &Scene) -> f32 {
+    let objects: Vec<_> = scene
+        .objects
+        .iter()
+        .map(|o| (&o.shape, o.world_from_object))
+        .collect();
+    penetrations(&scene.bin, &objects, 0.0)
+        .iter()
+        .map(|p| p.depth_m)
+        .fold(0.0, f32::max)
 }
 
 /// Thickness of the bin's floor and walls in the simulation, metres: thick enough that no falling
@@ -423,6 +480,9 @@ const RELEASE_WAIT_STEPS: usize = 60;
 const JUST_RELEASED_STEPS: usize = 10;
 /// A body faster than this counts as moving for the release wait, m/s.
 const MOVING_MPS: f32 = 0.05;
+/// Once everything is released, a pile not yet at rest is checked for misplaced objects this
+/// often, steps (2 s).
+const RECHECK_STEPS: usize = 120;
 /// A body whose centre sinks below this height fell past the walls, metres.
 const FELL_OUT_Z_M: f32 = -0.05;
 
@@ -456,6 +516,8 @@ impl<'a> Dropping<'a> {
         let contacts = &mut world.integration_parameters;
         contacts.contact_softness.natural_frequency = config.contact_hz;
         contacts.static_contact_softness.natural_frequency = 2.0 * config.contact_hz;
+        contacts.contact_softness.damping_ratio = config.contact_damping_ratio;
+        contacts.static_contact_softness.damping_ratio = config.contact_damping_ratio;
         let bin_body = world.insert_body(RigidBodyBuilder::fixed());
         for (pose, shape) in collision_bin_parts(bin) {
             let collider = ColliderBuilder::new(shape)
@@ -595,6 +657,42 @@ impl<'a> Dropping<'a> {
         }
     }
 
+    /// Objects in the world that must be dropped again, in index order: those outside the
+    /// footprint, those pressed into the bin deeper than [`DropConfig::max_penetration_m`], and of
+    /// each pair pressed into each other that deeply, the upper one (its removal disturbs the pile
+    /// least).
+    fn misplaced(&self) -> Vec<usize> {
+        let in_world: Vec<(usize, Pose)> = (0..self.slots.len())
+            .filter_map(|i| self.pose(i).map(|pose| (i, pose)))
+            .collect();
+        let mut misplaced: Vec<usize> = in_world
+            .iter()
+            .filter(|(i, pose)| !inside_footprint(self.bin, &self.objects[*i], pose))
+            .map(|(i, _)| *i)
+            .collect();
+        let placed: Vec<_> = in_world
+            .iter()
+            .map(|(i, pose)| (&self.objects[*i].shape, *pose))
+            .collect();
+        for p in penetrations(self.bin, &placed, self.config.max_penetration_m) {
+            let upper = match p.second {
+                None => p.first,
+                Some(second) => {
+                    let z = |k: usize| in_world[k].1.translation.z;
+                    if z(second) > z(p.first) {
+                        second
+                    } else {
+                        p.first
+                    }
+                }
+            };
+            misplaced.push(in_world[upper].0);
+        }
+        misplaced.sort_unstable();
+        misplaced.dedup();
+        misplaced
+    }
+
     /// Runs the drop to rest or to the step cap.
     fn run(&mut self, rng: &mut ChaCha8Rng) {
         let mut rest_run = 0usize;
@@ -625,21 +723,24 @@ impl<'a> Dropping<'a> {
             } else {
                 0
             };
-            if rest_run < self.config.rest_steps {
+            let at_rest = rest_run >= self.config.rest_steps;
+            // A pile that keeps twitching is checked every few seconds too: two bodies wedged
+            // into each other can keep each other moving.
+            let since_release = self.report.steps - self.last_release;
+            let overdue = self.queue.is_empty()
+                && since_release > 0
+                && since_release.is_multiple_of(RECHECK_STEPS);
+            if !(at_rest || overdue) {
                 continue;
             }
-            // At rest: objects lying outside the footprint (on a rim, leaning out) go round again.
-            let outside: Vec<usize> = (0..self.slots.len())
-                .filter(|&i| {
-                    self.pose(i)
-                        .is_some_and(|pose| !inside_footprint(self.bin, &self.objects[i], &pose))
-                })
-                .collect();
-            if outside.is_empty() {
+            // Objects lying outside the footprint (on a rim, leaning out), or pressed into a
+            // neighbour or the bin beyond the tolerance, go round again.
+            let misplaced = self.misplaced();
+            if at_rest && misplaced.is_empty() {
                 self.report.settled = true;
                 return;
             }
-            for i in outside {
+            for i in misplaced {
                 self.take_out(i);
             }
             rest_run = 0;
@@ -660,10 +761,16 @@ pub fn settle(
     let (poses, mut report) = {
         let mut drop = Dropping::new(bin, objects, config);
         drop.run(rng);
-        let poses: Vec<Option<Pose>> = (0..objects.len()).map(|i| drop.pose(i)).collect();
+        let mut poses: Vec<Option<Pose>> = (0..objects.len()).map(|i| drop.pose(i)).collect();
+        if !drop.report.settled {
+            // At the step cap nothing moves any more: what is misplaced now is left out.
+            for i in drop.misplaced() {
+                poses[i] = None;
+            }
+        }
         (poses, drop.report)
     };
-    // At the step cap, whatever is still queued, or has not come to rest inside, is left out.
+    // At the step cap, whatever is still queued, or outside, or too deep in another, is left out.
     let mut kept = Vec::with_capacity(objects.len());
     for (i, (object, pose)) in objects.drain(..).zip(poses).enumerate() {
         match pose {
@@ -768,6 +875,46 @@ mod tests {
     }
 
     #[test]
+    fn penetrations_name_the_pair_and_the_bin() {
+        let upright = |x: f32, z: f32| can_at(Pose::from_translation(Vector::new(x, 0.0, z)));
+        // Object 1 overlaps object 2 by 2 mm and sinks 4 mm into the floor; object 0 is free.
+        let scene = scene_with(vec![
+            upright(-0.2, 0.05),
+            upright(0.0, 0.046),
+            upright(0.058, 0.05),
+        ]);
+        let objects: Vec<_> = scene
+            .objects
+            .iter()
+            .map(|o| (&o.shape, o.world_from_object))
+            .collect();
+        let found = penetrations(&scene.bin, &objects, 0.001);
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert_eq!((found[0].first, found[0].second), (1, None));
+        assert!((found[0].depth_m - 0.004).abs() < 2e-4);
+        assert_eq!((found[1].first, found[1].second), (1, Some(2)));
+        assert!((found[1].depth_m - 0.002).abs() < 2e-4);
+        // Above the threshold only the floor contact remains.
+        assert_eq!(penetrations(&scene.bin, &objects, 0.003).len(), 1);
+    }
+
+    #[test]
+    fn penetration_depth_is_exact_for_tilted_boxes() {
+        // A cube tilted 45 degrees about z, its edge pushed 5 mm into an upright cube's face: the
+        // depth is along x. EPA alone can be off here; the direction search must find 5 mm.
+        let cube = SharedShape::cuboid(0.05, 0.05, 0.05);
+        let reach = 0.05 * std::f32::consts::SQRT_2;
+        let a = Pose::IDENTITY;
+        let b = Pose::from_parts(
+            Vector::new(0.05 + reach - 0.005, 0.0, 0.0),
+            Rotation::from_rotation_z(std::f32::consts::FRAC_PI_4),
+        );
+        assert!((penetration(&a, &cube, &b, &cube) - 0.005).abs() < 1e-4);
+        let apart = Pose::from_translation(Vector::new(0.2, 0.0, 0.0));
+        assert_eq!(penetration(&a, &cube, &apart, &cube), 0.0);
+    }
+
+    #[test]
     fn random_rotations_are_unit_and_spread() {
         let mut rng = scene_rng(1, 2, 3);
         let mut mean_axis = Vector::ZERO;
@@ -795,11 +942,13 @@ mod tests {
         assert!(bad.validate().is_err());
     }
 
-    /// Penetration tolerance of settled scenes, metres: 5 objects lie side by side (measured: under
-    /// 0.1 mm); 50 lie in piles whose weight presses them together (measured over 40 scenes:
-    /// median 2 mm, 8 above 3 mm, at most 9 mm; these seeds: at most 4.2 mm).
+    /// Penetration tolerance of settled scenes, metres. 5 objects lie side by side: the physics
+    /// alone keeps them apart (measured: under 0.1 mm), far inside the drop's own 3 mm limit. In
+    /// piles of 50 the drop re-drops whatever the pile's weight pressed in deeper than 3 mm, so
+    /// the limit itself holds (before that clean-up, 40 scenes measured: median 2 mm, 8 above
+    /// 3 mm, at most 9 mm).
     const SPARSE_TOLERANCE_M: f32 = 0.001;
-    const PILE_TOLERANCE_M: f32 = 0.005;
+    const PILE_TOLERANCE_M: f32 = 0.003;
 
     fn check_settled(
         counts: usize,
@@ -825,7 +974,7 @@ mod tests {
                 assert!(inside_bin(&scene, object), "seed {seed}: {object:?}");
             }
             let depth = max_penetration_m(&scene);
-            assert!(depth < tolerance_m, "seed {seed}: {depth} m");
+            assert!(depth <= tolerance_m, "seed {seed}: {depth} m");
         }
     }
 
