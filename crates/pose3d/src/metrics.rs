@@ -9,7 +9,7 @@
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::estimate::ShapeKind;
+use crate::estimate::{ClassPrior, PoseFit, PoseStatus, RigidPose, ShapeKind};
 
 /// Angle between two directions, radians in [0, pi]; `flip` treats `b` and `-b` alike (result in
 /// [0, pi/2]).
@@ -90,6 +90,90 @@ impl Summary {
     }
 }
 
+/// Errors of one successful estimate against the true pose.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObjectErrors {
+    /// Long-axis angle, radians ([`axis_error_rad`], flip-aware for flip classes).
+    pub axis_rad: f64,
+    /// Surface-normal angle against [`true_normal`], radians.
+    pub normal_rad: f64,
+    /// Distance between estimated and true translations, millimetres.
+    pub translation_mm: f64,
+}
+
+/// Compares `fit` with the true pose (object -> camera, metres); `prior` gives the class's flip symmetry
+/// and shape (an unknown class counts as signed and a surface of revolution).
+pub fn object_errors(fit: &PoseFit, truth: &RigidPose, prior: Option<&ClassPrior>) -> ObjectErrors {
+    let flip = prior.is_some_and(|p| p.flip);
+    let shape = prior.map_or(ShapeKind::Revolution, |p| p.shape);
+    let rotation = truth.rotation();
+    let translation = truth.translation_m();
+    let axis = Vector3::from(fit.axis);
+    let normal = Vector3::from(fit.normal);
+    ObjectErrors {
+        axis_rad: axis_error_rad(&axis, &rotation.column(2).into_owned(), flip),
+        normal_rad: axis_error_rad(&normal, &true_normal(&rotation, &translation, shape), false),
+        translation_mm: (fit.camera_from_object.translation_m() - translation).norm() * 1000.0,
+    }
+}
+
+/// One evaluated object: its status, errors when it succeeded, and the time its estimate took.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// COCO category id.
+    pub category_id: u32,
+    /// True visibility in [0, 1], when known.
+    pub visibility: Option<f64>,
+    /// The estimator's status.
+    pub status: PoseStatus,
+    /// Errors (`status` Ok only).
+    pub errors: Option<ObjectErrors>,
+    /// Wall time of the estimate, milliseconds.
+    pub ms: f64,
+}
+
+/// The figures `pose3d-eval` writes to metrics.json (angles in degrees).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    /// Long-axis error, degrees, symmetry-aware; `None` without successes.
+    pub axis_error_deg: Option<Summary>,
+    /// Surface-normal error, degrees.
+    pub normal_error_deg: Option<Summary>,
+    /// Translation error, millimetres.
+    pub translation_error_mm: Option<Summary>,
+    /// Mean estimate time per object, milliseconds (failures included).
+    pub ms_per_object: f64,
+    /// Objects evaluated.
+    pub n: usize,
+    /// Objects whose status is not Ok.
+    pub n_failed: usize,
+}
+
+impl EvalMetrics {
+    /// Aggregates the records that `keep` accepts.
+    pub fn of(records: &[EvalRecord], keep: impl Fn(&EvalRecord) -> bool) -> EvalMetrics {
+        let kept: Vec<&EvalRecord> = records.iter().filter(|r| keep(r)).collect();
+        let errors: Vec<ObjectErrors> = kept.iter().filter_map(|r| r.errors).collect();
+        let degrees = |f: fn(&ObjectErrors) -> f64| {
+            Summary::of(&errors.iter().map(f).collect::<Vec<_>>()).map(|s| s.map(f64::to_degrees))
+        };
+        EvalMetrics {
+            axis_error_deg: degrees(|e| e.axis_rad),
+            normal_error_deg: degrees(|e| e.normal_rad),
+            translation_error_mm: Summary::of(
+                &errors.iter().map(|e| e.translation_mm).collect::<Vec<_>>(),
+            ),
+            ms_per_object: if kept.is_empty() {
+                0.0
+            } else {
+                kept.iter().map(|r| r.ms).sum::<f64>() / kept.len() as f64
+            },
+            n: kept.len(),
+            n_failed: kept.iter().filter(|r| r.status != PoseStatus::Ok).count(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,5 +227,36 @@ mod tests {
         assert!(Summary::of(&[]).is_none());
         assert!(Summary::of(&[1.0, f64::NAN]).is_none());
         assert_eq!(summary.map(|v| v * 2.0).p90, 18.0);
+    }
+
+    #[test]
+    fn metrics_aggregate_successes_and_count_failures() {
+        let ok = |axis_deg: f64, translation_mm: f64| EvalRecord {
+            category_id: 1,
+            visibility: Some(1.0),
+            status: PoseStatus::Ok,
+            errors: Some(ObjectErrors {
+                axis_rad: axis_deg.to_radians(),
+                normal_rad: 0.0,
+                translation_mm,
+            }),
+            ms: 0.1,
+        };
+        let failed = EvalRecord {
+            category_id: 2,
+            visibility: Some(0.1),
+            status: PoseStatus::NoValidDepth,
+            errors: None,
+            ms: 0.3,
+        };
+        let records = vec![ok(1.0, 2.0), ok(3.0, 4.0), ok(2.0, 9.0), failed];
+        let all = EvalMetrics::of(&records, |_| true);
+        assert_eq!((all.n, all.n_failed), (4, 1));
+        assert!((all.axis_error_deg.expect("successes").median - 2.0).abs() < 1e-9);
+        assert!((all.translation_error_mm.expect("successes").mean - 5.0).abs() < 1e-9);
+        assert!((all.ms_per_object - 0.15).abs() < 1e-9);
+        let cans = EvalMetrics::of(&records, |r| r.category_id == 2);
+        assert_eq!((cans.n, cans.n_failed), (1, 1));
+        assert!(cans.axis_error_deg.is_none());
     }
 }

@@ -391,3 +391,31 @@ impl SyntheticScene {
         })
     }
 }
+
+/// Sensor-like corruption of an exact depth map, deterministic in `seed`: Gaussian noise whose standard
+/// deviation grows with the square of the depth (`sigma_mm_at_1m * (z / 1 m)^2`, as for stereo and
+/// structured light), and holes: each pixel dropped with probability `hole_fraction`.
+pub fn add_sensor_noise(
+    depth: &DepthImage,
+    seed: u64,
+    sigma_mm_at_1m: f64,
+    hole_fraction: f64,
+) -> DepthImage {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let normal = rand_distr::Normal::new(0.0, 1.0).expect("unit normal distribution");
+    let (width, height) = (depth.width(), depth.height());
+    let mut out = Vec::with_capacity(width as usize * height as usize);
+    for j in 0..i64::from(height) {
+        for i in 0..i64::from(width) {
+            let z = depth.depth_mm(i, j).map_or(0.0, f64::from);
+            let noisy = if z <= 0.0 || rng.random::<f64>() < hole_fraction {
+                0.0
+            } else {
+                let sigma = sigma_mm_at_1m * (z / 1000.0).powi(2);
+                (z + sigma * rng.sample::<f64, _>(normal)).max(0.0)
+            };
+            out.push(noisy as f32);
+        }
+    }
+    DepthImage::from_mm(width, height, out).expect("same size as the input")
+}
