@@ -142,7 +142,8 @@ pub fn coco_ap(dataset: &Dataset, detections: &[Detection]) -> Result<CocoMetric
         .load_res_anns(results)
         .map_err(|e| EvalError::Coco(e.to_string()))?;
     let mut eval = COCOeval::new(gt, dt, IouType::Bbox);
-    eval.evaluate().map_err(|e| EvalError::Coco(e.to_string()))?;
+    eval.evaluate()
+        .map_err(|e| EvalError::Coco(e.to_string()))?;
     eval.accumulate();
     // summarize_lines computes the stats without printing (summarize would print them).
     let _lines = eval.summarize_lines();
@@ -173,7 +174,11 @@ mod tests {
         for value in [m.AP, m.AP50, m.AP75, m.AR1, m.AR100, m.AP_small] {
             assert!((value - 1.0).abs() < 1e-9, "{m:?}");
         }
-        assert_eq!((m.AP_medium, m.AP_large), (-1.0, -1.0), "only small objects");
+        assert_eq!(
+            (m.AP_medium, m.AP_large),
+            (-1.0, -1.0),
+            "only small objects"
+        );
     }
 
     #[test]

@@ -357,7 +357,10 @@ mod tests {
         dets[2].visibility = Some(0.7);
         dets[3].score = 0.4; // under score_min: never picked
         dets[3].visibility = Some(1.0);
-        let settings = PickSettings { score_min: 0.5, axis_px_min: 10.0 };
+        let settings = PickSettings {
+            score_min: 0.5,
+            axis_px_min: 10.0,
+        };
         let p = pick(&data, &dets, &settings);
         assert_eq!(p.ranked_by, "visibility");
         assert_eq!((p.top1.n_picked, p.top1.n_matched), (1, 1));

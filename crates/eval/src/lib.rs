@@ -9,12 +9,16 @@
 //! [`plot`] (figures with an embedded font), [`baseline`] (direction by PCA of image edges).
 #![warn(missing_docs)]
 
+pub mod baseline;
 pub mod coco_ap;
 pub mod error;
 pub mod greedy;
 pub mod paper;
+pub mod plot;
 pub mod predictions;
+pub mod report;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
 pub use error::EvalError;
 pub use predictions::{Detection, read_predictions, write_predictions};
+pub use report::{EvalSettings, Metrics, ReportFiles, evaluate, read_metrics, write_report};

@@ -206,7 +206,10 @@ fn measure(
     settings: &PairSettings,
 ) -> MatchedPair {
     let [px, py] = det.center_px();
-    let (tx, ty) = (obj.bbox[0] + obj.bbox[2] / 2.0, obj.bbox[1] + obj.bbox[3] / 2.0);
+    let (tx, ty) = (
+        obj.bbox[0] + obj.bbox[2] / 2.0,
+        obj.bbox[1] + obj.bbox[3] / 2.0,
+    );
     let probs = det.class_probs(settings.num_classes);
     let p_true = probs.get(obj.category_id as usize).copied().unwrap_or(0.0);
     MatchedPair {
@@ -246,7 +249,10 @@ pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
     );
     let with_visibility: Option<Vec<f64>> = pairs
         .iter()
-        .map(|p| p.predicted_visibility.map(|v| (v - p.true_visibility).abs()))
+        .map(|p| {
+            p.predicted_visibility
+                .map(|v| (v - p.true_visibility).abs())
+        })
         .collect();
     PairMetrics {
         angle_error_deg,
@@ -388,7 +394,8 @@ pub(crate) mod tests {
         assert_eq!(m.class_error_pct, Some(0.0));
         assert_eq!(m.visibility_error, Some(0.0));
         // every detection went to its own object
-        assert!(pairs.iter().all(|p| dets[p.detection].bbox == data.file.annotations[(p.annotation_id - 1) as usize].bbox));
+        assert!(pairs.iter().all(|p| dets[p.detection].bbox
+            == data.file.annotations[(p.annotation_id - 1) as usize].bbox));
     }
 
     #[test]
@@ -481,7 +488,11 @@ pub(crate) mod tests {
         let fig6 = rank_curve(&pairs, RankBy::PredictedVisibility);
         let close = |curve: &[RankPoint], want: [f64; 3]| {
             curve.len() == 3
-                && curve.iter().zip(want).enumerate().all(|(i, (p, w))| p.0 == i + 1 && (p.1 - w).abs() < 1e-3 && p.2 == 1)
+                && curve
+                    .iter()
+                    .zip(want)
+                    .enumerate()
+                    .all(|(i, (p, w))| p.0 == i + 1 && (p.1 - w).abs() < 1e-3 && p.2 == 1)
         };
         assert!(close(&fig5, [20.0, 30.0, 10.0]), "{fig5:?}");
         assert!(close(&fig6, [10.0, 30.0, 20.0]), "{fig6:?}");

@@ -117,7 +117,10 @@ pub fn validate_detections(
             problem,
         };
         if dataset.image(det.image_id).is_none() {
-            return Err(fail(format!("image_id {} is not in the dataset", det.image_id)));
+            return Err(fail(format!(
+                "image_id {} is not in the dataset",
+                det.image_id
+            )));
         }
         if dataset.category(det.category_id).is_none() {
             return Err(fail(format!("unknown category_id {}", det.category_id)));
@@ -212,10 +215,18 @@ mod tests {
         let path = dir.path().join("bad.json");
         std::fs::write(&path, "[\n{\"image_id\": 1,\n \"bbox\": oops}]").expect("write");
         let message = read_predictions(&path).expect_err("malformed").to_string();
-        assert!(message.contains("bad.json: malformed JSON at line 3"), "{message}");
-        std::fs::write(&path, "[{\"image_id\": 1, \"category_id\": 1, \"bbox\": [0,0,1,1], \"score\": 1}]")
-            .expect("write");
-        let message = read_predictions(&path).expect_err("no rotation").to_string();
+        assert!(
+            message.contains("bad.json: malformed JSON at line 3"),
+            "{message}"
+        );
+        std::fs::write(
+            &path,
+            "[{\"image_id\": 1, \"category_id\": 1, \"bbox\": [0,0,1,1], \"score\": 1}]",
+        )
+        .expect("write");
+        let message = read_predictions(&path)
+            .expect_err("no rotation")
+            .to_string();
         assert!(message.contains("missing field `rotation`"), "{message}");
     }
 }

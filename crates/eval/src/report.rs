@@ -1,0 +1,409 @@
+//! From detections and a dataset to a report: [`evaluate`] computes every metric ([`Metrics`], the
+//! content of metrics.json) and [`write_report`] writes the report folder: detections.json,
+//! metrics.json, report.md and Fig. 5/6 (PNG and SVG), with other reports' curves drawn beside this one.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use detr_pose_dataset::coco::Dataset;
+use detr_pose_model::matcher::Preset;
+use serde::{Deserialize, Serialize};
+
+use crate::coco_ap::{CocoMetrics, coco_ap};
+use crate::error::EvalError;
+use crate::greedy::{Pick, PickSettings, orientation_ap, pick};
+use crate::paper::{
+    PairMetrics, PairSettings, RankBy, RankPoint, match_pairs, pair_metrics, rank_curve,
+};
+use crate::plot::{Curve, Figure, write_figure};
+use crate::predictions::{Detection, validate_detections, write_atomic, write_predictions};
+
+/// The angle thresholds of orientation AP, degrees.
+pub const ORIENTATION_THRESHOLDS_DEG: [u32; 3] = [5, 10, 20];
+
+/// Evaluation settings (the cli's flags).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalSettings {
+    /// Matcher preset of the Hungarian pairs (default s5, the paper's best).
+    pub matcher: Preset,
+    /// Objects with a shorter projected axis (pixels) have no defined angle (default 10).
+    pub axis_px_min: f64,
+    /// Detections under this score are not candidates for `pick` (default 0.5).
+    pub pick_score_min: f64,
+}
+
+impl Default for EvalSettings {
+    fn default() -> Self {
+        Self {
+            matcher: Preset::S5,
+            axis_px_min: 10.0,
+            pick_score_min: 0.5,
+        }
+    }
+}
+
+/// Everything metrics.json holds; the paper's keys (`angle_error_deg`, `center_error_px`,
+/// `class_error_pct`, `visibility_error`, `n_matched`, `n_angle_excluded`) sit at the top level.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Name of the evaluated model or method (legend text in compared figures).
+    pub label: String,
+    /// Table 1 over Hungarian-matched pairs.
+    #[serde(flatten)]
+    pub pairs: PairMetrics,
+    /// Fig. 5: `[rank by true visibility, mean angle error deg, count]`.
+    pub fig5: Vec<RankPoint>,
+    /// Fig. 6: `[rank by predicted visibility, mean angle error deg, count]`; empty without visibility.
+    pub fig6: Vec<RankPoint>,
+    /// COCO bbox AP/AR.
+    pub coco: CocoMetrics,
+    /// Orientation-aware AP50 at 5, 10 and 20 degrees, keys `"5"`, `"10"`, `"20"`.
+    pub orientation_ap: BTreeMap<String, Option<f64>>,
+    /// The most visible 1 and 3 predictions per image.
+    pub pick: Pick,
+    /// The settings used.
+    pub settings: EvalSettings,
+    /// Images in the dataset.
+    pub n_images: usize,
+    /// Ground-truth objects in the dataset.
+    pub n_objects: usize,
+    /// Detections scored.
+    pub n_detections: usize,
+}
+
+/// Computes every metric of the detections against the dataset. `source` names the detections in errors
+/// (the prediction file, or the checkpoint).
+///
+/// # Errors
+/// [`EvalError::Detection`] for an invalid detection, [`EvalError::Match`] when the matcher refuses an
+/// image, [`EvalError::Coco`] when hotcoco fails, [`EvalError::Setting`] for an out-of-range setting.
+pub fn evaluate(
+    dataset: &Dataset,
+    detections: &[Detection],
+    settings: &EvalSettings,
+    label: &str,
+    source: &Path,
+) -> Result<Metrics, EvalError> {
+    if !(settings.axis_px_min.is_finite() && settings.axis_px_min >= 0.0) {
+        return Err(EvalError::Setting(format!(
+            "axis_px_min {} must be >= 0",
+            settings.axis_px_min
+        )));
+    }
+    let num_classes = dataset.max_category_id() as usize + 1;
+    validate_detections(source, detections, dataset, num_classes)?;
+    let pair_settings = PairSettings {
+        matcher: settings.matcher.config(),
+        axis_px_min: settings.axis_px_min,
+        num_classes,
+    };
+    let pairs = match_pairs(dataset, detections, &pair_settings)?;
+    let orientation = ORIENTATION_THRESHOLDS_DEG
+        .iter()
+        .map(|&t| {
+            (
+                t.to_string(),
+                orientation_ap(dataset, detections, f64::from(t), settings.axis_px_min),
+            )
+        })
+        .collect();
+    let pick_settings = PickSettings {
+        score_min: settings.pick_score_min,
+        axis_px_min: settings.axis_px_min,
+    };
+    Ok(Metrics {
+        label: label.to_string(),
+        pairs: pair_metrics(dataset, &pairs),
+        fig5: rank_curve(&pairs, RankBy::TrueVisibility),
+        fig6: rank_curve(&pairs, RankBy::PredictedVisibility),
+        coco: coco_ap(dataset, detections)?,
+        orientation_ap: orientation,
+        pick: pick(dataset, detections, &pick_settings),
+        settings: *settings,
+        n_images: dataset.images().len(),
+        n_objects: dataset.file.annotations.len(),
+        n_detections: detections.len(),
+    })
+}
+
+/// Reads a report's metrics.json (`path` is the report folder or the file itself).
+///
+/// # Errors
+/// [`EvalError::Io`] / [`EvalError::Json`] naming the file.
+pub fn read_metrics(path: &Path) -> Result<Metrics, EvalError> {
+    let file = if path.is_dir() {
+        path.join("metrics.json")
+    } else {
+        path.to_path_buf()
+    };
+    let text = std::fs::read_to_string(&file).map_err(|e| EvalError::io(&file, e))?;
+    serde_json::from_str(&text).map_err(|e| EvalError::json(&file, &e))
+}
+
+/// The files a report folder holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportFiles {
+    /// detections.json.
+    pub detections: PathBuf,
+    /// metrics.json.
+    pub metrics: PathBuf,
+    /// report.md.
+    pub markdown: PathBuf,
+    /// fig5.png, fig5.svg, fig6.png, fig6.svg.
+    pub figures: Vec<PathBuf>,
+}
+
+/// Writes the report folder `dir` (created if missing): detections.json, metrics.json, report.md and
+/// Fig. 5/6, whose curves are `metrics` first, then each of `compare` (other reports' metrics).
+///
+/// # Errors
+/// [`EvalError::Io`] when a file cannot be written, [`EvalError::Plot`] when a figure fails.
+pub fn write_report(
+    dir: &Path,
+    metrics: &Metrics,
+    detections: &[Detection],
+    compare: &[Metrics],
+) -> Result<ReportFiles, EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
+    let files = ReportFiles {
+        detections: dir.join("detections.json"),
+        metrics: dir.join("metrics.json"),
+        markdown: dir.join("report.md"),
+        figures: ["fig5.png", "fig5.svg", "fig6.png", "fig6.svg"]
+            .iter()
+            .map(|f| dir.join(f))
+            .collect(),
+    };
+    write_predictions(&files.detections, detections)?;
+    let json = serde_json::to_string_pretty(metrics).expect("metrics always serialise");
+    write_atomic(&files.metrics, json.as_bytes())?;
+    let all: Vec<&Metrics> = std::iter::once(metrics).chain(compare).collect();
+    let curves = |select: fn(&Metrics) -> &Vec<RankPoint>| {
+        all.iter()
+            .map(|m| Curve {
+                label: m.label.clone(),
+                points: select(m).clone(),
+            })
+            .collect::<Vec<_>>()
+    };
+    let fig5 = Figure {
+        title: "Fig. 5: angle error by rank of true visibility".into(),
+        x_label: "object rank in its image by true visibility (1 = most visible)".into(),
+        curves: curves(|m| &m.fig5),
+    };
+    let fig6 = Figure {
+        title: "Fig. 6: angle error by rank of predicted visibility".into(),
+        x_label: "object rank in its image by predicted visibility (1 = most visible)".into(),
+        curves: curves(|m| &m.fig6),
+    };
+    write_figure(dir, "fig5", &fig5)?;
+    write_figure(dir, "fig6", &fig6)?;
+    write_atomic(&files.markdown, markdown(&all).as_bytes())?;
+    Ok(files)
+}
+
+/// A number with `digits` decimals, or `-` when absent (or COCO's -1 "nothing to average").
+fn cell(value: Option<f64>, digits: usize) -> String {
+    match value {
+        Some(v) if v >= 0.0 => format!("{v:.digits$}"),
+        _ => "-".to_string(),
+    }
+}
+
+/// report.md: one row per report in each table (the first is this report), then the figures.
+fn markdown(all: &[&Metrics]) -> String {
+    let first = all[0];
+    let classes: Vec<&String> = first
+        .pairs
+        .angle_error_deg
+        .keys()
+        .filter(|k| *k != "all")
+        .collect();
+    let mut md = String::new();
+    let _ = writeln!(md, "# Evaluation: {}\n", first.label);
+    let _ = writeln!(
+        md,
+        "{} images, {} objects, {} detections; Hungarian matcher {}; angles undefined below axis {} px.\n",
+        first.n_images,
+        first.n_objects,
+        first.n_detections,
+        first.settings.matcher,
+        first.settings.axis_px_min
+    );
+    let _ = writeln!(md, "## Table 1: errors over matched pairs\n");
+    let mut header = String::from("| model |");
+    for class in &classes {
+        let _ = write!(header, " angle {class} (deg) |");
+    }
+    header.push_str(
+        " angle all (deg) | centre (px) | class (%) | visibility | matched | angle excluded |",
+    );
+    let _ = writeln!(md, "{header}");
+    let _ = writeln!(md, "|{}", "---|".repeat(classes.len() + 7));
+    for m in all {
+        let mut row = format!("| {} |", m.label);
+        for class in &classes {
+            let _ = write!(
+                row,
+                " {} |",
+                cell(m.pairs.angle_error_deg.get(*class).copied().flatten(), 2)
+            );
+        }
+        let _ = writeln!(
+            md,
+            "{row} {} | {} | {} | {} | {} | {} |",
+            cell(m.pairs.angle_error_deg.get("all").copied().flatten(), 2),
+            cell(m.pairs.center_error_px, 2),
+            cell(m.pairs.class_error_pct, 2),
+            cell(m.pairs.visibility_error, 3),
+            m.pairs.n_matched,
+            m.pairs.n_angle_excluded
+        );
+    }
+    let _ = writeln!(md, "\n## COCO bbox AP (hotcoco)\n");
+    let _ = writeln!(
+        md,
+        "| model | AP | AP50 | AP75 | APs | APm | APl | AR1 | AR10 | AR100 | ARs | ARm | ARl |"
+    );
+    let _ = writeln!(md, "|{}", "---|".repeat(13));
+    for m in all {
+        let values: Vec<String> = m
+            .coco
+            .to_array()
+            .iter()
+            .map(|&v| cell(Some(v), 3))
+            .collect();
+        let _ = writeln!(md, "| {} | {} |", m.label, values.join(" | "));
+    }
+    let _ = writeln!(md, "\n## Orientation-aware AP at IoU 0.5\n");
+    let _ = writeln!(
+        md,
+        "A detection is a true positive when it claims an object of its class at IoU >= 0.5 (greedy by score, \
+         as COCO) and its angle error is under the threshold; objects with an undefined angle count on the \
+         box alone. 101-point AP, mean over classes.\n"
+    );
+    let _ = writeln!(md, "| model | 5 deg | 10 deg | 20 deg |");
+    let _ = writeln!(md, "|---|---|---|---|");
+    for m in all {
+        let at = |t: &str| cell(m.orientation_ap.get(t).copied().flatten(), 3);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            m.label,
+            at("5"),
+            at("10"),
+            at("20")
+        );
+    }
+    let _ = writeln!(md, "\n## Pick: the most visible predictions per image\n");
+    let _ = writeln!(
+        md,
+        "| model | ranked by | top-1 true visibility | top-1 angle (deg) | top-3 true visibility | top-3 angle (deg) | top-3 matched / picked |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    for m in all {
+        let p = &m.pick;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} | {} / {} |",
+            m.label,
+            p.ranked_by,
+            cell(p.top1.true_visibility, 3),
+            cell(p.top1.angle_error_deg, 2),
+            cell(p.top3.true_visibility, 3),
+            cell(p.top3.angle_error_deg, 2),
+            p.top3.n_matched,
+            p.top3.n_picked
+        );
+    }
+    let _ = writeln!(md, "\n## Figures\n");
+    let _ = writeln!(md, "![Fig. 5](fig5.png)\n\n![Fig. 6](fig6.png)");
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::paper::tests::{ann, dataset_with, perfect};
+    use serde_json::json;
+
+    #[test]
+    fn perfect_report_has_the_issue_keys_and_round_trips() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.5),
+            ann(3, 3, [10.0, 60.0, 30.0, 20.0], [1.0, 0.0], 5.0, 0.7),
+        ]));
+        let dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        let metrics = evaluate(
+            &data,
+            &dets,
+            &EvalSettings::default(),
+            "perfect",
+            Path::new("<memory>"),
+        )
+        .expect("evaluate");
+        for (key, value) in &metrics.orientation_ap {
+            assert!((value.expect("objects") - 1.0).abs() < 1e-12, "{key}");
+        }
+        assert!((metrics.coco.AP - 1.0).abs() < 1e-9);
+        let out = tempfile::tempdir().expect("temporary folder");
+        let mut other = metrics.clone();
+        other.label = "other".into();
+        let files = write_report(out.path(), &metrics, &dets, &[other]).expect("report");
+        let value: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&files.metrics).expect("read"))
+                .expect("json");
+        for key in [
+            "angle_error_deg",
+            "center_error_px",
+            "class_error_pct",
+            "visibility_error",
+            "n_matched",
+            "n_angle_excluded",
+            "fig5",
+            "fig6",
+            "coco",
+            "orientation_ap",
+            "pick",
+        ] {
+            assert!(value.get(key).is_some(), "metrics.json lacks {key}");
+        }
+        assert_eq!(value["angle_error_deg"]["all"], json!(0.0));
+        assert_eq!(value["fig5"][0][0], json!(1));
+        assert_eq!(read_metrics(out.path()).expect("read back"), metrics);
+        let md = std::fs::read_to_string(&files.markdown).expect("report.md");
+        assert!(md.contains("| perfect | 0.00 | - | 0.00 |"), "{md}");
+        assert!(md.contains("| other |"));
+        for figure in &files.figures {
+            assert!(figure.is_file(), "{}", figure.display());
+        }
+    }
+
+    #[test]
+    fn bad_detection_names_its_source() {
+        let (_dir, data) = dataset_with(json!([ann(
+            1,
+            1,
+            [10.0, 10.0, 20.0, 40.0],
+            [0.0, 1.0],
+            35.0,
+            0.9
+        )]));
+        let mut det = perfect(&data.file.annotations[0]);
+        det.image_id = 77;
+        let err = evaluate(
+            &data,
+            &[det],
+            &EvalSettings::default(),
+            "x",
+            Path::new("preds.json"),
+        )
+        .expect_err("unknown image");
+        assert_eq!(
+            err.to_string(),
+            "preds.json: detection 0: image_id 77 is not in the dataset"
+        );
+    }
+}
