@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::box_ops::{cxcywh_to_xyxy_tensor, generalized_iou_elementwise};
 use crate::detr::{DetrPoseOutput, LayerOutput};
 use crate::matcher::{BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch};
+use crate::rotation::angle_error_rad;
 
 /// Per image, the `(query, target)` pairs of one layer's matching, sorted by query.
 pub type Matches = Vec<Vec<(usize, usize)>>;
@@ -108,6 +109,22 @@ pub enum CriterionError {
         expected: usize,
         /// Values found.
         found: usize,
+    },
+    /// A given match names a query or target that does not exist.
+    #[error(
+        "match of image {image}: pair (query {query}, target {target}) outside {queries} queries x {targets} targets"
+    )]
+    Pair {
+        /// Image index in the batch.
+        image: usize,
+        /// Query of the pair.
+        query: usize,
+        /// Target of the pair.
+        target: usize,
+        /// Queries per image.
+        queries: usize,
+        /// Targets of the image.
+        targets: usize,
     },
     /// Matching failed (a NaN prediction, usually).
     #[error("matching: {0}")]
@@ -260,6 +277,57 @@ pub struct CriterionOutput {
     pub matches: Matches,
     /// N: target boxes in the batch, clamped >= 1 (the box, rotation and visibility divisor).
     pub num_boxes: f32,
+    /// Final layer: % of matched queries whose top-scoring class (no-object included) is not the
+    /// target's (DETR's logged `class_error`); 0 without targets.
+    pub class_error_pct: f32,
+    /// Final layer: mean symmetry-aware angle error (radians) over matched objects, from
+    /// [`angle_error_rad`]; `None` without a rotation head or without targets. Every matched
+    /// object counts (targets carry no axis length to leave out near-vertical axes).
+    pub angle_error_rad: Option<f32>,
+}
+
+/// Detached statistics of the final layer's matches, for logs.
+struct MatchStats {
+    class_error_pct: f32,
+    angle_error_rad: Option<f32>,
+}
+
+impl MatchStats {
+    fn new(
+        pred: &BatchPredictions,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+    ) -> Self {
+        let (mut wrong, mut count, mut angle_sum) = (0usize, 0usize, 0f32);
+        for (b, (pairs, t)) in matches.iter().zip(targets).enumerate() {
+            let image = pred.image(b);
+            for &(q, j) in pairs {
+                let probs = &image.probs[q * pred.classes..(q + 1) * pred.classes];
+                let top = probs
+                    .iter()
+                    .enumerate()
+                    .fold((0, f32::NEG_INFINITY), |best, (c, &p)| {
+                        if p > best.1 { (c, p) } else { best }
+                    })
+                    .0;
+                wrong += usize::from(top != t.labels[j]);
+                count += 1;
+                if let Some(r) = image.rotation {
+                    let truth = [t.rotation[2 * j], t.rotation[2 * j + 1]];
+                    angle_sum += angle_error_rad([r[2 * q], r[2 * q + 1]], truth, t.flip[j]);
+                }
+            }
+        }
+        Self {
+            class_error_pct: if count == 0 {
+                0.0
+            } else {
+                100.0 * wrong as f32 / count as f32
+            },
+            angle_error_rad: (pred.rotation.is_some() && count > 0)
+                .then(|| angle_sum / count as f32),
+        }
+    }
 }
 
 /// The set criterion: a matcher plus loss weights.
@@ -367,11 +435,14 @@ impl Criterion {
         }
         // DETR: num_boxes = targets in the batch, clamped >= 1, shared by every layer.
         let num_boxes = (targets.iter().map(ImageTargets::len).sum::<usize>() as f32).max(1.0);
-        let (final_losses, matches) = self.layer_losses(final_layer, targets, num_boxes)?;
+        let (final_detached, matches) = self.match_layer(final_layer, targets)?;
+        let final_losses = self.losses_for_matches(final_layer, targets, &matches, num_boxes)?;
+        let stats = MatchStats::new(&final_detached, targets, &matches);
         let mut total = final_losses.weighted(&self.config);
         let mut aux_losses = Vec::with_capacity(aux.len());
         for layer in aux {
-            let (losses, _) = self.layer_losses(*layer, targets, num_boxes)?;
+            let (_, layer_matches) = self.match_layer(*layer, targets)?;
+            let losses = self.losses_for_matches(*layer, targets, &layer_matches, num_boxes)?;
             total = total + losses.weighted(&self.config);
             aux_losses.push(losses);
         }
@@ -381,24 +452,24 @@ impl Criterion {
             aux: aux_losses,
             matches,
             num_boxes,
+            class_error_pct: stats.class_error_pct,
+            angle_error_rad: stats.angle_error_rad,
         })
     }
 
-    /// Match one layer and compute its terms.
-    fn layer_losses(
+    /// Hungarian matching of one layer (on detached predictions); also returns those predictions.
+    fn match_layer(
         &self,
         layer: LayerPredictions<'_>,
         targets: &[ImageTargets],
-        num_boxes: f32,
-    ) -> Result<(LayerLosses, Matches), CriterionError> {
-        let [batch, queries, classes] = layer.logits.dims();
+    ) -> Result<(BatchPredictions, Matches), CriterionError> {
+        let [_, _, classes] = layer.logits.dims();
         if classes != self.config.num_classes + 1 {
             return Err(CriterionError::Classes {
                 expected: self.config.num_classes + 1,
                 found: classes,
             });
         }
-        let device = layer.logits.device();
         let detached = BatchPredictions::from_tensors(
             layer.logits.clone(),
             layer.boxes.clone(),
@@ -408,7 +479,47 @@ impl Criterion {
         let match_targets: Vec<MatchTargets> =
             targets.iter().map(ImageTargets::as_match_targets).collect();
         let matches = match_batch(&self.matcher, &detached.images(), &match_targets)?;
-        let gathered = gather(&matches, targets, queries, self.config.num_classes);
+        Ok((detached, matches))
+    }
+
+    /// One layer's terms for given matches (`(query, target)` per image), without matching: for
+    /// queries whose targets are known by construction (query denoising) or matched by the caller
+    /// (grouped matching: match each group, offset its query indices, concatenate). `num_boxes` is
+    /// the divisor N of the box, rotation and visibility sums (DETR: targets in the batch, >= 1).
+    pub fn losses_for_matches(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+        num_boxes: f32,
+    ) -> Result<LayerLosses, CriterionError> {
+        let [batch, queries, classes] = layer.logits.dims();
+        if classes != self.config.num_classes + 1 {
+            return Err(CriterionError::Classes {
+                expected: self.config.num_classes + 1,
+                found: classes,
+            });
+        }
+        if batch != targets.len() || batch != matches.len() {
+            return Err(CriterionError::BatchSize {
+                predictions: batch,
+                targets: targets.len().min(matches.len()),
+            });
+        }
+        for (image, (pairs, t)) in matches.iter().zip(targets).enumerate() {
+            t.check(image, self.config.num_classes)?;
+            if let Some(&(q, j)) = pairs.iter().find(|&&(q, j)| q >= queries || j >= t.len()) {
+                return Err(CriterionError::Pair {
+                    image,
+                    query: q,
+                    target: j,
+                    queries,
+                    targets: t.len(),
+                });
+            }
+        }
+        let device = layer.logits.device();
+        let gathered = gather(matches, targets, queries, self.config.num_classes);
         let n = gathered.query_index.len();
 
         let ce = self.classification_loss(layer.logits.clone(), &gathered.classes);
@@ -468,7 +579,7 @@ impl Criterion {
                 visibility,
             }
         };
-        Ok((losses, matches))
+        Ok(losses)
     }
 
     /// CE over all queries with class weights (1, .., 1, eos_coef):
@@ -622,6 +733,12 @@ mod tests {
                 (rot - 1.8).abs() < 1e-6,
                 "{preset}: bottle as -v costs {rot}"
             );
+            // Logged statistics: the angle error folds for the can, not for the bottle; the top
+            // class (a tie of 1, 2, 3 resolves to the first, 1) is right for the bottle only.
+            assert!(can.angle_error_rad.expect("head") < 1e-6);
+            let bottle_angle = bottle.angle_error_rad.expect("head");
+            assert!((bottle_angle - std::f32::consts::PI).abs() < 1e-5);
+            assert_eq!((can.class_error_pct, bottle.class_error_pct), (100.0, 0.0));
             assert!(value(&bottle.final_layer.bbox).abs() < 1e-7);
             assert!(value(&bottle.final_layer.giou).abs() < 1e-6);
         }
@@ -672,6 +789,55 @@ mod tests {
     }
 
     #[test]
+    fn given_matches_by_hand() {
+        let device = Device::flex();
+        let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let boxes = [0.5, 0.5, 0.2, 0.2, 0.55, 0.45, 0.2, 0.2];
+        let out = output(
+            &logits,
+            &boxes,
+            &[0.5, 0.0, 0.0, 2.0],
+            &[0.25, 0.9],
+            &device,
+        );
+        let targets = [one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75)];
+        let criterion = Criterion::default();
+        let layer = LayerPredictions::from(&out);
+        // Query 1 imposed as the match (the matcher picks it too: its box is exact).
+        let got = criterion
+            .losses_for_matches(layer, &targets, &[vec![(1, 0)]], 1.0)
+            .expect("valid")
+            .values();
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        // Query 1 now targets class 1 (weight 1), query 0 no-object (weight 0.1).
+        let ce = (-(1.0 / (e + 4.0)).ln() + 0.1 * -(1.0 / (e2 + 4.0)).ln()) / 1.1;
+        assert!((got.ce - ce).abs() < 1e-6, "{} vs {ce}", got.ce);
+        assert!(got.bbox.abs() < 1e-7 && got.giou.abs() < 1e-6);
+        // (0, 2) - (1, 0) = (-1, 2): 0.5 + 1.5; visibility 0.5 * 0.15^2.
+        assert!((got.rotation - 2.0).abs() < 1e-6);
+        assert!((got.visibility - 0.01125).abs() < 1e-6);
+        // N divides the matched sums: N = 4 gives a quarter; CE is unaffected.
+        let quarter = criterion
+            .losses_for_matches(layer, &targets, &[vec![(1, 0)]], 4.0)
+            .expect("valid")
+            .values();
+        assert!((quarter.rotation - 0.5).abs() < 1e-6 && (quarter.ce - ce).abs() < 1e-6);
+        // forward = losses_for_matches(its own matches).
+        let full = criterion.forward(&out, &targets).expect("valid");
+        assert_eq!(full.matches, vec![vec![(1, 0)]]);
+        assert!((value(&full.final_layer.ce) - ce).abs() < 1e-6);
+        assert!(matches!(
+            criterion.losses_for_matches(layer, &targets, &[vec![(2, 0)]], 1.0),
+            Err(CriterionError::Pair { query: 2, .. })
+        ));
+        assert!(matches!(
+            criterion.losses_for_matches(layer, &targets, &[vec![(0, 1)]], 1.0),
+            Err(CriterionError::Pair { target: 1, .. })
+        ));
+    }
+
+    #[test]
     fn empty_targets_leave_only_no_object_ce() {
         let device = Device::flex();
         let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
@@ -689,6 +855,7 @@ mod tests {
         assert!((terms.ce - ce).abs() < 1e-6);
         assert_eq!((terms.bbox, terms.giou, terms.rotation), (0.0, 0.0, 0.0));
         assert!((value(&got.total) - ce).abs() < 1e-6);
+        assert_eq!((got.class_error_pct, got.angle_error_rad), (0.0, None));
     }
 
     #[test]
