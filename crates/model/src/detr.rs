@@ -237,6 +237,42 @@ mod tests {
     }
 
     #[test]
+    fn trains_on_autodiff_device_with_frozen_batch_norm() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(12);
+        let model = DetrPoseConfig::tiny().init(&device);
+        let images = Tensor::<4>::random([1, 3, 64, 64], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 64 * 64], [1, 64, 64]),
+            &device,
+        );
+        let a = model.forward(images.clone(), mask.clone());
+        let b = model.forward(images, mask);
+        // Dropout is active on the autodiff device: two passes differ.
+        let diff: f32 = (a.logits.clone() - b.logits).abs().max().into_scalar();
+        assert!(diff > 0.0, "no dropout while training");
+        let rotation = a.rotation.expect("rotation head");
+        let loss = a.logits.sum() + a.boxes.sum() + rotation.sum() + a.aux[0].boxes.clone().sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let has = |id| grads.get::<2>(id).is_some();
+        assert!(
+            has(model.class_embed.weight.id),
+            "class head gets a gradient"
+        );
+        assert!(
+            grads.get::<4>(model.backbone.conv1.weight.id).is_some(),
+            "backbone conv trains"
+        );
+        let bn = model.backbone.bn1.as_ref().expect("unfolded");
+        assert!(
+            grads.get::<1>(bn.weight.id).is_none(),
+            "frozen batch norm gets no gradient"
+        );
+        assert!(grads.get::<1>(bn.running_var.id).is_none());
+    }
+
+    #[test]
     fn tiny_forward_shapes_and_ranges() {
         let device = Device::flex();
         device.seed(11);
