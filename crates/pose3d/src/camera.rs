@@ -2,9 +2,10 @@
 //! the two maps stage 2 needs, pixel -> viewing ray and (pixel, depth) -> 3-D point.
 //!
 //! Frames and units: the OpenCV camera frame (x right, y down, z forward), millimetres for points built
-//! from depth. Pixel convention: continuous image coordinates, as COCO boxes use them, with pixel `(i, j)`
-//! covering `[i, i + 1) x [j, j + 1)`, so its centre is at `(i + 0.5, j + 0.5)` and a camera-frame point
-//! `(X, Y, Z)` projects to `u = fx X / Z + cx`, `v = fy Y / Z + cy`.
+//! from depth. Pixel convention, the generator's (crates/synth render.rs): OpenCV pixel coordinates,
+//! pixel `(i, j)` (column, row) centred on `(u, v) = (i, j)`, a camera-frame point `(X, Y, Z)` projecting
+//! to `u = fx X / Z + cx`, `v = fy Y / Z + cy`. COCO boxes count whole pixels (`[x, y, w, h]` spans
+//! columns `x..x+w-1`, so `u` from `x - 0.5` to `x + w - 0.5`): [`box_centre_px`] converts.
 
 use std::path::{Path, PathBuf};
 
@@ -13,8 +14,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::Pose3dError;
 
-/// Offset from a pixel's integer index to its centre in continuous image coordinates.
-pub const PIXEL_CENTRE_OFFSET: f64 = 0.5;
+/// Offset from a COCO box coordinate (pixel edges) to the camera's pixel coordinates (pixel centres).
+pub const BOX_TO_PIXEL_OFFSET: f64 = -0.5;
+
+/// Centre `(u, v)` of a COCO box `[x, y, w, h]` in the camera's pixel coordinates.
+pub fn box_centre_px(bbox_xywh: &[f64; 4]) -> (f64, f64) {
+    let [x, y, w, h] = *bbox_xywh;
+    (
+        x + 0.5 * w + BOX_TO_PIXEL_OFFSET,
+        y + 0.5 * h + BOX_TO_PIXEL_OFFSET,
+    )
+}
 
 /// Intrinsics and depth scale, exactly the fields of `camera.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,9 +115,12 @@ impl Camera {
         ))
     }
 
-    /// Whether the continuous image point `(u, v)` lies on the image.
+    /// Whether the image point `(u, v)` lies on the image (pixels span `[i - 0.5, i + 0.5)`).
     pub fn contains(&self, u: f64, v: f64) -> bool {
-        u >= 0.0 && v >= 0.0 && u < f64::from(self.width) && v < f64::from(self.height)
+        u >= -0.5
+            && v >= -0.5
+            && u < f64::from(self.width) - 0.5
+            && v < f64::from(self.height) - 0.5
     }
 }
 
@@ -137,6 +150,14 @@ mod tests {
             .expect("point is in front of the camera");
         assert!((pixel.x - 100.25).abs() < 1e-9 && (pixel.y - 400.5).abs() < 1e-9);
         assert!(camera.project(&Vector3::new(0.0, 0.0, -1.0)).is_none());
+    }
+
+    #[test]
+    fn box_centre_is_the_centre_pixel() {
+        // Columns 10..=13 and rows 20..=20: centre between pixels 11 and 12, on row 20.
+        assert_eq!(box_centre_px(&[10.0, 20.0, 4.0, 1.0]), (11.5, 20.0));
+        let camera = camera();
+        assert!(camera.contains(-0.5, 479.4) && !camera.contains(639.5, 0.0));
     }
 
     #[test]

@@ -30,7 +30,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{Camera, PIXEL_CENTRE_OFFSET};
+use crate::camera::{Camera, box_centre_px};
 use crate::depth::DepthImage;
 use crate::plane::{FitFailure, RobustFit, fit_plane_robust, median};
 
@@ -41,7 +41,8 @@ pub struct Detection {
     pub category_id: u32,
     /// Detection confidence in [0, 1] (1 for ground truth); carried through, not used.
     pub score: f64,
-    /// Box `[x, y, w, h]`, continuous pixels of the full-size image (COCO `bbox`).
+    /// Box `[x, y, w, h]`, pixels of the full-size image (COCO `bbox`: counts whole pixels, so its centre
+    /// is at `(x + w/2 - 0.5, y + h/2 - 0.5)` in the camera's pixel coordinates, see [`box_centre_px`]).
     pub bbox_xywh_px: [f64; 4],
     /// Long-axis direction in the image `[dx, dy]` (x right, y down); need not be unit length.
     pub direction: [f64; 2],
@@ -95,10 +96,10 @@ impl ClassPrior {
         }
     }
 
-    /// The dataset's three classes with typical half-thicknesses: bottle body radius 35 mm, can radius
-    /// 33 mm, box half-shortest-side 30 mm.
-    // TODO: set these from the generator's size ranges in crates/synth/src/sample.rs once it lands, or
-    // drop them for per-annotation dimensions if the dataset gains them.
+    /// The dataset's three classes with typical half-thicknesses, the means of the generator's ranges
+    /// (crates/synth/src/sample.rs): bottle body radius U(25, 45) mm -> 35 mm; can radius U(26, 45) mm
+    /// -> 35.5 mm; box shortest side: long U(60, 200), middle U(30, long), short U(30, middle) mm, mean
+    /// short side about 55 mm -> 27.5 mm. A detection's own `half_thickness_m` (true dimensions) wins.
     pub fn dataset_defaults() -> Vec<ClassPrior> {
         vec![
             ClassPrior {
@@ -113,14 +114,14 @@ impl ClassPrior {
                 name: "can".into(),
                 flip: true,
                 shape: ShapeKind::Revolution,
-                half_thickness_m: 0.033,
+                half_thickness_m: 0.0355,
             },
             ClassPrior {
                 category_id: 3,
                 name: "box".into(),
                 flip: true,
                 shape: ShapeKind::Cuboid,
-                half_thickness_m: 0.030,
+                half_thickness_m: 0.0275,
             },
         ]
     }
@@ -331,8 +332,8 @@ pub fn estimate_pose(
         },
         ClassPrior::symmetry,
     );
-    let [x, y, w, h] = detection.bbox_xywh_px;
-    let (cu, cv) = (x + 0.5 * w, y + 0.5 * h);
+    let [_, _, w, h] = detection.bbox_xywh_px;
+    let (cu, cv) = box_centre_px(&detection.bbox_xywh_px);
     if !(cu.is_finite() && cv.is_finite() && camera.contains(cu, cv)) {
         return ObjectPose::failed(PoseStatus::CentreOffImage, symmetry, 0.0, 0);
     }
@@ -464,11 +465,7 @@ fn gather_points(
     disc_pixels(cu, cv, radius_px, stride)
         .filter_map(|(i, j)| {
             let z = f64::from(depth.depth_mm(i, j)?);
-            Some(camera.back_project_mm(
-                i as f64 + PIXEL_CENTRE_OFFSET,
-                j as f64 + PIXEL_CENTRE_OFFSET,
-                z,
-            ))
+            Some(camera.back_project_mm(i as f64, j as f64, z))
         })
         .collect()
 }
@@ -477,18 +474,12 @@ fn gather_points(
 /// row and column.
 fn disc_pixels(cu: f64, cv: f64, radius: f64, stride: i64) -> impl Iterator<Item = (i64, i64)> {
     let r2 = radius * radius;
-    let (i0, i1) = (
-        (cu - radius - PIXEL_CENTRE_OFFSET).floor() as i64,
-        (cu + radius).ceil() as i64,
-    );
-    let (j0, j1) = (
-        (cv - radius - PIXEL_CENTRE_OFFSET).floor() as i64,
-        (cv + radius).ceil() as i64,
-    );
+    let (i0, i1) = ((cu - radius).floor() as i64, (cu + radius).ceil() as i64);
+    let (j0, j1) = ((cv - radius).floor() as i64, (cv + radius).ceil() as i64);
     (j0..=j1).step_by(stride as usize).flat_map(move |j| {
         (i0..=i1).step_by(stride as usize).filter_map(move |i| {
-            let du = i as f64 + PIXEL_CENTRE_OFFSET - cu;
-            let dv = j as f64 + PIXEL_CENTRE_OFFSET - cv;
+            let du = i as f64 - cu;
+            let dv = j as f64 - cv;
             (du * du + dv * dv <= r2).then_some((i, j))
         })
     })
@@ -719,14 +710,15 @@ mod tests {
         let (width, height) = (camera.width, camera.height);
         let wall = DepthImage::from_mm(width, height, vec![800.0; (width * height) as usize])
             .expect("size");
-        let centred = detection([300.0, 220.0, 40.0, 40.0], [1.0, 0.0]);
+        // Centre pixel (320, 240), the principal point.
+        let centred = detection([300.5, 220.5, 40.0, 40.0], [1.0, 0.0]);
         let config = Pose3dConfig::default();
         let typical = estimate_pose(&centred, &wall, &camera, &config)
             .fit
             .expect("fit");
-        // Can: 33 mm behind the wall's surface point at (0, 0, 0.8).
+        // Can: 35.5 mm behind the wall's surface point at (0, 0, 0.8).
         let t = typical.camera_from_object.translation_m();
-        assert!((t - Vector3::new(0.0, 0.0, 0.833)).norm() < 1e-9, "{t:?}");
+        assert!((t - Vector3::new(0.0, 0.0, 0.8355)).norm() < 1e-9, "{t:?}");
         let mut own = centred.clone();
         own.half_thickness_m = Some(0.05);
         let t = estimate_pose(&own, &wall, &camera, &config)

@@ -27,7 +27,7 @@ pub mod metrics;
 pub mod plane;
 pub mod synthetic;
 
-pub use camera::{Camera, PIXEL_CENTRE_OFFSET};
+pub use camera::{BOX_TO_PIXEL_OFFSET, Camera, box_centre_px};
 pub use depth::DepthImage;
 pub use error::Pose3dError;
 pub use estimate::{

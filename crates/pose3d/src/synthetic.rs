@@ -9,7 +9,7 @@ use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::camera::{Camera, PIXEL_CENTRE_OFFSET};
+use crate::camera::Camera;
 use crate::depth::DepthImage;
 use crate::estimate::{Detection, RigidPose};
 
@@ -288,10 +288,7 @@ impl SyntheticScene {
         let mut visible = vec![0usize; self.objects.len()];
         for j in 0..height {
             for i in 0..width {
-                let (u, v) = (
-                    f64::from(i) + PIXEL_CENTRE_OFFSET,
-                    f64::from(j) + PIXEL_CENTRE_OFFSET,
-                );
+                let (u, v) = (f64::from(i), f64::from(j));
                 if let Some((s, hit)) = self.cast(u, v, None) {
                     depth_mm[(j * width + i) as usize] = (s * 1000.0) as f32;
                     if let Some(index) = hit {
@@ -353,10 +350,7 @@ impl SyntheticScene {
         let (width, height) = (i64::from(self.camera.width), i64::from(self.camera.height));
         for j in j0 as i64..=j1 as i64 {
             for i in i0 as i64..=i1 as i64 {
-                let (u, v) = (
-                    i as f64 + PIXEL_CENTRE_OFFSET,
-                    j as f64 + PIXEL_CENTRE_OFFSET,
-                );
+                let (u, v) = (i as f64, j as f64);
                 if self.cast(u, v, Some(index)).is_none() {
                     continue;
                 }

@@ -66,7 +66,7 @@ fn exact_depth_with_true_sizes() {
         metrics.n_failed,
         metrics.n
     );
-    // Measured (10 scenes, 53 objects): axis 0.08 deg, normal 1.34 deg, translation 2.25 mm.
+    // Measured (10 scenes, 53 objects): axis 0.07 deg, normal 1.16 deg, translation 1.91 mm.
     assert!(metrics.axis_error_deg.expect("successes").median < 0.5);
     assert!(metrics.normal_error_deg.expect("successes").median < 3.0);
     assert!(metrics.translation_error_mm.expect("successes").median < 4.0);
@@ -85,7 +85,7 @@ fn noisy_depth_with_holes_degrades_gracefully() {
         noisy.n_failed,
         noisy.n
     );
-    // Measured (sigma 3 mm at 1 m, 10% holes): axis 1.58 deg, normal 3.07 deg, translation 2.22 mm.
+    // Measured (sigma 3 mm at 1 m, 10% holes): axis 1.35 deg, normal 3.08 deg, translation 1.93 mm.
     let axis = noisy.axis_error_deg.expect("successes").median;
     assert!(axis < 3.0, "axis median {axis}");
     assert!(noisy.normal_error_deg.expect("successes").median < 5.0);
