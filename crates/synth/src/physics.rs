@@ -21,7 +21,7 @@
 
 use std::collections::VecDeque;
 
-use parry3d::bounding_volume::Aabb;
+use parry3d::bounding_volume::{Aabb, BoundingVolume};
 use parry3d::math::{Pose, Rotation, Vector};
 use parry3d::query::{contact, distance};
 use parry3d::shape::{SharedShape, SupportMap};
@@ -33,7 +33,7 @@ use rapier3d::prelude::{
 
 use crate::error::SynthError;
 use crate::scene::{Bin, ObjectClass, PlacedObject, Scene};
-use crate::shapes::{bin_parts, bounding_radius, parts};
+use crate::shapes::{ShapePart, bin_parts, bounding_radius, parts, z_frustum};
 
 /// Tolerance of [`inside_bin`]: how far (metres) an object may reach past a wall's inner face or
 /// below the floor's top and still count as inside (contacts resolve to within a fraction of it).
@@ -218,9 +218,8 @@ fn support_extent(
 
 /// Whether `object` at `world_from_object` lies within the inner footprint of `bin` and on or above
 /// its floor, to [`INSIDE_TOLERANCE_M`]. Exact for the convex parts (support points, not AABBs).
-fn inside_footprint(bin: &Bin, object: &PlacedObject, world_from_object: &Pose) -> bool {
-    let parts = parts(&object.shape);
-    let reach = |dir: Vector| support_extent(world_from_object, &parts, dir);
+fn inside_footprint(bin: &Bin, parts: &[ShapePart], world_from_object: &Pose) -> bool {
+    let reach = |dir: Vector| support_extent(world_from_object, parts, dir);
     let tol = INSIDE_TOLERANCE_M;
     reach(Vector::X) <= bin.half_x + tol
         && reach(-Vector::X) <= bin.half_x + tol
@@ -233,7 +232,7 @@ fn inside_footprint(bin: &Bin, object: &PlacedObject, world_from_object: &Pose) 
 /// not below the floor, to [`INSIDE_TOLERANCE_M`]. Height is not limited: a pile may rise above the
 /// walls.
 pub fn inside_bin(scene: &Scene, object: &PlacedObject) -> bool {
-    inside_footprint(&scene.bin, object, &object.world_from_object)
+    inside_footprint(&scene.bin, &parts(&object.shape), &object.world_from_object)
 }
 
 /// Overlap of the projections of two convex shapes on the unit direction `dir`, metres (negative:
@@ -263,7 +262,16 @@ const DEPTH_DIRECTIONS: usize = 128;
 /// refined locally. Each direction's overlap bounds the depth from above, so the result is never
 /// less than the true depth (and within a few micrometres of it). EPA alone is not enough: on a
 /// cylinder's curved support function it can report a centimetre for shapes that barely touch.
-fn penetration(pose_a: &Pose, a: &SharedShape, pose_b: &Pose, b: &SharedShape) -> f32 {
+///
+/// Once some direction shows an overlap of at most `enough_m`, that bound is returned at once:
+/// callers asking "deeper than `enough_m`?" need no more.
+fn penetration(
+    pose_a: &Pose,
+    a: &SharedShape,
+    pose_b: &Pose,
+    b: &SharedShape,
+    enough_m: f32,
+) -> f32 {
     let apart = distance(pose_a, a.as_ref(), pose_b, b.as_ref())
         .expect("convex-convex distance is supported")
         .distance
@@ -295,6 +303,9 @@ fn penetration(pose_a: &Pose, a: &SharedShape, pose_b: &Pose, b: &SharedShape) -
                 best = o;
                 best_dir = dir;
             }
+            if best <= enough_m {
+                return best.max(0.0);
+            }
         }
     }
     // Local refinement: tilt the best direction towards its tangents, halving the angle when no
@@ -319,9 +330,6 @@ fn penetration(pose_a: &Pose, a: &SharedShape, pose_b: &Pose, b: &SharedShape) -
     best.max(0.0)
 }
 
-/// Convex parts placed in the world frame.
-type WorldParts = Vec<(Pose, SharedShape)>;
-
 /// One penetration between placed objects, or between an object and the bin.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Penetration {
@@ -341,34 +349,53 @@ pub fn penetrations(
     objects: &[(&crate::scene::ObjectShape, Pose)],
     min_depth_m: f32,
 ) -> Vec<Penetration> {
-    // Per object: its parts in the world frame, its centre and its bounding radius.
-    let placed: Vec<(WorldParts, Vector, f32)> = objects
+    let all_parts: Vec<Vec<ShapePart>> = objects.iter().map(|(shape, _)| parts(shape)).collect();
+    let placed: Vec<(&[ShapePart], f32, Pose)> = objects
         .iter()
-        .map(|(shape, world_from_object)| {
-            let world_parts = parts(shape)
-                .into_iter()
-                .map(|p| (*world_from_object * p.object_from_part, p.shape))
-                .collect();
-            (
-                world_parts,
-                world_from_object.translation,
-                bounding_radius(shape),
-            )
+        .zip(&all_parts)
+        .map(|((shape, pose), parts)| (parts.as_slice(), bounding_radius(shape), *pose))
+        .collect();
+    penetrations_of_parts(&bin_parts(bin), &placed, min_depth_m)
+}
+
+/// [`penetrations`] of objects given as (parts, bounding radius, `world_from_object`), against the
+/// bin's parts (world frame).
+fn penetrations_of_parts(
+    bin: &[(Pose, SharedShape)],
+    objects: &[(&[ShapePart], f32, Pose)],
+    min_depth_m: f32,
+) -> Vec<Penetration> {
+    // Per object: its parts in the world frame with their AABBs.
+    let world: Vec<Vec<(Pose, &SharedShape, Aabb)>> = objects
+        .iter()
+        .map(|(parts, _, world_from_object)| {
+            parts
+                .iter()
+                .map(|p| {
+                    let pose = *world_from_object * p.object_from_part;
+                    (pose, &p.shape, p.shape.compute_aabb(&pose))
+                })
+                .collect()
         })
         .collect();
-    let deepest = |a: &[(Pose, SharedShape)], b: &[(Pose, SharedShape)]| {
+    let bin: Vec<(Pose, &SharedShape, Aabb)> = bin
+        .iter()
+        .map(|(pose, shape)| (*pose, shape, shape.compute_aabb(pose)))
+        .collect();
+    let deepest = |a: &[(Pose, &SharedShape, Aabb)], b: &[(Pose, &SharedShape, Aabb)]| {
         let mut depth = 0.0f32;
-        for (pose_a, shape_a) in a {
-            for (pose_b, shape_b) in b {
-                depth = depth.max(penetration(pose_a, shape_a, pose_b, shape_b));
+        for (pose_a, shape_a, aabb_a) in a {
+            for (pose_b, shape_b, aabb_b) in b {
+                if aabb_a.intersects(aabb_b) {
+                    depth = depth.max(penetration(pose_a, shape_a, pose_b, shape_b, min_depth_m));
+                }
             }
         }
         depth
     };
-    let bin = bin_parts(bin);
     let mut found = Vec::new();
-    for (i, (parts_i, centre_i, radius_i)) in placed.iter().enumerate() {
-        let depth_m = deepest(parts_i, &bin);
+    for (i, (_, radius_i, pose_i)) in objects.iter().enumerate() {
+        let depth_m = deepest(&world[i], &bin);
         if depth_m > min_depth_m {
             found.push(Penetration {
                 first: i,
@@ -376,9 +403,9 @@ pub fn penetrations(
                 depth_m,
             });
         }
-        for (j, (parts_j, centre_j, radius_j)) in placed.iter().enumerate().skip(i + 1) {
-            if (*centre_i - *centre_j).length() < radius_i + radius_j {
-                let depth_m = deepest(parts_i, parts_j);
+        for (j, (_, radius_j, pose_j)) in objects.iter().enumerate().skip(i + 1) {
+            if (pose_i.translation - pose_j.translation).length() < radius_i + radius_j {
+                let depth_m = deepest(&world[i], &world[j]);
                 if depth_m > min_depth_m {
                     found.push(Penetration {
                         first: i,
@@ -431,37 +458,28 @@ const PRISM_SIDES: usize = 16;
 /// prism's edges reach out `r (1 / cos(pi / 16) - 1)`, 2 % of the radius, so the rendered cylinders
 /// never interpenetrate but may float up to a millimetre off a neighbour.
 fn collision_shape(shape: &crate::scene::ObjectShape) -> SharedShape {
-    let prism = |half_height: f32, radius: f32| {
-        let corner = radius / (std::f32::consts::PI / PRISM_SIDES as f32).cos();
-        let points: Vec<Vector> = (0..PRISM_SIDES)
-            .flat_map(|i| {
-                let angle = std::f32::consts::TAU * (i as f32 + 0.5) / PRISM_SIDES as f32;
-                let (s, c) = angle.sin_cos();
-                // Part frame: parry cylinders stand on y.
-                [
-                    Vector::new(corner * c, -half_height, corner * s),
-                    Vector::new(corner * c, half_height, corner * s),
-                ]
-            })
-            .collect();
-        SharedShape::convex_hull(&points).expect("a prism has a 3-D convex hull")
-    };
+    // Circumradius of the prism whose faces touch the cylinder.
+    let corner = |radius: f32| radius / (std::f32::consts::PI / PRISM_SIDES as f32).cos();
     // A can's end discs are only paint: one prism of its full height has no thin slabs for a
     // falling corner to slip between.
     if let crate::scene::ObjectShape::Can { radius, height } = *shape {
-        return SharedShape::compound(vec![(
-            Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2)),
-            prism(0.5 * height, radius),
-        )]);
+        let prism = z_frustum(corner(radius), corner(radius), 0.5 * height, PRISM_SIDES);
+        return SharedShape::compound(vec![(Pose::IDENTITY, prism)]);
     }
     let shapes = parts(shape)
         .into_iter()
-        .map(|part| {
-            let collider = match part.shape.as_cylinder() {
-                Some(c) => prism(c.half_height, c.radius),
-                None => part.shape,
-            };
-            (part.object_from_part, collider)
+        .map(|part| match part.shape.as_cylinder() {
+            // The cylinder part's pose turns its y onto object z; the prism is built along z.
+            Some(c) => (
+                Pose::from_translation(part.object_from_part.translation),
+                z_frustum(
+                    corner(c.radius),
+                    corner(c.radius),
+                    c.half_height,
+                    PRISM_SIDES,
+                ),
+            ),
+            None => (part.object_from_part, part.shape),
         })
         .collect();
     SharedShape::compound(shapes)
@@ -492,7 +510,11 @@ struct Dropping<'a> {
     objects: &'a [PlacedObject],
     config: &'a DropConfig,
     world: PhysicsWorld,
-    /// Per object: the compound collider.
+    /// Per object: the true parts (for checks) and the compound collider (for the simulation).
+    parts: Vec<Vec<ShapePart>>,
+    radii: Vec<f32>,
+    /// The bin's true parts, world frame.
+    bin_parts: Vec<(Pose, SharedShape)>,
     colliders: Vec<SharedShape>,
     slots: Vec<Slot>,
     /// Per object: drops so far, and the step of the latest release.
@@ -531,6 +553,9 @@ impl<'a> Dropping<'a> {
             objects,
             config,
             world,
+            parts: objects.iter().map(|o| parts(&o.shape)).collect(),
+            radii: objects.iter().map(|o| bounding_radius(&o.shape)).collect(),
+            bin_parts: bin_parts(bin),
             colliders: objects.iter().map(|o| collision_shape(&o.shape)).collect(),
             slots: objects.iter().map(|_| Slot::Queued).collect(),
             drops: vec![0; objects.len()],
@@ -667,14 +692,14 @@ impl<'a> Dropping<'a> {
             .collect();
         let mut misplaced: Vec<usize> = in_world
             .iter()
-            .filter(|(i, pose)| !inside_footprint(self.bin, &self.objects[*i], pose))
+            .filter(|(i, pose)| !inside_footprint(self.bin, &self.parts[*i], pose))
             .map(|(i, _)| *i)
             .collect();
         let placed: Vec<_> = in_world
             .iter()
-            .map(|(i, pose)| (&self.objects[*i].shape, *pose))
+            .map(|(i, pose)| (self.parts[*i].as_slice(), self.radii[*i], *pose))
             .collect();
-        for p in penetrations(self.bin, &placed, self.config.max_penetration_m) {
+        for p in penetrations_of_parts(&self.bin_parts, &placed, self.config.max_penetration_m) {
             let upper = match p.second {
                 None => p.first,
                 Some(second) => {
@@ -774,10 +799,12 @@ pub fn settle(
     let mut kept = Vec::with_capacity(objects.len());
     for (i, (object, pose)) in objects.drain(..).zip(poses).enumerate() {
         match pose {
-            Some(pose) if inside_footprint(bin, &object, &pose) => kept.push(PlacedObject {
-                world_from_object: pose,
-                ..object
-            }),
+            Some(pose) if inside_footprint(bin, &parts(&object.shape), &pose) => {
+                kept.push(PlacedObject {
+                    world_from_object: pose,
+                    ..object
+                })
+            }
             _ => report.left_out.push(i),
         }
     }
@@ -909,9 +936,11 @@ mod tests {
             Vector::new(0.05 + reach - 0.005, 0.0, 0.0),
             Rotation::from_rotation_z(std::f32::consts::FRAC_PI_4),
         );
-        assert!((penetration(&a, &cube, &b, &cube) - 0.005).abs() < 1e-4);
+        assert!((penetration(&a, &cube, &b, &cube, 0.0) - 0.005).abs() < 1e-4);
         let apart = Pose::from_translation(Vector::new(0.2, 0.0, 0.0));
-        assert_eq!(penetration(&a, &cube, &apart, &cube), 0.0);
+        assert_eq!(penetration(&a, &cube, &apart, &cube, 0.0), 0.0);
+        // Asked only whether it exceeds 1 cm: some bound of at most 1 cm comes back.
+        assert!(penetration(&a, &cube, &b, &cube, 0.01) <= 0.01);
     }
 
     #[test]

@@ -57,23 +57,42 @@ fn cylinder_z(kind: PartKind, radius: f32, z_min: f32, z_max: f32) -> ShapePart 
     }
 }
 
-/// The convex hull of two z-axis circles: radius `r_low` at `z_min`, `r_high` at `z_max` (object
-/// frame, metres). Vertices lie on the circles, so the hull is inscribed in the true frustum.
-fn frustum_z(kind: PartKind, r_low: f32, r_high: f32, z_min: f32, z_max: f32) -> ShapePart {
-    let half_height = 0.5 * (z_max - z_min);
-    let mut points = Vec::with_capacity(2 * FRUSTUM_SEGMENTS);
-    for i in 0..FRUSTUM_SEGMENTS {
-        let angle = std::f32::consts::TAU * i as f32 / FRUSTUM_SEGMENTS as f32;
-        let (s, c) = angle.sin_cos();
-        points.push(Vector::new(r_low * c, r_low * s, -half_height));
-        points.push(Vector::new(r_high * c, r_high * s, half_height));
+/// A convex solid about the z axis, centred on the origin: a regular `sides`-gon of circumradius
+/// `r_low` at z = -`half_height` joined to one of `r_high` at +`half_height`, vertex i at angle
+/// 2 pi i / `sides` (metres). Built as an explicit convex mesh (caps as fans, sides as quads), which
+/// is much cheaper than a convex hull of the same points.
+pub(crate) fn z_frustum(r_low: f32, r_high: f32, half_height: f32, sides: usize) -> SharedShape {
+    let mut points = Vec::with_capacity(2 * sides);
+    for (radius, z) in [(r_low, -half_height), (r_high, half_height)] {
+        for i in 0..sides {
+            let angle = std::f32::consts::TAU * i as f32 / sides as f32;
+            let (s, c) = angle.sin_cos();
+            points.push(Vector::new(radius * c, radius * s, z));
+        }
     }
-    let shape = SharedShape::convex_hull(&points)
-        .expect("two distinct, non-degenerate circles always have a 3-D convex hull");
+    let n = sides as u32;
+    let mut triangles = Vec::with_capacity(4 * sides);
+    // Counter-clockwise seen from outside: the bottom cap reversed, the top cap as is.
+    for i in 1..n - 1 {
+        triangles.push([0, i + 1, i]);
+        triangles.push([n, n + i, n + i + 1]);
+    }
+    for i in 0..n {
+        let j = (i + 1) % n;
+        triangles.push([i, j, n + j]);
+        triangles.push([i, n + j, n + i]);
+    }
+    SharedShape::convex_mesh(points, &triangles)
+        .expect("a frustum of two regular polygons is a closed convex mesh")
+}
+
+/// The frustum between two z-axis circles: radius `r_low` at `z_min`, `r_high` at `z_max` (object
+/// frame, metres). Vertices lie on the circles, so the solid is inscribed in the true frustum.
+fn frustum_z(kind: PartKind, r_low: f32, r_high: f32, z_min: f32, z_max: f32) -> ShapePart {
     ShapePart {
         kind,
         object_from_part: Pose::from_translation(Vector::new(0.0, 0.0, 0.5 * (z_min + z_max))),
-        shape,
+        shape: z_frustum(r_low, r_high, 0.5 * (z_max - z_min), FRUSTUM_SEGMENTS),
     }
 }
 
