@@ -20,7 +20,7 @@
 //! is trained to predict exactly that fraction and an evaluation can threshold it; an object with
 //! no visible pixel has no mask and no image evidence, so COCO leaves it out.
 
-use parry3d::math::{Mat3, Vector};
+use parry3d::math::{Mat3, Rotation, Vector};
 
 use crate::render::{
     AloneMask, BACKGROUND_ID, BIN_ID, Render, SceneGeometry, project_camera_point, render_alone,
@@ -120,11 +120,7 @@ pub fn annotate(scene: &Scene, geometry: &SceneGeometry, render: &Render) -> Vec
             } else {
                 [1.0, 0.0]
             };
-            let m = Mat3::from_quat(camera_from_object.rotation);
-            let camera_r_object = [
-                m.x_axis.x, m.y_axis.x, m.z_axis.x, m.x_axis.y, m.y_axis.y, m.z_axis.y, m.x_axis.z,
-                m.y_axis.z, m.z_axis.z,
-            ];
+            let camera_r_object = row_major(camera_from_object.rotation);
             let t = camera_from_object.translation;
             ObjectAnnotation {
                 index,
@@ -147,6 +143,15 @@ pub fn annotate(scene: &Scene, geometry: &SceneGeometry, render: &Render) -> Vec
             }
         })
         .collect()
+}
+
+/// A rotation's matrix, row-major.
+pub fn row_major(rotation: Rotation) -> [f32; 9] {
+    let m = Mat3::from_quat(rotation);
+    [
+        m.x_axis.x, m.y_axis.x, m.z_axis.x, m.x_axis.y, m.y_axis.y, m.z_axis.y, m.x_axis.z,
+        m.y_axis.z, m.z_axis.z,
+    ]
 }
 
 /// COCO RLE counts of every object's visible mask in one column-major pass over the instance ids

@@ -1,1 +1,642 @@
 //! The dataset job: sample, simulate, render, annotate and write images in parallel, shards and merge.
+//!
+//! Image `i` depends only on `(seed, i)` and the settings: its scene comes from
+//! [`sample_scene`], its sensor noise from [`scene_rng`] streams [`STREAM_RGB_NOISE`] and
+//! [`STREAM_DEPTH_NOISE`]. Images are produced in parallel (rayon, whatever pool the caller runs
+//! in) and each writes its files to a temporary name and renames them, the per-image record
+//! `records/{i:06}.json` last: a record on disk means the image is complete, so a stopped job
+//! resumes by skipping those, and [`merge`] assembles shards from records without re-rendering.
+//! `annotations.json`, `camera.json` and the BOP scene files are written at the end, atomically.
+//!
+//! Folder layout (DESIGN.md): `annotations.json`, `camera.json` (the first image's camera; each
+//! image carries its own, as the sampler frames the bin per image), `images/`, `depth/`,
+//! `records/`, `generate.json` (the settings, checked on resume and merge) and with BOP `bop/`
+//! ([`crate::bop`]).
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use image::ImageEncoder;
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use rand::RngCore;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::annotate::annotate;
+use crate::bop::{self, BopCameraFile, BopImage};
+use crate::coco::{self, CameraJson, CocoAnnotation, CocoDataset, CocoImage, DEPTH_SCALE};
+use crate::error::SynthError;
+use crate::render::{self, RenderOptions, SceneGeometry};
+use crate::sample::{SceneConfig, sample_scene, scene_rng};
+use crate::scene::ObjectClass;
+
+/// Random stream of image `i` for its RGB sensor noise.
+pub const STREAM_RGB_NOISE: u64 = 100;
+/// Random stream of image `i` for its depth noise.
+pub const STREAM_DEPTH_NOISE: u64 = 101;
+
+/// Version of the per-image record and `generate.json` formats.
+const FORMAT_VERSION: u32 = 1;
+
+/// Everything a generation job needs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GenerateConfig {
+    /// Image size, classes and object counts.
+    pub scene: SceneConfig,
+    /// Dataset seed.
+    pub seed: u64,
+    /// First image index (`--start-index`, for shards).
+    pub start_index: u64,
+    /// Number of images (`--images`).
+    pub images: u64,
+    /// Also write the BOP layout (`--format coco,bop`).
+    pub bop: bool,
+    /// Sensor-like depth noise and holes ([`render::noisy_depth`], `--depth-noise`).
+    pub depth_noise: bool,
+    /// RGB sensor noise, sigma in [0, 1] sRGB units (0 = none).
+    pub rgb_noise_sigma: f32,
+    /// Adaptive 2x2 anti-aliasing at edges.
+    pub antialias: bool,
+}
+
+impl Default for GenerateConfig {
+    /// The paper's scenes, seed 0, 100 images, COCO only, no depth noise, 1 % RGB noise, AA on.
+    fn default() -> Self {
+        GenerateConfig {
+            scene: SceneConfig::default(),
+            seed: 0,
+            start_index: 0,
+            images: 100,
+            bop: false,
+            depth_noise: false,
+            rgb_noise_sigma: 0.01,
+            antialias: true,
+        }
+    }
+}
+
+impl GenerateConfig {
+    /// Checks every setting; nothing is written before this passes.
+    pub fn validate(&self) -> Result<(), SynthError> {
+        self.scene.validate()?;
+        if self.images == 0 {
+            return Err(SynthError::InvalidConfig {
+                what: "--images",
+                problem: "0 images; expected at least 1".into(),
+            });
+        }
+        if self
+            .start_index
+            .checked_add(self.images)
+            .is_none_or(|end| end > 1_000_000_000)
+        {
+            return Err(SynthError::InvalidConfig {
+                what: "--start-index",
+                problem: format!(
+                    "{} + {} images is past the last index 999999999",
+                    self.start_index, self.images
+                ),
+            });
+        }
+        if !(self.rgb_noise_sigma.is_finite() && (0.0..=1.0).contains(&self.rgb_noise_sigma)) {
+            return Err(SynthError::InvalidConfig {
+                what: "rgb noise sigma",
+                problem: format!("{}; expected 0 to 1", self.rgb_noise_sigma),
+            });
+        }
+        Ok(())
+    }
+
+    fn job_file(&self) -> JobFile {
+        JobFile {
+            version: FORMAT_VERSION,
+            width: self.scene.width,
+            height: self.scene.height,
+            classes: self.scene.classes.clone(),
+            object_counts: self.scene.object_counts.clone(),
+            seed: self.seed,
+            start_index: self.start_index,
+            images: self.images,
+            bop: self.bop,
+            depth_noise: self.depth_noise,
+            rgb_noise_sigma: self.rgb_noise_sigma,
+            antialias: self.antialias,
+        }
+    }
+}
+
+/// `generate.json`: the settings a folder was generated with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct JobFile {
+    version: u32,
+    width: u32,
+    height: u32,
+    classes: Vec<ObjectClass>,
+    object_counts: Vec<usize>,
+    seed: u64,
+    start_index: u64,
+    images: u64,
+    bop: bool,
+    depth_noise: bool,
+    rgb_noise_sigma: f32,
+    antialias: bool,
+}
+
+impl JobFile {
+    /// The same settings apart from the index range.
+    fn same_dataset(&self, other: &JobFile) -> bool {
+        JobFile {
+            start_index: 0,
+            images: 0,
+            ..self.clone()
+        } == JobFile {
+            start_index: 0,
+            images: 0,
+            ..other.clone()
+        }
+    }
+}
+
+/// The per-image record `records/{i:06}.json`: what annotations.json and the BOP files need.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageRecord {
+    /// Format version.
+    pub version: u32,
+    /// The COCO image entry.
+    pub image: CocoImage,
+    /// The COCO annotations (ids 0; numbered when annotations.json is assembled).
+    pub annotations: Vec<CocoAnnotation>,
+    /// The BOP entries, when BOP is written.
+    pub bop: Option<BopImage>,
+}
+
+/// Seconds spent per stage, summed over images and threads.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageSeconds {
+    /// Scene sampling and the physics drop.
+    pub physics: f64,
+    /// Building the BVH and ray casting RGB, depth and ids.
+    pub render: f64,
+    /// Alone silhouettes, visible masks and the other annotations.
+    pub visibility: f64,
+    /// PNG and JSON encoding and writing.
+    pub encode: f64,
+}
+
+impl StageSeconds {
+    fn add(&mut self, other: &StageSeconds) {
+        self.physics += other.physics;
+        self.render += other.render;
+        self.visibility += other.visibility;
+        self.encode += other.encode;
+    }
+
+    /// Sum of the stages.
+    pub fn total(&self) -> f64 {
+        self.physics + self.render + self.visibility + self.encode
+    }
+}
+
+/// What a job did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GenerateReport {
+    /// Images rendered by this call.
+    pub rendered: u64,
+    /// Images found complete from an earlier call and kept.
+    pub resumed: u64,
+    /// Annotations written to annotations.json.
+    pub annotations: u64,
+    /// Stage times of the rendered images.
+    pub seconds: StageSeconds,
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn invalid_file(path: &Path, problem: impl std::fmt::Display) -> SynthError {
+    SynthError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidData, problem.to_string()),
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
+    let parent = path.parent().unwrap_or(Path::new("."));
+    fs::create_dir_all(parent).map_err(io_error(parent))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = parent.join(format!(".{name}.tmp"));
+    let mut file = fs::File::create(&tmp).map_err(io_error(&tmp))?;
+    file.write_all(bytes).map_err(io_error(&tmp))?;
+    drop(file);
+    fs::rename(&tmp, path).map_err(io_error(path))
+}
+
+/// PNG bytes of an 8-bit RGB image.
+pub fn encode_rgb_png(rgb: &[u8], width: u32, height: u32) -> Vec<u8> {
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        .write_image(rgb, width, height, image::ExtendedColorType::Rgb8)
+        .expect("an RGB buffer of the stated size encodes");
+    out
+}
+
+/// PNG bytes of a 16-bit grey image.
+pub fn encode_u16_png(values: &[u16], width: u32, height: u32) -> Vec<u8> {
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        .write_image(&bytes, width, height, image::ExtendedColorType::L16)
+        .expect("a u16 buffer of the stated size encodes");
+    out
+}
+
+/// PNG bytes of an 8-bit mask (255 = set).
+pub fn encode_mask_png(mask: impl Iterator<Item = bool>, width: u32, height: u32) -> Vec<u8> {
+    let bytes: Vec<u8> = mask.map(|m| if m { 255 } else { 0 }).collect();
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        .write_image(&bytes, width, height, image::ExtendedColorType::L8)
+        .expect("a mask of the stated size encodes");
+    out
+}
+
+fn record_path(out: &Path, index: u64) -> PathBuf {
+    out.join(format!("records/{index:06}.json"))
+}
+
+/// One image, fully rendered: its files' bytes and its record.
+pub struct RenderedImage {
+    /// The record.
+    pub record: ImageRecord,
+    /// `(path relative to the dataset folder, bytes)` of every file of this image.
+    pub files: Vec<(String, Vec<u8>)>,
+    /// Stage times.
+    pub seconds: StageSeconds,
+}
+
+/// Samples, renders and annotates image `index` and encodes its files (writes nothing).
+pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage, SynthError> {
+    let mut seconds = StageSeconds::default();
+    let t0 = Instant::now();
+    let scene = sample_scene(&config.scene, config.seed, index)?;
+    let t1 = Instant::now();
+    let geometry = SceneGeometry::new(&scene);
+    let options = RenderOptions {
+        antialias: config.antialias,
+        rgb_noise_sigma: config.rgb_noise_sigma,
+        noise_seed: scene_rng(config.seed, index, STREAM_RGB_NOISE).next_u64(),
+    };
+    let rendered = render::render(&scene, &geometry, &options);
+    let t2 = Instant::now();
+    let objects = annotate(&scene, &geometry, &rendered);
+    let t3 = Instant::now();
+    let depth_m = if config.depth_noise {
+        render::noisy_depth(
+            &rendered,
+            &mut scene_rng(config.seed, index, STREAM_DEPTH_NOISE),
+        )
+    } else {
+        rendered.depth_m.clone()
+    };
+    let depth_raw = render::depth_to_u16(&depth_m, DEPTH_SCALE);
+    let k = &scene.camera.intrinsics;
+    let (width, height) = (k.width, k.height);
+    let rgb_png = encode_rgb_png(&rendered.rgb, width, height);
+    let depth_png = encode_u16_png(&depth_raw, width, height);
+    let mut files = vec![
+        (coco::image_file(index), rgb_png.clone()),
+        (coco::depth_file(index), depth_png.clone()),
+    ];
+    let bop = if config.bop {
+        files.push((bop::rgb_file(index), rgb_png));
+        files.push((bop::depth_file(index), depth_png));
+        for (gt_id, o) in objects.iter().enumerate() {
+            let silhouette =
+                (0..height as i32).flat_map(|y| (0..width as i32).map(move |x| (x, y)));
+            let alone = &o.alone;
+            files.push((
+                bop::mask_file(index, gt_id),
+                encode_mask_png(silhouette.map(|(x, y)| alone.contains(x, y)), width, height),
+            ));
+            let id = o.index as u16;
+            files.push((
+                bop::mask_visib_file(index, gt_id),
+                encode_mask_png(rendered.instance.iter().map(|&i| i == id), width, height),
+            ));
+        }
+        Some(bop::bop_image(&scene, &objects, &depth_raw))
+    } else {
+        None
+    };
+    let record = ImageRecord {
+        version: FORMAT_VERSION,
+        image: coco::image_entry(index, k, scene.objects.len()),
+        annotations: coco::image_annotations(index, k, &objects),
+        bop,
+    };
+    let t4 = Instant::now();
+    seconds.physics = (t1 - t0).as_secs_f64();
+    seconds.render = (t2 - t1).as_secs_f64();
+    seconds.visibility = (t3 - t2).as_secs_f64();
+    seconds.encode = (t4 - t3).as_secs_f64();
+    Ok(RenderedImage {
+        record,
+        files,
+        seconds,
+    })
+}
+
+/// Reads a per-image record.
+fn read_record(path: &Path) -> Result<ImageRecord, SynthError> {
+    let bytes = fs::read(path).map_err(io_error(path))?;
+    let record: ImageRecord = serde_json::from_slice(&bytes).map_err(|e| invalid_file(path, e))?;
+    if record.version != FORMAT_VERSION {
+        return Err(invalid_file(
+            path,
+            format!(
+                "record version {} (expected {FORMAT_VERSION})",
+                record.version
+            ),
+        ));
+    }
+    Ok(record)
+}
+
+fn read_job(path: &Path) -> Result<JobFile, SynthError> {
+    let bytes = fs::read(path).map_err(io_error(path))?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| invalid_file(path, format!("not a generate.json: {e}")))
+}
+
+/// Creates `out` if needed and checks that it can be written and is free for this job: a folder
+/// generated with other settings is refused. Returns whether the folder was created.
+fn prepare_output(out: &Path, job: &JobFile) -> Result<bool, SynthError> {
+    if out.exists() && !out.is_dir() {
+        return Err(invalid_file(out, "exists and is not a folder"));
+    }
+    let created = !out.exists();
+    fs::create_dir_all(out).map_err(io_error(out))?;
+    let probe = out.join(".detr-pose-write-test");
+    let probed = fs::File::create(&probe).and_then(|mut f| f.write_all(b"ok"));
+    let _ = fs::remove_file(&probe);
+    if let Err(source) = probed {
+        if created {
+            let _ = fs::remove_dir(out);
+        }
+        return Err(SynthError::Io {
+            path: out.to_path_buf(),
+            source,
+        });
+    }
+    let job_path = out.join("generate.json");
+    if job_path.exists() {
+        let existing = read_job(&job_path)?;
+        if &existing != job {
+            return Err(invalid_file(
+                &job_path,
+                "this folder was generated with other settings; use another --out or the same flags",
+            ));
+        }
+    } else if !created && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {
+        return Err(invalid_file(
+            out,
+            "folder is not empty and holds no generate.json; use an empty or new folder",
+        ));
+    }
+    Ok(created)
+}
+
+/// Runs the job into `out`; `progress(done, total)` is called after each image (from any thread).
+pub fn generate(
+    config: &GenerateConfig,
+    out: &Path,
+    progress: impl Fn(u64, u64) + Sync,
+) -> Result<GenerateReport, SynthError> {
+    config.validate()?;
+    let job = config.job_file();
+    prepare_output(out, &job)?;
+    write_atomic(&out.join("generate.json"), &to_json(&job))?;
+    let total = config.images;
+    let done = AtomicU64::new(0);
+    let indices: Vec<u64> = (config.start_index..config.start_index + total).collect();
+    let results: Vec<Result<(ImageRecord, Option<StageSeconds>), SynthError>> = indices
+        .par_iter()
+        .map(|&index| {
+            let path = record_path(out, index);
+            let result = if path.exists() {
+                read_record(&path).map(|r| (r, None))
+            } else {
+                render_image(config, index).and_then(|image| {
+                    for (name, bytes) in &image.files {
+                        write_atomic(&out.join(name), bytes)?;
+                    }
+                    write_atomic(&path, &to_json(&image.record))?;
+                    Ok((image.record, Some(image.seconds)))
+                })
+            };
+            progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+            result
+        })
+        .collect();
+    let mut records = Vec::with_capacity(results.len());
+    let mut seconds = StageSeconds::default();
+    let (mut rendered, mut resumed) = (0, 0);
+    for result in results {
+        let (record, s) = result?;
+        match s {
+            Some(s) => {
+                seconds.add(&s);
+                rendered += 1;
+            }
+            None => resumed += 1,
+        }
+        records.push(record);
+    }
+    let annotations = write_dataset_files(out, &job, &records)?;
+    Ok(GenerateReport {
+        rendered,
+        resumed,
+        annotations,
+        seconds,
+    })
+}
+
+fn to_json<T: Serialize>(value: &T) -> Vec<u8> {
+    let mut bytes = serde_json::to_vec(value).expect("dataset types serialise");
+    bytes.push(b'\n');
+    bytes
+}
+
+/// Writes annotations.json, camera.json and the BOP scene files from the records (in index order);
+/// returns the number of annotations.
+fn write_dataset_files(
+    out: &Path,
+    job: &JobFile,
+    records: &[ImageRecord],
+) -> Result<u64, SynthError> {
+    let first = records.first().expect("a job has at least one image");
+    write_atomic(&out.join("camera.json"), &to_json(&first.image.camera))?;
+    if job.bop {
+        let camera: &CameraJson = &first.image.camera;
+        let bop_camera = BopCameraFile {
+            cx: camera.cx,
+            cy: camera.cy,
+            depth_scale: camera.depth_scale,
+            fx: camera.fx,
+            fy: camera.fy,
+            height: camera.height,
+            width: camera.width,
+        };
+        write_atomic(&out.join("bop/camera.json"), &to_json(&bop_camera))?;
+        let mut cameras = Vec::new();
+        let mut gts = Vec::new();
+        let mut infos = Vec::new();
+        for r in records {
+            let b = r.bop.as_ref().ok_or_else(|| {
+                invalid_file(
+                    &record_path(out, r.image.id),
+                    "record has no BOP entries but the job writes BOP",
+                )
+            })?;
+            cameras.push((r.image.id, &b.camera));
+            gts.push((r.image.id, &b.gt));
+            infos.push((r.image.id, &b.gt_info));
+        }
+        let scene = out.join(bop::SCENE_DIR);
+        write_atomic(
+            &scene.join("scene_camera.json"),
+            bop::numbered_json(&cameras).as_bytes(),
+        )?;
+        write_atomic(
+            &scene.join("scene_gt.json"),
+            bop::numbered_json(&gts).as_bytes(),
+        )?;
+        write_atomic(
+            &scene.join("scene_gt_info.json"),
+            bop::numbered_json(&infos).as_bytes(),
+        )?;
+    }
+    let mut dataset = CocoDataset {
+        images: records.iter().map(|r| r.image.clone()).collect(),
+        annotations: records
+            .iter()
+            .flat_map(|r| r.annotations.iter().cloned())
+            .collect(),
+        categories: coco::categories(&job.classes),
+    };
+    coco::number_annotations(&mut dataset.annotations);
+    write_atomic(&out.join("annotations.json"), &to_json(&dataset))?;
+    Ok(dataset.annotations.len() as u64)
+}
+
+/// What [`merge`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MergeReport {
+    /// Images in the merged dataset.
+    pub images: u64,
+    /// Annotations in the merged annotations.json.
+    pub annotations: u64,
+}
+
+/// Merges shard folders (each written by [`generate`] with the same settings apart from
+/// `start_index` and `images`, together covering one contiguous index range without overlap)
+/// into `out`, byte-identical to one run over the whole range. Everything is checked before
+/// anything is written.
+pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> {
+    if shards.is_empty() {
+        return Err(SynthError::InvalidConfig {
+            what: "SHARD",
+            problem: "no shard folders given".into(),
+        });
+    }
+    let mut jobs = Vec::new();
+    for shard in shards {
+        let path = shard.join("generate.json");
+        let job = read_job(&path)?;
+        if !shard.join("annotations.json").exists() {
+            return Err(invalid_file(
+                shard,
+                "shard is unfinished (no annotations.json); run its generate again to finish it",
+            ));
+        }
+        jobs.push((shard.clone(), job));
+    }
+    jobs.sort_by_key(|(_, j)| j.start_index);
+    let first = jobs[0].1.clone();
+    let mut next = first.start_index;
+    for (shard, job) in &jobs {
+        if !job.same_dataset(&first) {
+            return Err(invalid_file(
+                &shard.join("generate.json"),
+                format!("settings differ from {}'s", jobs[0].0.display()),
+            ));
+        }
+        if job.start_index != next {
+            return Err(invalid_file(
+                shard,
+                format!(
+                    "shard starts at index {} but the shards before end at {next} (gap or overlap)",
+                    job.start_index
+                ),
+            ));
+        }
+        next = job.start_index + job.images;
+    }
+    let merged = JobFile {
+        start_index: first.start_index,
+        images: next - first.start_index,
+        ..first.clone()
+    };
+    // Read every record first: all inputs are checked before anything is written.
+    let mut records = Vec::new();
+    let mut copies = Vec::new();
+    for (shard, job) in &jobs {
+        for index in job.start_index..job.start_index + job.images {
+            let record = read_record(&record_path(shard, index))?;
+            let mut names = vec![coco::image_file(index), coco::depth_file(index)];
+            if job.bop {
+                names.push(bop::rgb_file(index));
+                names.push(bop::depth_file(index));
+                let objects = record.bop.as_ref().map_or(0, |b| b.gt.len());
+                for gt_id in 0..objects {
+                    names.push(bop::mask_file(index, gt_id));
+                    names.push(bop::mask_visib_file(index, gt_id));
+                }
+            }
+            names.push(format!("records/{index:06}.json"));
+            for name in names {
+                let source = shard.join(&name);
+                if !source.is_file() {
+                    return Err(invalid_file(&source, "missing from its shard"));
+                }
+                copies.push((source, name));
+            }
+            records.push(record);
+        }
+    }
+    if out.exists() && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {
+        return Err(invalid_file(out, "merge output folder is not empty"));
+    }
+    prepare_output(out, &merged)?;
+    write_atomic(&out.join("generate.json"), &to_json(&merged))?;
+    for (source, name) in &copies {
+        let bytes = fs::read(source).map_err(io_error(source))?;
+        write_atomic(&out.join(name), &bytes)?;
+    }
+    let annotations = write_dataset_files(out, &merged, &records)?;
+    Ok(MergeReport {
+        images: merged.images,
+        annotations,
+    })
+}
