@@ -228,6 +228,25 @@ pub struct LossValues {
     pub visibility: f32,
 }
 
+impl LossValues {
+    /// The terms with their names (`ce`, `bbox`, `giou`, `rotation`, `visibility`), for logs.
+    pub fn terms(&self) -> [(&'static str, f32); 5] {
+        [
+            ("ce", self.ce),
+            ("bbox", self.bbox),
+            ("giou", self.giou),
+            ("rotation", self.rotation),
+            ("visibility", self.visibility),
+        ]
+    }
+
+    /// The name and value of the first NaN or infinite term, if any (to stop training with an
+    /// error that names the term).
+    pub fn first_non_finite(&self) -> Option<(&'static str, f32)> {
+        self.terms().into_iter().find(|(_, v)| !v.is_finite())
+    }
+}
+
 fn scalar(t: &Tensor<1>) -> f32 {
     t.clone()
         .detach()
@@ -856,6 +875,16 @@ mod tests {
         assert_eq!((terms.bbox, terms.giou, terms.rotation), (0.0, 0.0, 0.0));
         assert!((value(&got.total) - ce).abs() < 1e-6);
         assert_eq!((got.class_error_pct, got.angle_error_rad), (0.0, None));
+        assert_eq!(terms.first_non_finite(), None);
+        let bad = LossValues {
+            giou: f32::NAN,
+            visibility: f32::INFINITY,
+            ..terms
+        };
+        let (name, v) = bad.first_non_finite().expect("a NaN term");
+        assert_eq!(name, "giou");
+        assert!(v.is_nan());
+        assert_eq!(bad.terms()[4], ("visibility", f32::INFINITY));
     }
 
     #[test]
