@@ -157,7 +157,9 @@ def fixed_images(full: bool):
     img = np.stack([r, gch, 0.2 + 0.6 * b], -1)
     img[int(h * 0.6):int(h * 0.85), int(w * 0.1):int(w * 0.35)] = [0.9, 0.1, 0.2]
     first = (img * 255.0).round().astype(np.uint8)
-    second = first[: int(h * 0.75), : int(w * 0.8)][::-1].copy()
+    # Small enough that padding survives the stride-32 nearest downsampling of the mask
+    # (96x128 -> 57x70: the last feature row and column are padding).
+    second = first[: int(h * 0.6), : int(w * 0.55)][::-1].copy()
     return first, second
 
 
