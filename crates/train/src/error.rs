@@ -25,6 +25,35 @@ pub enum TrainError {
         /// The underlying error.
         source: std::io::Error,
     },
+    /// Building, loading or saving the model failed.
+    #[error(transparent)]
+    Model(#[from] detr_pose_model::error::ModelError),
+    /// The loss could not be computed at a step (bad targets, a NaN prediction in matching).
+    #[error("step {step}: {problem}")]
+    Loss {
+        /// Optimiser step, 1-based (0: validation).
+        step: usize,
+        /// What went wrong.
+        problem: String,
+    },
+    /// A loss term is NaN or infinite: the run stops rather than train on garbage.
+    #[error("step {step}: loss term `{term}` is {value}")]
+    NonFinite {
+        /// Optimiser step, 1-based.
+        step: usize,
+        /// The first non-finite term (`total`, `ce`, `bbox`, `giou`, `rotation`, `visibility`).
+        term: &'static str,
+        /// Its value.
+        value: f32,
+    },
+    /// A file of the run folder is malformed or does not fit this run.
+    #[error("{path}: {problem}")]
+    RunFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
     /// A background loading thread stopped without a result.
     #[error("data loader thread stopped unexpectedly")]
     LoaderStopped,

@@ -5,3 +5,5 @@
 
 pub mod data;
 pub mod error;
+pub mod optim;
+pub mod trainer;

@@ -1,0 +1,218 @@
+//! The optimiser as DETR sets it up (facebookresearch/detr `main.py`): AdamW with two parameter groups —
+//! the backbone at `lr_backbone`, the rest at `lr` —, conv1 and layer1 of the backbone frozen, every frozen
+//! batch norm fixed, the gradient clipped to a global norm of 0.1 and the learning rate dropped by 10x
+//! after `lr_drop` epochs (StepLR).
+//!
+//! Differences from DETR: burn's own clipping clips each tensor on its own, so the global-norm clipping
+//! of `torch.nn.utils.clip_grad_norm_` (one norm over all gradients) is written here ([`clip_global_norm`]).
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use detr_pose_model::detr::DetrPose;
+use serde::{Deserialize, Serialize};
+
+/// Optimiser and schedule settings; `Default` is DETR's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct OptimizerSettings {
+    /// Learning rate of the transformer and heads (DETR 1e-4).
+    pub lr: f64,
+    /// Learning rate of the backbone, layer2..layer4 (DETR 1e-5; 0 freezes the whole backbone).
+    pub lr_backbone: f64,
+    /// AdamW decoupled weight decay (DETR 1e-4).
+    pub weight_decay: f32,
+    /// Global gradient-norm bound (DETR 0.1; 0 = no clipping).
+    pub clip_max_norm: f32,
+    /// Epochs between learning-rate drops (DETR 200).
+    pub lr_drop: usize,
+    /// Factor of each drop (StepLR's gamma, 0.1).
+    pub gamma: f64,
+}
+
+impl Default for OptimizerSettings {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            lr_backbone: 1e-5,
+            weight_decay: 1e-4,
+            clip_max_norm: 0.1,
+            lr_drop: 200,
+            gamma: 0.1,
+        }
+    }
+}
+
+impl OptimizerSettings {
+    /// StepLR: the base rates multiplied by `gamma^(epoch / lr_drop)`; returns (lr, lr_backbone).
+    pub fn rates_at(&self, epoch: usize) -> (f64, f64) {
+        let drops = epoch / self.lr_drop.max(1);
+        let factor = self.gamma.powi(drops as i32);
+        (self.lr * factor, self.lr_backbone * factor)
+    }
+
+    /// AdamW with DETR's betas/eps (PyTorch defaults) and this weight decay.
+    pub fn optimizer(&self) -> ModuleOptimizer {
+        AdamWConfig::new()
+            .with_weight_decay(self.weight_decay)
+            .init()
+    }
+}
+
+/// Marks the parameters DETR never trains as not requiring gradients: the backbone's stem (conv1) and
+/// layer1 (`train_backbone` keeps only layer2..layer4), and with `lr_backbone == 0` the whole backbone.
+/// Frozen batch norms are already fixed by the model.
+pub fn freeze_untrained(model: DetrPose, lr_backbone: f64) -> DetrPose {
+    let mut model = model;
+    if lr_backbone <= 0.0 {
+        model.backbone = model.backbone.no_grad();
+        return model;
+    }
+    model.backbone.conv1 = model.backbone.conv1.no_grad();
+    model.backbone.layer1 = model
+        .backbone
+        .layer1
+        .into_iter()
+        .map(|block| block.no_grad())
+        .collect();
+    model
+}
+
+/// The gradients of one step split into DETR's two parameter groups.
+pub struct GroupedGradients {
+    /// Backbone parameters (trained at `lr_backbone`).
+    pub backbone: GradientsParams,
+    /// Everything else (trained at `lr`).
+    pub rest: GradientsParams,
+}
+
+impl GroupedGradients {
+    /// Splits the raw gradients of `loss.backward()`.
+    pub fn split(grads: burn::tensor::Gradients, model: &DetrPose) -> Self {
+        let mut grads = grads;
+        let backbone = GradientsParams::from_module(&mut grads, &model.backbone);
+        let rest = GradientsParams::from_grads(grads, model);
+        Self { backbone, rest }
+    }
+}
+
+/// Visits every float parameter: sums the squared gradient norms (first pass) or scales the gradients
+/// (second pass).
+struct NormVisitor<'a> {
+    groups: [&'a mut GradientsParams; 2],
+    sum_squares: f64,
+    scale: Option<f32>,
+}
+
+impl ModuleVisitor for NormVisitor<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        for group in self.groups.iter_mut() {
+            let Some(grad) = group.remove::<D>(param.id) else {
+                continue;
+            };
+            match self.scale {
+                None => {
+                    let sum: f32 = grad.clone().powi_scalar(2).sum().into_scalar();
+                    self.sum_squares += f64::from(sum);
+                    group.register(param.id, grad);
+                }
+                Some(scale) => group.register(param.id, grad * scale),
+            }
+        }
+    }
+}
+
+/// Clips the gradients of both groups to a global L2 norm of at most `max_norm`, as
+/// `clip_grad_norm_(model.parameters(), max_norm)`: scale = max_norm / (norm + 1e-6) when norm exceeds
+/// it. Returns the norm before clipping.
+pub fn clip_global_norm(model: &DetrPose, grads: &mut GroupedGradients, max_norm: f32) -> f32 {
+    let mut visitor = NormVisitor {
+        groups: [&mut grads.backbone, &mut grads.rest],
+        sum_squares: 0.0,
+        scale: None,
+    };
+    model.visit(&mut visitor);
+    let norm = visitor.sum_squares.sqrt() as f32;
+    if max_norm > 0.0 && norm > max_norm {
+        visitor.scale = Some(max_norm / (norm + 1e-6));
+        model.visit(&mut visitor);
+    }
+    norm
+}
+
+/// One optimiser step over both groups.
+pub fn step(
+    optimizer: &mut ModuleOptimizer,
+    model: DetrPose,
+    grads: GroupedGradients,
+    lr: f64,
+    lr_backbone: f64,
+) -> DetrPose {
+    let model = if grads.backbone.is_empty() {
+        model
+    } else {
+        optimizer.step(lr_backbone, model, grads.backbone)
+    };
+    optimizer.step(lr, model, grads.rest)
+}
+
+/// The ids of every float parameter in visiting order (saved with a checkpoint so a resumed run can give
+/// the reloaded parameters the ids the optimiser state is keyed by).
+pub fn parameter_ids(model: &DetrPose) -> Vec<u64> {
+    struct Ids(Vec<u64>);
+    impl ModuleVisitor for Ids {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(param.id.val());
+        }
+    }
+    let mut ids = Ids(Vec::new());
+    model.visit(&mut ids);
+    ids.0
+}
+
+/// Gives the float parameters of `model` the ids `ids` (in visiting order), keeping values and
+/// `require_grad`. Returns None when the counts differ (another architecture).
+pub fn assign_parameter_ids(model: DetrPose, ids: &[u64]) -> Option<DetrPose> {
+    struct Assign<'a> {
+        ids: &'a [u64],
+        next: usize,
+    }
+    impl ModuleMapper for Assign<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let id = self.ids.get(self.next).copied();
+            self.next += 1;
+            match id {
+                Some(id) => {
+                    let require_grad = param.is_require_grad();
+                    Param::initialized(ParamId::from(id), param.val())
+                        .set_require_grad(require_grad)
+                }
+                None => param,
+            }
+        }
+    }
+    if parameter_ids(&model).len() != ids.len() {
+        return None;
+    }
+    let mut mapper = Assign { ids, next: 0 };
+    Some(model.map(&mut mapper))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_lr_drops_by_gamma_every_lr_drop_epochs() {
+        let settings = OptimizerSettings {
+            lr_drop: 3,
+            ..Default::default()
+        };
+        assert_eq!(settings.rates_at(0), (1e-4, 1e-5));
+        assert_eq!(settings.rates_at(2), (1e-4, 1e-5));
+        let (lr, lr_backbone) = settings.rates_at(3);
+        assert!((lr - 1e-5).abs() < 1e-12 && (lr_backbone - 1e-6).abs() < 1e-13);
+        let (lr, _) = settings.rates_at(7);
+        assert!((lr - 1e-6).abs() < 1e-13);
+    }
+}

@@ -1,0 +1,750 @@
+//! The training loop and its run folder (facebookresearch/detr `engine.py` `train_one_epoch` and
+//! `evaluate`, `main.py`'s epoch loop and checkpointing).
+//!
+//! A run folder holds:
+//! - `config.json`: the full [`TrainConfig`];
+//! - `last.safetensors` (the model, our checkpoint format), `last.optim` (AdamW state, burnpack) and
+//!   `state.json` ([`RunState`]: where the run stands, with the parameter ids the optimiser state is
+//!   keyed by), written together after every epoch and on a stop request;
+//! - `best.safetensors`: the model with the lowest validation angle error so far;
+//! - `metrics.jsonl`: one [`EpochStats`] line per epoch.
+//!
+//! Exact resumption: the data order and augmentation come from `(seed, epoch, image)`, dropout from the
+//! device RNG reseeded with `(seed, step)` before every step, and the optimiser state is reloaded under
+//! the ids the parameters had, so 2 epochs == 1 epoch + resume + 1 epoch, bit for bit on a CPU.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::optim::ModuleOptimizer;
+use burn::prelude::*;
+use detr_pose_dataset::augment::AugmentConfig;
+use detr_pose_dataset::coco::load_dataset;
+use detr_pose_model::checkpoint::save_checkpoint;
+use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::criterion::{Criterion, CriterionConfig, LossValues};
+use detr_pose_model::detr::DetrPose;
+use detr_pose_model::import::{LoadRequest, load_model};
+use detr_pose_model::input::batch_tensors;
+use detr_pose_model::matcher::MatcherConfig;
+use detr_pose_model::rotation::angle_error_rad;
+use serde::{Deserialize, Serialize};
+
+use crate::data::{EpochPlan, Loader, TargetFilter, TrainBatch, TrainSet};
+use crate::error::TrainError;
+use crate::optim::{
+    GroupedGradients, OptimizerSettings, assign_parameter_ids, clip_global_norm, freeze_untrained,
+    parameter_ids, step,
+};
+
+/// Everything a run is made of; saved as `config.json` in the run folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The network.
+    pub model: DetrPoseConfig,
+    /// Loss weights.
+    pub criterion: CriterionConfig,
+    /// Matching cost (the paper's scenario).
+    pub matcher: MatcherConfig,
+    /// Optimiser and schedule.
+    pub optimizer: OptimizerSettings,
+    /// Which annotations are trained on.
+    pub targets: TargetFilter,
+    /// Training augmentation (None: only the resize to the model's input size).
+    pub augment: Option<AugmentConfig>,
+    /// Epochs in all.
+    pub epochs: usize,
+    /// Images per step.
+    pub batch_size: usize,
+    /// Seed of initialisation, data order, augmentation and dropout.
+    pub seed: u64,
+    /// Loader threads.
+    pub workers: usize,
+}
+
+impl TrainConfig {
+    /// Checks the settings that would otherwise fail deep inside the loop.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let invalid = |what, problem: &str| {
+            Err(TrainError::InvalidConfig {
+                what,
+                problem: problem.to_string(),
+            })
+        };
+        if self.epochs == 0 {
+            return invalid("--epochs", "must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return invalid("--batch-size", "must be at least 1");
+        }
+        if self.optimizer.lr.is_nan() || self.optimizer.lr <= 0.0 {
+            return invalid("--lr", "must be positive");
+        }
+        if self.optimizer.lr_backbone < 0.0 {
+            return invalid("--lr-backbone", "must not be negative");
+        }
+        if self.optimizer.lr_drop == 0 {
+            return invalid("--lr-drop", "must be at least 1");
+        }
+        if self.criterion.num_classes != self.model.num_classes {
+            return invalid(
+                "classes",
+                &format!(
+                    "criterion has {} classes but the model {}",
+                    self.criterion.num_classes, self.model.num_classes
+                ),
+            );
+        }
+        self.model
+            .validate()
+            .map_err(|problem| TrainError::InvalidConfig {
+                what: "model",
+                problem,
+            })
+    }
+
+    /// The augmentation actually used for training: the configured one, or a plain resize to the
+    /// model's input size.
+    fn train_augment(&self) -> AugmentConfig {
+        self.augment.clone().unwrap_or_else(|| self.val_augment())
+    }
+
+    /// Validation images: resized to the model's short side, no randomness.
+    fn val_augment(&self) -> AugmentConfig {
+        AugmentConfig::none(
+            self.model.image_short_side as u32,
+            self.model.image_long_side as u32,
+        )
+    }
+}
+
+/// Where a run stands; `state.json` in the run folder.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Epochs fully done.
+    pub epochs_done: usize,
+    /// Optimiser steps done in all.
+    pub global_step: usize,
+    /// Batches of epoch `epochs_done` already trained (a stop mid-epoch).
+    pub batches_done: usize,
+    /// Running sums of the partial epoch (so its mean is the same as without the stop).
+    pub partial: EpochAccumulator,
+    /// Best validation angle error so far, degrees.
+    pub best_angle_error_deg: Option<f32>,
+    /// Float parameter ids in visiting order, the keys of the optimiser state.
+    pub parameter_ids: Vec<u64>,
+}
+
+/// Sums over the steps of an epoch.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpochAccumulator {
+    /// Steps summed.
+    pub steps: usize,
+    /// Images seen.
+    pub images: usize,
+    /// Sum of the weighted total loss (all layers).
+    pub total: f64,
+    /// Sums of the final layer's unweighted terms.
+    pub ce: f64,
+    /// See `ce`.
+    pub bbox: f64,
+    /// See `ce`.
+    pub giou: f64,
+    /// See `ce`.
+    pub rotation: f64,
+    /// See `ce`.
+    pub visibility: f64,
+    /// Seconds spent in training steps.
+    pub seconds: f64,
+}
+
+impl EpochAccumulator {
+    fn add(&mut self, total: f32, terms: &LossValues, images: usize, seconds: f64) {
+        self.steps += 1;
+        self.images += images;
+        self.total += f64::from(total);
+        self.ce += f64::from(terms.ce);
+        self.bbox += f64::from(terms.bbox);
+        self.giou += f64::from(terms.giou);
+        self.rotation += f64::from(terms.rotation);
+        self.visibility += f64::from(terms.visibility);
+        self.seconds += seconds;
+    }
+
+    fn mean(&self, sum: f64) -> f64 {
+        sum / self.steps.max(1) as f64
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochStats {
+    /// Epoch number, 1-based.
+    pub epoch: usize,
+    /// Mean weighted total loss over the epoch's steps (all decoder layers).
+    pub loss: f64,
+    /// Mean final-layer cross-entropy.
+    pub loss_ce: f64,
+    /// Mean final-layer L1 box loss.
+    pub loss_bbox: f64,
+    /// Mean final-layer GIoU loss.
+    pub loss_giou: f64,
+    /// Mean final-layer rotation loss.
+    pub loss_rotation: f64,
+    /// Mean final-layer visibility loss.
+    pub loss_visibility: f64,
+    /// Learning rate of the transformer and heads in this epoch.
+    pub lr: f64,
+    /// Learning rate of the backbone in this epoch.
+    pub lr_backbone: f64,
+    /// Training images per second.
+    pub images_per_s: f64,
+    /// Mean weighted total loss on the validation set.
+    pub val_loss: f64,
+    /// Mean angle error over matched validation objects with a defined direction, degrees.
+    pub val_angle_error_deg: f64,
+    /// Matched validation objects the angle error is over.
+    pub val_angle_count: usize,
+}
+
+/// What the loop reports while it runs.
+#[derive(Clone, Debug)]
+pub enum TrainEvent {
+    /// The run starts or resumes.
+    Start {
+        /// Epochs already done.
+        epochs_done: usize,
+        /// Epochs in all.
+        epochs: usize,
+        /// Training steps per epoch.
+        steps_per_epoch: usize,
+    },
+    /// One optimiser step is done.
+    Step {
+        /// Epoch number, 1-based.
+        epoch: usize,
+        /// Step within the epoch, 1-based.
+        step: usize,
+        /// Steps in the epoch.
+        steps: usize,
+        /// Weighted total loss of this step.
+        loss: f32,
+        /// Mean loss over the epoch so far.
+        running_loss: f64,
+        /// Images per second so far in this epoch.
+        images_per_s: f64,
+    },
+    /// Validation of an epoch is running.
+    Validating {
+        /// Epoch number, 1-based.
+        epoch: usize,
+    },
+    /// An epoch ended; its metrics line was written.
+    Epoch(EpochStats),
+    /// A stop was requested; the checkpoint is written and the loop ends.
+    Stopped {
+        /// Epoch number, 1-based, in which it stopped.
+        epoch: usize,
+        /// Batches of it done.
+        batches_done: usize,
+    },
+}
+
+/// Where the data and the run folder are.
+#[derive(Clone, Debug)]
+pub struct RunPaths {
+    /// Training dataset folder.
+    pub train: PathBuf,
+    /// Validation dataset folder.
+    pub val: PathBuf,
+    /// Run folder.
+    pub run: PathBuf,
+}
+
+/// How the run starts.
+#[derive(Clone, Debug)]
+pub enum Start {
+    /// Fresh weights from the config (seeded).
+    Scratch,
+    /// Weights from a checkpoint of any kind (the fine-tuning rules of the model crate apply).
+    Init(PathBuf),
+    /// Continue the run in the run folder exactly where it stopped.
+    Resume,
+}
+
+/// How a run ended.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    /// Epochs done in all.
+    pub epochs_done: usize,
+    /// Whether it ended on a stop request before the last epoch.
+    pub stopped: bool,
+    /// The last epoch's statistics (None if no epoch ended in this call).
+    pub last: Option<EpochStats>,
+    /// What `--init` loaded (parameter counts: loaded, initialised, unused), when given.
+    pub init_report: Option<(usize, usize, usize)>,
+}
+
+/// Names of the run folder's files.
+pub mod files {
+    /// The run's config.
+    pub const CONFIG: &str = "config.json";
+    /// Where the run stands.
+    pub const STATE: &str = "state.json";
+    /// Latest weights.
+    pub const LAST: &str = "last.safetensors";
+    /// Latest optimiser state.
+    pub const OPTIMIZER: &str = "last.optim";
+    /// Best weights by validation angle error.
+    pub const BEST: &str = "best.safetensors";
+    /// Per-epoch metrics.
+    pub const METRICS: &str = "metrics.jsonl";
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    fs::write(&tmp, bytes).map_err(io_error(&tmp))?;
+    fs::rename(&tmp, path).map_err(io_error(path))
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
+    let text = serde_json::to_string_pretty(value).expect("run files serialise to JSON");
+    write_atomic(path, text.as_bytes())
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
+    let text = fs::read_to_string(path).map_err(io_error(path))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::RunFile {
+        path: path.to_path_buf(),
+        problem: e.to_string(),
+    })
+}
+
+/// SplitMix64 of (seed, step): the device seed before each step, so dropout is a function of the step.
+fn step_seed(seed: u64, step: usize) -> u64 {
+    let mut z = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Trains: builds or reloads the run in `paths.run`, runs the remaining epochs, writes the run files.
+/// `device` is the plain device (the loop adds autodiff); `stop` ends the run cleanly after the current
+/// step, with a checkpoint; `on_event` receives progress.
+pub fn train(
+    config: &TrainConfig,
+    paths: &RunPaths,
+    start: Start,
+    device: &Device,
+    stop: &AtomicBool,
+    mut on_event: impl FnMut(TrainEvent),
+) -> Result<TrainSummary, TrainError> {
+    config.validate()?;
+    let train_set = Arc::new(TrainSet::from_dataset(
+        &load_dataset(&paths.train)?,
+        &config.targets,
+    ));
+    let val_set = Arc::new(TrainSet::from_dataset(
+        &load_dataset(&paths.val)?,
+        &config.targets,
+    ));
+    if train_set.is_empty() {
+        return Err(TrainError::InvalidConfig {
+            what: "--train",
+            problem: format!("{} has no images", paths.train.display()),
+        });
+    }
+    let autodiff = device.clone().autodiff();
+    let run = &paths.run;
+    let (mut model, mut optimizer, mut state, init_report) = match start {
+        Start::Resume => {
+            let (model, optimizer, state) = resume(config, run, &autodiff)?;
+            (model, optimizer, state, None)
+        }
+        Start::Scratch | Start::Init(_) => {
+            fs::create_dir_all(run).map_err(io_error(run))?;
+            if run.join(files::STATE).exists() {
+                return Err(TrainError::InvalidConfig {
+                    what: "--out",
+                    problem: format!(
+                        "{} already holds a run; pass --resume to continue it or choose another folder",
+                        run.display()
+                    ),
+                });
+            }
+            let (model, report) = match &start {
+                Start::Init(path) => {
+                    let request = LoadRequest {
+                        num_classes: Some(config.model.num_classes),
+                        with_rotation: Some(config.model.with_rotation),
+                        with_visibility: Some(config.model.with_visibility),
+                        heads: Some(config.model.heads),
+                        dropout: Some(config.model.dropout),
+                        seed: config.seed,
+                    };
+                    let (model, _, report) = load_model(path, &request, &autodiff)?;
+                    let counts = (
+                        report.loaded.len(),
+                        report.initialised.len(),
+                        report.unused.len(),
+                    );
+                    (model, Some(counts))
+                }
+                _ => {
+                    autodiff.seed(config.seed);
+                    (config.model.init(&autodiff), None)
+                }
+            };
+            write_json(&run.join(files::CONFIG), config)?;
+            let model = freeze_untrained(model, config.optimizer.lr_backbone);
+            (
+                model,
+                config.optimizer.optimizer(),
+                RunState::default(),
+                report,
+            )
+        }
+    };
+
+    let criterion = Criterion::new(config.criterion, config.matcher);
+    let steps_per_epoch = train_set.len().div_ceil(config.batch_size);
+    on_event(TrainEvent::Start {
+        epochs_done: state.epochs_done,
+        epochs: config.epochs,
+        steps_per_epoch,
+    });
+    let mut last = None;
+    while state.epochs_done < config.epochs {
+        let epoch = state.epochs_done;
+        let (lr, lr_backbone) = config.optimizer.rates_at(epoch);
+        let plan = EpochPlan {
+            batch_size: config.batch_size,
+            augment: Some(config.train_augment()),
+            seed: config.seed,
+            epoch,
+            shuffle: true,
+            skip_batches: state.batches_done,
+            workers: config.workers.max(1),
+        };
+        let loader = Loader::start(train_set.clone(), plan);
+        for batch in loader {
+            let batch = batch?;
+            let started = Instant::now();
+            autodiff.seed(step_seed(config.seed, state.global_step));
+            let (images, mask) = batch_tensors(&batch.images, &autodiff);
+            let output = model.forward(images, mask);
+            let losses =
+                criterion
+                    .forward(&output, &batch.targets)
+                    .map_err(|e| TrainError::Loss {
+                        step: state.global_step + 1,
+                        problem: e.to_string(),
+                    })?;
+            let total: f32 = losses.total.clone().into_scalar();
+            let terms = losses.final_layer.values();
+            check_finite(state.global_step + 1, total, &terms)?;
+            let mut grads = GroupedGradients::split(losses.total.backward(), &model);
+            clip_global_norm(&model, &mut grads, config.optimizer.clip_max_norm);
+            model = step(&mut optimizer, model, grads, lr, lr_backbone);
+            state.global_step += 1;
+            state.batches_done += 1;
+            state.partial.add(
+                total,
+                &terms,
+                batch.indices.len(),
+                started.elapsed().as_secs_f64(),
+            );
+            on_event(TrainEvent::Step {
+                epoch: epoch + 1,
+                step: state.batches_done,
+                steps: steps_per_epoch,
+                loss: total,
+                running_loss: state.partial.mean(state.partial.total),
+                images_per_s: state.partial.images as f64 / state.partial.seconds.max(1e-9),
+            });
+            if stop.load(Ordering::SeqCst) && state.batches_done < steps_per_epoch {
+                write_run(run, config, &model, &optimizer, &mut state)?;
+                on_event(TrainEvent::Stopped {
+                    epoch: epoch + 1,
+                    batches_done: state.batches_done,
+                });
+                return Ok(TrainSummary {
+                    epochs_done: state.epochs_done,
+                    stopped: true,
+                    last,
+                    init_report,
+                });
+            }
+        }
+        on_event(TrainEvent::Validating { epoch: epoch + 1 });
+        let (val_loss, val_angle, val_count) = validate(config, &criterion, &model, &val_set)?;
+        let acc = std::mem::take(&mut state.partial);
+        let stats = EpochStats {
+            epoch: epoch + 1,
+            loss: acc.mean(acc.total),
+            loss_ce: acc.mean(acc.ce),
+            loss_bbox: acc.mean(acc.bbox),
+            loss_giou: acc.mean(acc.giou),
+            loss_rotation: acc.mean(acc.rotation),
+            loss_visibility: acc.mean(acc.visibility),
+            lr,
+            lr_backbone,
+            images_per_s: acc.images as f64 / acc.seconds.max(1e-9),
+            val_loss,
+            val_angle_error_deg: val_angle,
+            val_angle_count: val_count,
+        };
+        state.epochs_done += 1;
+        state.batches_done = 0;
+        append_metrics(&run.join(files::METRICS), &stats)?;
+        let improved = val_count > 0
+            && state
+                .best_angle_error_deg
+                .is_none_or(|best| (val_angle as f32) < best);
+        if improved {
+            state.best_angle_error_deg = Some(val_angle as f32);
+            save_checkpoint(&model.valid(), &config.model, &run.join(files::BEST))?;
+        }
+        write_run(run, config, &model, &optimizer, &mut state)?;
+        on_event(TrainEvent::Epoch(stats.clone()));
+        last = Some(stats);
+        if stop.load(Ordering::SeqCst) && state.epochs_done < config.epochs {
+            on_event(TrainEvent::Stopped {
+                epoch: state.epochs_done,
+                batches_done: 0,
+            });
+            return Ok(TrainSummary {
+                epochs_done: state.epochs_done,
+                stopped: true,
+                last,
+                init_report,
+            });
+        }
+    }
+    Ok(TrainSummary {
+        epochs_done: state.epochs_done,
+        stopped: false,
+        last,
+        init_report,
+    })
+}
+
+/// A NaN or infinite loss stops the run, naming the step and the term.
+fn check_finite(step: usize, total: f32, terms: &LossValues) -> Result<(), TrainError> {
+    let named = [
+        ("total", total),
+        ("ce", terms.ce),
+        ("bbox", terms.bbox),
+        ("giou", terms.giou),
+        ("rotation", terms.rotation),
+        ("visibility", terms.visibility),
+    ];
+    match named.iter().find(|(_, v)| !v.is_finite()) {
+        Some((term, value)) => Err(TrainError::NonFinite {
+            step,
+            term,
+            value: *value,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Writes model, optimiser and state (the state last, so a crash between leaves the previous state
+/// pointing at files that are at least as new).
+fn write_run(
+    run: &Path,
+    config: &TrainConfig,
+    model: &DetrPose,
+    optimizer: &ModuleOptimizer,
+    state: &mut RunState,
+) -> Result<(), TrainError> {
+    save_checkpoint(&model.valid(), &config.model, &run.join(files::LAST))?;
+    let optim_path = run.join(files::OPTIMIZER);
+    let mut tmp = optim_path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    optimizer.save(&tmp).map_err(|e| TrainError::RunFile {
+        path: tmp.clone(),
+        problem: e.to_string(),
+    })?;
+    // burn may add its own extension; find what it wrote.
+    let written = if tmp.exists() {
+        tmp.clone()
+    } else {
+        let mut with_ext = tmp.as_os_str().to_owned();
+        with_ext.push(".bpk");
+        PathBuf::from(with_ext)
+    };
+    fs::rename(&written, &optim_path).map_err(io_error(&optim_path))?;
+    state.parameter_ids = parameter_ids(model);
+    write_json(&run.join(files::STATE), state)
+}
+
+/// Reloads a run: config must match, weights from `last.safetensors` with the saved parameter ids, the
+/// optimiser state from `last.optim`.
+fn resume(
+    config: &TrainConfig,
+    run: &Path,
+    device: &Device,
+) -> Result<(DetrPose, ModuleOptimizer, RunState), TrainError> {
+    let saved: TrainConfig = read_json(&run.join(files::CONFIG))?;
+    if saved.model != config.model || saved.seed != config.seed {
+        return Err(TrainError::RunFile {
+            path: run.join(files::CONFIG),
+            problem:
+                "the run was started with another model or seed; resume with the same settings"
+                    .to_string(),
+        });
+    }
+    let state: RunState = read_json(&run.join(files::STATE))?;
+    let request = LoadRequest {
+        seed: config.seed,
+        ..LoadRequest::default()
+    };
+    let (model, _, _) = load_model(&run.join(files::LAST), &request, device)?;
+    let model = freeze_untrained(model, config.optimizer.lr_backbone);
+    let model =
+        assign_parameter_ids(model, &state.parameter_ids).ok_or_else(|| TrainError::RunFile {
+            path: run.join(files::STATE),
+            problem: "parameter list does not match the checkpoint".to_string(),
+        })?;
+    let optim_path = run.join(files::OPTIMIZER);
+    let optimizer = config
+        .optimizer
+        .optimizer()
+        .load(&optim_path)
+        .map_err(|e| TrainError::RunFile {
+            path: optim_path.clone(),
+            problem: e.to_string(),
+        })?;
+    Ok((model, optimizer, state))
+}
+
+fn append_metrics(path: &Path, stats: &EpochStats) -> Result<(), TrainError> {
+    use std::io::Write;
+    let mut file = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(io_error(path))?;
+    let line = serde_json::to_string(stats).expect("stats serialise to JSON");
+    writeln!(file, "{line}").map_err(io_error(path))
+}
+
+/// Validation loss and the mean angle error over matched objects with a defined direction (degrees).
+/// Runs without autodiff or dropout.
+fn validate(
+    config: &TrainConfig,
+    criterion: &Criterion,
+    model: &DetrPose,
+    val_set: &Arc<TrainSet>,
+) -> Result<(f64, f64, usize), TrainError> {
+    let model = model.valid();
+    let device = model.devices()[0].clone();
+    let plan = EpochPlan {
+        batch_size: config.batch_size,
+        augment: Some(config.val_augment()),
+        seed: config.seed,
+        epoch: 0,
+        shuffle: false,
+        skip_batches: 0,
+        workers: config.workers.max(1),
+    };
+    let (mut loss_sum, mut batches) = (0.0f64, 0usize);
+    let (mut angle_sum, mut angle_count) = (0.0f64, 0usize);
+    for batch in Loader::start(val_set.clone(), plan) {
+        let batch = batch?;
+        let (images, mask) = batch_tensors(&batch.images, &device);
+        let output = model.forward(images, mask);
+        let losses = criterion
+            .forward(&output, &batch.targets)
+            .map_err(|e| TrainError::Loss {
+                step: 0,
+                problem: format!("validation: {e}"),
+            })?;
+        loss_sum += f64::from(losses.total.clone().into_scalar::<f32>());
+        batches += 1;
+        if let Some(rotation) = &output.rotation {
+            let (sum, count) = matched_angle_errors(&batch, rotation, &losses.matches);
+            angle_sum += sum;
+            angle_count += count;
+        }
+    }
+    let mean_angle = if angle_count > 0 {
+        angle_sum / angle_count as f64
+    } else {
+        f64::NAN
+    };
+    Ok((loss_sum / batches.max(1) as f64, mean_angle, angle_count))
+}
+
+/// Sum of angle errors (degrees) over the matched pairs whose direction is defined, and their count.
+fn matched_angle_errors(
+    batch: &TrainBatch,
+    rotation: &Tensor<3>,
+    matches: &[Vec<(usize, usize)>],
+) -> (f64, usize) {
+    let [_, queries, _] = rotation.dims();
+    let values: Vec<f32> = rotation
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("rotation reads as f32");
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for (image, pairs) in matches.iter().enumerate() {
+        let targets = &batch.targets[image];
+        for &(query, target) in pairs {
+            if !batch.angle_defined[image][target] {
+                continue;
+            }
+            let at = (image * queries + query) * 2;
+            let pred = [values[at], values[at + 1]];
+            let truth = [
+                targets.rotation[2 * target],
+                targets.rotation[2 * target + 1],
+            ];
+            sum += f64::from(angle_error_rad(pred, truth, targets.flip[target]).to_degrees());
+            count += 1;
+        }
+    }
+    (sum, count)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_nan_term_is_named_with_its_step() {
+        let terms = LossValues {
+            giou: f32::NAN,
+            ..Default::default()
+        };
+        let err = check_finite(12, 1.0, &terms).expect_err("NaN");
+        assert_eq!(err.to_string(), "step 12: loss term `giou` is NaN");
+        let err = check_finite(3, f32::INFINITY, &LossValues::default()).expect_err("inf");
+        assert_eq!(err.to_string(), "step 3: loss term `total` is inf");
+        assert!(check_finite(1, 0.5, &LossValues::default()).is_ok());
+    }
+
+    #[test]
+    fn step_seeds_differ_per_step_and_seed() {
+        assert_ne!(step_seed(0, 0), step_seed(0, 1));
+        assert_ne!(step_seed(0, 5), step_seed(1, 5));
+        assert_eq!(step_seed(3, 9), step_seed(3, 9));
+    }
+}

@@ -1,0 +1,275 @@
+//! The training loop end to end on a tiny model: exact resumption, stop requests, frozen parameters,
+//! the run folder's files and the errors for bad data.
+
+mod common;
+
+use std::sync::atomic::AtomicBool;
+
+use burn::prelude::*;
+use detr_pose_dataset::augment::AugmentConfig;
+use detr_pose_model::criterion::Criterion;
+use detr_pose_model::input::batch_tensors;
+use detr_pose_train::data::{EpochPlan, Loader, TrainSet};
+use detr_pose_train::optim::{GroupedGradients, clip_global_norm, freeze_untrained, step};
+use detr_pose_train::trainer::{EpochStats, RunPaths, Start, TrainEvent, files, train};
+
+use common::{same_weights, small_config, write_bar_dataset};
+
+/// The device RNG (dropout, initialisation) is process-wide: trainings in one process must not overlap,
+/// or they draw from each other's stream. Every test that trains holds this lock.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn paths(root: &std::path::Path, run: &str) -> RunPaths {
+    RunPaths {
+        train: root.join("train"),
+        val: root.join("val"),
+        run: root.join(run),
+    }
+}
+
+fn datasets(root: &std::path::Path) {
+    write_bar_dataset(&root.join("train"), 4, 64, 48, 1);
+    write_bar_dataset(&root.join("val"), 2, 64, 48, 2);
+}
+
+#[test]
+fn two_epochs_equal_one_epoch_then_resume() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+    let never = AtomicBool::new(false);
+
+    let straight = paths(dir.path(), "straight");
+    let summary = train(
+        &small_config(2),
+        &straight,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("two epochs train");
+    assert_eq!(summary.epochs_done, 2);
+
+    let resumed = paths(dir.path(), "resumed");
+    train(
+        &small_config(1),
+        &resumed,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("first epoch trains");
+    train(
+        &small_config(2),
+        &resumed,
+        Start::Resume,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("resume trains the second epoch");
+
+    assert!(
+        same_weights(
+            &straight.run.join(files::LAST),
+            &resumed.run.join(files::LAST)
+        ),
+        "weights after 2 epochs differ from 1 epoch + resume + 1 epoch"
+    );
+
+    // metrics.jsonl has one parseable line per epoch, the same in both runs.
+    let lines = |p: &RunPaths| -> Vec<EpochStats> {
+        std::fs::read_to_string(p.run.join(files::METRICS))
+            .expect("metrics written")
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("metrics line parses"))
+            .collect()
+    };
+    let (la, lb) = (lines(&straight), lines(&resumed));
+    assert_eq!(la.len(), 2);
+    assert_eq!(la[1].loss, lb[1].loss);
+    assert_eq!(la[0].loss, lb[0].loss);
+    assert!(
+        la.iter()
+            .all(|s| s.loss.is_finite() && s.val_loss.is_finite())
+    );
+    for name in [files::CONFIG, files::STATE, files::OPTIMIZER] {
+        assert!(straight.run.join(name).exists(), "{name} missing");
+    }
+}
+
+#[test]
+fn a_stop_request_checkpoints_mid_epoch_and_resumes_exactly() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+
+    let straight = paths(dir.path(), "straight");
+    train(
+        &small_config(1),
+        &straight,
+        Start::Scratch,
+        &device,
+        &AtomicBool::new(false),
+        |_| {},
+    )
+    .expect("one epoch trains");
+
+    let stopped = paths(dir.path(), "stopped");
+    let mut events = Vec::new();
+    let summary = train(
+        &small_config(1),
+        &stopped,
+        Start::Scratch,
+        &device,
+        &AtomicBool::new(true),
+        |e| events.push(e),
+    )
+    .expect("a stop is not an error");
+    assert!(summary.stopped);
+    assert!(events.iter().any(|e| matches!(
+        e,
+        TrainEvent::Stopped {
+            batches_done: 1,
+            ..
+        }
+    )));
+    train(
+        &small_config(1),
+        &stopped,
+        Start::Resume,
+        &device,
+        &AtomicBool::new(false),
+        |_| {},
+    )
+    .expect("resume after a stop");
+    assert!(
+        same_weights(
+            &straight.run.join(files::LAST),
+            &stopped.run.join(files::LAST)
+        ),
+        "a stop and resume changed the result"
+    );
+}
+
+#[test]
+fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let config = small_config(1);
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
+    let set = std::sync::Arc::new(TrainSet::from_dataset(
+        &detr_pose_dataset::coco::load_dataset(&dir.path().join("train")).expect("dataset"),
+        &config.targets,
+    ));
+    let plan = EpochPlan {
+        batch_size: 4,
+        augment: Some(AugmentConfig::none(48, 64)),
+        seed: 0,
+        epoch: 0,
+        shuffle: false,
+        skip_batches: 0,
+        workers: 1,
+    };
+    let batch = Loader::start(set, plan)
+        .next()
+        .expect("one batch")
+        .expect("batch loads");
+    let (images, mask) = batch_tensors(&batch.images, &device);
+    let criterion = Criterion::new(config.criterion, config.matcher);
+    let losses = criterion
+        .forward(&model.forward(images, mask), &batch.targets)
+        .expect("loss");
+    let snapshot = |m: &detr_pose_model::detr::DetrPose| {
+        let data = |t: Tensor<4>| {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("f32")
+        };
+        let data1 = |t: Tensor<2>| {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("f32")
+        };
+        (
+            data(m.backbone.conv1.weight.val()),
+            data(m.backbone.layer1[0].conv1.weight.val()),
+            data(m.backbone.layer2[0].conv1.weight.val()),
+            data1(m.class_embed.weight.val()),
+            m.backbone.layer2[0].bn1.as_ref().map(|bn| {
+                bn.weight
+                    .val()
+                    .into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .expect("f32")
+            }),
+        )
+    };
+    let before = snapshot(&model);
+    let mut grads = GroupedGradients::split(losses.total.backward(), &model);
+    assert!(
+        !grads.backbone.is_empty(),
+        "layer2..4 of the backbone get gradients"
+    );
+    assert!(!grads.rest.is_empty());
+    assert!(
+        grads
+            .backbone
+            .get::<4>(model.backbone.conv1.weight.id)
+            .is_none(),
+        "conv1 is frozen"
+    );
+    assert!(
+        grads
+            .backbone
+            .get::<4>(model.backbone.layer1[0].conv1.weight.id)
+            .is_none(),
+        "layer1 is frozen"
+    );
+    let norm = clip_global_norm(&model, &mut grads, 0.1);
+    assert!(norm > 0.0 && norm.is_finite());
+    let model = step(&mut config.optimizer.optimizer(), model, grads, 1e-3, 1e-3);
+    let after = snapshot(&model);
+    assert_eq!(before.0, after.0, "conv1 must not change");
+    assert_eq!(before.1, after.1, "layer1 must not change");
+    assert_eq!(before.4, after.4, "frozen batch norm must not change");
+    assert_ne!(before.2, after.2, "layer2 must train");
+    assert_ne!(before.3, after.3, "the class head must train");
+}
+
+#[test]
+fn a_corrupt_dataset_is_an_error_naming_the_file() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    std::fs::write(dir.path().join("train/annotations.json"), "{\"images\": [").expect("write");
+    let err = train(
+        &small_config(1),
+        &paths(dir.path(), "run"),
+        Start::Scratch,
+        &Device::flex(),
+        &AtomicBool::new(false),
+        |_| {},
+    )
+    .expect_err("corrupt annotations");
+    let text = err.to_string();
+    assert!(text.contains("annotations.json"), "{text}");
+    assert!(
+        !dir.path().join("run").exists(),
+        "no run folder for bad input"
+    );
+}
