@@ -5,7 +5,6 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 mod device;
-mod device;
 mod draw;
 
 /// Position and planar orientation of every object in a bin from one RGB image (DETR-POSE-2D).
@@ -24,10 +23,6 @@ enum Command {
     Merge(commands::merge::Args),
     /// Run the whole pipeline on a few generated images and write every result.
     Demo(commands::demo::Args),
-    /// Write the network's raw outputs for one image as float32 safetensors.
-    Forward(commands::forward::Args),
-    /// Detect objects with their planar pose: JSON and an overlay PNG per image.
-    Predict(commands::predict::Args),
     /// Score predictions against a dataset: Table 1, Fig. 5/6, COCO AP, orientation AP, report.
     Eval(commands::eval::Args),
     /// Write a classical baseline's prediction file (PCA of image edges inside ground-truth boxes).
@@ -44,8 +39,6 @@ fn main() {
         Command::Generate(args) => commands::generate::run(args),
         Command::Merge(args) => commands::merge::run(args),
         Command::Demo(args) => commands::demo::run(args),
-        Command::Forward(args) => commands::forward::run(args),
-        Command::Predict(args) => commands::predict::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Forward(args) => commands::forward::run(args),

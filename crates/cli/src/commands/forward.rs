@@ -1,0 +1,159 @@
+//! `detr-pose forward`: the network's raw outputs for one image, as float32 safetensors (`pred_logits`
+//! `[Q, C+1]`, `pred_boxes` `[Q, 4]` cx, cy, w, h normalised, and `pred_rot` `[Q, 2]`, `pred_vis`
+//! `[Q, 1]` when the checkpoint has those heads), written atomically. Compares directly with a PyTorch
+//! DETR's `outputs["pred_logits"][0]` and `outputs["pred_boxes"][0]`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use burn::prelude::*;
+use detr_pose_dataset::image::{ResizeConfig, normalize_imagenet, resize_keep_aspect};
+
+use crate::device::DeviceArg;
+
+/// Arguments of `detr-pose forward`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Checkpoint: this project's, the official DETR .pth, or a Hugging Face folder / model.safetensors.
+    #[arg(long, value_name = "CKPT")]
+    pub weights: PathBuf,
+    /// Input image (PNG or JPEG).
+    #[arg(long, value_name = "IMG")]
+    pub image: PathBuf,
+    /// Output safetensors file.
+    #[arg(long, value_name = "RAW.safetensors")]
+    pub out: PathBuf,
+    /// Feed the image at its own size (normalised, no resize, no padding) instead of the model's
+    /// short/long side.
+    #[arg(long)]
+    pub no_resize: bool,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+/// The model's resize rule from its config (short side, long-side cap).
+pub fn resize_of(config: &detr_pose_model::config::DetrPoseConfig) -> ResizeConfig {
+    ResizeConfig {
+        short_side: config.image_short_side,
+        max_long_side: Some(config.image_long_side),
+    }
+}
+
+/// Loads a checkpoint for inference (batch norms folded) and prints its load report to stderr.
+pub fn load_for_inference(
+    weights: &Path,
+    device: &Device,
+) -> anyhow::Result<(
+    detr_pose_model::detr::DetrPose,
+    detr_pose_model::config::DetrPoseConfig,
+)> {
+    let request = detr_pose_model::import::LoadRequest::default();
+    let (model, config, report) = detr_pose_model::import::load_model(weights, &request, device)?;
+    eprintln!(
+        "{}: {} checkpoint, {} tensors loaded, {} initialised, {} unused",
+        weights.display(),
+        report
+            .kind
+            .map(|k| format!("{k:?}"))
+            .unwrap_or_else(|| "unknown".into()),
+        report.loaded.len(),
+        report.initialised.len(),
+        report.unused.len()
+    );
+    if !report.initialised.is_empty() {
+        eprintln!(
+            "  initialised afresh (untrained): {}",
+            report.initialised.join(", ")
+        );
+    }
+    if !report.unused.is_empty() {
+        eprintln!("  unused keys in the file: {}", report.unused.join(", "));
+    }
+    Ok((model.fold_batch_norm(), config))
+}
+
+/// One `[1, Q, k]` tensor as `(shape [Q, k], little-endian f32 bytes)`.
+fn first_image(tensor: &Tensor<3>) -> (Vec<usize>, Vec<u8>) {
+    let [_, queries, width] = tensor.dims();
+    let values = tensor
+        .to_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("a float tensor converts to f32");
+    let bytes = values[..queries * width]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    (vec![queries, width], bytes)
+}
+
+/// Writes `tensors` as float32 safetensors to a temporary file beside `path`, then renames it.
+pub fn write_safetensors_atomic(
+    path: &Path,
+    tensors: &BTreeMap<String, (Vec<usize>, Vec<u8>)>,
+) -> anyhow::Result<()> {
+    let views = tensors
+        .iter()
+        .map(|(name, (shape, bytes))| {
+            safetensors::tensor::TensorView::new(
+                safetensors::Dtype::F32,
+                shape.clone(),
+                bytes.as_slice(),
+            )
+            .map(|view| (name.clone(), view))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .with_context(|| format!("{}: building safetensors", path.display()))?;
+    let bytes = safetensors::tensor::serialize(views, None)
+        .with_context(|| format!("{}: serialising safetensors", path.display()))?;
+    write_atomic(path, &bytes)
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let file_name = path
+        .file_name()
+        .with_context(|| format!("{}: not a file path", path.display()))?;
+    let mut temporary_name = std::ffi::OsString::from(".");
+    temporary_name.push(file_name);
+    temporary_name.push(".tmp");
+    let temporary = path.with_file_name(temporary_name);
+    std::fs::write(&temporary, bytes).with_context(|| format!("{}", temporary.display()))?;
+    std::fs::rename(&temporary, path).with_context(|| format!("{}", path.display()))?;
+    Ok(())
+}
+
+/// Runs `detr-pose forward`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (device, _) = args.device.resolve()?;
+    // Read the image before the (slow) model, so a bad image fails fast.
+    let rgb = detr_pose_dataset::image::load_rgb(&args.image)?;
+    let (model, config) = load_for_inference(&args.weights, &device)?;
+    let image = if args.no_resize {
+        normalize_imagenet(&rgb)
+    } else {
+        normalize_imagenet(&resize_keep_aspect(&rgb, &resize_of(&config)))
+    };
+    let batch = detr_pose_dataset::batch::ImageBatch::from_images(&[image])?;
+    let (images, mask) = detr_pose_model::input::batch_tensors(&batch, &device);
+    let output = model.forward(images, mask);
+    let mut tensors = BTreeMap::new();
+    tensors.insert("pred_logits".to_string(), first_image(&output.logits));
+    tensors.insert("pred_boxes".to_string(), first_image(&output.boxes));
+    if let Some(rotation) = &output.rotation {
+        tensors.insert("pred_rot".to_string(), first_image(rotation));
+    }
+    if let Some(visibility) = &output.visibility {
+        tensors.insert("pred_vis".to_string(), first_image(visibility));
+    }
+    write_safetensors_atomic(&args.out, &tensors)?;
+    let [height, width] = batch.image_sizes[0];
+    eprintln!(
+        "{}: {} queries, input {width}x{height}, wrote {}",
+        args.image.display(),
+        config.queries,
+        tensors.keys().cloned().collect::<Vec<_>>().join(", ")
+    );
+    Ok(())
+}

@@ -1,0 +1,402 @@
+//! End-to-end tests of `detr-pose forward` and `detr-pose predict`, running the built binary in a fresh
+//! temporary folder each: raw outputs against the PyTorch reference (crates/model/tests/fixtures, made
+//! by scripts/make_reference_fixtures.py), the JSON and overlay PNG of `predict` on a tiny random
+//! checkpoint with both pose heads, and bad input ending in one clear line that names the file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use burn::prelude::*;
+use detr_pose_model::checkpoint::save_checkpoint;
+use detr_pose_model::config::DetrPoseConfig;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/tests/fixtures")
+}
+
+fn detr_pose(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(args)
+        .current_dir(dir)
+        // The default device, whatever the caller's environment says.
+        .env_remove("DETR_POSE_DEVICE")
+        .output()
+        .expect("the binary runs")
+}
+
+/// A tiny random DETR-POSE-2D (both pose heads, 20 queries) saved as this project's checkpoint.
+fn tiny_checkpoint(dir: &Path) -> PathBuf {
+    let device = Device::flex();
+    device.seed(7);
+    let config = DetrPoseConfig::tiny();
+    let model = config.init(&device);
+    let path = dir.join("tiny.safetensors");
+    save_checkpoint(&model, &config, &path).expect("checkpoint saves");
+    path
+}
+
+/// The tensors of a safetensors file: name -> (shape, f32 values).
+fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    file.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            assert_eq!(view.dtype(), safetensors::Dtype::F32, "{name}");
+            let values = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (name, (view.shape().to_vec(), values))
+        })
+        .collect()
+}
+
+fn stderr_line(output: &Output) -> String {
+    let stderr = String::from_utf8_lossy(&output.stderr).trim().to_string();
+    assert_eq!(
+        stderr.lines().count(),
+        1,
+        "one line expected, got:\n{stderr}"
+    );
+    stderr
+}
+
+#[test]
+fn forward_matches_the_pytorch_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("raw.safetensors");
+    let weights = fixtures().join("notimm.pth");
+    let image = fixtures().join("input.png");
+    let output = detr_pose(
+        &[
+            "forward",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--image",
+            image.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-resize",
+        ],
+        dir.path(),
+    );
+    assert!(output.status.success(), "{output:?}");
+    let ours = read_tensors(&out);
+    // A DETR without pose heads: exactly the two DETR outputs.
+    assert_eq!(
+        ours.keys().collect::<Vec<_>>(),
+        vec!["pred_boxes", "pred_logits"]
+    );
+    // The reference batch's first image is input.png at its own size, unpadded.
+    let reference = read_tensors(&fixtures().join("notimm-reference.safetensors"));
+    for name in ["pred_logits", "pred_boxes"] {
+        let (shape, values) = &ours[name];
+        let (reference_shape, reference_values) = &reference[name];
+        assert_eq!(shape[..], reference_shape[1..], "{name}");
+        let first = &reference_values[..values.len()];
+        let worst = values
+            .iter()
+            .zip(first)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-4, "{name}: largest difference {worst}");
+    }
+    // Written atomically: no temporary file left behind.
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, vec![std::ffi::OsString::from("raw.safetensors")]);
+}
+
+#[test]
+fn forward_writes_the_pose_heads_with_their_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let out = dir.path().join("raw.safetensors");
+    let image = fixtures().join("input.png");
+    let output = detr_pose(
+        &[
+            "forward",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--image",
+            image.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        dir.path(),
+    );
+    assert!(output.status.success(), "{output:?}");
+    let tensors = read_tensors(&out);
+    let shape = |name: &str| tensors[name].0.clone();
+    // tiny: 20 queries, num_classes 4 (+ no object).
+    assert_eq!(shape("pred_logits"), vec![20, 5]);
+    assert_eq!(shape("pred_boxes"), vec![20, 4]);
+    assert_eq!(shape("pred_rot"), vec![20, 2]);
+    assert_eq!(shape("pred_vis"), vec![20, 1]);
+    assert!(
+        tensors["pred_boxes"]
+            .1
+            .iter()
+            .all(|v| (0.0..=1.0).contains(v))
+    );
+    assert!(
+        tensors["pred_vis"]
+            .1
+            .iter()
+            .all(|v| (0.0..=1.0).contains(v))
+    );
+}
+
+#[test]
+fn predict_writes_sorted_json_and_an_overlay() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let image = fixtures().join("input.png");
+    let out = dir.path().join("predictions");
+    let output = detr_pose(
+        &[
+            "predict",
+            "--weights",
+            weights.to_str().unwrap(),
+            image.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--threshold",
+            "0",
+            "--json",
+        ],
+        dir.path(),
+    );
+    assert!(output.status.success(), "{output:?}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("tensors loaded"), "load report: {stderr}");
+
+    let text = std::fs::read_to_string(out.join("input.json")).unwrap();
+    let result: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let input = image::open(&image).unwrap().to_rgb8();
+    assert_eq!(result["width"], input.width());
+    assert_eq!(result["height"], input.height());
+    let detections = result["detections"].as_array().unwrap();
+    // Threshold 0 keeps every query of the random model.
+    assert_eq!(detections.len(), 20);
+    let mut previous_visibility = f64::INFINITY;
+    for detection in detections {
+        let visibility = detection["visibility"].as_f64().unwrap();
+        assert!(visibility <= previous_visibility, "sorted by visibility");
+        assert!((0.0..=1.0).contains(&visibility));
+        previous_visibility = visibility;
+        let category = detection["category_id"].as_u64().unwrap();
+        assert!(category <= 3, "a class index, never no-object (4)");
+        let name = detection["category"].as_str().unwrap();
+        let expected = ["class 0", "bottle", "can", "box"][category as usize];
+        assert_eq!(name, expected);
+        let score = detection["score"].as_f64().unwrap();
+        assert!(score > 0.0 && score <= 1.0);
+        let rotation: Vec<f64> = serde_json::from_value(detection["rotation"].clone()).unwrap();
+        let norm = (rotation[0].powi(2) + rotation[1].powi(2)).sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "unit rotation, norm {norm}");
+        let angle = detection["angle_deg"].as_f64().unwrap();
+        assert!((angle - rotation[1].atan2(rotation[0]).to_degrees()).abs() < 1e-3);
+        let xywh: Vec<f64> = serde_json::from_value(detection["bbox_xywh_px"].clone()).unwrap();
+        let xyxy: Vec<f64> = serde_json::from_value(detection["bbox_xyxy_px"].clone()).unwrap();
+        assert!((xywh[0] - xyxy[0]).abs() < 1e-3 && (xywh[1] - xyxy[1]).abs() < 1e-3);
+        assert!((xywh[0] + xywh[2] - xyxy[2]).abs() < 1e-3);
+        assert!((xywh[1] + xywh[3] - xyxy[3]).abs() < 1e-3);
+        assert!(xywh[2] >= 0.0 && xywh[3] >= 0.0);
+    }
+    // --json prints the same results as an array on stdout.
+    let printed: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(printed[0], result);
+
+    let overlay = image::open(out.join("input.png")).unwrap().to_rgb8();
+    assert_eq!(overlay.dimensions(), input.dimensions());
+    let changed = overlay
+        .pixels()
+        .zip(input.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed > 100,
+        "the overlay draws on the image ({changed} pixels)"
+    );
+}
+
+#[test]
+fn predict_above_every_score_draws_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let image = fixtures().join("input.png");
+    let output = detr_pose(
+        &[
+            "predict",
+            "--weights",
+            weights.to_str().unwrap(),
+            image.to_str().unwrap(),
+            "--threshold",
+            "1",
+        ],
+        dir.path(),
+    );
+    assert!(output.status.success(), "{output:?}");
+    // The default output folder.
+    let out = dir.path().join("predictions");
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("input.json")).unwrap()).unwrap();
+    assert_eq!(result["detections"].as_array().unwrap().len(), 0);
+    let overlay = image::open(out.join("input.png")).unwrap().to_rgb8();
+    let input = image::open(&image).unwrap().to_rgb8();
+    assert_eq!(overlay, input);
+}
+
+#[test]
+fn bad_inputs_end_in_one_line_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let weights = weights.to_str().unwrap();
+    let image = fixtures().join("input.png");
+    let image = image.to_str().unwrap();
+    let corrupt = dir.path().join("corrupt.png");
+    std::fs::write(&corrupt, b"\x89PNG\r\n\x1a\ntruncated").unwrap();
+    let not_a_checkpoint = dir.path().join("notes.txt");
+    std::fs::write(&not_a_checkpoint, "these are not weights\n").unwrap();
+    let out = dir.path().join("out");
+    let out_str = out.to_str().unwrap();
+    let raw = dir.path().join("raw.safetensors");
+    let raw_str = raw.to_str().unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![
+                "predict",
+                "--weights",
+                weights,
+                "missing.png",
+                "--out",
+                out_str,
+            ],
+            "missing.png",
+        ),
+        (
+            vec![
+                "predict",
+                "--weights",
+                weights,
+                corrupt.to_str().unwrap(),
+                "--out",
+                out_str,
+            ],
+            "corrupt.png",
+        ),
+        (
+            vec![
+                "predict",
+                "--weights",
+                not_a_checkpoint.to_str().unwrap(),
+                image,
+                "--out",
+                out_str,
+            ],
+            "notes.txt",
+        ),
+        (vec!["predict", image, "--out", out_str], "--weights"),
+        (
+            vec![
+                "predict",
+                "--weights",
+                weights,
+                image,
+                "--out",
+                out_str,
+                "--device",
+                "cuda:x",
+            ],
+            "cuda:x",
+        ),
+        (
+            vec![
+                "forward",
+                "--weights",
+                weights,
+                "--image",
+                corrupt.to_str().unwrap(),
+                "--out",
+                raw_str,
+            ],
+            "corrupt.png",
+        ),
+        (
+            vec![
+                "forward",
+                "--weights",
+                not_a_checkpoint.to_str().unwrap(),
+                "--image",
+                image,
+                "--out",
+                raw_str,
+            ],
+            "notes.txt",
+        ),
+    ];
+    for (args, names) in cases {
+        let output = detr_pose(&args, dir.path());
+        assert!(!output.status.success(), "{args:?} should fail");
+        let line = stderr_line(&output);
+        assert!(line.starts_with("error: "), "{line}");
+        assert!(
+            line.contains(names),
+            "{args:?}: `{line}` should name {names}"
+        );
+        // No partial output.
+        assert!(!out.exists(), "{args:?} left {}", out.display());
+        assert!(!raw.exists());
+    }
+}
+
+#[test]
+fn a_device_without_its_feature_names_the_feature() {
+    if cfg!(feature = "wgpu") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let image = fixtures().join("input.png");
+    let output = detr_pose(
+        &[
+            "predict",
+            "--weights",
+            "unused.safetensors",
+            image.to_str().unwrap(),
+            "--device",
+            "wgpu",
+        ],
+        dir.path(),
+    );
+    assert!(!output.status.success());
+    let line = stderr_line(&output);
+    assert!(line.contains("--features wgpu"), "{line}");
+}
+
+#[test]
+fn the_environment_sets_the_default_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let image = fixtures().join("input.png");
+    let output = Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args([
+            "predict",
+            "--weights",
+            "unused.safetensors",
+            image.to_str().unwrap(),
+        ])
+        .current_dir(dir.path())
+        .env("DETR_POSE_DEVICE", "tpu")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let line = stderr_line(&output);
+    assert!(
+        line.contains("DETR_POSE_DEVICE") && line.contains("`tpu`"),
+        "{line}"
+    );
+}
