@@ -1,6 +1,8 @@
 //! One module per subcommand.
 
+pub mod baseline;
 pub mod demo;
+pub mod eval;
 pub mod forward;
 pub mod generate;
 pub mod merge;

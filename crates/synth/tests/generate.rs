@@ -1,0 +1,283 @@
+//! End-to-end tests of the generate job: invariants of a small dataset, determinism across thread
+//! counts and seeds, shards merged == one run, resume, validation, and (when `DETR_POSE_PYTHON`
+//! names a python with pycocotools) the masks read back by pycocotools.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use detr_pose_synth::ObjectClass;
+use detr_pose_synth::bop::BopGtInfo;
+use detr_pose_synth::coco::CocoDataset;
+use detr_pose_synth::generate::{GenerateConfig, generate, merge};
+use detr_pose_synth::rle;
+use detr_pose_synth::sample::SceneConfig;
+
+fn small_config(seed: u64, start_index: u64, images: u64) -> GenerateConfig {
+    GenerateConfig {
+        scene: SceneConfig {
+            width: 160,
+            height: 120,
+            classes: vec![ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box],
+            object_counts: vec![4, 8],
+        },
+        seed,
+        start_index,
+        images,
+        bop: true,
+        depth_noise: true,
+        ..GenerateConfig::default()
+    }
+}
+
+fn run(config: &GenerateConfig, out: &Path, threads: usize) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("pool");
+    pool.install(|| generate(config, out, |_, _| {}))
+        .expect("generate");
+}
+
+/// Every file under `dir` (relative path -> bytes).
+fn tree(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).expect("readable") {
+            let path = entry.expect("entry").path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let bytes = std::fs::read(&path).expect("readable");
+                files.insert(path.strip_prefix(dir).expect("inside").to_path_buf(), bytes);
+            }
+        }
+    }
+    files
+}
+
+fn read_dataset(dir: &Path) -> CocoDataset {
+    serde_json::from_slice(&std::fs::read(dir.join("annotations.json")).expect("annotations.json"))
+        .expect("valid COCO+pose")
+}
+
+fn read_gray(path: &Path) -> image::GrayImage {
+    image::open(path).expect("mask png").to_luma8()
+}
+
+#[test]
+fn small_dataset_satisfies_the_invariants() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("data");
+    run(&small_config(11, 0, 6), &out, 2);
+    let dataset = read_dataset(&out);
+    assert_eq!(dataset.images.len(), 6);
+    assert!(
+        dataset.annotations.len() >= 15,
+        "{} annotations",
+        dataset.annotations.len()
+    );
+    let gt_info: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("bop/train/000000/scene_gt_info.json")).expect("scene_gt_info"),
+    )
+    .expect("json");
+    let mut ids = std::collections::HashSet::new();
+    for a in &dataset.annotations {
+        assert!(ids.insert(a.id), "annotation ids are unique");
+        let image = &dataset.images[a.image_id as usize];
+        let (w, h) = (image.width, image.height);
+        let norm = a.rotation[0].hypot(a.rotation[1]);
+        assert!((norm - 1.0).abs() < 1e-5, "unit rotation, got {norm}");
+        assert!((0.0..=1.0).contains(&a.visibility));
+        assert!(a.visibility > 0.0);
+        let [x, y, bw, bh] = a.bbox;
+        assert!(
+            bw > 0 && bh > 0 && x + bw <= w && y + bh <= h,
+            "bbox {:?} inside {w}x{h}",
+            a.bbox
+        );
+        // The RLE decodes to `area` pixels, all inside the amodal box.
+        let counts = rle::string_to_counts(&a.segmentation.counts).expect("valid RLE");
+        let mask = rle::decode_counts(&counts, w as usize, h as usize).expect("covers the image");
+        let set: Vec<(u32, u32)> = (0..mask.len())
+            .filter(|&i| mask[i])
+            .map(|i| ((i % w as usize) as u32, (i / w as usize) as u32))
+            .collect();
+        assert_eq!(set.len() as u64, a.area);
+        assert!(
+            set.iter()
+                .all(|&(px, py)| px >= x && px < x + bw && py >= y && py < y + bh)
+        );
+        // Visible mask inside the silhouette (BOP mask/ of the same object).
+        let infos: Vec<BopGtInfo> =
+            serde_json::from_value(gt_info[a.image_id.to_string()].clone()).expect("gt info");
+        let gt_id = infos
+            .iter()
+            .position(|info| {
+                info.px_count_visib == a.area && (info.visib_fract - a.visibility).abs() < 1e-6
+            })
+            .expect("the annotation's BOP entry");
+        let silhouette = read_gray(&out.join(format!(
+            "bop/train/000000/mask/{:06}_{gt_id:06}.png",
+            a.image_id
+        )));
+        assert!(
+            set.iter()
+                .all(|&(px, py)| silhouette.get_pixel(px, py).0[0] == 255)
+        );
+        // Pose: the origin projects near the box centre (unclipped boxes), and the object's z axis
+        // projects along the annotated rotation.
+        let k = &image.camera;
+        let (r, t) = (a.pose.r, a.pose.t);
+        let project = |p: [f32; 3]| [k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy];
+        let centre = project(t);
+        let clipped = x == 0 || y == 0 || x + bw == w || y + bh == h;
+        if !clipped {
+            let (bcx, bcy) = (
+                x as f32 + 0.5 * bw as f32 - 0.5,
+                y as f32 + 0.5 * bh as f32 - 0.5,
+            );
+            let tolerance = 0.2 * bw.max(bh) as f32 + 2.0;
+            assert!(
+                (centre[0] - bcx).hypot(centre[1] - bcy) < tolerance,
+                "centre {centre:?} vs box centre ({bcx}, {bcy})"
+            );
+        }
+        if a.axis_px > 10.0 {
+            let eps = 1e-3;
+            let tip = project([t[0] + eps * r[2], t[1] + eps * r[5], t[2] + eps * r[8]]);
+            let (dx, dy) = (tip[0] - centre[0], tip[1] - centre[1]);
+            let cos = (dx * a.rotation[0] + dy * a.rotation[1]) / dx.hypot(dy);
+            assert!(cos > 0.98, "pose z axis vs rotation: cos {cos}");
+        }
+        // Rotation matrix is orthonormal.
+        let det = r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6])
+            + r[2] * (r[3] * r[7] - r[4] * r[6]);
+        assert!((det - 1.0).abs() < 1e-4);
+    }
+    for image in &dataset.images {
+        assert!(out.join(&image.file_name).is_file() && out.join(&image.depth_file).is_file());
+        let depth = image::open(out.join(&image.depth_file)).expect("depth png");
+        assert_eq!(depth.color(), image::ColorType::L16);
+    }
+    let categories: Vec<&str> = dataset.categories.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(categories, ["bottle", "can", "box"]);
+}
+
+#[test]
+fn same_seed_is_identical_across_thread_counts_and_another_seed_differs() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (one, two, other) = (
+        dir.path().join("one"),
+        dir.path().join("two"),
+        dir.path().join("other"),
+    );
+    run(&small_config(5, 0, 4), &one, 1);
+    run(&small_config(5, 0, 4), &two, 2);
+    run(&small_config(6, 0, 4), &other, 2);
+    let (a, b, c) = (tree(&one), tree(&two), tree(&other));
+    assert!(a.len() > 20);
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (path, bytes) in &a {
+        assert!(
+            bytes == &b[path],
+            "{} differs between 1 and 2 threads",
+            path.display()
+        );
+    }
+    let image = PathBuf::from("images/000000.png");
+    assert_ne!(a[&image], c[&image], "another seed renders another image");
+    assert_ne!(
+        a[Path::new("annotations.json")],
+        c[Path::new("annotations.json")]
+    );
+}
+
+#[test]
+fn shards_merge_into_the_same_bytes_as_one_run_and_resume_keeps_them() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let whole = dir.path().join("whole");
+    run(&small_config(9, 0, 5), &whole, 2);
+    let (first, second) = (dir.path().join("s0"), dir.path().join("s1"));
+    run(&small_config(9, 3, 2), &second, 2);
+    run(&small_config(9, 0, 3), &first, 2);
+    let merged = dir.path().join("merged");
+    let report = merge(&merged, &[second.clone(), first.clone()]).expect("merge");
+    assert_eq!(report.images, 5);
+    let (a, b) = (tree(&whole), tree(&merged));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (path, bytes) in &a {
+        assert!(
+            bytes == &b[path],
+            "{} differs between one run and merged shards",
+            path.display()
+        );
+    }
+    // Overlapping shards are refused before anything is written.
+    let bad = dir.path().join("bad");
+    assert!(merge(&bad, &[first.clone(), first.clone()]).is_err());
+    assert!(!bad.exists());
+    // Resume: drop one image's files and annotations.json, run again, get the same bytes.
+    std::fs::remove_file(whole.join("records/000002.json")).expect("record");
+    std::fs::remove_file(whole.join("images/000002.png")).expect("image");
+    std::fs::remove_file(whole.join("annotations.json")).expect("annotations");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .expect("pool");
+    let resumed = pool
+        .install(|| generate(&small_config(9, 0, 5), &whole, |_, _| {}))
+        .expect("resume");
+    assert_eq!((resumed.rendered, resumed.resumed), (1, 4));
+    assert_eq!(tree(&whole), a);
+    // Other settings into the same folder are refused.
+    let err = generate(&small_config(10, 0, 5), &whole, |_, _| {}).expect_err("other seed");
+    assert!(err.to_string().contains("other settings"), "{err}");
+}
+
+#[test]
+fn bad_settings_write_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("never");
+    let mut config = small_config(1, 0, 2);
+    config.scene.object_counts = vec![0];
+    let err = generate(&config, &out, |_, _| {}).expect_err("--objects 0");
+    assert!(err.to_string().contains("--objects"), "{err}");
+    config = small_config(1, 0, 0);
+    assert!(generate(&config, &out, |_, _| {}).is_err());
+    config = small_config(1, 0, 2);
+    config.scene.width = 0;
+    assert!(generate(&config, &out, |_, _| {}).is_err());
+    assert!(!out.exists(), "nothing written for bad settings");
+    // An output path below a file cannot be created.
+    let file = dir.path().join("file");
+    std::fs::write(&file, b"x").expect("file");
+    let err =
+        generate(&small_config(1, 0, 2), &file.join("sub"), |_, _| {}).expect_err("unwritable");
+    assert!(err.to_string().contains("file"), "{err}");
+}
+
+#[test]
+fn pycocotools_decodes_every_mask_to_its_area() {
+    let Some(python) = std::env::var_os("DETR_POSE_PYTHON") else {
+        println!(
+            "skipped: DETR_POSE_PYTHON is not set (scripts/test.sh sets it to .venv's python with pycocotools)"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("data");
+    run(&small_config(3, 0, 4), &out, 2);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/check_pycocotools.py");
+    let output = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(&out)
+        .output()
+        .expect("python runs");
+    assert!(
+        output.status.success(),
+        "pycocotools check failed:\n{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
