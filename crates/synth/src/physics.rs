@@ -8,9 +8,12 @@
 //! whose bounding box clears the walls and everything already in the bin, so even the 50th falls
 //! only a short way; a release that would start high above the walls waits while bodies below are
 //! still moving. The world is stepped with a fixed time step until every body is at rest. An object
-//! that falls out, or comes to rest outside the bin's inner footprint (on a wall's rim, say), is
-//! taken out and dropped again from a new pose, at most [`DropConfig::max_drops`] times; after that
-//! it is left out of the scene and listed in the [`DropReport`].
+//! that falls out, comes to rest outside the bin's inner footprint (on a wall's rim, say), or is
+//! pressed into a neighbour or the bin deeper than [`DropConfig::max_penetration_m`] on the true
+//! geometry (a pile's weight does that to soft contacts now and then), is taken out and dropped
+//! again from a new pose, at most [`DropConfig::max_drops`] times; after that it is left out of
+//! the scene and listed in the [`DropReport`]. So every object of a settled scene is inside the bin
+//! and no deeper than that limit in anything.
 //!
 //! Determinism: rapier runs single-threaded (no `parallel` feature), with a fixed `dt`, and bodies
 //! are inserted in a fixed order, so the same inputs and random stream give bit-identical poses.
@@ -45,7 +48,8 @@ pub struct DropConfig {
     /// Time step, seconds. Default 1/60 s, rapier's own; CCD keeps fast bodies out of thin walls.
     pub dt: f32,
     /// Step cap for the whole drop. Default 1800 (30 s simulated): 50 objects typically need 4-10 s;
-    /// at the cap, objects still queued or outside the bin are left out, the rest keep their poses.
+    /// at the cap, objects still queued, outside the bin or pressed in too deep are left out, the
+    /// rest keep their poses.
     pub max_steps: usize,
     /// A body is at rest below this speed, m/s. Default 0.01.
     pub rest_linear_mps: f32,
@@ -69,8 +73,8 @@ pub struct DropConfig {
     pub angular_damping: f32,
     /// Linear damping, 1/s. Default 0.1 (air drag, roughly).
     pub linear_damping: f32,
-    /// Solver iterations per step. Default 8, twice rapier's: piles 50 objects deep sink into each
-    /// other with 4 (measured: 5-12 mm against 2-4 mm).
+    /// Solver iterations per step. Default 8, twice rapier's: with fewer, deep piles press into each
+    /// other more (more re-drops); more cost time for little gain.
     pub solver_iterations: usize,
     /// Natural frequency of contacts between objects, Hz (contacts with the bin get twice it).
     /// Default 60, twice rapier's: softer contacts let the pile's weight press objects millimetres
@@ -159,7 +163,8 @@ impl DropConfig {
 pub struct DropReport {
     /// Simulation steps run.
     pub steps: usize,
-    /// Re-drops: objects taken out (fallen out, or at rest outside the footprint) and released again.
+    /// Re-drops: objects taken out (fallen out, at rest outside the footprint, or pressed in too
+    /// deep) and released again.
     pub redrops: usize,
     /// Indices (into the input list) of objects left out after [`DropConfig::max_drops`] drops or
     /// at the step cap; the output list keeps the others in their input order.
