@@ -388,7 +388,7 @@ pub fn match_groups(
 ) -> Result<Vec<(usize, usize)>, MatchError> {
     let queries = prediction.queries();
     assert!(
-        groups > 0 && queries % groups == 0,
+        groups > 0 && queries.is_multiple_of(groups),
         "match_groups: {groups} groups must divide {queries} queries"
     );
     let per_group = queries / groups;
