@@ -370,3 +370,34 @@ fn full_size_matches_the_pytorch_reference() {
         assert!(logits < 1e-3 && boxes < 1e-3, "{logits} {boxes}");
     }
 }
+
+#[test]
+fn hugging_face_folder_reads_the_head_count_from_config_json() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let folder = tmp.path().join("hf");
+    std::fs::create_dir(&folder).expect("mkdir");
+    let source = fixtures().join("timm");
+    std::fs::copy(
+        source.join("model.safetensors"),
+        folder.join("model.safetensors"),
+    )
+    .expect("copies");
+    let config = std::fs::read_to_string(source.join("config.json")).expect("readable");
+    let mut json: serde_json::Value = serde_json::from_str(&config).expect("json");
+    json["encoder_attention_heads"] = 4.into();
+    json["decoder_attention_heads"] = 4.into();
+    std::fs::write(folder.join("config.json"), json.to_string()).expect("writes");
+    let (model, config, _) = load(&folder);
+    assert_eq!(config.heads, 4);
+    // Same weights split into 4 heads instead of 8 compute something else.
+    let (logits, _) = compare(&model, &fixtures(), "timm");
+    assert!(logits > 1e-3, "head count had no effect: {logits}");
+
+    json["decoder_attention_heads"] = 2.into();
+    std::fs::write(folder.join("config.json"), json.to_string()).expect("writes");
+    let err = load_model(&folder, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    assert!(
+        err.to_string().contains("config.json") && err.to_string().contains("differ"),
+        "{err}"
+    );
+}
