@@ -1,0 +1,178 @@
+//! `detr-pose generate` and `merge` run as the real binary in a fresh temporary folder: a small
+//! dataset is written and readable, and bad arguments end with one clear line, a non-zero exit and
+//! no output.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn detr_pose(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("the binary runs")
+}
+
+const SMALL: [&str; 8] = [
+    "--images",
+    "3",
+    "--objects",
+    "3,5",
+    "--width",
+    "160",
+    "--height",
+    "120",
+];
+
+#[test]
+fn generate_writes_a_coco_and_bop_dataset() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut args = vec![
+        "generate",
+        "--out",
+        "data",
+        "--format",
+        "coco,bop",
+        "--depth-noise",
+        "--threads",
+        "2",
+    ];
+    args.extend(SMALL);
+    let output = detr_pose(&args, dir.path());
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let data = dir.path().join("data");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("annotations.json")).expect("written"))
+            .expect("json");
+    assert_eq!(json["images"].as_array().expect("images").len(), 3);
+    assert!(
+        !json["annotations"]
+            .as_array()
+            .expect("annotations")
+            .is_empty()
+    );
+    assert_eq!(
+        json["images"][1]["num_objects"].as_u64().map(|n| n <= 5),
+        Some(true)
+    );
+    for name in [
+        "camera.json",
+        "images/000002.png",
+        "depth/000002.png",
+        "bop/camera.json",
+        "bop/train/000000/scene_gt_info.json",
+    ] {
+        assert!(data.join(name).is_file(), "{name} missing");
+    }
+    let camera: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("camera.json")).expect("camera"))
+            .expect("json");
+    assert_eq!(camera["width"], 160);
+    assert_eq!(camera["depth_scale"], 0.1);
+}
+
+#[test]
+fn shards_merge_like_one_run() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = [
+        "--objects",
+        "3",
+        "--width",
+        "96",
+        "--height",
+        "72",
+        "--seed",
+        "4",
+    ];
+    let run = |extra: &[&str]| {
+        let mut args = vec!["generate"];
+        args.extend(extra);
+        args.extend(base);
+        let output = detr_pose(&args, dir.path());
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    };
+    run(&["--out", "whole", "--images", "3"]);
+    run(&["--out", "a", "--images", "2"]);
+    run(&["--out", "b", "--images", "1", "--start-index", "2"]);
+    let output = detr_pose(&["merge", "--out", "merged", "b", "a"], dir.path());
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    for name in [
+        "annotations.json",
+        "images/000002.png",
+        "depth/000000.png",
+        "records/000001.json",
+        "generate.json",
+    ] {
+        let one = std::fs::read(dir.path().join("whole").join(name)).expect("one run");
+        let merged = std::fs::read(dir.path().join("merged").join(name)).expect("merged");
+        assert!(one == merged, "{name} differs");
+    }
+}
+
+/// Runs a generate that must fail: one line on stderr naming `expected`, non-zero exit, no output.
+fn assert_refused(extra: &[&str], out: &str, expected: &str) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut args = vec!["generate", "--out", out];
+    // The small defaults, minus the flag under test.
+    for pair in SMALL.chunks(2) {
+        if !extra.contains(&pair[0]) {
+            args.extend(pair);
+        }
+    }
+    args.extend(extra);
+    let output = detr_pose(&args, dir.path());
+    assert!(!output.status.success(), "{extra:?} must fail");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one clear line, got: {stderr}");
+    assert!(
+        lines[0].contains(expected),
+        "`{}` should mention {expected}",
+        lines[0]
+    );
+    assert!(
+        !dir.path().join("data").exists(),
+        "nothing written for {extra:?}"
+    );
+}
+
+#[test]
+fn bad_arguments_fail_with_one_line_and_write_nothing() {
+    assert_refused(&["--objects", "0"], "data", "--objects");
+    assert_refused(&["--classes", "bottle,spoon"], "data", "spoon");
+    assert_refused(&["--width", "0"], "data", "--width");
+    assert_refused(&["--format", "coco,png"], "data", "--format");
+    assert_refused(&["--images", "0"], "data", "--images");
+}
+
+#[test]
+fn unwritable_folder_fails_with_one_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("file"), b"not a folder").expect("file");
+    let mut args = vec!["generate", "--out", "file/data"];
+    args.extend(SMALL);
+    let output = detr_pose(&args, dir.path());
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("file/data") || stderr.contains("file"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(dir.path().join("file")).expect("kept"),
+        b"not a folder"
+    );
+}
