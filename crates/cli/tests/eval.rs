@@ -1,0 +1,288 @@
+//! End-to-end tests of `detr-pose eval` and `detr-pose baseline pca`, each in a fresh folder with a
+//! hand-made dataset: three 160x120 PNG images with bright elongated rectangles (cans and boxes, whose
+//! direction has flip symmetry) on a dark background.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::{Value, json};
+
+fn detr_pose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(args)
+        .output()
+        .expect("run detr-pose")
+}
+
+/// Writes the dataset into `dir`; returns its annotations (as written).
+fn make_dataset(dir: &Path) -> Vec<Value> {
+    std::fs::create_dir_all(dir.join("images")).expect("images folder");
+    // per image: (category, centre x, centre y, half length, half width, angle deg)
+    let scenes: [&[(u64, f64, f64, f64, f64, f64)]; 3] = [
+        &[
+            (2, 45.0, 40.0, 30.0, 9.0, 20.0),
+            (3, 110.0, 80.0, 28.0, 10.0, 115.0),
+        ],
+        &[(2, 80.0, 60.0, 40.0, 12.0, 70.0)],
+        &[
+            (3, 50.0, 60.0, 35.0, 8.0, 0.0),
+            (2, 120.0, 40.0, 25.0, 8.0, 145.0),
+        ],
+    ];
+    let mut annotations = Vec::new();
+    let mut images = Vec::new();
+    for (i, objects) in scenes.iter().enumerate() {
+        let image_id = i as u64 + 1;
+        let name = format!("{i:06}.png");
+        let img = image::RgbImage::from_fn(160, 120, |x, y| {
+            let inside = objects.iter().any(|&(_, cx, cy, hl, hw, deg)| {
+                let (s, c) = f64::to_radians(deg).sin_cos();
+                let (dx, dy) = (f64::from(x) - cx, f64::from(y) - cy);
+                (dx * c + dy * s).abs() <= hl && (-dx * s + dy * c).abs() <= hw
+            });
+            if inside {
+                image::Rgb([210, 200, 190])
+            } else {
+                image::Rgb([25, 30, 35])
+            }
+        });
+        img.save(dir.join("images").join(&name)).expect("write png");
+        images.push(json!({"id": image_id, "file_name": name, "width": 160, "height": 120}));
+        for (k, &(category, cx, cy, hl, hw, deg)) in objects.iter().enumerate() {
+            let (s, c) = f64::to_radians(deg).sin_cos();
+            let ex = hl * c.abs() + hw * s.abs();
+            let ey = hl * s.abs() + hw * c.abs();
+            let x0 = (cx - ex - 1.0).max(0.0);
+            let y0 = (cy - ey - 1.0).max(0.0);
+            let x1 = (cx + ex + 1.0).min(160.0);
+            let y1 = (cy + ey + 1.0).min(120.0);
+            annotations.push(json!({
+                "id": image_id * 10 + k as u64, "image_id": image_id, "category_id": category,
+                "bbox": [x0, y0, x1 - x0, y1 - y0], "area": 4.0 * hl * hw, "iscrowd": 0,
+                "rotation": [c, s], "axis_px": 2.0 * hl, "visibility": 1.0 - 0.2 * k as f64
+            }));
+        }
+    }
+    let file = json!({
+        "images": images,
+        "annotations": annotations,
+        "categories": [{"id": 1, "name": "bottle", "symmetry": "none"},
+                       {"id": 2, "name": "can", "symmetry": "flip"},
+                       {"id": 3, "name": "box", "symmetry": "flip"}]
+    });
+    std::fs::write(
+        dir.join("annotations.json"),
+        serde_json::to_string_pretty(&file).expect("json"),
+    )
+    .expect("write annotations");
+    annotations
+}
+
+/// A prediction file reproducing the annotations exactly.
+fn perfect_predictions(annotations: &[Value], path: &Path) {
+    let dets: Vec<Value> = annotations
+        .iter()
+        .map(|a| {
+            let mut probs = vec![0.0; 5];
+            probs[a["category_id"].as_u64().expect("category") as usize] = 1.0;
+            json!({"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 1.0,
+                   "rotation": a["rotation"], "visibility": a["visibility"], "probs": probs})
+        })
+        .collect();
+    std::fs::write(path, serde_json::to_string(&dets).expect("json")).expect("write predictions");
+}
+
+fn metrics(report: &Path) -> Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(report.join("metrics.json")).expect("metrics.json"),
+    )
+    .expect("metrics json")
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+#[test]
+fn perfect_predictions_give_zero_errors_and_ap_one() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    let annotations = make_dataset(&data);
+    let preds = dir.path().join("perfect.json");
+    perfect_predictions(&annotations, &preds);
+    let report = dir.path().join("report");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&preds),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+        "--matcher",
+        "s4",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = metrics(&report);
+    assert_eq!(m["n_matched"], json!(annotations.len()));
+    assert_eq!(m["n_angle_excluded"], json!(0));
+    assert!(m["angle_error_deg"]["all"].as_f64().expect("angle") < 1e-3);
+    assert_eq!(m["center_error_px"], json!(0.0));
+    assert_eq!(m["class_error_pct"], json!(0.0));
+    assert_eq!(m["visibility_error"], json!(0.0));
+    assert!((m["coco"]["AP"].as_f64().expect("AP") - 1.0).abs() < 1e-9);
+    for t in ["5", "10", "20"] {
+        assert!((m["orientation_ap"][t].as_f64().expect("orientation AP") - 1.0).abs() < 1e-9);
+    }
+    assert_eq!(m["settings"]["matcher"], json!("s4"));
+    for figure in ["fig5.png", "fig6.png"] {
+        let img = image::open(report.join(figure)).expect("figure decodes");
+        assert!(img.width() > 100 && img.height() > 100);
+    }
+    for figure in ["fig5.svg", "fig6.svg"] {
+        assert!(
+            std::fs::read_to_string(report.join(figure))
+                .expect("svg")
+                .starts_with("<svg")
+        );
+    }
+    let detections: Value = serde_json::from_str(
+        &std::fs::read_to_string(report.join("detections.json")).expect("detections"),
+    )
+    .expect("json");
+    assert_eq!(
+        detections.as_array().expect("array").len(),
+        annotations.len()
+    );
+    let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+    assert!(md.contains("| perfect |") && md.contains("fig5.png"));
+}
+
+#[test]
+fn pca_baseline_recovers_directions_and_compares_in_one_report() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    let annotations = make_dataset(&data);
+    let pca = dir.path().join("pca.json");
+    let out = detr_pose(&[
+        "baseline",
+        "pca",
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&pca),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let pca_report = dir.path().join("pca-report");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&pca),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&pca_report),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = metrics(&pca_report);
+    assert_eq!(m["n_matched"], json!(annotations.len()));
+    for class in ["can", "box", "all"] {
+        let err = m["angle_error_deg"][class].as_f64().expect("angle");
+        assert!(err < 3.0, "{class}: {err} deg");
+    }
+    assert_eq!(
+        m["visibility_error"],
+        Value::Null,
+        "the baseline has no visibility"
+    );
+    assert_eq!(m["pick"]["ranked_by"], json!("score"));
+    // a second report drawn beside the baseline
+    let preds = dir.path().join("perfect.json");
+    perfect_predictions(&annotations, &preds);
+    let report = dir.path().join("report");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&preds),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+        "--compare",
+        path_str(&pca_report),
+        "--label",
+        "model",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+    assert!(md.contains("| model |") && md.contains("| pca |"), "{md}");
+}
+
+#[test]
+fn malformed_prediction_file_is_one_clear_line() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    make_dataset(&data);
+    let bad: PathBuf = dir.path().join("bad.json");
+    std::fs::write(
+        &bad,
+        "[{\"image_id\": 1, \"category_id\": 2,\n \"bbox\": [1, 2, 3]}]",
+    )
+    .expect("write");
+    let report = dir.path().join("report");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&bad),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("bad.json") && stderr.contains("line 2"),
+        "{stderr}"
+    );
+    assert!(!report.exists(), "no partial report");
+    // an unknown image id is named with the detection's index
+    std::fs::write(
+        &bad,
+        r#"[{"image_id": 9, "category_id": 2, "bbox": [1, 2, 3, 4], "score": 0.5, "rotation": [1, 0]}]"#,
+    )
+    .expect("write");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&bad),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("bad.json: detection 0: image_id 9 is not in the dataset"),
+        "{stderr}"
+    );
+    assert!(!report.exists(), "no partial report");
+}
