@@ -1,0 +1,289 @@
+//! `detr-pose train`: flags -> [`TrainConfig`] in one place ([`config_from_args`]), then the loop of
+//! `detr_pose_train` with a progress bar, Ctrl-C handling and the loss-curve figure.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context;
+use detr_pose_dataset::augment::AugmentConfig;
+use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::criterion::CriterionConfig;
+use detr_pose_model::matcher::Preset;
+use detr_pose_model::rotation::RotNorm;
+use detr_pose_train::data::TargetFilter;
+use detr_pose_train::optim::OptimizerSettings;
+use detr_pose_train::trainer::{RunPaths, Start, TrainConfig, TrainEvent, files, train};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::device::DeviceArg;
+
+/// Model presets of `--model`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelPreset {
+    /// The paper's DETR-R50 (ResNet-50, d 256, 6+6 layers, 100 queries, short side 800).
+    R50,
+    /// Small ResNet, d 64, 2+2 layers, 20 queries, short side 160: CPU tests and quick experiments.
+    Tiny,
+}
+
+/// Flags of `detr-pose train`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Training dataset folder (annotations.json + images/).
+    #[arg(long)]
+    pub train: PathBuf,
+    /// Validation dataset folder.
+    #[arg(long)]
+    pub val: PathBuf,
+    /// Run folder: config.json, checkpoints, metrics.jsonl, loss_curve.png.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Model preset.
+    #[arg(long, value_enum, default_value = "tiny")]
+    pub model: ModelPreset,
+    /// Start from this checkpoint (ours, the official DETR .pth, or a Hugging Face DETR); the class
+    /// head and the pose heads are initialised afresh where the file lacks them.
+    #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// Continue the run in --out exactly where it stopped (same flags).
+    #[arg(long)]
+    pub resume: bool,
+    /// Matcher scenario of the paper (s1..s5); the --cost-* flags override its weights.
+    #[arg(long, default_value = "s5")]
+    pub matcher: String,
+    /// Matching cost weight of the class probability.
+    #[arg(long)]
+    pub cost_class: Option<f32>,
+    /// Matching cost weight of the L1 box distance.
+    #[arg(long)]
+    pub cost_bbox: Option<f32>,
+    /// Matching cost weight of the GIoU.
+    #[arg(long)]
+    pub cost_giou: Option<f32>,
+    /// Matching cost weight of the rotation distance.
+    #[arg(long)]
+    pub cost_rot: Option<f32>,
+    /// Norm of the rotation distance: l1 (Manhattan) or l2 (Euclidean).
+    #[arg(long)]
+    pub cost_rot_norm: Option<String>,
+    /// Matching cost weight of the visibility difference.
+    #[arg(long)]
+    pub cost_vis: Option<f32>,
+    /// Loss weight of the rotation term.
+    #[arg(long)]
+    pub loss_rot: Option<f32>,
+    /// Loss weight of the visibility term.
+    #[arg(long)]
+    pub loss_vis: Option<f32>,
+    /// Epochs.
+    #[arg(long, default_value_t = 20)]
+    pub epochs: usize,
+    /// Images per step.
+    #[arg(long, default_value_t = 2)]
+    pub batch_size: usize,
+    /// Learning rate of the transformer and heads.
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Learning rate of the backbone (0 freezes it).
+    #[arg(long, default_value_t = 1e-5)]
+    pub lr_backbone: f64,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f32,
+    /// Epochs between 10x learning-rate drops.
+    #[arg(long, default_value_t = 200)]
+    pub lr_drop: usize,
+    /// Global gradient-norm bound (0 = none).
+    #[arg(long, default_value_t = 0.1)]
+    pub clip_max_norm: f32,
+    /// Input short side in pixels (default: the preset's).
+    #[arg(long)]
+    pub short_side: Option<usize>,
+    /// Turn DETR's augmentation (flip, multi-scale, crop) and the colour jitter off.
+    #[arg(long)]
+    pub no_augment: bool,
+    /// Seed of initialisation, data order, augmentation and dropout.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Background image-loading threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Compute device.
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+/// Maps the flags onto the run's config (the only place that does).
+pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
+    let mut model = match args.model {
+        ModelPreset::R50 => DetrPoseConfig::r50(),
+        ModelPreset::Tiny => DetrPoseConfig::tiny(),
+    };
+    if let Some(short) = args.short_side {
+        anyhow::ensure!(short > 0, "--short-side must be at least 1");
+        let ratio = model.image_long_side as f64 / model.image_short_side as f64;
+        model.image_short_side = short;
+        model.image_long_side = (short as f64 * ratio).round() as usize;
+    }
+    let preset: Preset = args
+        .matcher
+        .parse()
+        .with_context(|| format!("--matcher {}", args.matcher))?;
+    let mut matcher = preset.config();
+    if let Some(w) = args.cost_class {
+        matcher.cost_class = w;
+    }
+    if let Some(w) = args.cost_bbox {
+        matcher.cost_bbox = w;
+    }
+    if let Some(w) = args.cost_giou {
+        matcher.cost_giou = w;
+    }
+    if let Some(w) = args.cost_rot {
+        matcher.cost_rot = w;
+    }
+    if let Some(norm) = &args.cost_rot_norm {
+        matcher.rot_norm = norm
+            .parse::<RotNorm>()
+            .with_context(|| format!("--cost-rot-norm {norm}"))?;
+    }
+    if let Some(w) = args.cost_vis {
+        matcher.cost_vis = w;
+    }
+    let mut criterion = CriterionConfig {
+        num_classes: model.num_classes,
+        ..CriterionConfig::default()
+    };
+    if let Some(w) = args.loss_rot {
+        criterion.w_rot = w;
+    }
+    if let Some(w) = args.loss_vis {
+        criterion.w_vis = w;
+    }
+    let augment = (!args.no_augment).then(|| {
+        AugmentConfig::for_short_side(model.image_short_side as u32, model.image_long_side as u32)
+    });
+    Ok(TrainConfig {
+        model,
+        criterion,
+        matcher,
+        optimizer: OptimizerSettings {
+            lr: args.lr,
+            lr_backbone: args.lr_backbone,
+            weight_decay: args.weight_decay,
+            clip_max_norm: args.clip_max_norm,
+            lr_drop: args.lr_drop,
+            gamma: 0.1,
+        },
+        targets: TargetFilter::default(),
+        augment,
+        epochs: args.epochs,
+        batch_size: args.batch_size,
+        seed: args.seed,
+        workers: args.workers,
+    })
+}
+
+/// Runs `detr-pose train`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = config_from_args(&args)?;
+    let (device, _) = args.device.resolve()?;
+    let start = match (&args.init, args.resume) {
+        (_, true) => Start::Resume,
+        (Some(path), false) => Start::Init(path.clone()),
+        (None, false) => Start::Scratch,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A second Ctrl-C while the checkpoint is written ends the process at once.
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let paths = RunPaths {
+        train: args.train.clone(),
+        val: args.val.clone(),
+        run: args.out.clone(),
+    };
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} steps  {msg}  eta {eta}",
+        )
+        .expect("progress template is valid")
+        .progress_chars("=> "),
+    );
+    let summary = train(
+        &config,
+        &paths,
+        start,
+        &device,
+        &stop,
+        |event| match event {
+            TrainEvent::Start {
+                epochs_done,
+                epochs,
+                steps_per_epoch,
+            } => {
+                bar.set_length(steps_per_epoch as u64);
+                bar.set_prefix(format!("{}/{epochs}", epochs_done + 1));
+            }
+            TrainEvent::Step {
+                epoch,
+                step,
+                running_loss,
+                images_per_s,
+                ..
+            } => {
+                bar.set_prefix(format!("{epoch}/{}", config.epochs));
+                bar.set_position(step as u64);
+                bar.set_message(format!("loss {running_loss:.4}  {images_per_s:.2} img/s"));
+            }
+            TrainEvent::Validating { epoch } => {
+                bar.set_message(format!("validating epoch {epoch}"))
+            }
+            TrainEvent::Epoch(stats) => {
+                bar.println(format!(
+                "epoch {:>3}  loss {:.4}  val loss {:.4}  val angle error {:.2} deg over {} objects  {:.2} img/s",
+                stats.epoch,
+                stats.loss,
+                stats.val_loss,
+                stats.val_angle_error_deg,
+                stats.val_angle_count,
+                stats.images_per_s
+            ));
+                bar.set_position(0);
+            }
+            TrainEvent::Stopped {
+                epoch,
+                batches_done,
+            } => bar.println(format!(
+                "stopped in epoch {epoch} after {batches_done} steps; continue with --resume"
+            )),
+        },
+    );
+    bar.finish_and_clear();
+    let summary = summary?;
+    if let Some((loaded, initialised, unused)) = summary.init_report {
+        eprintln!(
+            "--init: {loaded} tensors loaded, {initialised} initialised afresh, {unused} in the file unused"
+        );
+    }
+    let metrics = args.out.join(files::METRICS);
+    if metrics.exists() {
+        let curve = args.out.join("loss_curve.png");
+        detr_pose_eval::training_curve::write_loss_curve(&metrics, &curve)
+            .with_context(|| format!("drawing {}", curve.display()))?;
+    }
+    println!(
+        "{} epochs done; run folder {} (last.safetensors, best.safetensors, metrics.jsonl, loss_curve.png)",
+        summary.epochs_done,
+        args.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,196 @@
+//! The training loss curve (`loss_curve.png` in a run folder): training and validation loss per epoch,
+//! and the validation angle error on a second axis panel, read from the run's `metrics.jsonl`.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::error::EvalError;
+use crate::plot::register_font;
+use crate::predictions::write_atomic;
+
+/// Figure size in pixels.
+const SIZE: (u32, u32) = (900, 420);
+
+/// One epoch's numbers as `metrics.jsonl` holds them (other fields are ignored).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct EpochPoint {
+    /// Epoch, 1-based.
+    pub epoch: usize,
+    /// Mean training loss.
+    pub loss: f64,
+    /// Validation loss.
+    pub val_loss: f64,
+    /// Validation mean angle error, degrees (NaN when nothing was matched).
+    #[serde(default, deserialize_with = "nan_when_null")]
+    pub val_angle_error_deg: f64,
+}
+
+fn nan_when_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    let value: Option<f64> = serde::Deserialize::deserialize(d)?;
+    Ok(value.unwrap_or(f64::NAN))
+}
+
+/// Reads `metrics.jsonl`; a malformed line is an error naming the file and the line.
+pub fn read_metrics(path: &Path) -> Result<Vec<EpochPoint>, EvalError> {
+    let text = std::fs::read_to_string(path).map_err(|source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, line)| {
+            serde_json::from_str(line).map_err(|e| EvalError::Plot {
+                path: path.to_path_buf(),
+                message: format!("line {}: {e}", i + 1),
+            })
+        })
+        .collect()
+}
+
+/// Draws the loss curve of `metrics` (a `metrics.jsonl`) into `png` (atomically).
+pub fn write_loss_curve(metrics: &Path, png: &Path) -> Result<(), EvalError> {
+    let points = read_metrics(metrics)?;
+    register_font();
+    let mut pixels = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, SIZE).into_drawing_area();
+        draw(root, &points).map_err(|message| EvalError::Plot {
+            path: png.to_path_buf(),
+            message,
+        })?;
+    }
+    let image = image::RgbImage::from_raw(SIZE.0, SIZE.1, pixels).expect("buffer is w * h * 3");
+    let mut bytes = Vec::new();
+    image
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| EvalError::Plot {
+            path: png.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    write_atomic(png, &bytes)
+}
+
+fn draw<B: DrawingBackend>(
+    root: DrawingArea<B, plotters::coord::Shift>,
+    points: &[EpochPoint],
+) -> Result<(), String> {
+    let err = |e: DrawingAreaErrorKind<B::ErrorType>| e.to_string();
+    root.fill(&WHITE).map_err(err)?;
+    let (left, right) = root.split_horizontally(SIZE.0 / 2);
+    let last_epoch = points.iter().map(|p| p.epoch).max().unwrap_or(1).max(2) as f64;
+    let finite = |v: &f64| v.is_finite();
+    let losses: Vec<f64> = points
+        .iter()
+        .flat_map(|p| [p.loss, p.val_loss])
+        .filter(finite)
+        .collect();
+    let max_loss = losses.iter().copied().fold(0.0, f64::max).max(1e-6) * 1.05;
+    let mut chart = ChartBuilder::on(&left)
+        .caption("loss", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(45)
+        .build_cartesian_2d(1.0..last_epoch, 0.0..max_loss)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    let series = |f: fn(&EpochPoint) -> f64| -> Vec<(f64, f64)> {
+        points
+            .iter()
+            .map(|p| (p.epoch as f64, f(p)))
+            .filter(|(_, v)| v.is_finite())
+            .collect()
+    };
+    chart
+        .draw_series(LineSeries::new(series(|p| p.loss), BLUE.stroke_width(2)))
+        .map_err(err)?
+        .label("train")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLUE));
+    chart
+        .draw_series(LineSeries::new(series(|p| p.val_loss), RED.stroke_width(2)))
+        .map_err(err)?
+        .label("validation")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], RED));
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 12))
+        .background_style(WHITE)
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    let angles = series(|p| p.val_angle_error_deg);
+    let max_angle = angles.iter().map(|p| p.1).fold(0.0, f64::max).max(1.0) * 1.05;
+    let mut chart = ChartBuilder::on(&right)
+        .caption("validation angle error (deg)", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(45)
+        .build_cartesian_2d(1.0..last_epoch, 0.0..max_angle)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    chart
+        .draw_series(LineSeries::new(angles, GREEN.stroke_width(2)))
+        .map_err(err)?;
+    root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loss_curve_is_drawn_from_metrics_lines() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let metrics = dir.path().join("metrics.jsonl");
+        std::fs::write(
+            &metrics,
+            "{\"epoch\":1,\"loss\":10.0,\"val_loss\":11.0,\"val_angle_error_deg\":80.0,\"lr\":1e-4}\n\
+             {\"epoch\":2,\"loss\":6.0,\"val_loss\":7.0,\"val_angle_error_deg\":null}\n\
+             {\"epoch\":3,\"loss\":3.0,\"val_loss\":4.5,\"val_angle_error_deg\":20.0}\n",
+        )
+        .expect("write");
+        let points = read_metrics(&metrics).expect("parses");
+        assert_eq!(points.len(), 3);
+        assert!(points[1].val_angle_error_deg.is_nan());
+        let png = dir.path().join("loss_curve.png");
+        write_loss_curve(&metrics, &png).expect("draws");
+        let image = image::open(&png).expect("decodes").to_rgb8();
+        assert_eq!(image.dimensions(), SIZE);
+        for colour in [[0, 0, 255], [255, 0, 0], [0, 255, 0]] {
+            assert!(
+                image.pixels().any(|p| p.0 == colour),
+                "{colour:?} curve drawn"
+            );
+        }
+    }
+
+    #[test]
+    fn a_malformed_metrics_line_is_named() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let metrics = dir.path().join("metrics.jsonl");
+        std::fs::write(
+            &metrics,
+            "{\"epoch\":1,\"loss\":1,\"val_loss\":1}\nnot json\n",
+        )
+        .expect("write");
+        let err = read_metrics(&metrics).expect_err("malformed");
+        assert!(
+            err.to_string().contains("metrics.jsonl") && err.to_string().contains("line 2"),
+            "{err}"
+        );
+    }
+}
