@@ -17,6 +17,7 @@ pub mod paper;
 pub mod plot;
 pub mod predictions;
 pub mod report;
+pub mod training_curve;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
 pub use error::EvalError;
