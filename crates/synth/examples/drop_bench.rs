@@ -2,7 +2,8 @@
 //!
 //! `cargo run --release -p detr-pose-synth --example drop_bench [-- SCENES_PER_COUNT [CLASSES]]`
 //! (CLASSES as for `--classes`, default bottle,can). Runs on one thread; prints one line per
-//! object count: median, mean and worst time, steps, re-drops and objects left out.
+//! object count: median, mean and worst time, steps, re-drops, objects left out, and scenes that
+//! hit the step cap before coming to rest.
 
 use std::time::Instant;
 
@@ -25,7 +26,9 @@ fn main() {
         "sample + settle, {scenes} scenes per count, classes {:?}, one thread",
         classes
     );
-    println!("objects  median_ms  mean_ms  max_ms  mean_steps  redrops/scene  left_out/scene");
+    println!(
+        "objects  median_ms  mean_ms  max_ms  mean_steps  redrops/scene  left_out/scene  unsettled"
+    );
     for count in [5usize, 10, 20, 30, 50] {
         let config = SceneConfig {
             classes: classes.clone(),
@@ -33,7 +36,8 @@ fn main() {
             ..Default::default()
         };
         let mut times = Vec::new();
-        let (mut steps, mut redrops, mut left_out) = (0usize, 0usize, 0usize);
+        let (mut steps, mut redrops, mut left_out, mut unsettled) =
+            (0usize, 0usize, 0usize, 0usize);
         for seed in 0..scenes {
             let start = Instant::now();
             let (_, report) = sample_scene_with_report(&config, seed, 0).expect("valid config");
@@ -41,11 +45,12 @@ fn main() {
             steps += report.steps;
             redrops += report.redrops;
             left_out += report.left_out.len();
+            unsettled += usize::from(!report.settled);
         }
         times.sort_by(f64::total_cmp);
         let n = scenes as f64;
         println!(
-            "{count:>7}  {:>9.1}  {:>7.1}  {:>6.1}  {:>10.0}  {:>13.2}  {:>14.2}",
+            "{count:>7}  {:>9.1}  {:>7.1}  {:>6.1}  {:>10.0}  {:>13.2}  {:>14.2}  {unsettled:>9}",
             times[times.len() / 2],
             times.iter().sum::<f64>() / n,
             times[times.len() - 1],

@@ -169,7 +169,10 @@ pub struct DropReport {
     /// Indices (into the input list) of objects left out after [`DropConfig::max_drops`] drops or
     /// at the step cap; the output list keeps the others in their input order.
     pub left_out: Vec<usize>,
-    /// Whether every remaining body was at rest when the simulation stopped (false: the step cap).
+    /// Whether every remaining body was at rest when the simulation stopped (false: the step cap;
+    /// the scene is still valid, every object inside and none pressed in too deep). Seen in about
+    /// 1 of 30 five-object scenes: a bottle standing on its base keeps rocking a few degrees in
+    /// rapier whatever the damping, restitution, friction or contact stiffness.
     pub settled: bool,
 }
 

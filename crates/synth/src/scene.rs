@@ -1,6 +1,6 @@
 //! What a scene is: the bin, the objects with their shapes, poses and materials, the lights and the camera.
 //!
-//! A [`Scene`] is fully determined by `(seed, image index)` and the [`SceneConfig`]: every random choice
+//! A [`Scene`] is fully determined by `(seed, image index)` and the [`crate::sample::SceneConfig`]: every random choice
 //! (bin size, object dimensions, drop poses, materials, lights, camera) is made while sampling it, so the
 //! renderer and the annotator are pure functions of the scene.
 //!
