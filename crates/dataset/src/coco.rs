@@ -3,7 +3,7 @@
 //!
 //! Checks made by [`load_dataset`], each failing with the file and the image or annotation id:
 //! malformed JSON (with line and column), duplicate image, annotation or category ids, an annotation whose
-//! `category_id` or `image_id` is unknown, an image file missing under `DIR/images/`, a `rotation` whose
+//! `category_id` or `image_id` is unknown, a missing image file, a `rotation` whose
 //! length differs from 1 by more than [`ROTATION_NORM_TOLERANCE`], a `visibility` outside [0, 1], a `bbox`
 //! with negative size or outside the image by more than [`BBOX_TOLERANCE_PX`], and non-finite numbers.
 
@@ -43,7 +43,9 @@ pub struct Camera {
 pub struct ImageInfo {
     /// COCO image id.
     pub id: u64,
-    /// Path relative to `DIR/images/` (COCO convention), e.g. `000000.png`.
+    /// RGB file, relative to `DIR` as the generator writes it (`images/000000.png`, like `depth_file`);
+    /// a name not found there is looked up under `DIR/images/` (plain COCO's convention), see
+    /// [`resolve_image_path`].
     pub file_name: String,
     /// Width in pixels.
     pub width: u32,
@@ -228,14 +230,25 @@ impl Dataset {
             .unwrap_or_default()
     }
 
-    /// Absolute path of an image's RGB file: `DIR/images/<file_name>`.
+    /// Path of an image's RGB file (see [`resolve_image_path`]).
     pub fn image_path(&self, image: &ImageInfo) -> PathBuf {
-        self.root.join("images").join(&image.file_name)
+        resolve_image_path(&self.root, &image.file_name)
     }
 
     /// Largest category id (the model's `num_classes` is this + 1 for ids used as class indices).
     pub fn max_category_id(&self) -> u64 {
         self.file.categories.iter().map(|c| c.id).max().unwrap_or(0)
+    }
+}
+
+/// Where an image's `file_name` points: `dir/<file_name>` when that file exists (the generator's
+/// `images/000000.png`), else `dir/images/<file_name>` (plain COCO names such as `000000.png`).
+pub fn resolve_image_path(dir: &Path, file_name: &str) -> PathBuf {
+    let direct = dir.join(file_name);
+    if direct.is_file() {
+        direct
+    } else {
+        dir.join("images").join(file_name)
     }
 }
 
@@ -289,7 +302,7 @@ fn validate(dir: &Path, path: &Path, file: &CocoFile) -> Result<(), DatasetError
                 image.width, image.height
             )));
         }
-        let image_file = dir.join("images").join(&image.file_name);
+        let image_file = resolve_image_path(dir, &image.file_name);
         if !image_file.is_file() {
             return Err(image_error(format!(
                 "image file {} not found",
@@ -435,6 +448,13 @@ mod tests {
         assert_eq!(image.camera.expect("camera").depth_scale, 0.1);
         assert_eq!(image.num_objects, Some(2));
         assert_eq!(data.image_path(image), dir.path().join("images/000000.png"));
+        // the generator's names are relative to the dataset folder
+        let mut value = valid();
+        value["images"][1]["file_name"] = json!("images/000001.png");
+        let dir = write(&value);
+        let data = load_dataset(dir.path()).expect("folder-relative name");
+        let image = data.image(2).expect("image 2");
+        assert_eq!(data.image_path(image), dir.path().join("images/000001.png"));
         assert_eq!(data.max_category_id(), 3);
     }
 
