@@ -14,6 +14,7 @@ use serde::Serialize;
 
 use crate::commands::forward::{load_for_inference, resize_of, write_atomic};
 use crate::device::DeviceArg;
+use crate::draw;
 
 /// Arguments of `detr-pose predict`.
 #[derive(clap::Args, Debug)]
@@ -193,18 +194,25 @@ fn colour(category_id: usize) -> [u8; 3] {
     }
 }
 
+/// Image pixels per font pixel of the overlay labels: 8x8 glyphs on small images, 16x16 from
+/// 480 pixels wide.
+fn label_scale(image: &RgbImage) -> u32 {
+    if image.width() >= 480 { 2 } else { 1 }
+}
+
 /// The overlay: for each detection its box, an arrow through the box centre along the predicted
 /// direction (tail to head = the vector's sense; for bottles base -> neck) reaching 80 % of the way
-/// to the box edge, and a label `name score v visibility` above the box.
+/// to the box edge, and a label `name score v visibility` on a strip of the box colour above it.
 pub fn overlay(image: &RgbImage, detections: &[Detection]) -> RgbImage {
     let mut canvas = image.clone();
+    // Drawn last-first, so the first to pick ends on top.
     for detection in detections.iter().rev() {
-        // Drawn last-first, so the first to pick ends on top.
         let rgb = colour(detection.category_id);
         let [x0, y0, x1, y1] = detection.bbox_xyxy_px;
-        raster::rectangle(&mut canvas, [x0, y0, x1, y1], rgb, 2);
+        draw::rectangle(&mut canvas, detection.bbox_xywh_px, 2, rgb);
         if let Some([dx, dy]) = detection.rotation {
             let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+            // Distance from the centre to the box edge along (dx, dy).
             let half = |extent: f32, component: f32| {
                 if component.abs() < 1e-6 {
                     f32::INFINITY
@@ -216,166 +224,38 @@ pub fn overlay(image: &RgbImage, detections: &[Detection]) -> RgbImage {
             if reach.is_finite() && reach > 1.0 {
                 let tail = [cx - dx * reach, cy - dy * reach];
                 let head = [cx + dx * reach, cy + dy * reach];
-                raster::arrow(&mut canvas, tail, head, rgb, 2);
+                let barb = (0.3 * reach).clamp(4.0, 16.0);
+                draw::arrow(&mut canvas, tail, head, 2.0, barb, rgb);
             }
         }
-        let mut label = format!(
+        let mut text = format!(
             "{} {:.2}",
             category_name(detection.category_id),
             detection.score
         );
         if let Some(visibility) = detection.visibility {
-            label.push_str(&format!(" v{visibility:.2}"));
+            text.push_str(&format!(" v{visibility:.2}"));
         }
-        raster::label(&mut canvas, [x0, y0], &label, rgb);
+        label(&mut canvas, [x0, y0], &text, rgb);
     }
     canvas
 }
 
-/// The few raster primitives the overlay needs (thick lines, rectangles, arrows, a 5x7 bitmap label).
-/// TODO: use S2's crates/cli/src/draw.rs once it lands, and drop this module.
-mod raster {
-    use detr_pose_dataset::image::RgbImage;
-
-    /// Sets the pixels within `half_width` of (x, y) (a square stamp), clipped to the image.
-    fn stamp(canvas: &mut RgbImage, x: f32, y: f32, half_width: i64, rgb: [u8; 3]) {
-        let (cx, cy) = (x.round() as i64, y.round() as i64);
-        for py in cy - half_width..=cy + half_width {
-            for px in cx - half_width..=cx + half_width {
-                if px >= 0
-                    && py >= 0
-                    && (px as u32) < canvas.width()
-                    && (py as u32) < canvas.height()
-                {
-                    canvas.put_pixel(px as u32, py as u32, image::Rgb(rgb));
-                }
-            }
+/// `text` in white on a strip of `background` whose bottom-left corner is `at` (a box's top-left),
+/// moved inside the image where it would leave it.
+fn label(canvas: &mut RgbImage, at: [f32; 2], text: &str, background: [u8; 3]) {
+    let scale = label_scale(canvas);
+    let pad = i64::from(scale);
+    let width = i64::from(draw::text_width(text, scale)) + 2 * pad;
+    let height = 8 * i64::from(scale) + 2 * pad;
+    let x0 = (at[0].round() as i64).clamp(0, (i64::from(canvas.width()) - width).max(0));
+    let y0 = (at[1].round() as i64 - height).clamp(0, (i64::from(canvas.height()) - height).max(0));
+    for y in y0..y0 + height {
+        for x in x0..x0 + width {
+            draw::put(canvas, x, y, background);
         }
     }
-
-    /// A line `thickness` pixels wide from `a` to `b` (pixel coordinates, x right, y down).
-    pub fn line(canvas: &mut RgbImage, a: [f32; 2], b: [f32; 2], rgb: [u8; 3], thickness: u32) {
-        let half_width = i64::from(thickness / 2);
-        let steps = (b[0] - a[0]).abs().max((b[1] - a[1]).abs()).ceil().max(1.0);
-        // Guard against absurd coordinates from an untrained model.
-        let steps = steps.min(100_000.0) as usize;
-        for i in 0..=steps {
-            let t = i as f32 / steps as f32;
-            let x = a[0] + (b[0] - a[0]) * t;
-            let y = a[1] + (b[1] - a[1]) * t;
-            stamp(canvas, x, y, half_width, rgb);
-        }
-    }
-
-    /// The outline of the box `[x0, y0, x1, y1]`.
-    pub fn rectangle(canvas: &mut RgbImage, b: [f32; 4], rgb: [u8; 3], thickness: u32) {
-        let [x0, y0, x1, y1] = b;
-        line(canvas, [x0, y0], [x1, y0], rgb, thickness);
-        line(canvas, [x1, y0], [x1, y1], rgb, thickness);
-        line(canvas, [x1, y1], [x0, y1], rgb, thickness);
-        line(canvas, [x0, y1], [x0, y0], rgb, thickness);
-    }
-
-    /// A line from `tail` to `head` with two barbs at the head, each 30 degrees off the shaft.
-    pub fn arrow(
-        canvas: &mut RgbImage,
-        tail: [f32; 2],
-        head: [f32; 2],
-        rgb: [u8; 3],
-        thickness: u32,
-    ) {
-        line(canvas, tail, head, rgb, thickness);
-        let (dx, dy) = (head[0] - tail[0], head[1] - tail[1]);
-        let length = (dx * dx + dy * dy).sqrt();
-        if length < 1.0 {
-            return;
-        }
-        let barb = (0.3 * length).clamp(4.0, 16.0);
-        let (ux, uy) = (dx / length, dy / length);
-        let (sin, cos) = 30f32.to_radians().sin_cos();
-        for side in [-1.0, 1.0] {
-            // The shaft's reverse direction rotated by +-30 degrees.
-            let bx = -ux * cos + side * uy * sin;
-            let by = -uy * cos - side * ux * sin;
-            line(
-                canvas,
-                head,
-                [head[0] + bx * barb, head[1] + by * barb],
-                rgb,
-                thickness,
-            );
-        }
-    }
-
-    /// 5x7 glyphs, one row per byte (bit 4 = leftmost column), for the label alphabet.
-    fn glyph(c: char) -> [u8; 7] {
-        match c {
-            '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-            '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-            '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-            '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-            '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-            '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-            '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-            '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-            '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-            '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-            '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-            'a' => [0x00, 0x00, 0x0E, 0x01, 0x0F, 0x11, 0x0F],
-            'b' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x1E],
-            'c' => [0x00, 0x00, 0x0E, 0x10, 0x10, 0x11, 0x0E],
-            'e' => [0x00, 0x00, 0x0E, 0x11, 0x1F, 0x10, 0x0E],
-            'l' => [0x0C, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
-            'n' => [0x00, 0x00, 0x16, 0x19, 0x11, 0x11, 0x11],
-            'o' => [0x00, 0x00, 0x0E, 0x11, 0x11, 0x11, 0x0E],
-            's' => [0x00, 0x00, 0x0E, 0x10, 0x0E, 0x01, 0x1E],
-            't' => [0x08, 0x08, 0x1C, 0x08, 0x08, 0x09, 0x06],
-            'v' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x0A, 0x04],
-            'x' => [0x00, 0x00, 0x11, 0x0A, 0x04, 0x0A, 0x11],
-            ' ' => [0; 7],
-            // Anything else: a filled block, visibly "unknown".
-            _ => [0x1F; 7],
-        }
-    }
-
-    /// `text` in 5x7 glyphs scaled 2x, white on a `background` strip whose bottom-left is at `at`
-    /// (the box's top-left corner), moved inside the image where it would leave it.
-    pub fn label(canvas: &mut RgbImage, at: [f32; 2], text: &str, background: [u8; 3]) {
-        const SCALE: i64 = 2;
-        let width = text.chars().count() as i64 * 6 * SCALE + SCALE;
-        let height = 9 * SCALE;
-        let max_x = (i64::from(canvas.width()) - width).max(0);
-        let x0 = (at[0].round() as i64).clamp(0, max_x);
-        let y0 =
-            (at[1].round() as i64 - height).clamp(0, (i64::from(canvas.height()) - height).max(0));
-        let mut put = |x: i64, y: i64, rgb: [u8; 3]| {
-            if x >= 0 && y >= 0 && (x as u32) < canvas.width() && (y as u32) < canvas.height() {
-                canvas.put_pixel(x as u32, y as u32, image::Rgb(rgb));
-            }
-        };
-        for y in 0..height {
-            for x in 0..width {
-                put(x0 + x, y0 + y, background);
-            }
-        }
-        for (i, c) in text.chars().enumerate() {
-            let rows = glyph(c);
-            for (row, bits) in rows.iter().enumerate() {
-                for column in 0..5 {
-                    if bits & (0x10 >> column) == 0 {
-                        continue;
-                    }
-                    for sy in 0..SCALE {
-                        for sx in 0..SCALE {
-                            let x = x0 + SCALE + (i as i64 * 6 + column) * SCALE + sx;
-                            let y = y0 + SCALE + row as i64 * SCALE + sy;
-                            put(x, y, [255, 255, 255]);
-                        }
-                    }
-                }
-            }
-        }
-    }
+    draw::text(canvas, x0 + pad, y0 + pad, text, scale, [255, 255, 255]);
 }
 
 #[cfg(test)]
