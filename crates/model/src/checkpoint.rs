@@ -38,7 +38,10 @@ pub fn save_checkpoint(
     }
     let io = |p: &Path| {
         let p = p.to_path_buf();
-        move |source| ModelError::Io { path: p, source }
+        move |source| ModelError::Io {
+            path: p,
+            error: source,
+        }
     };
     let mut stored: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     for tensor in model.collect(None, None, false) {
@@ -70,7 +73,7 @@ pub fn save_checkpoint(
         })?;
     let json = serde_json::to_string(config).map_err(|source| ModelError::Config {
         path: path.to_path_buf(),
-        source,
+        error: source,
     })?;
     let metadata = HashMap::from([
         (FORMAT_KEY.to_string(), FORMAT.to_string()),
@@ -92,7 +95,7 @@ pub fn save_checkpoint(
 pub fn is_own_checkpoint(path: &Path) -> Result<bool, ModelError> {
     let io = |source| ModelError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     };
     let mut file = std::fs::File::open(path).map_err(io)?;
     let mut len = [0u8; 8];
@@ -137,7 +140,7 @@ pub fn read_checkpoint(path: &Path) -> Result<(Source, DetrPoseConfig), ModelErr
     let config: DetrPoseConfig =
         serde_json::from_str(json).map_err(|source| ModelError::Config {
             path: path.to_path_buf(),
-            source,
+            error: source,
         })?;
     Ok((source, config))
 }

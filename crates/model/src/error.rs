@@ -8,13 +8,12 @@ use std::path::PathBuf;
 #[non_exhaustive]
 pub enum ModelError {
     /// The file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (in the message, not chained, so it prints once).
+        error: std::io::Error,
     },
     /// The file is none of the checkpoint kinds (or is corrupt / truncated).
     #[error("{path}: not a checkpoint: {reason}")]
@@ -65,13 +64,12 @@ pub enum ModelError {
         reason: String,
     },
     /// The config stored in (or beside) the checkpoint is not valid JSON for [`crate::config::DetrPoseConfig`].
-    #[error("{path}: bad config: {source}")]
+    #[error("{path}: bad config: {error}")]
     Config {
         /// The file.
         path: PathBuf,
-        /// The JSON error.
-        #[source]
-        source: serde_json::Error,
+        /// The JSON error (in the message, not chained, so it prints once).
+        error: serde_json::Error,
     },
     /// A model whose batch norms were folded into the convolutions cannot be saved as a checkpoint.
     #[error("{path}: cannot save a model whose batch norms are folded (inference-only)")]

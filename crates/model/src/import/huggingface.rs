@@ -47,14 +47,14 @@ fn read_heads(config_path: &PathBuf) -> Result<Option<usize>, ModelError> {
         Err(source) => {
             return Err(ModelError::Io {
                 path: config_path.clone(),
-                source,
+                error: source,
             });
         }
     };
     let json: serde_json::Value =
         serde_json::from_str(&text).map_err(|source| ModelError::Config {
             path: config_path.clone(),
-            source,
+            error: source,
         })?;
     let get = |k: &str| json.get(k).and_then(|v| v.as_u64()).map(|v| v as usize);
     let (encoder, decoder) = (
@@ -83,7 +83,7 @@ pub fn read_safetensors_with_metadata(
 ) -> Result<(Source, HashMap<String, String>), ModelError> {
     let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     })?;
     let file = SafeTensors::deserialize(&bytes).map_err(|e| ModelError::NotACheckpoint {
         path: path.to_path_buf(),

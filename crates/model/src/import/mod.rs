@@ -161,7 +161,7 @@ pub(crate) fn floats_from_bytes(bytes: &[u8], dtype: DType) -> Option<Vec<f32>> 
 pub fn sniff(path: &Path) -> Result<CheckpointKind, ModelError> {
     let io = |source| ModelError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     };
     if path.is_dir() {
         return Ok(CheckpointKind::HuggingFaceFolder);
