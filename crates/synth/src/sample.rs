@@ -573,6 +573,25 @@ mod tests {
     }
 
     #[test]
+    fn bins_stay_within_their_ranges() {
+        let mut textured = 0;
+        for index in 0..200 {
+            let bin = sample_bin(&mut scene_rng(13, index, STREAM_LAYOUT));
+            assert!((0.30..=0.40).contains(&bin.half_x), "{bin:?}");
+            assert!((0.22..=0.30).contains(&bin.half_y), "{bin:?}");
+            assert!((0.15..=0.25).contains(&bin.wall_height), "{bin:?}");
+            assert!((0.01..=0.02).contains(&bin.wall_thickness), "{bin:?}");
+            assert!(bin.material.albedo.iter().all(|c| (0.0..=1.0).contains(c)));
+            if bin.texture_cell > 0.0 {
+                assert!((0.02..=0.08).contains(&bin.texture_cell));
+                textured += 1;
+            }
+        }
+        // About 60 % of bins have a checker floor.
+        assert!((90..=150).contains(&textured), "{textured} of 200");
+    }
+
+    #[test]
     fn camera_tilt_is_within_25_degrees_and_sees_the_bin() {
         let mut tilts = Vec::new();
         for index in 0..200 {
