@@ -12,23 +12,10 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-/// How a class's long-axis vector may be compared (DESIGN.md: category `symmetry`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Symmetry {
-    /// The sign matters (bottles: base -> neck).
-    #[default]
-    None,
-    /// v and -v are the same direction (cans, boxes).
-    Flip,
-}
-
-impl Symmetry {
-    /// True for [`Symmetry::Flip`].
-    pub fn is_flip(self) -> bool {
-        self == Symmetry::Flip
-    }
-}
+/// How a class's long-axis vector may be compared (DESIGN.md: category `symmetry`); the dataset
+/// reader's type, re-exported so there is one definition. The functions here take `flip: bool`
+/// (`symmetry == Symmetry::Flip`).
+pub use detr_pose_dataset::coco::Symmetry;
 
 /// Which distance the matcher's rotation cost uses between the predicted and the true vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
