@@ -6,7 +6,8 @@
 //! shrinking (antialiasing, what torchvision's `antialias=True` default reproduces on tensors), computed
 //! in 8-bit fixed point (22 fractional bits), horizontal pass first, rounded to `u8` after each pass.
 //! [`resize_bilinear`] implements exactly that, so its output bytes equal Pillow's (checked against a
-//! Pillow-made fixture in the tests). Sizes follow DETR's `get_size_with_aspect_ratio`
+//! Pillow-made fixture in the tests). PNG decoding is lossless and so identical to PIL's; JPEG is
+//! decoded by `zune-jpeg`, which may differ from PIL's libjpeg by a level or two per pixel. Sizes follow DETR's `get_size_with_aspect_ratio`
 //! ([`resized_size`]). Normalisation is `ToTensor` then `Normalize` in `f32`, channel-major (CHW).
 
 use std::path::Path;
@@ -407,6 +408,23 @@ mod tests {
         let err = load_rgb(&corrupt).unwrap_err();
         assert!(matches!(err, DatasetError::Decode { .. }));
         assert!(err.to_string().contains("corrupt.png"));
+    }
+
+    #[test]
+    fn jpeg_files_load_as_rgb() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("flat.jpg");
+        RgbImage::from_pixel(24, 16, ::image::Rgb([200, 100, 50]))
+            .save(&path)
+            .unwrap();
+        let rgb = load_rgb(&path).unwrap();
+        assert_eq!(rgb.dimensions(), (24, 16));
+        // Lossy, but a flat colour survives within a few levels.
+        for pixel in rgb.pixels() {
+            for (got, want) in pixel.0.iter().zip([200u8, 100, 50]) {
+                assert!(got.abs_diff(want) <= 4, "{:?}", pixel.0);
+            }
+        }
     }
 
     #[test]
