@@ -63,21 +63,28 @@ fn main() {
         let mask =
             Tensor::<3, Bool>::from_data(TensorData::new(vec![false; h * w], [1, h, w]), &device);
         let mut times = Vec::new();
+        let mut backbone_times = Vec::new();
         for it in 0..=iters {
             let start = Instant::now();
             let out = model.forward(images.clone(), mask.clone());
             // Reading a value back forces the whole graph to run.
             let _: f32 = out.logits.sum().into_scalar();
             let seconds = start.elapsed().as_secs_f64();
+            let start = Instant::now();
+            let _: f32 = model.backbone.forward(images.clone()).sum().into_scalar();
+            let backbone = start.elapsed().as_secs_f64();
             if it > 0 {
                 times.push(seconds);
+                backbone_times.push(backbone);
             }
         }
         times.sort_by(|a, b| a.total_cmp(b));
+        backbone_times.sort_by(|a, b| a.total_cmp(b));
         let median = times[times.len() / 2];
         println!(
-            "RESULT burn-flex {h}x{w} s_per_img={median:.4} min={:.4} runs={}",
+            "RESULT burn-flex {h}x{w} s_per_img={median:.4} min={:.4} backbone={:.4} runs={}",
             times[0],
+            backbone_times[backbone_times.len() / 2],
             times.len()
         );
     }
