@@ -91,6 +91,8 @@ where
         .configure_mesh()
         .x_desc(&figure.x_label)
         .y_desc("mean angle error (deg)")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
         .label_style((FAMILY, 14))
         .axis_desc_style((FAMILY, 16))
         .draw()
