@@ -191,7 +191,8 @@ pub fn sniff(path: &Path) -> Result<CheckpointKind, ModelError> {
 
 /// Loads any checkpoint kind (see [`sniff`]), building the architecture the file implies, adjusted
 /// by `request` (fresh class head / pose heads as the fine-tuning rules say). Returns the model on
-/// `device`, its config and what was loaded.
+/// `device`, its config and what was loaded. Seeds `device` with `request.seed` before building, so
+/// the fresh parts are reproducible.
 pub fn load_model(
     path: &Path,
     request: &LoadRequest,
