@@ -76,9 +76,10 @@ pub struct DropConfig {
     /// Solver iterations per step. Default 8, twice rapier's: with fewer, deep piles press into each
     /// other more (more re-drops); more cost time for little gain.
     pub solver_iterations: usize,
-    /// Natural frequency of contacts between objects, Hz (contacts with the bin get twice it).
-    /// Default 60, twice rapier's: softer contacts let the pile's weight press objects millimetres
-    /// into each other; stiffer ones (100 Hz and up) jitter and take longer to come to rest.
+    /// Natural frequency of contacts, Hz, objects with each other and with the bin alike. Default
+    /// 60, twice rapier's 30: softer contacts let the pile's weight press objects millimetres into
+    /// each other. Rapier's default doubles it for contacts with fixed bodies, but 120 Hz at a
+    /// 60 Hz step with 8 iterations keeps a standing bottle rocking on its base for ever.
     pub contact_hz: f32,
     /// Deepest penetration (metres) a settled object may have into a neighbour or the bin, on the
     /// true geometry; a deeper one is dropped again like an object outside the bin. Default 0.003.
@@ -545,7 +546,7 @@ impl<'a> Dropping<'a> {
         };
         let contacts = &mut world.integration_parameters;
         contacts.contact_softness.natural_frequency = config.contact_hz;
-        contacts.static_contact_softness.natural_frequency = 2.0 * config.contact_hz;
+        contacts.static_contact_softness.natural_frequency = config.contact_hz;
         contacts.contact_softness.damping_ratio = config.contact_damping_ratio;
         contacts.static_contact_softness.damping_ratio = config.contact_damping_ratio;
         let bin_body = world.insert_body(RigidBodyBuilder::fixed());
