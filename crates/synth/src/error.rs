@@ -16,11 +16,11 @@ pub enum SynthError {
         problem: String,
     },
     /// Reading or writing a file failed.
-    #[error("{path}: {source}")]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file or folder.
         path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
+        /// The underlying error (shown in the message, not chained, so `{:#}` prints it once).
+        error: std::io::Error,
     },
 }

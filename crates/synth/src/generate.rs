@@ -214,16 +214,16 @@ pub struct GenerateReport {
 }
 
 fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
-    move |source| SynthError::Io {
+    move |error| SynthError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     }
 }
 
 fn invalid_file(path: &Path, problem: impl std::fmt::Display) -> SynthError {
     SynthError::Io {
         path: path.to_path_buf(),
-        source: std::io::Error::new(std::io::ErrorKind::InvalidData, problem.to_string()),
+        error: std::io::Error::new(std::io::ErrorKind::InvalidData, problem.to_string()),
     }
 }
 
@@ -390,13 +390,13 @@ fn prepare_output(out: &Path, job: &JobFile) -> Result<bool, SynthError> {
     let probe = out.join(".detr-pose-write-test");
     let probed = fs::File::create(&probe).and_then(|mut f| f.write_all(b"ok"));
     let _ = fs::remove_file(&probe);
-    if let Err(source) = probed {
+    if let Err(error) = probed {
         if created {
             let _ = fs::remove_dir(out);
         }
         return Err(SynthError::Io {
             path: out.to_path_buf(),
-            source,
+            error,
         });
     }
     let job_path = out.join("generate.json");
