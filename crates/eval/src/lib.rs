@@ -21,5 +21,7 @@ pub mod training_curve;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
 pub use error::EvalError;
-pub use predictions::{Detection, read_predictions, write_predictions};
+pub use predictions::{
+    Detection, RawOutputs, detections_from_raw, read_predictions, write_predictions,
+};
 pub use report::{EvalSettings, Metrics, ReportFiles, evaluate, read_metrics, write_report};

@@ -156,6 +156,78 @@ pub fn validate_detections(
     Ok(())
 }
 
+/// One image's raw network outputs, row-major `f32` as `detr-pose forward` writes them.
+#[derive(Debug, Clone, Copy)]
+pub struct RawOutputs<'a> {
+    /// `[queries, num_classes + 1]` class logits, last = no object.
+    pub logits: &'a [f32],
+    /// `[queries, 4]` boxes (cx, cy, w, h) normalised to [0, 1] by the unpadded image size.
+    pub boxes: &'a [f32],
+    /// `[queries, 2]` raw rotation vectors (image axes), when the model has the head.
+    pub rotation: Option<&'a [f32]>,
+    /// `[queries]` (or `[queries, 1]`) visibility in [0, 1], when the model has the head.
+    pub visibility: Option<&'a [f32]>,
+}
+
+/// Every query of one image as a [`Detection`] (what `eval --weights` scores): `probs` = softmax of the
+/// logits, `category_id` = the most probable class other than no-object (class index = category id),
+/// `score` = its probability, `bbox` = the box scaled to `width` x `height` pixels, `rotation` as given
+/// (`[1, 0]` without the head), `visibility` as given. Panics when the slices disagree on `queries`
+/// (the caller's shapes are the model's own).
+pub fn detections_from_raw(
+    image_id: u64,
+    width: u32,
+    height: u32,
+    raw: &RawOutputs<'_>,
+) -> Vec<Detection> {
+    let queries = raw.boxes.len() / 4;
+    assert_eq!(raw.boxes.len(), queries * 4, "boxes must be [queries, 4]");
+    let classes = raw.logits.len().checked_div(queries).unwrap_or(0);
+    assert_eq!(
+        raw.logits.len(),
+        queries * classes,
+        "logits must be [queries, classes + 1]"
+    );
+    assert!(
+        queries == 0 || classes >= 2,
+        "logits need a class and the no-object column"
+    );
+    let (w, h) = (f64::from(width), f64::from(height));
+    (0..queries)
+        .map(|q| {
+            let logits = &raw.logits[q * classes..(q + 1) * classes];
+            let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let exp: Vec<f64> = logits.iter().map(|&l| f64::from(l - max).exp()).collect();
+            let total: f64 = exp.iter().sum();
+            let probs: Vec<f64> = exp.iter().map(|e| e / total).collect();
+            let (category, score) = probs[..classes - 1].iter().enumerate().fold(
+                (0, f64::NEG_INFINITY),
+                |best, (c, &p)| {
+                    if p > best.1 { (c, p) } else { best }
+                },
+            );
+            let b = &raw.boxes[q * 4..q * 4 + 4];
+            let (cx, cy, bw, bh) = (
+                f64::from(b[0]) * w,
+                f64::from(b[1]) * h,
+                f64::from(b[2]) * w,
+                f64::from(b[3]) * h,
+            );
+            Detection {
+                image_id,
+                category_id: category as u64,
+                bbox: [cx - bw / 2.0, cy - bh / 2.0, bw, bh],
+                score,
+                rotation: raw.rotation.map_or([1.0, 0.0], |r| {
+                    [f64::from(r[q * 2]), f64::from(r[q * 2 + 1])]
+                }),
+                visibility: raw.visibility.map(|v| f64::from(v[q])),
+                probs: Some(probs),
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -228,5 +300,42 @@ mod tests {
             .expect_err("no rotation")
             .to_string();
         assert!(message.contains("missing field `rotation`"), "{message}");
+    }
+
+    #[test]
+    fn raw_outputs_become_one_detection_per_query() {
+        // two queries, classes 0..=3 + no object; query 0 is a can, query 1 mostly no object
+        #[rustfmt::skip]
+        let logits = [
+            0.0, 0.0, 2.0f32.ln() + 1.0, 1.0, 0.0,
+            0.0, 0.0, 0.0, 1.0, 3.0,
+        ];
+        let boxes = [0.5, 0.25, 0.2, 0.1, 0.1, 0.1, 0.05, 0.05];
+        let rotation = [0.0, -2.0, 1.0, 1.0];
+        let visibility = [0.7, 0.2];
+        let raw = RawOutputs {
+            logits: &logits,
+            boxes: &boxes,
+            rotation: Some(&rotation),
+            visibility: Some(&visibility),
+        };
+        let dets = detections_from_raw(5, 200, 100, &raw);
+        assert_eq!(dets.len(), 2);
+        let can = &dets[0];
+        assert_eq!((can.image_id, can.category_id), (5, 2));
+        // exp: 1, 1, 2e, e, 1 -> p(can) = 2e / (3 + 3e)
+        let e = std::f64::consts::E;
+        assert!((can.score - 2.0 * e / (3.0 + 3.0 * e)).abs() < 1e-6);
+        let probs = can.probs.as_ref().expect("probs");
+        assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        for (got, want) in can.bbox.iter().zip([80.0, 20.0, 40.0, 10.0]) {
+            assert!((got - want).abs() < 1e-4, "{:?}", can.bbox);
+        }
+        assert_eq!(can.rotation, [0.0, -2.0]);
+        assert!((can.visibility.expect("visibility") - 0.7).abs() < 1e-6);
+        assert_eq!(
+            dets[1].category_id, 3,
+            "argmax excludes the no-object column"
+        );
     }
 }
