@@ -138,7 +138,10 @@ pub enum SampleRadius {
     Millimetres(f64),
 }
 
-/// Settings of the estimator; `Default` gives the measured defaults (see the README).
+/// Settings of the estimator. `Default`: a 15 mm radius (at most half the box's shorter half-side), at
+/// most 400 points, RANSAC with 64 hypotheses and a 5 mm band; chosen on generated data (20 images,
+/// seed 11) against 10/20 mm and 3/8 mm bands and the trimmed refit: the best balance of clean and
+/// `--depth-noise` axis errors (README: stage 2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose3dConfig {
     /// Sampling radius around the box centre.
@@ -160,6 +163,10 @@ pub struct Pose3dConfig {
     pub direction_step_px: f64,
     /// Smallest |cos| between a viewing ray and the plane normal for the ray to be intersected.
     pub min_ray_cos: f64,
+    /// Smallest |cos| between the plane normal and the line of sight through the centre: planes seen
+    /// closer to edge-on (default 80 degrees, where the generator's sensor model drops surfaces) are
+    /// rejected as RANSAC hypotheses and, as a final fit, are [`PoseStatus::DegeneratePoints`].
+    pub min_view_cos: f64,
     /// Class priors by category id.
     pub classes: Vec<ClassPrior>,
 }
@@ -167,7 +174,7 @@ pub struct Pose3dConfig {
 impl Default for Pose3dConfig {
     fn default() -> Self {
         Pose3dConfig {
-            radius: SampleRadius::Millimetres(10.0),
+            radius: SampleRadius::Millimetres(15.0),
             max_radius_box_fraction: 0.5,
             max_points: 400,
             min_points: 12,
@@ -175,11 +182,12 @@ impl Default for Pose3dConfig {
             min_spread_ratio: 0.05,
             robust: RobustFit::Ransac {
                 iterations: 64,
-                inlier_threshold: 3.0,
+                inlier_threshold: 5.0,
                 seed: 0,
             },
             direction_step_px: 10.0,
             min_ray_cos: 0.02,
+            min_view_cos: 0.17,
             classes: ClassPrior::dataset_defaults(),
         }
     }
@@ -202,7 +210,8 @@ pub enum PoseStatus {
     CentreOffImage,
     /// Fewer than `min_points` valid depth pixels around the centre.
     NoValidDepth,
-    /// The valid points are collinear or coincident (or not finite): no plane orientation.
+    /// The valid points are collinear or coincident (or not finite): no plane orientation; or the plane
+    /// is seen nearly edge-on (`min_view_cos`).
     DegeneratePoints,
     /// The robust fit kept fewer than `min_inliers` points.
     TooFewInliers,
@@ -354,6 +363,7 @@ pub fn estimate_pose(
         &config.robust,
         config.min_spread_ratio,
         config.min_inliers,
+        config.min_view_cos,
     ) {
         Ok(robust) => robust,
         Err(failure) => {
@@ -368,6 +378,17 @@ pub fn estimate_pose(
     let inliers = robust.inlier_count();
     let plane = robust.fit.plane.oriented_towards(&Vector3::zeros());
     let origin = Vector3::zeros();
+    let sight = camera.ray(cu, cv).normalize();
+    if plane.normal.dot(&sight).abs() < config.min_view_cos {
+        let mut result = ObjectPose::failed(
+            PoseStatus::DegeneratePoints,
+            symmetry,
+            radius_px,
+            points.len(),
+        );
+        result.inliers = inliers;
+        return result;
+    }
     let step = config.direction_step_px / direction_norm;
     let surface = plane.intersect_ray(&origin, &camera.ray(cu, cv), config.min_ray_cos);
     let along = plane.intersect_ray(
@@ -665,7 +686,9 @@ mod tests {
             };
         }
         let step = DepthImage::from_mm(width, height, step).expect("size");
+        // An 8 px disc holds about 200 points, half of them on each side.
         let strict = Pose3dConfig {
+            radius: SampleRadius::Pixels(8.0),
             min_inliers: 120,
             ..Pose3dConfig::default()
         };

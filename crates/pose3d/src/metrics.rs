@@ -124,6 +124,9 @@ pub struct EvalRecord {
     pub category_id: u32,
     /// True visibility in [0, 1], when known.
     pub visibility: Option<f64>,
+    /// True length of the projected long axis, pixels, when known (near 0: the axis points at the
+    /// camera, the 2-D direction is undefined and so is the lifted axis).
+    pub axis_px: Option<f64>,
     /// The estimator's status.
     pub status: PoseStatus,
     /// Errors (`status` Ok only).
@@ -234,6 +237,7 @@ mod tests {
         let ok = |axis_deg: f64, translation_mm: f64| EvalRecord {
             category_id: 1,
             visibility: Some(1.0),
+            axis_px: Some(50.0),
             status: PoseStatus::Ok,
             errors: Some(ObjectErrors {
                 axis_rad: axis_deg.to_radians(),
@@ -245,6 +249,7 @@ mod tests {
         let failed = EvalRecord {
             category_id: 2,
             visibility: Some(0.1),
+            axis_px: None,
             status: PoseStatus::NoValidDepth,
             errors: None,
             ms: 0.3,

@@ -172,12 +172,15 @@ impl RobustPlaneFit {
 }
 
 /// Fits a plane to `points` with the chosen robust method; fails with [`FitFailure::TooFewInliers`] when
-/// fewer than `min_inliers` points are kept.
+/// fewer than `min_inliers` points are kept. Points are seen from the origin (the camera): RANSAC skips
+/// hypotheses whose normal makes |cos| below `min_view_cos` with the line of sight to their first point
+/// (planes seen edge-on, which across a depth step can collect points of both sides; 0 disables).
 pub fn fit_plane_robust(
     points: &[Vector3<f64>],
     method: &RobustFit,
     min_spread_ratio: f64,
     min_inliers: usize,
+    min_view_cos: f64,
 ) -> Result<RobustPlaneFit, FitFailure> {
     let min_inliers = min_inliers.max(3);
     if points.len() < min_inliers {
@@ -197,7 +200,7 @@ pub fn fit_plane_robust(
             iterations,
             inlier_threshold,
             seed,
-            min_spread_ratio,
+            (min_spread_ratio, min_view_cos),
             min_inliers,
         )?,
         RobustFit::Trimmed {
@@ -224,7 +227,7 @@ fn ransac(
     iterations: usize,
     threshold: f64,
     seed: u64,
-    min_spread_ratio: f64,
+    (min_spread_ratio, min_view_cos): (f64, f64),
     min_inliers: usize,
 ) -> Result<RobustPlaneFit, FitFailure> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -241,7 +244,8 @@ fn ransac(
         let c = rng.random_range(0..points.len());
         let normal = (points[b] - points[a]).cross(&(points[c] - points[a]));
         let length = normal.norm();
-        if length <= 1e-12 {
+        let sight = points[a].norm();
+        if length <= 1e-12 || normal.dot(&points[a]).abs() < min_view_cos * length * sight {
             continue;
         }
         let plane = Plane {
@@ -427,7 +431,7 @@ mod tests {
             seed: 1,
         };
         assert_eq!(
-            fit_plane_robust(&line, &ransac, 0.05, 10).map(|_| ()),
+            fit_plane_robust(&line, &ransac, 0.05, 10, 0.0).map(|_| ()),
             Err(FitFailure::Degenerate)
         );
         let mut bad = line.clone();
@@ -457,7 +461,7 @@ mod tests {
             inlier_threshold: 2.0,
             seed: 3,
         };
-        let robust = fit_plane_robust(&points, &method, 0.05, 20).expect("a robust plane");
+        let robust = fit_plane_robust(&points, &method, 0.05, 20, 0.0).expect("a robust plane");
         let oriented = robust.fit.plane.oriented_towards(&Vector3::zeros());
         assert!(
             angle_deg(&oriented.normal, &normal) < 0.5,
@@ -491,7 +495,7 @@ mod tests {
             k_sigma: 2.5,
             min_threshold: 1.0,
         };
-        let robust = fit_plane_robust(&points, &method, 0.05, 20).expect("a robust plane");
+        let robust = fit_plane_robust(&points, &method, 0.05, 20, 0.0).expect("a robust plane");
         let oriented = robust.fit.plane.oriented_towards(&Vector3::zeros());
         assert!(
             angle_deg(&oriented.normal, &normal) < 0.5,
@@ -512,12 +516,12 @@ mod tests {
             inlier_threshold: 1.0,
             seed: 11,
         };
-        let a = fit_plane_robust(&points, &method, 0.05, 10).expect("a plane");
-        let b = fit_plane_robust(&points, &method, 0.05, 10).expect("a plane");
+        let a = fit_plane_robust(&points, &method, 0.05, 10, 0.0).expect("a plane");
+        let b = fit_plane_robust(&points, &method, 0.05, 10, 0.0).expect("a plane");
         assert_eq!(a, b);
         assert_eq!(a.inlier_count(), 100);
         assert_eq!(
-            fit_plane_robust(&points, &method, 0.05, 101).map(|_| ()),
+            fit_plane_robust(&points, &method, 0.05, 101, 0.0).map(|_| ()),
             Err(FitFailure::TooFewPoints)
         );
     }

@@ -25,6 +25,7 @@ fn evaluate(scenes: u64, noise: Option<(f64, f64)>, config: &Pose3dConfig) -> Ve
             records.push(EvalRecord {
                 category_id: truth.detection.category_id,
                 visibility: Some(truth.visibility),
+                axis_px: None,
                 status: pose.status,
                 errors: pose.fit.map(|fit| object_errors(&fit, &truth.pose, prior)),
                 ms: 0.0,
@@ -66,7 +67,7 @@ fn exact_depth_with_true_sizes() {
         metrics.n_failed,
         metrics.n
     );
-    // Measured (10 scenes, 53 objects): axis 0.07 deg, normal 1.16 deg, translation 1.91 mm.
+    // Measured (10 scenes, 53 objects): axis 0.15 deg, normal 1.37 deg, translation 2.02 mm.
     assert!(metrics.axis_error_deg.expect("successes").median < 0.5);
     assert!(metrics.normal_error_deg.expect("successes").median < 3.0);
     assert!(metrics.translation_error_mm.expect("successes").median < 4.0);
@@ -85,7 +86,7 @@ fn noisy_depth_with_holes_degrades_gracefully() {
         noisy.n_failed,
         noisy.n
     );
-    // Measured (sigma 3 mm at 1 m, 10% holes): axis 1.35 deg, normal 3.08 deg, translation 1.93 mm.
+    // Measured (sigma 3 mm at 1 m, 10% holes): axis 1.10 deg, normal 2.41 deg, translation 2.05 mm.
     let axis = noisy.axis_error_deg.expect("successes").median;
     assert!(axis < 3.0, "axis median {axis}");
     assert!(noisy.normal_error_deg.expect("successes").median < 5.0);
