@@ -31,6 +31,11 @@ enum Command {
     Forward(commands::forward::Args),
     /// Detect objects with their planar pose: JSON and an overlay PNG per image.
     Predict(commands::predict::Args),
+    /// Stage 2: 6DoF pose of each detection from the depth image (plane fit + lifted direction).
+    Pose3d(commands::pose3d::Args),
+    /// Score stage 2 against ground-truth poses (ground-truth or predicted boxes and directions).
+    #[command(name = "pose3d-eval")]
+    Pose3dEval(commands::pose3d_eval::Args),
 }
 
 fn main() {
@@ -43,6 +48,8 @@ fn main() {
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Forward(args) => commands::forward::run(args),
         Command::Predict(args) => commands::predict::run(args),
+        Command::Pose3d(args) => commands::pose3d::run(args),
+        Command::Pose3dEval(args) => commands::pose3d_eval::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

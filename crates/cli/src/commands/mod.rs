@@ -6,4 +6,6 @@ pub mod eval;
 pub mod forward;
 pub mod generate;
 pub mod merge;
+pub mod pose3d;
+pub mod pose3d_eval;
 pub mod predict;
