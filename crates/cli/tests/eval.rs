@@ -1,10 +1,13 @@
 //! End-to-end tests of `detr-pose eval` and `detr-pose baseline pca`, each in a fresh folder with a
 //! hand-made dataset: three 160x120 PNG images with bright elongated rectangles (cans and boxes, whose
-//! direction has flip symmetry) on a dark background.
+//! direction has flip symmetry) on a dark background; `--weights` runs a tiny random checkpoint over it.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use burn::prelude::*;
+use detr_pose_model::checkpoint::save_checkpoint;
+use detr_pose_model::config::DetrPoseConfig;
 use serde_json::{Value, json};
 
 fn detr_pose(args: &[&str]) -> Output {
@@ -285,4 +288,62 @@ fn malformed_prediction_file_is_one_clear_line() {
         "{stderr}"
     );
     assert!(!report.exists(), "no partial report");
+}
+
+#[test]
+fn eval_runs_a_checkpoint_over_every_image() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    let annotations = make_dataset(&data);
+    let device = Device::flex();
+    device.seed(11);
+    let config = DetrPoseConfig::tiny();
+    let model = config.init(&device);
+    let weights = dir.path().join("tiny.safetensors");
+    save_checkpoint(&model, &config, &weights).expect("checkpoint saves");
+    let report = dir.path().join("report");
+    let out = detr_pose(&[
+        "eval",
+        "--weights",
+        path_str(&weights),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+        "--matcher",
+        "s4",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = metrics(&report);
+    // every object is matched to one of the queries
+    assert_eq!(m["n_matched"], json!(annotations.len()));
+    assert_eq!(m["label"], json!("tiny"));
+    assert_eq!(m["n_detections"], json!(3 * config.queries));
+    let detections: Value = serde_json::from_str(
+        &std::fs::read_to_string(report.join("detections.json")).expect("detections"),
+    )
+    .expect("json");
+    let first = &detections[0];
+    let probs = first["probs"].as_array().expect("probs per query");
+    assert_eq!(probs.len(), config.num_classes + 1);
+    let sum: f64 = probs.iter().map(|p| p.as_f64().expect("number")).sum();
+    assert!((sum - 1.0).abs() < 1e-6);
+    assert!(first["visibility"].as_f64().is_some() && first["rotation"].as_array().is_some());
+    // both flags at once is refused by the parser
+    let out = detr_pose(&[
+        "eval",
+        "--weights",
+        path_str(&weights),
+        "--predictions",
+        "x.json",
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+    ]);
+    assert!(!out.status.success());
 }

@@ -170,7 +170,8 @@ pub struct RawOutputs<'a> {
 }
 
 /// Every query of one image as a [`Detection`] (what `eval --weights` scores): `probs` = softmax of the
-/// logits, `category_id` = the most probable class other than no-object (class index = category id),
+/// logits, `category_id` = the most probable of `category_ids` (class index = category id, so DETR's
+/// unused index 0 and the no-object column never win),
 /// `score` = its probability, `bbox` = the box scaled to `width` x `height` pixels, `rotation` as given
 /// (`[1, 0]` without the head), `visibility` as given. Panics when the slices disagree on `queries`
 /// (the caller's shapes are the model's own).
@@ -179,6 +180,7 @@ pub fn detections_from_raw(
     width: u32,
     height: u32,
     raw: &RawOutputs<'_>,
+    category_ids: &[u64],
 ) -> Vec<Detection> {
     let queries = raw.boxes.len() / 4;
     assert_eq!(raw.boxes.len(), queries * 4, "boxes must be [queries, 4]");
@@ -200,12 +202,13 @@ pub fn detections_from_raw(
             let exp: Vec<f64> = logits.iter().map(|&l| f64::from(l - max).exp()).collect();
             let total: f64 = exp.iter().sum();
             let probs: Vec<f64> = exp.iter().map(|e| e / total).collect();
-            let (category, score) = probs[..classes - 1].iter().enumerate().fold(
-                (0, f64::NEG_INFINITY),
-                |best, (c, &p)| {
+            let (category, score) = category_ids
+                .iter()
+                .filter(|&&c| (c as usize) < classes - 1)
+                .map(|&c| (c, probs[c as usize]))
+                .fold((0, f64::NEG_INFINITY), |best, (c, p)| {
                     if p > best.1 { (c, p) } else { best }
-                },
-            );
+                });
             let b = &raw.boxes[q * 4..q * 4 + 4];
             let (cx, cy, bw, bh) = (
                 f64::from(b[0]) * w,
@@ -215,7 +218,7 @@ pub fn detections_from_raw(
             );
             Detection {
                 image_id,
-                category_id: category as u64,
+                category_id: category,
                 bbox: [cx - bw / 2.0, cy - bh / 2.0, bw, bh],
                 score,
                 rotation: raw.rotation.map_or([1.0, 0.0], |r| {
@@ -308,7 +311,7 @@ mod tests {
         #[rustfmt::skip]
         let logits = [
             0.0, 0.0, 2.0f32.ln() + 1.0, 1.0, 0.0,
-            0.0, 0.0, 0.0, 1.0, 3.0,
+            2.0, 0.0, 0.0, 1.0, 3.0,
         ];
         let boxes = [0.5, 0.25, 0.2, 0.1, 0.1, 0.1, 0.05, 0.05];
         let rotation = [0.0, -2.0, 1.0, 1.0];
@@ -319,7 +322,7 @@ mod tests {
             rotation: Some(&rotation),
             visibility: Some(&visibility),
         };
-        let dets = detections_from_raw(5, 200, 100, &raw);
+        let dets = detections_from_raw(5, 200, 100, &raw, &[1, 2, 3]);
         assert_eq!(dets.len(), 2);
         let can = &dets[0];
         assert_eq!((can.image_id, can.category_id), (5, 2));
@@ -335,7 +338,7 @@ mod tests {
         assert!((can.visibility.expect("visibility") - 0.7).abs() < 1e-6);
         assert_eq!(
             dets[1].category_id, 3,
-            "argmax excludes the no-object column"
+            "argmax over categories, never no-object"
         );
     }
 }

@@ -1,23 +1,41 @@
-//! `detr-pose eval`: scores a prediction file against a dataset and writes the report folder
-//! (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG); `--compare` draws other reports'
-//! curves in the same figures and rows in the same tables.
+//! `detr-pose eval`: scores a prediction file (`--predictions`) or a checkpoint run over the dataset's
+//! images (`--weights`: every query of every image, with its class distribution) against a dataset and
+//! writes the report folder (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG);
+//! `--compare` draws other reports' curves in the same figures and rows in the same tables.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::{Dataset, load_dataset};
+use detr_pose_dataset::image::{load_rgb, normalize_imagenet, resize_keep_aspect};
 use detr_pose_eval::predictions::Detection;
 use detr_pose_eval::{
-    EvalSettings, Metrics, evaluate, read_metrics, read_predictions, write_report,
+    EvalSettings, Metrics, RawOutputs, detections_from_raw, evaluate, read_metrics,
+    read_predictions, write_report,
 };
+use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
+use detr_pose_model::postprocess::RawPredictions;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::commands::forward::{load_for_inference, resize_of};
+use crate::device::DeviceArg;
 
 /// Arguments of `detr-pose eval`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Prediction file: COCO results plus `rotation`, optional `visibility` and `probs` per detection.
-    #[arg(long, value_name = "FILE")]
-    pub predictions: PathBuf,
+    #[arg(
+        long,
+        value_name = "FILE",
+        required_unless_present = "weights",
+        conflicts_with = "weights"
+    )]
+    pub predictions: Option<PathBuf>,
+    /// Checkpoint to run over the dataset's images instead (any kind `forward` reads).
+    #[arg(long, value_name = "CKPT")]
+    pub weights: Option<PathBuf>,
     /// Dataset folder (annotations.json, images/).
     #[arg(long, value_name = "DIR")]
     pub data: PathBuf,
@@ -39,6 +57,8 @@ pub struct Args {
     /// Detections under this score are not candidates for the `pick` metric.
     #[arg(long, value_name = "SCORE", default_value_t = EvalSettings::default().pick_score_min)]
     pub pick_score_min: f64,
+    #[command(flatten)]
+    pub device: DeviceArg,
 }
 
 /// Evaluates detections (from a file or a model run) and writes the report folder: the step
@@ -63,12 +83,60 @@ pub fn evaluate_to_report(
     Ok(metrics)
 }
 
-/// Runs `detr-pose eval --predictions`.
+/// Every query of every image of the dataset as detections, from the checkpoint at `weights`.
+fn run_model(
+    dataset: &Dataset,
+    weights: &Path,
+    device: &DeviceArg,
+) -> anyhow::Result<Vec<Detection>> {
+    let (device, _) = device.resolve()?;
+    let (model, config) = load_for_inference(weights, &device)?;
+    let resize = resize_of(&config);
+    let bar = ProgressBar::new(dataset.images().len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("eval {bar:30} {pos}/{len} images {elapsed} eta {eta}")
+            .expect("valid progress template"),
+    );
+    let category_ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
+    let mut detections = Vec::new();
+    for image in dataset.images() {
+        let path = dataset.image_path(image);
+        let rgb = load_rgb(&path)?;
+        let input = normalize_imagenet(&resize_keep_aspect(&rgb, &resize));
+        let batch = ImageBatch::from_images(&[input])?;
+        let (images, mask) = batch_tensors(&batch, &device);
+        let output = model.forward(images, mask);
+        let raw = &RawPredictions::from_output(&output)[0];
+        let outputs = RawOutputs {
+            logits: &raw.logits,
+            boxes: &raw.boxes,
+            rotation: raw.rotation.as_deref(),
+            visibility: raw.visibility.as_deref(),
+        };
+        // Boxes are normalised by the unpadded input, which keeps the image's aspect: scale by its size.
+        detections.extend(detections_from_raw(
+            image.id,
+            rgb.width(),
+            rgb.height(),
+            &outputs,
+            &category_ids,
+        ));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(detections)
+}
+
+/// Runs `detr-pose eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let dataset = load_dataset(&args.data)?;
-    let detections = read_predictions(&args.predictions)?;
+    let (detections, source) = match (&args.predictions, &args.weights) {
+        (Some(file), _) => (read_predictions(file)?, file.clone()),
+        (None, Some(weights)) => (run_model(&dataset, weights, &args.device)?, weights.clone()),
+        (None, None) => anyhow::bail!("give --predictions FILE or --weights CKPT"),
+    };
     let label = args.label.clone().unwrap_or_else(|| {
-        args.predictions
+        source
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "predictions".into())
@@ -83,7 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &detections,
         &settings,
         &label,
-        &args.predictions,
+        &source,
         &args.out,
         &args.compare,
     )?;
