@@ -17,11 +17,13 @@ fn detr_pose(args: &[&str]) -> Output {
         .expect("run detr-pose")
 }
 
+/// One object: (category, centre x, centre y, half length, half width, angle deg).
+type Rect = (u64, f64, f64, f64, f64, f64);
+
 /// Writes the dataset into `dir`; returns its annotations (as written).
 fn make_dataset(dir: &Path) -> Vec<Value> {
     std::fs::create_dir_all(dir.join("images")).expect("images folder");
-    // per image: (category, centre x, centre y, half length, half width, angle deg)
-    let scenes: [&[(u64, f64, f64, f64, f64, f64)]; 3] = [
+    let scenes: [&[Rect]; 3] = [
         &[
             (2, 45.0, 40.0, 30.0, 9.0, 20.0),
             (3, 110.0, 80.0, 28.0, 10.0, 115.0),
