@@ -182,7 +182,12 @@ pub fn write_report(
     let curves = |select: fn(&Metrics) -> &Vec<RankPoint>| {
         all.iter()
             .map(|m| Curve {
-                label: m.label.clone(),
+                // A report without the data (Fig. 6 of a method without visibility) stays in the legend.
+                label: if select(m).is_empty() {
+                    format!("{} (no data)", m.label)
+                } else {
+                    m.label.clone()
+                },
                 points: select(m).clone(),
             })
             .collect::<Vec<_>>()
