@@ -15,11 +15,15 @@
 //!    right-handed frame;
 //! 6. translation (metres): the object frame origin (its bounding-box centre, DESIGN.md) lies `h` behind
 //!    the visible surface along the normal — a cylinder's axis is `r` behind every tangent plane, a box's
-//!    centre half its thickness behind its face — and on the viewing ray through `c`, so `t` is where
-//!    that ray meets the fitted plane moved by `-h n` (not `S - h n`, which for an axis tilted in depth
-//!    slides along the axis by `h tan(tilt)`). The rule for `h`: cylinders (bottle body, can) their radius, a box half its shortest side, assuming it lies on
-//!    its largest face; a detection may carry its own `h` (from true dimensions), else the class's
-//!    typical value from [`ClassPrior`] is used; `h = 0` (unknown class) leaves `t` on the surface.
+//!    centre half its thickness behind its face — and on the viewing ray through its projection, so `t`
+//!    is where that ray meets the fitted plane moved by `-h n` (not `S - h n`, which for an axis tilted
+//!    in depth slides along the axis by `h tan(tilt)`). The projection is the box centre, except for a
+//!    class with a narrower tip (bottles): its box is lopsided, and the origin's pixel is the box centre
+//!    moved towards the tip by `(h - r_tip) (|sin θ|, |cos θ|) / 2` (θ the 2-D direction's angle). The
+//!    rule for `h`: cylinders (bottle body, can) their radius, a box half its shortest side, assuming it lies on
+//!    its largest face; a detection may carry its own `h` (from true dimensions), else for cans it is
+//!    measured from the box (`Pose3dConfig::thickness_from_box`), else the class's typical value from
+//!    [`ClassPrior`] is used; `h = 0` (unknown class) leaves `t` on the surface.
 //!
 //! What the returned rotation means ([`PoseSymmetry`]): bottles and cans are surfaces of revolution about
 //! z, so any roll about z is as good (this R is the one whose x faces the camera); cans and boxes may have z
@@ -85,6 +89,10 @@ pub struct ClassPrior {
     pub shape: ShapeKind,
     /// Typical half-thickness along the visible normal, metres (see the module's translation rule).
     pub half_thickness_m: f64,
+    /// Half-width of the far end (the +z end: a bottle's cap) when narrower than the body, metres: the
+    /// box is then lopsided and its centre lies off the object's origin, towards the base (corrected
+    /// in the translation rule).
+    pub tip_half_width_m: Option<f64>,
 }
 
 impl ClassPrior {
@@ -108,6 +116,8 @@ impl ClassPrior {
                 flip: false,
                 shape: ShapeKind::Revolution,
                 half_thickness_m: 0.035,
+                // Neck radius U(10, 14) mm, cap 1-3 mm wider.
+                tip_half_width_m: Some(0.014),
             },
             ClassPrior {
                 category_id: 2,
@@ -115,6 +125,7 @@ impl ClassPrior {
                 flip: true,
                 shape: ShapeKind::Revolution,
                 half_thickness_m: 0.0355,
+                tip_half_width_m: None,
             },
             ClassPrior {
                 category_id: 3,
@@ -122,6 +133,7 @@ impl ClassPrior {
                 flip: true,
                 shape: ShapeKind::Cuboid,
                 half_thickness_m: 0.0275,
+                tip_half_width_m: None,
             },
         ]
     }
@@ -167,6 +179,12 @@ pub struct Pose3dConfig {
     /// closer to edge-on (default 80 degrees, where the generator's sensor model drops surfaces) are
     /// rejected as RANSAC hypotheses and, as a final fit, are [`PoseStatus::DegeneratePoints`].
     pub min_view_cos: f64,
+    /// For surfaces of revolution of uniform width (no `tip_half_width_m`: cans) without a
+    /// detection-given size, measure the radius from the box and the 2-D direction (the box of a
+    /// cylinder of image length L and width 2r at angle θ is `L |cos θ| + 2r |sin θ|` by
+    /// `L |sin θ| + 2r |cos θ|`) when that is well-conditioned and within half to twice the class's
+    /// typical value; else the typical value.
+    pub thickness_from_box: bool,
     /// Class priors by category id.
     pub classes: Vec<ClassPrior>,
 }
@@ -188,6 +206,7 @@ impl Default for Pose3dConfig {
             direction_step_px: 10.0,
             min_ray_cos: 0.02,
             min_view_cos: 0.17,
+            thickness_from_box: true,
             classes: ClassPrior::dataset_defaults(),
         }
     }
@@ -411,17 +430,64 @@ pub fn estimate_pose(
     // Columns [x, y, z] = [n, z x n, a]; a lies in the plane, so the frame is orthonormal.
     let y_axis = axis.cross(&normal);
     let rotation = Matrix3::from_columns(&[normal, y_axis, axis]);
-    let half_thickness_m = detection
+    let typical_m = detection
         .half_thickness_m
         .or(prior.map(|p| p.half_thickness_m))
         .unwrap_or(0.0);
-    let centre_plane = crate::plane::Plane {
-        point: plane.point - normal * (half_thickness_m * 1000.0),
-        normal,
+    let tip_m = prior.and_then(|p| p.tip_half_width_m);
+    // The pixel the object's origin projects to, given its half-thickness and its depth: the box centre,
+    // shifted towards the base for a narrower tip. Along x the box spans the base end widened by
+    // r_base |sin θ| and the tip end widened by r_tip |sin θ|, so its centre sits
+    // (r_base - r_tip) |sin θ| / 2 off the projected origin, towards the base (likewise y with |cos θ|).
+    let (ux, uy) = (dx / direction_norm, dy / direction_norm);
+    let origin_pixel = |half_thickness_m: f64, depth_mm: f64| match tip_m {
+        Some(tip) if half_thickness_m > tip => {
+            let px_per_m = 1000.0 * camera.fx / depth_mm;
+            let (base, tip) = (half_thickness_m * px_per_m, tip * px_per_m);
+            // Image length of the axis from the box side it dominates.
+            let [_, _, w, h] = detection.bbox_xywh_px;
+            let length = if ux.abs() >= uy.abs() {
+                (w - (base + tip) * uy.abs()) / ux.abs()
+            } else {
+                (h - (base + tip) * ux.abs()) / uy.abs()
+            }
+            .max(0.0);
+            (
+                cu - lopsided_offset_px(length, ux, uy.abs(), base, tip),
+                cv - lopsided_offset_px(length, uy, ux.abs(), base, tip),
+            )
+        }
+        _ => (cu, cv),
     };
-    let centre_mm = centre_plane
-        .intersect_ray(&origin, &camera.ray(cu, cv), config.min_ray_cos)
-        .unwrap_or(surface_mm - normal * (half_thickness_m * 1000.0));
+    let centre_behind = |half_thickness_m: f64, pixel: (f64, f64)| {
+        let centre_plane = crate::plane::Plane {
+            point: plane.point - normal * (half_thickness_m * 1000.0),
+            normal,
+        };
+        centre_plane
+            .intersect_ray(&origin, &camera.ray(pixel.0, pixel.1), config.min_ray_cos)
+            .unwrap_or(surface_mm - normal * (half_thickness_m * 1000.0))
+    };
+    let mut half_thickness_m = typical_m;
+    let mut centre_mm = centre_behind(typical_m, (cu, cv));
+    let measured = (config.thickness_from_box
+        && detection.half_thickness_m.is_none()
+        && tip_m.is_none()
+        && prior.is_some_and(|p| p.shape == ShapeKind::Revolution))
+    .then(|| radius_from_box_m(&detection.bbox_xywh_px, [dx, dy], centre_mm.z, camera))
+    .flatten()
+    // The box measures the two ends' half-widths together: r_base + r_tip.
+    .map(|sum_m| tip_m.map_or(sum_m, |tip| 2.0 * sum_m - tip))
+    .filter(|&r| r > 0.5 * typical_m && r < 2.0 * typical_m);
+    if let Some(radius_m) = measured {
+        half_thickness_m = radius_m;
+    }
+    if measured.is_some() || tip_m.is_some() {
+        centre_mm = centre_behind(
+            half_thickness_m,
+            origin_pixel(half_thickness_m, centre_mm.z),
+        );
+    }
     let translation_m = centre_mm / 1000.0;
     ObjectPose {
         status: PoseStatus::Ok,
@@ -438,6 +504,40 @@ pub fn estimate_pose(
         points: points.len(),
         inliers,
     }
+}
+
+/// Along one image axis, how far the box centre of a lopsided silhouette lies from the projected
+/// origin, pixels: the base end (at `-length/2 * along`) widened by `base * across`, the tip end (at
+/// `+length/2 * along`) by `tip * across`, where `along` is the signed axis component and `across` the
+/// absolute across-axis component on this image axis.
+fn lopsided_offset_px(length: f64, along: f64, across: f64, base: f64, tip: f64) -> f64 {
+    let base_at = -0.5 * length * along;
+    let tip_at = 0.5 * length * along;
+    let low = (base_at - base * across).min(tip_at - tip * across);
+    let high = (base_at + base * across).max(tip_at + tip * across);
+    0.5 * (low + high)
+}
+
+/// A surface of revolution's radius from its box: the silhouette of a cylinder of image length `L` and
+/// width `2r` whose axis makes angle θ with the image x axis spans `w = L |cos θ| + 2r |sin θ|`,
+/// `h = L |sin θ| + 2r |cos θ|`; solved for `2r` (pixels) and scaled by `depth_mm / f` to metres.
+/// `None` near θ = 45 degrees (|cos 2θ| < 0.5, ill-conditioned) or for a non-positive solution.
+fn radius_from_box_m(
+    bbox_xywh_px: &[f64; 4],
+    direction: [f64; 2],
+    depth_mm: f64,
+    camera: &Camera,
+) -> Option<f64> {
+    let [_, _, w, h] = *bbox_xywh_px;
+    let norm = direction[0].hypot(direction[1]);
+    let (c, s) = (direction[0].abs() / norm, direction[1].abs() / norm);
+    let det = c * c - s * s;
+    if det.abs() < 0.5 {
+        return None;
+    }
+    let diameter_px = (c * h - s * w) / det;
+    (diameter_px > 0.0)
+        .then(|| 0.5 * diameter_px * depth_mm / (0.5 * (camera.fx + camera.fy)) / 1000.0)
 }
 
 /// The sampling radius in pixels, `None` when a millimetre radius finds no depth to convert with.
@@ -728,6 +828,16 @@ mod tests {
     }
 
     #[test]
+    fn lopsided_box_offsets() {
+        // Axis along +x, 100 px long, base 30 px wide (half 15), tip half 5: x extent [-65, 55].
+        assert!((lopsided_offset_px(100.0, 1.0, 1.0, 15.0, 5.0) - (-5.0)).abs() < 1e-12);
+        // Across the axis (y for an axis along x) the widest end decides both sides: centred.
+        assert!(lopsided_offset_px(100.0, 0.0, 1.0, 15.0, 5.0).abs() < 1e-12);
+        // Equal ends: no offset.
+        assert!(lopsided_offset_px(80.0, -0.6, 0.8, 9.0, 9.0).abs() < 1e-12);
+    }
+
+    #[test]
     fn the_translation_rule_moves_the_surface_point_by_the_half_thickness() {
         let camera = camera();
         let (width, height) = (camera.width, camera.height);
@@ -735,10 +845,20 @@ mod tests {
             .expect("size");
         // Centre pixel (320, 240), the principal point.
         let centred = detection([300.5, 220.5, 40.0, 40.0], [1.0, 0.0]);
-        let config = Pose3dConfig::default();
+        let config = Pose3dConfig {
+            thickness_from_box: false,
+            ..Pose3dConfig::default()
+        };
         let typical = estimate_pose(&centred, &wall, &camera, &config)
             .fit
             .expect("fit");
+        // Measured from the 40 px box (direction along x: 2r = h = 40 px) at the first centre's depth,
+        // 835.5 mm: r = 20 px * 835.5 / 600 = 27.85 mm.
+        let measured = estimate_pose(&centred, &wall, &camera, &Pose3dConfig::default())
+            .fit
+            .expect("fit");
+        assert!((measured.half_thickness_m - 0.02785).abs() < 1e-9);
+        assert!((measured.camera_from_object.translation_m().z - 0.82785).abs() < 1e-9);
         // Can: 35.5 mm behind the wall's surface point at (0, 0, 0.8).
         let t = typical.camera_from_object.translation_m();
         assert!((t - Vector3::new(0.0, 0.0, 0.8355)).norm() < 1e-9, "{t:?}");

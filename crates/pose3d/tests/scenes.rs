@@ -35,6 +35,16 @@ fn evaluate(scenes: u64, noise: Option<(f64, f64)>, config: &Pose3dConfig) -> Ve
     records
 }
 
+/// The default config, but category 1 (a bottle in the dataset) without a narrower tip: the analytic
+/// scenes' category-1 objects are plain cylinders.
+fn cylinder_config() -> Pose3dConfig {
+    let mut config = Pose3dConfig::default();
+    for prior in &mut config.classes {
+        prior.tip_half_width_m = None;
+    }
+    config
+}
+
 fn report(label: &str, metrics: &EvalMetrics) {
     let axis = metrics.axis_error_deg.expect("some successes");
     let normal = metrics.normal_error_deg.expect("some successes");
@@ -56,7 +66,7 @@ fn report(label: &str, metrics: &EvalMetrics) {
 
 #[test]
 fn exact_depth_with_true_sizes() {
-    let config = Pose3dConfig::default();
+    let config = cylinder_config();
     let records = evaluate(10, None, &config);
     let metrics = EvalMetrics::of(&records, |_| true);
     report("exact", &metrics);
@@ -75,7 +85,7 @@ fn exact_depth_with_true_sizes() {
 
 #[test]
 fn noisy_depth_with_holes_degrades_gracefully() {
-    let config = Pose3dConfig::default();
+    let config = cylinder_config();
     let exact = EvalMetrics::of(&evaluate(10, None, &config), |_| true);
     let records = evaluate(10, Some((3.0, 0.1)), &config);
     let noisy = EvalMetrics::of(&records, |_| true);
