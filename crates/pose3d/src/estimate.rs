@@ -370,66 +370,6 @@ pub fn estimate_pose(
     if !(direction_norm.is_finite() && direction_norm > 1e-9) {
         return ObjectPose::failed(PoseStatus::DegenerateDirection, symmetry, 0.0, 0);
     }
-    let Some(radius_px) = sampling_radius_px(cu, cv, w.min(h), depth, camera, config) else {
-        return ObjectPose::failed(PoseStatus::NoValidDepth, symmetry, 0.0, 0);
-    };
-    let points = gather_points(cu, cv, radius_px, config.max_points, depth, camera);
-    if points.len() < config.min_points.max(3) {
-        return ObjectPose::failed(PoseStatus::NoValidDepth, symmetry, radius_px, points.len());
-    }
-    let robust = match fit_plane_robust(
-        &points,
-        &config.robust,
-        config.min_spread_ratio,
-        config.min_inliers,
-        config.min_view_cos,
-    ) {
-        Ok(robust) => robust,
-        Err(failure) => {
-            let status = match failure {
-                FitFailure::TooFewPoints => PoseStatus::NoValidDepth,
-                FitFailure::Degenerate | FitFailure::NonFinite => PoseStatus::DegeneratePoints,
-                FitFailure::TooFewInliers => PoseStatus::TooFewInliers,
-            };
-            return ObjectPose::failed(status, symmetry, radius_px, points.len());
-        }
-    };
-    let inliers = robust.inlier_count();
-    let plane = robust.fit.plane.oriented_towards(&Vector3::zeros());
-    let origin = Vector3::zeros();
-    let sight = camera.ray(cu, cv).normalize();
-    if plane.normal.dot(&sight).abs() < config.min_view_cos {
-        let mut result = ObjectPose::failed(
-            PoseStatus::DegeneratePoints,
-            symmetry,
-            radius_px,
-            points.len(),
-        );
-        result.inliers = inliers;
-        return result;
-    }
-    let step = config.direction_step_px / direction_norm;
-    let surface = plane.intersect_ray(&origin, &camera.ray(cu, cv), config.min_ray_cos);
-    let along = plane.intersect_ray(
-        &origin,
-        &camera.ray(cu + step * dx, cv + step * dy),
-        config.min_ray_cos,
-    );
-    let (Some(surface_mm), Some(along_mm)) = (surface, along) else {
-        let mut result = ObjectPose::failed(
-            PoseStatus::DegenerateDirection,
-            symmetry,
-            radius_px,
-            points.len(),
-        );
-        result.inliers = inliers;
-        return result;
-    };
-    let axis = (along_mm - surface_mm).normalize();
-    let normal = plane.normal;
-    // Columns [x, y, z] = [n, z x n, a]; a lies in the plane, so the frame is orthonormal.
-    let y_axis = axis.cross(&normal);
-    let rotation = Matrix3::from_columns(&[normal, y_axis, axis]);
     let typical_m = detection
         .half_thickness_m
         .or(prior.map(|p| p.half_thickness_m))
@@ -459,6 +399,79 @@ pub fn estimate_pose(
         }
         _ => (cu, cv),
     };
+    // Sample around the pixel the object's origin projects to (for a lopsided class it is off the box
+    // centre, and on a cylinder a patch off the origin tilts the normal), at the typical size.
+    let (su, sv) = match (tip_m, near_depth_mm(cu, cv, 3.0, depth)) {
+        (Some(_), Some(z)) => {
+            let (u, v) = origin_pixel(typical_m, z + typical_m * 1000.0);
+            if camera.contains(u, v) {
+                (u, v)
+            } else {
+                (cu, cv)
+            }
+        }
+        _ => (cu, cv),
+    };
+    let Some(radius_px) = sampling_radius_px(cu, cv, w.min(h), depth, camera, config) else {
+        return ObjectPose::failed(PoseStatus::NoValidDepth, symmetry, 0.0, 0);
+    };
+    let points = gather_points(su, sv, radius_px, config.max_points, depth, camera);
+    if points.len() < config.min_points.max(3) {
+        return ObjectPose::failed(PoseStatus::NoValidDepth, symmetry, radius_px, points.len());
+    }
+    let robust = match fit_plane_robust(
+        &points,
+        &config.robust,
+        config.min_spread_ratio,
+        config.min_inliers,
+        config.min_view_cos,
+    ) {
+        Ok(robust) => robust,
+        Err(failure) => {
+            let status = match failure {
+                FitFailure::TooFewPoints => PoseStatus::NoValidDepth,
+                FitFailure::Degenerate | FitFailure::NonFinite => PoseStatus::DegeneratePoints,
+                FitFailure::TooFewInliers => PoseStatus::TooFewInliers,
+            };
+            return ObjectPose::failed(status, symmetry, radius_px, points.len());
+        }
+    };
+    let inliers = robust.inlier_count();
+    let plane = robust.fit.plane.oriented_towards(&Vector3::zeros());
+    let origin = Vector3::zeros();
+    let sight = camera.ray(su, sv).normalize();
+    if plane.normal.dot(&sight).abs() < config.min_view_cos {
+        let mut result = ObjectPose::failed(
+            PoseStatus::DegeneratePoints,
+            symmetry,
+            radius_px,
+            points.len(),
+        );
+        result.inliers = inliers;
+        return result;
+    }
+    let step = config.direction_step_px / direction_norm;
+    let surface = plane.intersect_ray(&origin, &camera.ray(su, sv), config.min_ray_cos);
+    let along = plane.intersect_ray(
+        &origin,
+        &camera.ray(su + step * dx, sv + step * dy),
+        config.min_ray_cos,
+    );
+    let (Some(surface_mm), Some(along_mm)) = (surface, along) else {
+        let mut result = ObjectPose::failed(
+            PoseStatus::DegenerateDirection,
+            symmetry,
+            radius_px,
+            points.len(),
+        );
+        result.inliers = inliers;
+        return result;
+    };
+    let axis = (along_mm - surface_mm).normalize();
+    let normal = plane.normal;
+    // Columns [x, y, z] = [n, z x n, a]; a lies in the plane, so the frame is orthonormal.
+    let y_axis = axis.cross(&normal);
+    let rotation = Matrix3::from_columns(&[normal, y_axis, axis]);
     let centre_behind = |half_thickness_m: f64, pixel: (f64, f64)| {
         let centre_plane = crate::plane::Plane {
             point: plane.point - normal * (half_thickness_m * 1000.0),
@@ -469,7 +482,7 @@ pub fn estimate_pose(
             .unwrap_or(surface_mm - normal * (half_thickness_m * 1000.0))
     };
     let mut half_thickness_m = typical_m;
-    let mut centre_mm = centre_behind(typical_m, (cu, cv));
+    let mut centre_mm = centre_behind(typical_m, (su, sv));
     let measured = (config.thickness_from_box
         && detection.half_thickness_m.is_none()
         && tip_m.is_none()
@@ -540,6 +553,14 @@ fn radius_from_box_m(
         .then(|| 0.5 * diameter_px * depth_mm / (0.5 * (camera.fx + camera.fy)) / 1000.0)
 }
 
+/// Median valid depth within `radius` pixels of `(cu, cv)`, millimetres.
+fn near_depth_mm(cu: f64, cv: f64, radius: f64, depth: &DepthImage) -> Option<f64> {
+    let mut depths: Vec<f64> = disc_pixels(cu, cv, radius, 1)
+        .filter_map(|(i, j)| depth.depth_mm(i, j).map(f64::from))
+        .collect();
+    (!depths.is_empty()).then(|| median(&mut depths))
+}
+
 /// The sampling radius in pixels, `None` when a millimetre radius finds no depth to convert with.
 fn sampling_radius_px(
     cu: f64,
@@ -558,12 +579,9 @@ fn sampling_radius_px(
         SampleRadius::Pixels(radius) => radius,
         SampleRadius::Millimetres(radius_mm) => {
             // The depth near the centre: within 3 px, else anywhere within the cap.
-            let near = [3.0, cap.min(64.0)].into_iter().find_map(|search| {
-                let mut depths: Vec<f64> = disc_pixels(cu, cv, search, 1)
-                    .filter_map(|(i, j)| depth.depth_mm(i, j).map(f64::from))
-                    .collect();
-                (!depths.is_empty()).then(|| median(&mut depths))
-            })?;
+            let near = [3.0, cap.min(64.0)]
+                .into_iter()
+                .find_map(|search| near_depth_mm(cu, cv, search, depth))?;
             radius_mm * camera.fx / near
         }
     };
