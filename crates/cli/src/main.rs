@@ -23,6 +23,8 @@ enum Command {
     Merge(commands::merge::Args),
     /// Run the whole pipeline on a few generated images and write every result.
     Demo(commands::demo::Args),
+    /// Train DETR-POSE-2D (the paper's matcher scenarios, losses and recipe) on a generated dataset.
+    Train(commands::train::Args),
     /// Score predictions against a dataset: Table 1, Fig. 5/6, COCO AP, orientation AP, report.
     Eval(commands::eval::Args),
     /// Write a classical baseline's prediction file (PCA of image edges inside ground-truth boxes).
@@ -44,6 +46,7 @@ fn main() {
         Command::Generate(args) => commands::generate::run(args),
         Command::Merge(args) => commands::merge::run(args),
         Command::Demo(args) => commands::demo::run(args),
+        Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Forward(args) => commands::forward::run(args),

@@ -9,3 +9,4 @@ pub mod merge;
 pub mod pose3d;
 pub mod pose3d_eval;
 pub mod predict;
+pub mod train;
