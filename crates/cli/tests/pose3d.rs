@@ -129,7 +129,7 @@ fn ground_truth_inputs_on_clean_and_noisy_depth() {
 }
 
 /// Thresholds above the medians measured on this dataset (4 images 320x240, seed 3, visibility >= 0.5,
-/// 26 objects): clean axis 0.12 deg, translation 6.3 mm; `--depth-noise` axis 3.37 deg, translation
+/// 26 objects): clean axis 0.13 deg, translation 6.5 mm; `--depth-noise` axis 3.00 deg, translation
 /// 8.8 mm. Translation is dominated by the class-typical half-thickness of bottles and boxes (true
 /// sizes vary by +-10 mm; cans measure theirs from the box).
 const AXIS_CLEAN_DEG: f64 = 1.0;
