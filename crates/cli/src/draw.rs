@@ -123,9 +123,9 @@ pub fn tint(image: &mut RgbImage, mask: &[bool], color: [u8; 3], alpha: f32) {
     );
     for (pixel, &m) in image.pixels_mut().zip(mask) {
         if m {
-            for k in 0..3 {
-                let blended = (1.0 - alpha) * f32::from(pixel.0[k]) + alpha * f32::from(color[k]);
-                pixel.0[k] = blended.round().clamp(0.0, 255.0) as u8;
+            for (channel, &target) in pixel.0.iter_mut().zip(&color) {
+                let blended = (1.0 - alpha) * f32::from(*channel) + alpha * f32::from(target);
+                *channel = blended.round().clamp(0.0, 255.0) as u8;
             }
         }
     }
