@@ -4,6 +4,22 @@
 //! ([`physics`]), ray cast by parry3d into RGB, depth and instance ids ([`render`]), annotated
 //! ([`annotate`]) and written as COCO+pose ([`coco`]) and optionally BOP ([`bop`]); [`generate`]
 //! runs the whole job in parallel. Image i depends only on (seed, i), so shards merge exactly.
+//!
+//! Principal types: [`sample::SceneConfig`] and [`Scene`] (what to draw), [`render::SceneGeometry`]
+//! (the parts in a parry BVH) with [`render::render`] -> [`render::Render`] (sRGB, depth in metres,
+//! instance ids) and [`render::render_alone`] (silhouettes for visibility),
+//! [`annotate::annotate`] -> [`annotate::ObjectAnnotation`], the file types of [`coco`] and [`bop`],
+//! and [`generate::GenerateConfig`] with [`generate::generate`] and [`generate::merge`].
+//!
+//! ```no_run
+//! use detr_pose_synth::generate::{GenerateConfig, generate};
+//! let config = GenerateConfig { images: 10, ..GenerateConfig::default() };
+//! let report = generate(&config, std::path::Path::new("data"), |done, total| {
+//!     let _ = (done, total); // progress
+//! })?;
+//! assert_eq!(report.rendered + report.resumed, 10);
+//! # Ok::<(), detr_pose_synth::error::SynthError>(())
+//! ```
 #![warn(missing_docs)]
 
 pub mod annotate;
