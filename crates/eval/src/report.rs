@@ -91,7 +91,12 @@ pub fn evaluate(
             settings.axis_px_min
         )));
     }
-    let num_classes = dataset.max_category_id() as usize + 1;
+    // The class count is the model's: a model trained on bottle, can and box scores a bottle-and-can
+    // dataset with its full distribution. Without `probs`, the dataset's ids decide.
+    let num_classes = detections
+        .iter()
+        .find_map(|d| d.probs.as_ref().map(|p| p.len().saturating_sub(1)))
+        .unwrap_or(dataset.max_category_id() as usize + 1);
     validate_detections(source, detections, dataset, num_classes)?;
     let pair_settings = PairSettings {
         matcher: settings.matcher.config(),

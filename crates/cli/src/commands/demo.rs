@@ -1,6 +1,16 @@
-//! `detr-pose demo`: generates a few images from a fixed seed and draws a contact sheet of them
-//! with their annotations (visible masks tinted, amodal boxes, rotation arrows, class and
-//! visibility), read back from the written annotations.json. Later stages extend it.
+//! `detr-pose demo`: every stage on a few generated images, with no other step.
+//!
+//! 1. generates four bin images from a fixed seed (10, 20, 30 and 50 objects) and draws a contact sheet
+//!    with their annotations (visible masks tinted, amodal boxes, rotation arrows, class and visibility);
+//! 2. with `--weights`, runs the model: overlays and pick lists (`predict`), and its Table 1 metrics,
+//!    Fig. 5/6, COCO AP and orientation AP (`eval`);
+//! 3. runs the classical PCA baseline and scores it the same way (the reference a model must beat);
+//! 4. recovers the 6DoF pose of every object from depth (`pose3d-eval` with ground-truth boxes and
+//!    directions, and with the model's or the baseline's);
+//! 5. prints a summary table and where every file is.
+//!
+//! No model ships yet (the `lite` checkpoint is future work), so without `--weights` stage 2 is skipped
+//! and says so.
 
 use std::path::{Path, PathBuf};
 
@@ -20,6 +30,50 @@ pub struct Args {
     /// Output folder.
     #[arg(long, default_value = "detr-pose-demo")]
     pub out: PathBuf,
+    /// A checkpoint to run on the demo images (any kind `predict` takes).
+    #[arg(long, value_name = "CKPT")]
+    pub weights: Option<PathBuf>,
+}
+
+/// Parses a subcommand's flags as the user would type them, so the demo runs exactly what the
+/// commands run.
+fn parse<T: clap::Args>(flags: &[&str]) -> anyhow::Result<T> {
+    #[derive(clap::Parser)]
+    struct Wrapper<A: clap::Args> {
+        #[command(flatten)]
+        args: A,
+    }
+    let argv = std::iter::once("detr-pose").chain(flags.iter().copied());
+    let wrapper = <Wrapper<T> as clap::Parser>::try_parse_from(argv)
+        .context("building the demo's command line")?;
+    Ok(wrapper.args)
+}
+
+fn path_str(path: &Path) -> anyhow::Result<&str> {
+    path.to_str()
+        .with_context(|| format!("{}: the demo needs a UTF-8 path", path.display()))
+}
+
+fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
+}
+
+/// One row of the summary table from an eval report's and a pose3d report's metrics.json.
+fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) -> String {
+    let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.2}"));
+    format!(
+        "{label:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        num(&eval["angle_error_deg"]["bottle"]),
+        num(&eval["angle_error_deg"]["can"]),
+        num(&eval["angle_error_deg"]["all"]),
+        num(&eval["center_error_px"]),
+        num(&eval["coco"]["AP"]),
+        num(&eval["orientation_ap"]["10"]),
+        num(&pose["axis_error_deg"]["median"]),
+        num(&pose["translation_error_mm"]["median"]),
+    )
 }
 
 /// The demo's fixed dataset seed.
@@ -145,8 +199,141 @@ pub fn generated_contact_sheet(out: &Path) -> anyhow::Result<PathBuf> {
 
 /// Runs `detr-pose demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sheet = generated_contact_sheet(&args.out)?;
-    println!("dataset: {}", args.out.join("dataset").display());
-    println!("contact sheet: {}", sheet.display());
+    let out = &args.out;
+    let sheet = generated_contact_sheet(out)?;
+    let data_dir = out.join("dataset");
+    let data = path_str(&data_dir)?;
+    let mut rows = Vec::new();
+    let mut files = vec![
+        format!("dataset:        {data}"),
+        format!("contact sheet:  {}", sheet.display()),
+    ];
+
+    if let Some(weights) = &args.weights {
+        let weights = path_str(weights)?;
+        let mut images: Vec<String> = std::fs::read_dir(data_dir.join("images"))
+            .with_context(|| format!("{}: cannot list", data_dir.join("images").display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "png"))
+            .map(|p| p.to_string_lossy().into_owned())
+            .collect();
+        images.sort();
+        let predict_dir = out.join("predict");
+        let mut flags = vec!["--weights", weights, "--out", path_str(&predict_dir)?];
+        flags.extend(images.iter().map(String::as_str));
+        crate::commands::predict::run(parse(&flags)?)?;
+        let report = out.join("report-model");
+        crate::commands::eval::run(parse(&[
+            "--weights",
+            weights,
+            "--data",
+            data,
+            "--out",
+            path_str(&report)?,
+            "--label",
+            "model",
+        ])?)?;
+        let detections = report.join("detections.json");
+        let pose = out.join("pose3d-model");
+        crate::commands::pose3d_eval::run(parse(&[
+            "--data",
+            data,
+            "--predictions",
+            path_str(&detections)?,
+            "--out",
+            path_str(&pose)?,
+        ])?)?;
+        rows.push(summary_row(
+            "model",
+            &read_json(&report.join("metrics.json"))?,
+            &read_json(&pose.join("metrics.json"))?,
+        ));
+        files.push(format!(
+            "model overlays: {} (PNG + JSON pick lists)",
+            predict_dir.display()
+        ));
+        files.push(format!(
+            "model report:   {}",
+            report.join("report.md").display()
+        ));
+        files.push(format!(
+            "model 6DoF:     {}",
+            pose.join("report.md").display()
+        ));
+    } else {
+        files.push(
+            "model:          skipped (no checkpoint ships yet; pass --weights CKPT)".to_string(),
+        );
+    }
+
+    let baseline = out.join("pca_predictions.json");
+    crate::commands::baseline::run(parse(&[
+        "pca",
+        "--data",
+        data,
+        "--out",
+        path_str(&baseline)?,
+    ])?)?;
+    let report = out.join("report-pca");
+    crate::commands::eval::run(parse(&[
+        "--predictions",
+        path_str(&baseline)?,
+        "--data",
+        data,
+        "--out",
+        path_str(&report)?,
+        "--label",
+        "pca",
+    ])?)?;
+    let pose_pca = out.join("pose3d-pca");
+    crate::commands::pose3d_eval::run(parse(&[
+        "--data",
+        data,
+        "--predictions",
+        path_str(&baseline)?,
+        "--out",
+        path_str(&pose_pca)?,
+    ])?)?;
+    let pose_gt = out.join("pose3d-gt");
+    crate::commands::pose3d_eval::run(parse(&["--data", data, "--out", path_str(&pose_gt)?])?)?;
+    rows.push(summary_row(
+        "PCA baseline (GT boxes)",
+        &read_json(&report.join("metrics.json"))?,
+        &read_json(&pose_pca.join("metrics.json"))?,
+    ));
+    rows.push(summary_row(
+        "ground truth",
+        &serde_json::Value::Null,
+        &read_json(&pose_gt.join("metrics.json"))?,
+    ));
+    files.push(format!(
+        "PCA report:     {}",
+        report.join("report.md").display()
+    ));
+    files.push(format!(
+        "6DoF (GT 2-D):  {}",
+        pose_gt.join("report.md").display()
+    ));
+    files.push(format!(
+        "6DoF (PCA 2-D): {}",
+        pose_pca.join("report.md").display()
+    ));
+
+    println!();
+    println!(
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        "2-D source", "bottle", "can", "all", "centre", "AP", "oAP@10", "axis3D", "t (mm)"
+    );
+    println!(
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        "", "deg", "deg", "deg", "px", "", "", "med deg", "median"
+    );
+    for row in rows {
+        println!("{row}");
+    }
+    println!();
+    for line in files {
+        println!("{line}");
+    }
     Ok(())
 }

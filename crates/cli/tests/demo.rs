@@ -1,0 +1,126 @@
+//! `detr-pose demo` end to end in a fresh folder: every file it promises is written and parses, with and
+//! without a checkpoint (a tiny model trained for one epoch by `detr-pose train` on the demo's own images).
+
+use std::path::Path;
+use std::process::Command;
+
+fn detr_pose(dir: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("the binary runs")
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn assert_png(path: &Path) {
+    let image = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(image.width() > 0 && image.height() > 0);
+}
+
+#[test]
+fn demo_writes_every_file_it_promises() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let out = detr_pose(dir.path(), &["demo", "--out", "demo"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let demo = dir.path().join("demo");
+    let dataset = json(&demo.join("dataset/annotations.json"));
+    assert_eq!(dataset["images"].as_array().map(Vec::len), Some(4));
+    assert_png(&demo.join("contact_sheet.png"));
+    let report = json(&demo.join("report-pca/metrics.json"));
+    assert!(report["angle_error_deg"]["all"].as_f64().is_some());
+    assert!(report["fig5"].as_array().is_some_and(|f| !f.is_empty()));
+    assert_png(&demo.join("report-pca/fig5.png"));
+    assert!(demo.join("report-pca/report.md").exists());
+    for pose in ["pose3d-gt", "pose3d-pca"] {
+        let metrics = json(&demo.join(pose).join("metrics.json"));
+        let median = metrics["axis_error_deg"]["median"]
+            .as_f64()
+            .expect("axis median");
+        assert!(median.is_finite());
+    }
+    // The stage-2 error from ground-truth directions is small on these scenes (measured 0.54 deg).
+    let gt = json(&demo.join("pose3d-gt/metrics.json"));
+    assert!(gt["axis_error_deg"]["median"].as_f64().expect("median") < 2.0);
+    assert!(
+        stdout.contains("PCA baseline") && stdout.contains("contact sheet"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("skipped"),
+        "without a checkpoint the model stage says it is skipped"
+    );
+}
+
+#[test]
+fn demo_with_a_checkpoint_runs_the_model_stages() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let first = detr_pose(dir.path(), &["demo", "--out", "first"]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let train = detr_pose(
+        dir.path(),
+        &[
+            "train",
+            "--train",
+            "first/dataset",
+            "--val",
+            "first/dataset",
+            "--out",
+            "run",
+            "--model",
+            "tiny",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "2",
+            "--short-side",
+            "96",
+        ],
+    );
+    assert!(
+        train.status.success(),
+        "{}",
+        String::from_utf8_lossy(&train.stderr)
+    );
+    for name in [
+        "last.safetensors",
+        "metrics.jsonl",
+        "config.json",
+        "state.json",
+    ] {
+        assert!(dir.path().join("run").join(name).exists(), "{name}");
+    }
+    assert_png(&dir.path().join("run/loss_curve.png"));
+    let out = detr_pose(
+        dir.path(),
+        &["demo", "--out", "demo", "--weights", "run/last.safetensors"],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let demo = dir.path().join("demo");
+    for i in 0..4 {
+        let pick = json(&demo.join(format!("predict/{i:06}.json")));
+        assert!(pick.is_object() || pick.is_array());
+        assert_png(&demo.join(format!("predict/{i:06}.png")));
+    }
+    let report = json(&demo.join("report-model/metrics.json"));
+    assert!(report["n_detections"].as_u64().is_some_and(|n| n > 0));
+    assert!(demo.join("pose3d-model/metrics.json").exists());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("model"));
+}
