@@ -163,12 +163,12 @@ pub fn postprocess(
     for query in 0..raw.queries {
         let probabilities = softmax(&raw.logits[query * classes..(query + 1) * classes]);
         // Drop the last (no-object) column; the first maximum wins, as torch.max.
-        let (category_id, score) = probabilities[..classes - 1]
-            .iter()
-            .enumerate()
-            .fold((0, f32::NEG_INFINITY), |best, (i, &p)| {
+        let (category_id, score) = probabilities[..classes - 1].iter().enumerate().fold(
+            (0, f32::NEG_INFINITY),
+            |best, (i, &p)| {
                 if p > best.1 { (i, p) } else { best }
-            });
+            },
+        );
         if score.is_nan() || score <= config.score_threshold {
             continue;
         }

@@ -121,6 +121,8 @@ pub fn small_config(epochs: usize) -> TrainConfig {
     }
 }
 
+// Each test binary compiles this module; not every one uses every helper.
+#[allow(dead_code)]
 /// Whether two of our checkpoints hold the same tensors, bit for bit (the metadata map may serialise in
 /// any order, so the files are compared tensor by tensor).
 pub fn same_weights(a: &Path, b: &Path) -> bool {
