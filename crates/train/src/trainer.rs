@@ -353,6 +353,9 @@ pub fn train(
     mut on_event: impl FnMut(TrainEvent),
 ) -> Result<TrainSummary, TrainError> {
     config.validate()?;
+    // The model config actually trained: `--init` takes the architecture from the file, `--resume`
+    // from the run folder; it is what config.json and every checkpoint record.
+    let mut config = config.clone();
     let train_set = Arc::new(TrainSet::from_dataset(
         &load_dataset(&paths.train)?,
         &config.targets,
@@ -371,7 +374,7 @@ pub fn train(
     let run = &paths.run;
     let (mut model, mut optimizer, mut state, init_report) = match start {
         Start::Resume => {
-            let (model, optimizer, state) = resume(config, run, &autodiff)?;
+            let (model, optimizer, state) = resume(&mut config, run, &autodiff)?;
             (model, optimizer, state, None)
         }
         Start::Scratch | Start::Init(_) => {
@@ -391,11 +394,17 @@ pub fn train(
                         num_classes: Some(config.model.num_classes),
                         with_rotation: Some(config.model.with_rotation),
                         with_visibility: Some(config.model.with_visibility),
-                        heads: Some(config.model.heads),
+                        // Files without a head count are DETR's: 8 (the loader's default).
+                        heads: None,
                         dropout: Some(config.model.dropout),
                         seed: config.seed,
                     };
-                    let (model, _, report) = load_model(path, &request, &autodiff)?;
+                    let (model, loaded, report) = load_model(path, &request, &autodiff)?;
+                    config.model = DetrPoseConfig {
+                        image_short_side: config.model.image_short_side,
+                        image_long_side: config.model.image_long_side,
+                        ..loaded
+                    };
                     let counts = (
                         report.loaded.len(),
                         report.initialised.len(),
@@ -408,7 +417,7 @@ pub fn train(
                     (config.model.init(&autodiff), None)
                 }
             };
-            write_json(&run.join(files::CONFIG), config)?;
+            write_json(&run.join(files::CONFIG), &config)?;
             let model = freeze_untrained(model, config.optimizer.lr_backbone);
             (
                 model,
@@ -476,7 +485,7 @@ pub fn train(
                 images_per_s: state.partial.images as f64 / state.partial.seconds.max(1e-9),
             });
             if stop.load(Ordering::SeqCst) && state.batches_done < steps_per_epoch {
-                write_run(run, config, &model, &optimizer, &mut state)?;
+                write_run(run, &config, &model, &optimizer, &mut state)?;
                 on_event(TrainEvent::Stopped {
                     epoch: epoch + 1,
                     batches_done: state.batches_done,
@@ -490,7 +499,7 @@ pub fn train(
             }
         }
         on_event(TrainEvent::Validating { epoch: epoch + 1 });
-        let (val_loss, val_angle, val_count) = validate(config, &criterion, &model, &val_set)?;
+        let (val_loss, val_angle, val_count) = validate(&config, &criterion, &model, &val_set)?;
         let acc = std::mem::take(&mut state.partial);
         let stats = EpochStats {
             epoch: epoch + 1,
@@ -518,7 +527,7 @@ pub fn train(
             state.best_angle_error_deg = Some(val_angle as f32);
             save_checkpoint(&model.valid(), &config.model, &run.join(files::BEST))?;
         }
-        write_run(run, config, &model, &optimizer, &mut state)?;
+        write_run(run, &config, &model, &optimizer, &mut state)?;
         on_event(TrainEvent::Epoch(stats.clone()));
         last = Some(stats);
         if stop.load(Ordering::SeqCst) && state.epochs_done < config.epochs {
@@ -593,22 +602,25 @@ fn write_run(
     write_json(&run.join(files::STATE), state)
 }
 
-/// Reloads a run: config must match, weights from `last.safetensors` with the saved parameter ids, the
+/// Reloads a run: seed and batch size must match; the network is the run's own (from its config.json,
+/// which may come from `--init`), weights from `last.safetensors` with the saved parameter ids, the
 /// optimiser state from `last.optim`.
 fn resume(
-    config: &TrainConfig,
+    config: &mut TrainConfig,
     run: &Path,
     device: &Device,
 ) -> Result<(DetrPose, ModuleOptimizer, RunState), TrainError> {
     let saved: TrainConfig = read_json(&run.join(files::CONFIG))?;
-    if saved.model != config.model || saved.seed != config.seed {
+    if saved.seed != config.seed || saved.batch_size != config.batch_size {
         return Err(TrainError::RunFile {
             path: run.join(files::CONFIG),
-            problem:
-                "the run was started with another model or seed; resume with the same settings"
-                    .to_string(),
+            problem: format!(
+                "the run was started with --seed {} --batch-size {}; resume with the same settings",
+                saved.seed, saved.batch_size
+            ),
         });
     }
+    config.model = saved.model;
     let state: RunState = read_json(&run.join(files::STATE))?;
     let request = LoadRequest {
         seed: config.seed,

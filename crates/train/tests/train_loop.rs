@@ -3,6 +3,7 @@
 
 mod common;
 
+use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 use burn::prelude::*;
@@ -274,4 +275,46 @@ fn a_corrupt_dataset_is_an_error_naming_the_file() {
         !dir.path().join("run").exists(),
         "no run folder for bad input"
     );
+}
+
+#[test]
+fn init_from_an_official_detr_pth_fine_tunes_and_resumes() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/tests/fixtures/notimm.pth");
+    let run = paths(dir.path(), "finetune");
+    let never = AtomicBool::new(false);
+    let summary = train(
+        &small_config(1),
+        &run,
+        Start::Init(pth),
+        &Device::flex(),
+        &never,
+        |_| {},
+    )
+    .expect("fine-tuning from the .pth trains");
+    let (loaded, initialised, _) = summary.init_report.expect("an --init report");
+    assert!(loaded > 100, "{loaded} tensors loaded");
+    // The file has no pose heads: the rotation and visibility MLPs (3 layers, weight + bias) are fresh.
+    assert!(initialised >= 12, "{initialised} tensors initialised");
+    // The run records the file's architecture (not the tiny preset's), so its checkpoint reloads and
+    // the run resumes.
+    let saved: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.run.join(files::CONFIG)).expect("config.json"),
+    )
+    .expect("config parses");
+    assert_ne!(
+        saved["model"],
+        serde_json::to_value(small_config(1).model).expect("json")
+    );
+    train(
+        &small_config(2),
+        &run,
+        Start::Resume,
+        &Device::flex(),
+        &never,
+        |_| {},
+    )
+    .expect("the fine-tuned run resumes");
 }
