@@ -123,4 +123,37 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
     assert!(report["n_detections"].as_u64().is_some_and(|n| n > 0));
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(String::from_utf8_lossy(&out.stdout).contains("model"));
+
+    // Stage 2 straight from the model: every kept detection gets a status, and the JSON parses.
+    let pose = detr_pose(
+        dir.path(),
+        &[
+            "pose3d",
+            "--weights",
+            "run/last.safetensors",
+            "--image",
+            "first/dataset/images/000000.png",
+            "--depth",
+            "first/dataset/depth/000000.png",
+            "--camera",
+            "first/dataset/camera.json",
+            "--threshold",
+            "0",
+            "--json",
+        ],
+    );
+    assert!(
+        pose.status.success(),
+        "{}",
+        String::from_utf8_lossy(&pose.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&pose.stdout).expect("pose3d --json parses");
+    let objects = report["objects"].as_array().expect("objects");
+    assert!(!objects.is_empty(), "threshold 0 keeps every query");
+    assert!(
+        objects
+            .iter()
+            .all(|o| o["status"].is_string() || o["status"].is_object())
+    );
 }

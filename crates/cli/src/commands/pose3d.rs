@@ -7,6 +7,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use detr_pose_dataset::image::load_rgb;
+use detr_pose_model::postprocess::PostProcessConfig;
+
+use crate::commands::forward::{load_for_inference, resize_of};
+use crate::commands::predict::detect;
+use crate::device::DeviceArg;
 use detr_pose_pose3d::{
     Camera, DepthImage, Detection, ObjectPose, Pose3dConfig, PoseStatus, RobustFit, SampleRadius,
     estimate_pose,
@@ -86,9 +92,15 @@ pub fn config_of(args: &FitArgs) -> anyhow::Result<Pose3dConfig> {
 /// Arguments of `detr-pose pose3d`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Checkpoint to detect with (not wired yet: pass --detections).
-    #[arg(long, value_name = "CKPT")]
+    /// Checkpoint to detect with (any kind `predict` takes); or pass --detections.
+    #[arg(long, value_name = "CKPT", conflicts_with = "detections")]
     pub weights: Option<PathBuf>,
+    /// Detections under this score are ignored (with --weights).
+    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
+    pub threshold: f32,
+    /// Compute device for --weights.
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// The RGB image (its size is checked against the camera).
     #[arg(long, value_name = "IMG")]
     pub image: PathBuf,
@@ -157,6 +169,41 @@ pub fn poses_with_timing(
             }
         })
         .collect()
+}
+
+/// Runs the checkpoint on `--image` and turns its detections (with a rotation) into stage-2 inputs.
+fn model_detections(weights: &Path, args: &Args) -> anyhow::Result<Vec<Detection>> {
+    let (device, _) = args.device.resolve()?;
+    let (model, model_config) = load_for_inference(weights, &device)?;
+    anyhow::ensure!(
+        model_config.with_rotation,
+        "{}: the model has no rotation head, so stage 2 has no direction to lift",
+        weights.display()
+    );
+    let rgb = load_rgb(&args.image)?;
+    let postprocess = PostProcessConfig {
+        score_threshold: args.threshold,
+    };
+    let found = detect(
+        &model,
+        &rgb,
+        &resize_of(&model_config),
+        &postprocess,
+        &device,
+    )?;
+    Ok(found
+        .into_iter()
+        .filter_map(|d| {
+            Some(Detection {
+                category_id: d.category_id as u32,
+                score: f64::from(d.score),
+                bbox_xywh_px: d.bbox_xywh_px.map(f64::from),
+                direction: d.rotation?.map(f64::from),
+                visibility: d.visibility.map(f64::from),
+                half_thickness_m: None,
+            })
+        })
+        .collect())
 }
 
 /// Reads detections from a prediction file (array) or a `predict` result (object with `detections`).
@@ -246,14 +293,9 @@ fn predict_result_detections(
 /// Runs `detr-pose pose3d`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_of(&args.fit)?;
-    let detections_path = match (&args.detections, &args.weights) {
-        (Some(path), _) => path.clone(),
-        (None, Some(_)) => bail!(
-            "--weights: running the model inside pose3d is not wired yet; run `detr-pose predict` and pass \
-             its <stem>.json as --detections"
-        ),
-        (None, None) => bail!("pass --detections FILE (or, once wired, --weights CKPT)"),
-    };
+    if args.detections.is_none() && args.weights.is_none() {
+        bail!("pass --weights CKPT (run the model) or --detections FILE");
+    }
     let camera = Camera::load_json(&args.camera)?;
     let (width, height) = image::image_dimensions(&args.image)
         .with_context(|| format!("{}: cannot read image", args.image.display()))?;
@@ -268,7 +310,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let depth = DepthImage::load_png(&args.depth, camera.depth_scale)?;
     depth.check_size(camera.width, camera.height, &args.depth)?;
-    let detections = read_detections(&detections_path, args.image_id)?;
+    let detections = match (&args.detections, &args.weights) {
+        (Some(path), _) => read_detections(path, args.image_id)?,
+        (None, Some(weights)) => model_detections(weights, &args)?,
+        (None, None) => unreachable!("checked above"),
+    };
     let objects = poses_with_timing(&detections, &depth, &camera, &config);
     if args.json {
         let report = ImageReport {

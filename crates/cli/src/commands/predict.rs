@@ -156,7 +156,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// Resizes, runs the model on one image and post-processes to original-image pixels.
-fn detect(
+/// Runs the model on one image and post-processes (pixel boxes of `rgb`, pick order).
+pub fn detect(
     model: &detr_pose_model::detr::DetrPose,
     rgb: &RgbImage,
     resize: &detr_pose_dataset::image::ResizeConfig,
