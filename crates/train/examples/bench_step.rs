@@ -1,0 +1,110 @@
+//! Training-step benchmark: seconds per step and per image for a preset on the Flex backend (forward,
+//! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
+//! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
+//!
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|r50] [batch] [height] [width] [steps]`
+
+use std::time::Instant;
+
+use burn::prelude::*;
+use detr_pose_dataset::batch::ImageBatch;
+use detr_pose_dataset::image::NormalizedImage;
+use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::criterion::{Criterion, CriterionConfig, ImageTargets};
+use detr_pose_model::input::batch_tensors;
+use detr_pose_model::matcher::Preset;
+use detr_pose_train::optim::{
+    GroupedGradients, OptimizerSettings, clip_global_norm, freeze_untrained, step,
+};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let preset = args.get(1).map_or("tiny", String::as_str);
+    let number =
+        |i: usize, default: usize| args.get(i).and_then(|v| v.parse().ok()).unwrap_or(default);
+    let config = match preset {
+        "r50" => DetrPoseConfig::r50(),
+        _ => DetrPoseConfig::tiny(),
+    };
+    let batch = number(2, 2);
+    let (height, width) = (
+        number(3, config.image_short_side),
+        number(4, config.image_short_side * 4 / 3),
+    );
+    let steps = number(5, 6);
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    let settings = OptimizerSettings::default();
+    let mut model = freeze_untrained(config.init(&device), settings.lr_backbone);
+    let mut optimizer = settings.optimizer();
+    let criterion = Criterion::new(
+        CriterionConfig {
+            num_classes: config.num_classes,
+            ..CriterionConfig::default()
+        },
+        Preset::S5.config(),
+    );
+    // Deterministic pseudo-random pixels and 10 objects per image.
+    let images: Vec<NormalizedImage> = (0..batch)
+        .map(|b| NormalizedImage {
+            pixels: (0..3 * height * width)
+                .map(|i| (((i * 7919 + b * 104729) % 1000) as f32 / 500.0) - 1.0)
+                .collect(),
+            height,
+            width,
+        })
+        .collect();
+    let image_batch = ImageBatch::from_images(&images).expect("benchmark images are consistent");
+    let targets: Vec<ImageTargets> = (0..batch)
+        .map(|b| {
+            let n = 10;
+            let mut t = ImageTargets::default();
+            for k in 0..n {
+                let f = (k + b) as f32 / n as f32;
+                t.labels.push(1 + k % 2);
+                t.boxes.extend([0.1 + 0.8 * f, 0.5, 0.1, 0.2]);
+                let angle = f * std::f32::consts::TAU;
+                t.rotation.extend([angle.cos(), angle.sin()]);
+                t.visibility.push(0.5 + 0.5 * f);
+                t.flip.push(k % 2 == 1);
+            }
+            t
+        })
+        .collect();
+    println!(
+        "device flex (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}",
+        rayon_threads()
+    );
+    let mut times = Vec::new();
+    for i in 0..steps {
+        let started = Instant::now();
+        let (pixels, mask) = batch_tensors(&image_batch, &device);
+        let output = model.forward(pixels, mask);
+        let losses = criterion.forward(&output, &targets).expect("loss");
+        let loss: f32 = losses.total.clone().into_scalar();
+        let mut grads = GroupedGradients::split(losses.total.backward(), &model);
+        clip_global_norm(&model, &mut grads, settings.clip_max_norm);
+        model = step(
+            &mut optimizer,
+            model,
+            grads,
+            settings.lr,
+            settings.lr_backbone,
+        );
+        let seconds = started.elapsed().as_secs_f64();
+        println!("step {i}: {seconds:.3} s, loss {loss:.4}");
+        if i > 0 {
+            times.push(seconds);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
+    println!(
+        "RESULT burn-flex {preset} train step median {median:.3} s ({:.3} s per image)",
+        median / batch as f64
+    );
+}
+
+fn rayon_threads() -> String {
+    std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".to_string())
+}

@@ -1,0 +1,51 @@
+"""PyTorch side of the training-step benchmark: Hugging Face DETR-R50 (random weights, timm-free ResNet-50),
+one training step = forward + DETR's Hungarian loss with auxiliary losses + backward + clip-norm 0.1 + AdamW,
+on the same batch shape as `cargo run --release -p detr-pose-train --example bench_step -- r50 B H W`.
+Prints figures; asserts nothing. Run in .venv-ref (scripts/requirements-ref.txt).
+
+    .venv-ref/bin/python scripts/bench_train_step.py [batch] [height] [width] [steps]
+"""
+import math
+import statistics
+import sys
+import time
+
+import torch
+from transformers import DetrConfig, DetrForObjectDetection
+
+torch.set_num_threads(2)
+torch.manual_seed(0)
+batch = int(sys.argv[1]) if len(sys.argv) > 1 else 2
+height = int(sys.argv[2]) if len(sys.argv) > 2 else 800
+width = int(sys.argv[3]) if len(sys.argv) > 3 else 1066
+steps = int(sys.argv[4]) if len(sys.argv) > 4 else 4
+
+config = DetrConfig(use_timm_backbone=False, use_pretrained_backbone=False, num_labels=4,
+                    auxiliary_loss=True, backbone="resnet50", backbone_config=None)
+model = DetrForObjectDetection(config)
+model.train()
+optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+pixels = torch.randn(batch, 3, height, width)
+mask = torch.ones(batch, height, width, dtype=torch.long)
+labels = []
+for b in range(batch):
+    n = 10
+    f = torch.tensor([(k + b) / n for k in range(n)])
+    boxes = torch.stack([0.1 + 0.8 * f, torch.full((n,), 0.5), torch.full((n,), 0.1), torch.full((n,), 0.2)], 1)
+    labels.append({"class_labels": torch.tensor([1 + k % 2 for k in range(n)]), "boxes": boxes})
+
+print(f"device cpu ({torch.get_num_threads()} threads); HF DETR-R50; batch {batch} at {height}x{width}")
+times = []
+for i in range(steps):
+    started = time.perf_counter()
+    out = model(pixel_values=pixels, pixel_mask=mask, labels=labels)
+    optimizer.zero_grad()
+    out.loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
+    optimizer.step()
+    seconds = time.perf_counter() - started
+    print(f"step {i}: {seconds:.3f} s, loss {out.loss.item():.4f}")
+    if i > 0:
+        times.append(seconds)
+median = statistics.median(times) if times else math.nan
+print(f"RESULT pytorch r50 train step median {median:.3f} s ({median / batch:.3f} s per image)")
