@@ -1,28 +1,45 @@
-//! `tiny` overfits a handful of images: the loss falls by at least 80% and the predicted directions of
-//! the matched objects come within 10 degrees of the truth on those same images.
+//! `tiny` overfits eight generated bin images: the loss falls by at least 80% and the predicted
+//! directions of the matched objects come within 10 degrees of the truth on those same images.
 
 mod common;
 
 use std::sync::atomic::AtomicBool;
 
 use burn::prelude::*;
+use detr_pose_synth::generate::{GenerateConfig, generate};
+use detr_pose_synth::sample::SceneConfig;
 use detr_pose_train::trainer::{EpochStats, RunPaths, Start, files, train};
 
-use common::{small_config, write_bar_dataset};
+use common::small_config;
 
 #[test]
-fn tiny_overfits_eight_images() {
+fn tiny_overfits_eight_generated_images() {
     let dir = tempfile::tempdir().expect("temporary folder");
-    write_bar_dataset(&dir.path().join("train"), 8, 64, 48, 5);
+    let data = dir.path().join("train");
+    let generated = GenerateConfig {
+        scene: SceneConfig {
+            width: 160,
+            height: 120,
+            object_counts: vec![5],
+            ..SceneConfig::default()
+        },
+        seed: 4,
+        images: 8,
+        ..GenerateConfig::default()
+    };
+    generate(&generated, &data, |_, _| {}).expect("the generator writes the images");
     let paths = RunPaths {
-        train: dir.path().join("train"),
+        train: data.clone(),
         // Validating on the training images measures the fit itself.
-        val: dir.path().join("train"),
+        val: data,
         run: dir.path().join("run"),
     };
-    // 300 epochs of 2 steps: measured, the loss plateaus near 12.9 for ~100 epochs (the matching
-    // settles), then falls to ~1.2 with the angle error under 1 degree (about 50 s on 2 cores).
-    let mut config = small_config(300);
+    // Measured with these settings: the loss plateaus near 15 for ~60 epochs while the matching
+    // settles, then falls; after 300 epochs the validation loss is 3.35 and the angle error 5.0 deg
+    // over 36 matched objects (~110 s on 2 busy cores). 400 epochs leave a margin.
+    let mut config = small_config(400);
+    config.model.image_short_side = 96;
+    config.model.image_long_side = 128;
     config.batch_size = 4;
     config.optimizer.lr = 5e-4;
     config.optimizer.lr_backbone = 1e-4;
@@ -44,11 +61,10 @@ fn tiny_overfits_eight_images() {
         .collect();
     let (first, last) = (&stats[0], stats.last().expect("an epoch"));
     println!(
-        "{} epochs in {:.1}s: loss {:.3} -> {:.3}, val loss {:.3}, angle error {:.2} deg over {}",
+        "{} epochs in {:.1}s: val loss {:.3} -> {:.3}, angle error {:.2} deg over {} objects",
         stats.len(),
         started.elapsed().as_secs_f64(),
-        first.loss,
-        last.loss,
+        first.val_loss,
         last.val_loss,
         last.val_angle_error_deg,
         last.val_angle_count
@@ -60,7 +76,7 @@ fn tiny_overfits_eight_images() {
         last.val_loss
     );
     assert!(
-        last.val_angle_count >= 10,
+        last.val_angle_count >= 30,
         "matched {} objects",
         last.val_angle_count
     );
