@@ -218,6 +218,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .expect("progress template is valid")
         .progress_chars("=> "),
     );
+    // Epoch lines go above the bar, or straight to stderr when it is hidden (not a terminal: logs, CI).
+    let say = |line: String| {
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+    };
     let summary = train(
         &config,
         &paths,
@@ -248,21 +256,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 bar.set_message(format!("validating epoch {epoch}"))
             }
             TrainEvent::Epoch(stats) => {
-                bar.println(format!(
-                "epoch {:>3}  loss {:.4}  val loss {:.4}  val angle error {:.2} deg over {} objects  {:.2} img/s",
-                stats.epoch,
-                stats.loss,
-                stats.val_loss,
-                stats.val_angle_error_deg,
-                stats.val_angle_count,
-                stats.images_per_s
-            ));
+                say(format!(
+                    "epoch {:>3}  loss {:.4}  val loss {:.4}  val angle error {:.2} deg over {} objects  {:.2} img/s",
+                    stats.epoch,
+                    stats.loss,
+                    stats.val_loss,
+                    stats.val_angle_error_deg,
+                    stats.val_angle_count,
+                    stats.images_per_s
+                ));
                 bar.set_position(0);
             }
             TrainEvent::Stopped {
                 epoch,
                 batches_done,
-            } => bar.println(format!(
+            } => say(format!(
                 "stopped in epoch {epoch} after {batches_done} steps; continue with --resume"
             )),
         },
