@@ -79,30 +79,9 @@ fn draw<B: DrawingBackend>(
     root: DrawingArea<B, plotters::coord::Shift>,
     points: &[EpochPoint],
 ) -> Result<(), String> {
-    let err = |e: DrawingAreaErrorKind<B::ErrorType>| e.to_string();
-    root.fill(&WHITE).map_err(err)?;
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
     let (left, right) = root.split_horizontally(SIZE.0 / 2);
     let last_epoch = points.iter().map(|p| p.epoch).max().unwrap_or(1).max(2) as f64;
-    let finite = |v: &f64| v.is_finite();
-    let losses: Vec<f64> = points
-        .iter()
-        .flat_map(|p| [p.loss, p.val_loss])
-        .filter(finite)
-        .collect();
-    let max_loss = losses.iter().copied().fold(0.0, f64::max).max(1e-6) * 1.05;
-    let mut chart = ChartBuilder::on(&left)
-        .caption("loss", ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(45)
-        .build_cartesian_2d(1.0..last_epoch, 0.0..max_loss)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("epoch")
-        .label_style(("sans-serif", 12))
-        .draw()
-        .map_err(err)?;
     let series = |f: fn(&EpochPoint) -> f64| -> Vec<(f64, f64)> {
         points
             .iter()
@@ -110,31 +89,51 @@ fn draw<B: DrawingBackend>(
             .filter(|(_, v)| v.is_finite())
             .collect()
     };
-    chart
-        .draw_series(LineSeries::new(series(|p| p.loss), BLUE.stroke_width(2)))
-        .map_err(err)?
-        .label("train")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLUE));
-    chart
-        .draw_series(LineSeries::new(series(|p| p.val_loss), RED.stroke_width(2)))
-        .map_err(err)?
-        .label("validation")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], RED));
-    chart
-        .configure_series_labels()
-        .label_font(("sans-serif", 12))
-        .background_style(WHITE)
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
-    let angles = series(|p| p.val_angle_error_deg);
-    let max_angle = angles.iter().map(|p| p.1).fold(0.0, f64::max).max(1.0) * 1.05;
-    let mut chart = ChartBuilder::on(&right)
-        .caption("validation angle error (deg)", ("sans-serif", 18))
+    panel(
+        &left,
+        "loss",
+        last_epoch,
+        1e-6,
+        &[
+            ("train", series(|p| p.loss), BLUE),
+            ("validation", series(|p| p.val_loss), RED),
+        ],
+    )?;
+    panel(
+        &right,
+        "validation angle error (deg)",
+        last_epoch,
+        1.0,
+        &[("", series(|p| p.val_angle_error_deg), GREEN)],
+    )?;
+    root.present().map_err(|e| e.to_string())
+}
+
+/// A curve of a panel: legend label (empty: none), (epoch, value) points, colour.
+type LabelledLine<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
+
+/// One chart: epochs 1..`last_epoch` on x, 0 to 1.05 x the largest value (at least `y_floor`) on y, a
+/// line per curve; curves with a non-empty label get a legend entry.
+fn panel<B: DrawingBackend>(
+    area: &DrawingArea<B, plotters::coord::Shift>,
+    caption: &str,
+    last_epoch: f64,
+    y_floor: f64,
+    curves: &[LabelledLine],
+) -> Result<(), String> {
+    let err = |e: DrawingAreaErrorKind<B::ErrorType>| e.to_string();
+    let y_max = curves
+        .iter()
+        .flat_map(|(_, points, _)| points.iter().map(|p| p.1))
+        .fold(0.0, f64::max)
+        .max(y_floor)
+        * 1.05;
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(45)
-        .build_cartesian_2d(1.0..last_epoch, 0.0..max_angle)
+        .build_cartesian_2d(1.0..last_epoch, 0.0..y_max)
         .map_err(err)?;
     chart
         .configure_mesh()
@@ -142,10 +141,27 @@ fn draw<B: DrawingBackend>(
         .label_style(("sans-serif", 12))
         .draw()
         .map_err(err)?;
-    chart
-        .draw_series(LineSeries::new(angles, GREEN.stroke_width(2)))
-        .map_err(err)?;
-    root.present().map_err(err)
+    for (label, points, colour) in curves {
+        let drawn = chart
+            .draw_series(LineSeries::new(points.clone(), colour.stroke_width(2)))
+            .map_err(err)?;
+        if !label.is_empty() {
+            let colour = *colour;
+            drawn
+                .label(*label)
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
+        }
+    }
+    if curves.iter().any(|(label, _, _)| !label.is_empty()) {
+        chart
+            .configure_series_labels()
+            .label_font(("sans-serif", 12))
+            .background_style(WHITE)
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -581,23 +581,15 @@ fn write_run(
     state: &mut RunState,
 ) -> Result<(), TrainError> {
     save_checkpoint(&model.valid(), &config.model, &run.join(files::LAST))?;
+    // burn-pack writes through its own temporary file and renames it into place (and adds no
+    // extension, since `last.optim` has one), so the optimiser state is atomic as it stands.
     let optim_path = run.join(files::OPTIMIZER);
-    let mut tmp = optim_path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    optimizer.save(&tmp).map_err(|e| TrainError::RunFile {
-        path: tmp.clone(),
-        problem: e.to_string(),
-    })?;
-    // burn may add its own extension; find what it wrote.
-    let written = if tmp.exists() {
-        tmp.clone()
-    } else {
-        let mut with_ext = tmp.as_os_str().to_owned();
-        with_ext.push(".bpk");
-        PathBuf::from(with_ext)
-    };
-    fs::rename(&written, &optim_path).map_err(io_error(&optim_path))?;
+    optimizer
+        .save(&optim_path)
+        .map_err(|e| TrainError::RunFile {
+            path: optim_path.clone(),
+            problem: e.to_string(),
+        })?;
     state.parameter_ids = parameter_ids(model);
     write_json(&run.join(files::STATE), state)
 }

@@ -1,6 +1,9 @@
 //! A small hand-drawn COCO+pose dataset for the training tests: bars of known direction on a plain
 //! background, written in the layout of DESIGN.md.
 
+// Each test binary compiles this module; not every one uses every helper.
+#![allow(dead_code)]
+
 use std::path::Path;
 
 use detr_pose_model::config::DetrPoseConfig;
@@ -121,8 +124,6 @@ pub fn small_config(epochs: usize) -> TrainConfig {
     }
 }
 
-// Each test binary compiles this module; not every one uses every helper.
-#[allow(dead_code)]
 /// Whether two of our checkpoints hold the same tensors, bit for bit (the metadata map may serialise in
 /// any order, so the files are compared tensor by tensor).
 pub fn same_weights(a: &Path, b: &Path) -> bool {
