@@ -44,7 +44,7 @@ pub fn save_checkpoint(
         }
     };
     let mut stored: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for tensor in model.collect(None, None, false) {
+    for tensor in model.collect(None, None, true) {
         if tensor.dtype != DType::F32 {
             return Err(ModelError::DType {
                 path: path.to_path_buf(),

@@ -1,6 +1,6 @@
 //! The network's configuration, saved as JSON with every checkpoint: backbone, transformer sizes,
 //! heads and the input size the model was trained at. Named constructors give the presets of DESIGN.md
-//! (`r50`, `tiny`; `lite` arrives with its EfficientNet backbone).
+//! (`r50`, `tiny`, `lite`).
 
 use serde::{Deserialize, Serialize};
 
@@ -34,6 +34,91 @@ impl ResNetConfig {
     }
 }
 
+/// One EfficientNet inverted-residual (MBConv) block.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MbConvConfig {
+    /// Input channels.
+    pub channels_in: usize,
+    /// Output channels.
+    pub channels_out: usize,
+    /// Expansion ratio of the 1x1 expand (1: no expand convolution).
+    pub expand_ratio: usize,
+    /// Depthwise kernel side (3 or 5).
+    pub kernel: usize,
+    /// Depthwise stride (1 or 2).
+    pub stride: usize,
+}
+
+/// EfficientNet-Lite (no squeeze-excite, ReLU6, TensorFlow SAME padding).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EfficientNetLiteConfig {
+    /// Output channels of the 3x3 stride-2 stem (32 in every Lite variant).
+    pub stem_width: usize,
+    /// The blocks in order.
+    pub blocks: Vec<MbConvConfig>,
+    /// Width of the 1x1 head after the blocks (1280), or `None` to take the last block's output.
+    pub head_width: Option<usize>,
+    /// ImageNet classes of the classifier on the pooled head (1000), or `None` without it.
+    pub classes: Option<usize>,
+}
+
+impl EfficientNetLiteConfig {
+    /// EfficientNet-Lite0 without its classifier: 16 blocks in seven stages (repeats, kernel,
+    /// stride, expand, channels) = (1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40),
+    /// (3, 3, 2, 6, 80), (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320); stride 32,
+    /// 320 output channels.
+    pub fn lite0() -> Self {
+        const STAGES: [(usize, usize, usize, usize, usize); 7] = [
+            (1, 3, 1, 1, 16),
+            (2, 3, 2, 6, 24),
+            (2, 5, 2, 6, 40),
+            (3, 3, 2, 6, 80),
+            (3, 5, 1, 6, 112),
+            (4, 5, 2, 6, 192),
+            (1, 3, 1, 6, 320),
+        ];
+        let mut blocks = Vec::new();
+        let mut channels = 32;
+        for (repeats, kernel, stride, expand_ratio, out) in STAGES {
+            for i in 0..repeats {
+                blocks.push(MbConvConfig {
+                    channels_in: channels,
+                    channels_out: out,
+                    expand_ratio,
+                    kernel,
+                    stride: if i == 0 { stride } else { 1 },
+                });
+                channels = out;
+            }
+        }
+        Self {
+            stem_width: 32,
+            blocks,
+            head_width: None,
+            classes: None,
+        }
+    }
+
+    /// The ImageNet classifier: [`EfficientNetLiteConfig::lite0`] with the 1280-wide head and the
+    /// 1000-class layer (what the pretrained file holds in full).
+    pub fn lite0_classifier() -> Self {
+        Self {
+            head_width: Some(1280),
+            classes: Some(1000),
+            ..Self::lite0()
+        }
+    }
+
+    /// Channels of the feature map (the head's width, else the last block's).
+    pub fn out_channels(&self) -> usize {
+        self.head_width.unwrap_or_else(|| {
+            self.blocks
+                .last()
+                .map_or(self.stem_width, |b| b.channels_out)
+        })
+    }
+}
+
 /// The feature extractor in front of the transformer (output stride 32).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -41,6 +126,8 @@ impl ResNetConfig {
 pub enum BackboneConfig {
     /// Bottleneck ResNet with frozen batch norm (DETR's backbone).
     ResNet(ResNetConfig),
+    /// EfficientNet-Lite with frozen batch norm (the `lite` preset).
+    EfficientNetLite(EfficientNetLiteConfig),
 }
 
 impl BackboneConfig {
@@ -48,6 +135,7 @@ impl BackboneConfig {
     pub fn out_channels(&self) -> usize {
         match self {
             Self::ResNet(resnet) => resnet.out_channels(),
+            Self::EfficientNetLite(net) => net.out_channels(),
         }
     }
 }
@@ -130,16 +218,65 @@ impl DetrPoseConfig {
         }
     }
 
+    /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (320-channel stride-32 map, no head), and a
+    /// narrow transformer sized by measurement on 2 cores (README, "The lite model"): d 128, 8 heads,
+    /// 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects), short side 384 (long 512).
+    pub fn lite() -> Self {
+        Self {
+            backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig::lite0()),
+            d_model: 128,
+            heads: 8,
+            encoder_layers: 3,
+            decoder_layers: 3,
+            ffn: 512,
+            queries: 64,
+            num_classes: 4,
+            dropout: 0.1,
+            with_rotation: true,
+            with_visibility: true,
+            image_short_side: 384,
+            image_long_side: 512,
+        }
+    }
+
     /// Why this config cannot build a network, if it cannot (zero sizes, `d_model` not divisible by
     /// `heads` or odd, which the sine encoding needs).
     pub fn validate(&self) -> Result<(), String> {
-        let BackboneConfig::ResNet(resnet) = &self.backbone;
-        if resnet.stem_width == 0
-            || resnet.expansion == 0
-            || resnet.depths.contains(&0)
-            || resnet.widths.contains(&0)
-        {
-            return Err(format!("backbone has a zero size: {resnet:?}"));
+        match &self.backbone {
+            BackboneConfig::ResNet(resnet) => {
+                if resnet.stem_width == 0
+                    || resnet.expansion == 0
+                    || resnet.depths.contains(&0)
+                    || resnet.widths.contains(&0)
+                {
+                    return Err(format!("backbone has a zero size: {resnet:?}"));
+                }
+            }
+            BackboneConfig::EfficientNetLite(net) => {
+                let bad = |b: &MbConvConfig| {
+                    b.channels_in == 0
+                        || b.channels_out == 0
+                        || b.expand_ratio == 0
+                        || b.kernel == 0
+                        || !(1..=2).contains(&b.stride)
+                };
+                if net.stem_width == 0 || net.blocks.is_empty() || net.blocks.iter().any(bad) {
+                    return Err(
+                        "EfficientNet-Lite backbone has a zero size or a stride outside 1..2"
+                            .to_string(),
+                    );
+                }
+                let chained = net
+                    .blocks
+                    .windows(2)
+                    .all(|w| w[0].channels_out == w[1].channels_in);
+                if net.blocks[0].channels_in != net.stem_width || !chained {
+                    return Err(
+                        "EfficientNet-Lite blocks do not chain (channels in != previous out)"
+                            .to_string(),
+                    );
+                }
+            }
         }
         if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return Err(format!(
@@ -169,7 +306,11 @@ mod tests {
 
     #[test]
     fn presets_validate_and_round_trip_through_json() {
-        for config in [DetrPoseConfig::r50(), DetrPoseConfig::tiny()] {
+        for config in [
+            DetrPoseConfig::r50(),
+            DetrPoseConfig::tiny(),
+            DetrPoseConfig::lite(),
+        ] {
             config.validate().expect("preset is valid");
             let json = serde_json::to_string(&config).expect("serialises");
             let back: DetrPoseConfig = serde_json::from_str(&json).expect("parses");
@@ -177,6 +318,11 @@ mod tests {
         }
         assert_eq!(DetrPoseConfig::r50().backbone.out_channels(), 2048);
         assert_eq!(DetrPoseConfig::tiny().backbone.out_channels(), 256);
+        assert_eq!(DetrPoseConfig::lite().backbone.out_channels(), 320);
+        assert_eq!(
+            EfficientNetLiteConfig::lite0_classifier().out_channels(),
+            1280
+        );
     }
 
     #[test]

@@ -12,7 +12,7 @@ use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 
-use crate::backbone::ResNet;
+use crate::backbone::Backbone;
 use crate::config::{BackboneConfig, DetrPoseConfig};
 use crate::heads::{MlpHead, MlpHeadConfig};
 use crate::position_encoding::sine_position_encoding;
@@ -50,8 +50,8 @@ pub struct DetrPoseOutput {
 /// DETR-POSE-2D.
 #[derive(Module, Debug)]
 pub struct DetrPose {
-    /// ResNet body (stride 32).
-    pub backbone: ResNet,
+    /// ResNet or EfficientNet-Lite body (stride 32).
+    pub backbone: Backbone,
     /// 1x1 convolution `backbone channels -> d_model`, with bias.
     pub input_proj: Conv2d,
     /// Learnt query positions `[queries, d_model]` (`query_embed.weight`).
@@ -88,7 +88,8 @@ impl DetrPoseConfig {
             panic!("invalid DetrPoseConfig: {reason}");
         }
         let backbone = match &self.backbone {
-            BackboneConfig::ResNet(resnet) => resnet.init(device),
+            BackboneConfig::ResNet(resnet) => Backbone::ResNet(resnet.init(device)),
+            BackboneConfig::EfficientNetLite(net) => Backbone::EfficientNetLite(net.init(device)),
         };
         let d = self.d_model;
         DetrPose {
@@ -260,11 +261,12 @@ mod tests {
             has(model.class_embed.weight.id),
             "class head gets a gradient"
         );
+        let resnet = model.backbone.as_resnet().expect("tiny has a ResNet");
         assert!(
-            grads.get::<4>(model.backbone.conv1.weight.id).is_some(),
+            grads.get::<4>(resnet.conv1.weight.id).is_some(),
             "backbone conv trains"
         );
-        let bn = model.backbone.bn1.as_ref().expect("unfolded");
+        let bn = resnet.bn1.as_ref().expect("unfolded");
         assert!(
             grads.get::<1>(bn.weight.id).is_none(),
             "frozen batch norm gets no gradient"

@@ -77,4 +77,13 @@ pub enum ModelError {
         /// The file that was to be written.
         path: PathBuf,
     },
+    /// The ImageNet weights a `lite` model starts from were not found.
+    #[error(
+        "{path}: EfficientNet-Lite0 ImageNet weights not found; run `bash scripts/get_efficientnet_lite0.sh`, \
+         then pass --backbone-weights PATH or set DETR_POSE_LITE0_WEIGHTS"
+    )]
+    BackboneWeightsMissing {
+        /// Where they were looked for.
+        path: PathBuf,
+    },
 }

@@ -182,7 +182,7 @@ fn fine_tuning_rules_fresh_class_and_pose_heads() {
 
 fn parameter_bytes(model: &DetrPose) -> Vec<(String, Vec<u8>)> {
     model
-        .collect(None, None, false)
+        .collect(None, None, true)
         .into_iter()
         .map(|t| {
             let bytes = t.to_bytes().expect("resident").to_vec();

@@ -9,6 +9,7 @@
 //! lacks; anything else missing or of the wrong shape is a [`ModelError`] naming the file, the tensor
 //! and both shapes. What was loaded, initialised and left unused is returned as a [`LoadReport`].
 
+pub mod efficientnet;
 pub mod huggingface;
 pub mod keys;
 pub mod pytorch;
@@ -365,7 +366,7 @@ pub fn apply_source(
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
     let mut tensors = Vec::new();
-    for target in model.collect(None, None, false) {
+    for target in model.collect(None, None, true) {
         let path = target.name.clone();
         let shape = target.shape.as_slice().to_vec();
         if fresh_class_head && path.starts_with("class_embed.") {
@@ -405,7 +406,7 @@ pub fn apply_source(
         used.insert(reference.key);
         report.loaded.push(path);
     }
-    let result = model.apply(tensors, None, None, false);
+    let result = model.apply(tensors, None, None, true);
     if !result.errors.is_empty() {
         return Err(ModelError::Architecture {
             path: source.path.clone(),
@@ -476,7 +477,7 @@ mod tests {
         };
         let model = config.init(&device);
         let mut got = BTreeMap::new();
-        for target in model.collect(None, None, false) {
+        for target in model.collect(None, None, true) {
             let shape = target.shape.as_slice().to_vec();
             let r = source_ref(Naming::Official, &target.name, shape.len()).expect("mapped");
             let stored = format!("{:?}", stored_shape(&shape, r.layout));
