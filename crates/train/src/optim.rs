@@ -59,8 +59,9 @@ impl OptimizerSettings {
     }
 }
 
-/// Marks the parameters DETR never trains as not requiring gradients: the backbone's stem (conv1) and
-/// layer1 (`train_backbone` keeps only layer2..layer4), and with `lr_backbone == 0` the whole backbone.
+/// Marks the parameters DETR never trains as not requiring gradients: the backbone's stem and first
+/// stage (ResNet: conv1 and layer1, as `train_backbone` keeps only layer2..layer4; EfficientNet-Lite:
+/// the stem and the blocks up to stride 4), and with `lr_backbone == 0` the whole backbone.
 /// Frozen batch norms are already fixed by the model.
 pub fn freeze_untrained(model: DetrPose, lr_backbone: f64) -> DetrPose {
     let mut model = model;
@@ -68,13 +69,7 @@ pub fn freeze_untrained(model: DetrPose, lr_backbone: f64) -> DetrPose {
         model.backbone = model.backbone.no_grad();
         return model;
     }
-    model.backbone.conv1 = model.backbone.conv1.no_grad();
-    model.backbone.layer1 = model
-        .backbone
-        .layer1
-        .into_iter()
-        .map(|block| block.no_grad())
-        .collect();
+    model.backbone = model.backbone.freeze_early_layers();
     model
 }
 

@@ -208,18 +208,31 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
                 .expect("f32")
         };
         (
-            data(m.backbone.conv1.weight.val()),
-            data(m.backbone.layer1[0].conv1.weight.val()),
-            data(m.backbone.layer2[0].conv1.weight.val()),
+            data(m.backbone.as_resnet().expect("resnet").conv1.weight.val()),
+            data(
+                m.backbone.as_resnet().expect("resnet").layer1[0]
+                    .conv1
+                    .weight
+                    .val(),
+            ),
+            data(
+                m.backbone.as_resnet().expect("resnet").layer2[0]
+                    .conv1
+                    .weight
+                    .val(),
+            ),
             data1(m.class_embed.weight.val()),
-            m.backbone.layer2[0].bn1.as_ref().map(|bn| {
-                bn.weight
-                    .val()
-                    .into_data()
-                    .convert::<f32>()
-                    .try_to_vec::<f32>()
-                    .expect("f32")
-            }),
+            m.backbone.as_resnet().expect("resnet").layer2[0]
+                .bn1
+                .as_ref()
+                .map(|bn| {
+                    bn.weight
+                        .val()
+                        .into_data()
+                        .convert::<f32>()
+                        .try_to_vec::<f32>()
+                        .expect("f32")
+                }),
         )
     };
     let before = snapshot(&model);
@@ -232,14 +245,19 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
     assert!(
         grads
             .backbone
-            .get::<4>(model.backbone.conv1.weight.id)
+            .get::<4>(model.backbone.as_resnet().expect("resnet").conv1.weight.id)
             .is_none(),
         "conv1 is frozen"
     );
     assert!(
         grads
             .backbone
-            .get::<4>(model.backbone.layer1[0].conv1.weight.id)
+            .get::<4>(
+                model.backbone.as_resnet().expect("resnet").layer1[0]
+                    .conv1
+                    .weight
+                    .id
+            )
             .is_none(),
         "layer1 is frozen"
     );
