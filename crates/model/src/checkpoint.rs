@@ -1,5 +1,6 @@
 //! The project's checkpoint: one safetensors file holding every parameter of [`DetrPose`] (frozen
-//! batch-norm statistics included) under its burn module path, f32 in burn's layout, with the
+//! batch-norm statistics included) under its burn module path, f32 (or, for shipping, f16:
+//! [`Storage::F16`]) in burn's layout, with the
 //! [`DetrPoseConfig`] as JSON in the metadata (`format` = [`FORMAT`], `config` = the JSON). It loads back
 //! bit-exact. Written atomically (temporary file + rename).
 
@@ -15,7 +16,7 @@ use crate::config::DetrPoseConfig;
 use crate::detr::DetrPose;
 use crate::error::ModelError;
 use crate::import::Source;
-use crate::import::huggingface::read_safetensors_with_metadata;
+use crate::import::huggingface::parse_safetensors;
 
 /// The metadata `format` value marking our checkpoints.
 pub const FORMAT: &str = "detr-pose-checkpoint-v1";
@@ -24,12 +25,32 @@ const FORMAT_KEY: &str = "format";
 /// Metadata key of the config JSON.
 const CONFIG_KEY: &str = "config";
 
-/// Writes `model` and `config` to `path` (tmp file + rename, so a crash leaves no partial file).
-/// A model whose batch norms are folded is refused ([`ModelError::Folded`]).
+/// How the parameters are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Storage {
+    /// f32, loads back bit-exact (training checkpoints).
+    #[default]
+    F32,
+    /// f16 (round to nearest): half the size, for a shipped model; loads back as f32.
+    F16,
+}
+
+/// Writes `model` and `config` to `path` in f32 (tmp file + rename, so a crash leaves no partial
+/// file). A model whose batch norms are folded is refused ([`ModelError::Folded`]).
 pub fn save_checkpoint(
     model: &DetrPose,
     config: &DetrPoseConfig,
     path: &Path,
+) -> Result<(), ModelError> {
+    save_checkpoint_as(model, config, path, Storage::F32)
+}
+
+/// [`save_checkpoint`] with the parameters stored as `storage`.
+pub fn save_checkpoint_as(
+    model: &DetrPose,
+    config: &DetrPoseConfig,
+    path: &Path,
+    storage: Storage,
 ) -> Result<(), ModelError> {
     if model.is_folded() {
         return Err(ModelError::Folded {
@@ -58,13 +79,26 @@ pub fn save_checkpoint(
             path: path.to_path_buf(),
             reason: format!("reading parameter `{name}`: {e}"),
         })?;
-        stored.push((name, shape, bytes.to_vec()));
+        let bytes = match storage {
+            Storage::F32 => bytes.to_vec(),
+            Storage::F16 => bytes
+                .chunks_exact(4)
+                .flat_map(|c| {
+                    let value = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                    burn::tensor::f16::from_f32(value).to_bits().to_le_bytes()
+                })
+                .collect(),
+        };
+        stored.push((name, shape, bytes));
     }
+    let dtype = match storage {
+        Storage::F32 => safetensors::Dtype::F32,
+        Storage::F16 => safetensors::Dtype::F16,
+    };
     let views = stored
         .iter()
         .map(|(name, shape, bytes)| {
-            TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
-                .map(|view| (name.clone(), view))
+            TensorView::new(dtype, shape.clone(), bytes).map(|view| (name.clone(), view))
         })
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| ModelError::Architecture {
@@ -124,7 +158,19 @@ pub fn is_own_checkpoint(path: &Path) -> Result<bool, ModelError> {
 
 /// Reads our checkpoint: its tensors (burn paths and layouts) and its config.
 pub fn read_checkpoint(path: &Path) -> Result<(Source, DetrPoseConfig), ModelError> {
-    let (source, metadata) = read_safetensors_with_metadata(path)?;
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+        path: path.to_path_buf(),
+        error: source,
+    })?;
+    read_checkpoint_bytes(&bytes, path)
+}
+
+/// [`read_checkpoint`] of a file's bytes (an embedded model); `path` names it in errors.
+pub fn read_checkpoint_bytes(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(Source, DetrPoseConfig), ModelError> {
+    let (source, metadata) = parse_safetensors(bytes, path)?;
     if metadata.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
         return Err(ModelError::NotACheckpoint {
             path: path.to_path_buf(),

@@ -220,7 +220,8 @@ impl DetrPoseConfig {
 
     /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (320-channel stride-32 map, no head), and a
     /// narrow transformer sized by measurement on 2 cores (README, "The lite model"): d 128, 8 heads,
-    /// 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects), short side 384 (long 512).
+    /// 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects), short side 320 (long 427: 640x480
+    /// images at half size).
     pub fn lite() -> Self {
         Self {
             backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig::lite0()),
@@ -234,8 +235,8 @@ impl DetrPoseConfig {
             dropout: 0.1,
             with_rotation: true,
             with_visibility: true,
-            image_short_side: 384,
-            image_long_side: 512,
+            image_short_side: 320,
+            image_long_side: 427,
         }
     }
 

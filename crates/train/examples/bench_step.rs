@@ -1,8 +1,9 @@
-//! Training-step benchmark: seconds per step and per image for a preset on the Flex backend (forward,
+//! Training-step benchmark: seconds per step and per image for a preset on `$DETR_POSE_DEVICE` (default
+//! flex; `tch` when built with `--features tch`) (forward,
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|r50] [batch] [height] [width] [steps]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps]`
 
 use std::time::Instant;
 
@@ -11,6 +12,7 @@ use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::image::NormalizedImage;
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::criterion::{Criterion, CriterionConfig, ImageTargets};
+use detr_pose_model::device::{DEVICE_ENV, parse_device};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
 use detr_pose_train::optim::{
@@ -24,6 +26,7 @@ fn main() {
         |i: usize, default: usize| args.get(i).and_then(|v| v.parse().ok()).unwrap_or(default);
     let config = match preset {
         "r50" => DetrPoseConfig::r50(),
+        "lite" => DetrPoseConfig::lite(),
         _ => DetrPoseConfig::tiny(),
     };
     let batch = number(2, 2);
@@ -32,7 +35,10 @@ fn main() {
         number(4, config.image_short_side * 4 / 3),
     );
     let steps = number(5, 6);
-    let device = Device::flex().autodiff();
+    let device_name = std::env::var(DEVICE_ENV).unwrap_or_else(|_| "flex".to_string());
+    let device = parse_device(&device_name)
+        .expect("DETR_POSE_DEVICE names a compiled-in device")
+        .autodiff();
     device.seed(0);
     let settings = OptimizerSettings::default();
     let mut model = freeze_untrained(config.init(&device), settings.lr_backbone);
@@ -72,7 +78,7 @@ fn main() {
         })
         .collect();
     println!(
-        "device flex (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}",
         rayon_threads()
     );
     let mut times = Vec::new();
@@ -100,7 +106,7 @@ fn main() {
     times.sort_by(f64::total_cmp);
     let median = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
     println!(
-        "RESULT burn-flex {preset} train step median {median:.3} s ({:.3} s per image)",
+        "RESULT burn-{device_name} {preset} train step median {median:.3} s ({:.3} s per image)",
         median / batch as f64
     );
 }

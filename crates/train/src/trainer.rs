@@ -27,6 +27,7 @@ use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::criterion::{Criterion, CriterionConfig, LossValues};
 use detr_pose_model::detr::DetrPose;
+use detr_pose_model::import::efficientnet::load_efficientnet;
 use detr_pose_model::import::{LoadRequest, load_model};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::MatcherConfig;
@@ -271,6 +272,9 @@ pub enum Start {
     Scratch,
     /// Weights from a checkpoint of any kind (the fine-tuning rules of the model crate apply).
     Init(PathBuf),
+    /// Fresh transformer and heads (seeded) on an EfficientNet-Lite backbone filled from these ImageNet
+    /// weights (lukemelas `.pth`, see `detr_pose_model::import::efficientnet`).
+    PretrainedBackbone(PathBuf),
     /// Continue the run in the run folder exactly where it stopped.
     Resume,
 }
@@ -377,7 +381,7 @@ pub fn train(
             let (model, optimizer, state) = resume(&mut config, run, &autodiff)?;
             (model, optimizer, state, None)
         }
-        Start::Scratch | Start::Init(_) => {
+        Start::Scratch | Start::Init(_) | Start::PretrainedBackbone(_) => {
             fs::create_dir_all(run).map_err(io_error(run))?;
             if run.join(files::STATE).exists() {
                 return Err(TrainError::InvalidConfig {
@@ -411,6 +415,18 @@ pub fn train(
                         report.unused.len(),
                     );
                     (model, Some(counts))
+                }
+                Start::PretrainedBackbone(path) => {
+                    autodiff.seed(config.seed);
+                    let mut model = config.model.init(&autodiff);
+                    let net = model.backbone.as_efficientnet_mut().ok_or_else(|| {
+                        TrainError::InvalidConfig {
+                            what: "--backbone-weights",
+                            problem: "ImageNet backbone weights are for the EfficientNet-Lite (`lite`) model only".to_string(),
+                        }
+                    })?;
+                    let report = load_efficientnet(net, path)?;
+                    (model, Some((report.loaded.len(), 0, report.unused.len())))
                 }
                 _ => {
                     autodiff.seed(config.seed);

@@ -85,12 +85,20 @@ pub fn read_safetensors_with_metadata(
         path: path.to_path_buf(),
         error: source,
     })?;
-    let file = SafeTensors::deserialize(&bytes).map_err(|e| ModelError::NotACheckpoint {
+    parse_safetensors(&bytes, path)
+}
+
+/// [`read_safetensors_with_metadata`] of a file's bytes; `path` names it in errors.
+pub fn parse_safetensors(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(Source, HashMap<String, String>), ModelError> {
+    let file = SafeTensors::deserialize(bytes).map_err(|e| ModelError::NotACheckpoint {
         path: path.to_path_buf(),
         reason: format!("bad safetensors file: {e}"),
     })?;
     let (_, header) =
-        SafeTensors::read_metadata(&bytes).map_err(|e| ModelError::NotACheckpoint {
+        SafeTensors::read_metadata(bytes).map_err(|e| ModelError::NotACheckpoint {
             path: path.to_path_buf(),
             reason: format!("bad safetensors header: {e}"),
         })?;

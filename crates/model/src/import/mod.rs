@@ -200,7 +200,7 @@ pub fn load_model(
     device: &Device,
 ) -> Result<(DetrPose, DetrPoseConfig, LoadReport), ModelError> {
     let kind = sniff(path)?;
-    let (source, naming, mut config, file_classes, heads_in_file) = match kind {
+    let (source, naming, config, file_classes, heads_in_file) = match kind {
         CheckpointKind::Own => {
             let (source, config) = checkpoint::read_checkpoint(path)?;
             let classes = config.num_classes;
@@ -222,6 +222,62 @@ pub fn load_model(
             (source, naming, config, classes, (false, false))
         }
     };
+    let file = FileContents {
+        kind,
+        source,
+        naming,
+        config,
+        file_classes,
+        heads_in_file,
+    };
+    build(path, file, request, device)
+}
+
+/// [`load_model`] of our own checkpoint held in memory (a model embedded in the binary); `name`
+/// stands for the file in errors and reports.
+pub fn load_own_bytes(
+    bytes: &[u8],
+    name: &Path,
+    request: &LoadRequest,
+    device: &Device,
+) -> Result<(DetrPose, DetrPoseConfig, LoadReport), ModelError> {
+    let (source, config) = checkpoint::read_checkpoint_bytes(bytes, name)?;
+    let file = FileContents {
+        kind: CheckpointKind::Own,
+        source,
+        naming: Naming::Own,
+        file_classes: config.num_classes,
+        heads_in_file: (config.with_rotation, config.with_visibility),
+        config,
+    };
+    build(name, file, request, device)
+}
+
+/// What a weight file holds, read but not yet applied.
+struct FileContents {
+    kind: CheckpointKind,
+    source: Source,
+    naming: Naming,
+    config: DetrPoseConfig,
+    file_classes: usize,
+    heads_in_file: (bool, bool),
+}
+
+/// Builds the network `file` implies, adjusted by `request`, and fills it.
+fn build(
+    path: &Path,
+    file: FileContents,
+    request: &LoadRequest,
+    device: &Device,
+) -> Result<(DetrPose, DetrPoseConfig, LoadReport), ModelError> {
+    let FileContents {
+        kind,
+        source,
+        naming,
+        mut config,
+        file_classes,
+        heads_in_file,
+    } = file;
     if let Some(classes) = request.num_classes {
         config.num_classes = classes;
     }
