@@ -9,6 +9,7 @@ use anyhow::Context;
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::criterion::CriterionConfig;
+use detr_pose_model::import::efficientnet::find_lite0_weights;
 use detr_pose_model::matcher::Preset;
 use detr_pose_model::rotation::RotNorm;
 use detr_pose_train::data::TargetFilter;
@@ -25,6 +26,8 @@ pub enum ModelPreset {
     R50,
     /// Small ResNet, d 64, 2+2 layers, 20 queries, short side 160: CPU tests and quick experiments.
     Tiny,
+    /// ImageNet EfficientNet-Lite0, d 128, 3+3 layers, 64 queries, short side 320: trainable on a CPU.
+    Lite,
 }
 
 /// Flags of `detr-pose train`.
@@ -46,6 +49,11 @@ pub struct Args {
     /// head and the pose heads are initialised afresh where the file lacks them.
     #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
+    /// ImageNet EfficientNet-Lite0 weights that `--model lite` starts from (default:
+    /// $DETR_POSE_LITE0_WEIGHTS, else .cache/efficientnet-lite0/ as scripts/get_efficientnet_lite0.sh
+    /// leaves it).
+    #[arg(long, value_name = "PTH", conflicts_with_all = ["init", "resume"])]
+    pub backbone_weights: Option<PathBuf>,
     /// Continue the run in --out exactly where it stopped (same flags).
     #[arg(long)]
     pub resume: bool,
@@ -119,6 +127,7 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     let mut model = match args.model {
         ModelPreset::R50 => DetrPoseConfig::r50(),
         ModelPreset::Tiny => DetrPoseConfig::tiny(),
+        ModelPreset::Lite => DetrPoseConfig::lite(),
     };
     if let Some(short) = args.short_side {
         anyhow::ensure!(short > 0, "--short-side must be at least 1");
@@ -192,7 +201,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let start = match (&args.init, args.resume) {
         (_, true) => Start::Resume,
         (Some(path), false) => Start::Init(path.clone()),
-        (None, false) => Start::Scratch,
+        (None, false) if args.model == ModelPreset::Lite => {
+            Start::PretrainedBackbone(find_lite0_weights(args.backbone_weights.as_deref())?)
+        }
+        (None, false) => {
+            anyhow::ensure!(
+                args.backbone_weights.is_none(),
+                "--backbone-weights is for --model lite only"
+            );
+            Start::Scratch
+        }
     };
     let stop = Arc::new(AtomicBool::new(false));
     {
