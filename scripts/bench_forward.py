@@ -9,6 +9,7 @@ made first if missing. Versions: scripts/requirements-ref.txt.
 
     .venv-ref/bin/python scripts/bench_forward.py [--sizes 480x640,800x1066] [--iters 3] [--rounds 2]
         [--threads N] [--rust-bin target/debug/examples/bench_forward]
+        [--backend DEVICE=BINARY ...]   # more burn columns, e.g. tch=target-tch/release/examples/bench_forward
 
 The Rust binary is built with `cargo build -p detr-pose-model --example bench_forward` (dev profile:
 burn and every dependency are compiled at opt-level 3 there, the model crate at 1; its own code only
@@ -45,12 +46,13 @@ def torch_times(model, sizes, iters):
     return out
 
 
-def rust_times(binary, weights, sizes, iters):
+def rust_times(binary, weights, sizes, iters, device="flex"):
     spec = ",".join(f"{h}x{w}" for h, w in sizes)
     cmd = [binary, "--weights", weights, "--sizes", spec, "--iters", str(iters)]
-    text = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    env = dict(os.environ, DETR_POSE_DEVICE=device)
+    text = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
     out = {}
-    for m in re.finditer(r"RESULT burn-flex (\d+)x(\d+) s_per_img=([0-9.]+)", text):
+    for m in re.finditer(rf"RESULT burn-{re.escape(device)} (\d+)x(\d+) s_per_img=([0-9.]+)", text):
         out[(int(m.group(1)), int(m.group(2)))] = float(m.group(3))
     return out
 
@@ -62,6 +64,8 @@ def main():
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--weights", default=os.path.join(ROOT, ".cache/reference-full/timm"))
+    parser.add_argument("--backend", action="append", default=[],
+                        help="DEVICE=BINARY: another burn column (the binary built with that backend)")
     parser.add_argument("--rust-bin", default=os.path.join(ROOT, "target/debug/examples/bench_forward"))
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
@@ -75,16 +79,26 @@ def main():
     model = DetrForObjectDetection.from_pretrained(args.weights).eval()
     print(f"DEVICE CPU, {os.cpu_count()} cores; torch {torch.__version__} threads {args.threads}; "
           f"burn Flex (rayon); weights {args.weights}")
-    py, rs = {s: [] for s in sizes}, {s: [] for s in sizes}
+    backends = [("flex", args.rust_bin)] + [tuple(b.split("=", 1)) for b in args.backend]
+    py = {s: [] for s in sizes}
+    rs = {(name, s): [] for name, _ in backends for s in sizes}
     for _ in range(args.rounds):
         for s, t in torch_times(model, sizes, args.iters).items():
             py[s].append(t)
-        for s, t in rust_times(args.rust_bin, args.weights, sizes, args.iters).items():
-            rs[s].append(t)
-    print(f"{'size (HxW)':>12} {'pytorch s/img':>14} {'burn s/img':>11} {'burn/pytorch':>13}")
+        for name, binary in backends:
+            for s, t in rust_times(binary, args.weights, sizes, args.iters, name).items():
+                rs[(name, s)].append(t)
+    header = f"{'size (HxW)':>12} {'pytorch s/img':>14}"
+    for name, _ in backends:
+        header += f" {name + ' s/img':>12} {name + '/pytorch':>13}"
+    print(header)
     for s in sizes:
-        p, r = statistics.median(py[s]), statistics.median(rs[s])
-        print(f"{s[0]:>5}x{s[1]:<6} {p:>14.3f} {r:>11.3f} {r / p:>13.2f}")
+        p = statistics.median(py[s])
+        line = f"{s[0]:>5}x{s[1]:<6} {p:>14.3f}"
+        for name, _ in backends:
+            r = statistics.median(rs[(name, s)])
+            line += f" {r:>12.3f} {r / p:>13.2f}"
+        print(line)
 
 
 if __name__ == "__main__":

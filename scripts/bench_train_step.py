@@ -5,7 +5,7 @@ one training step = forward + DETR's Hungarian loss with auxiliary losses + back
 on the same batch shape as `cargo run --release -p detr-pose-train --example bench_step -- r50 B H W`.
 Prints figures; asserts nothing. Run in .venv-ref (scripts/requirements-ref.txt).
 
-    .venv-ref/bin/python scripts/bench_train_step.py [r50|tiny] [batch] [height] [width] [steps]
+    .venv-ref/bin/python scripts/bench_train_step.py [r50|lite|tiny] [batch] [height] [width] [steps]
 """
 import math
 import statistics
@@ -23,7 +23,14 @@ height = int(sys.argv[3]) if len(sys.argv) > 3 else 800
 width = int(sys.argv[4]) if len(sys.argv) > 4 else 1066
 steps = int(sys.argv[5]) if len(sys.argv) > 5 else 4
 
-if preset == "tiny":
+if preset == "lite":
+    # The `lite` preset: timm's tf_efficientnet_lite0 (random weights, frozen batch norm as Hugging Face
+    # DETR makes every timm backbone), d 128, 8 heads, 3+3 layers, ffn 512, 64 queries.
+    config = DetrConfig(use_timm_backbone=True, use_pretrained_backbone=False, backbone="tf_efficientnet_lite0",
+                        num_labels=4, auxiliary_loss=True, d_model=128, encoder_layers=3, decoder_layers=3,
+                        encoder_ffn_dim=512, decoder_ffn_dim=512, encoder_attention_heads=8,
+                        decoder_attention_heads=8, num_queries=64)
+elif preset == "tiny":
     backbone = ResNetConfig(embedding_size=16, hidden_sizes=[32, 64, 128, 256], depths=[1, 1, 1, 1],
                             layer_type="bottleneck", out_features=["stage4"])
     config = DetrConfig(use_timm_backbone=False, use_pretrained_backbone=False, backbone=None,

@@ -1,4 +1,5 @@
-//! Forward-pass benchmark of the full-size network on CPU (burn Flex), the Rust half of
+//! Forward-pass benchmark of the full-size network on `$DETR_POSE_DEVICE` (default flex; `tch` in a
+//! `--features tch` build), the Rust half of
 //! scripts/bench_forward.py (which runs PyTorch on the same weights in the same run).
 //!
 //! `cargo run -p detr-pose-model --example bench_forward -- [--weights CKPT] [--sizes 480x640,800x1066]
@@ -31,7 +32,10 @@ fn main() {
             (h.parse().expect("height"), w.parse().expect("width"))
         })
         .collect();
-    let device = Device::flex();
+    let device_name =
+        std::env::var(detr_pose_model::device::DEVICE_ENV).unwrap_or_else(|_| "flex".to_string());
+    let device = detr_pose_model::device::parse_device(&device_name)
+        .unwrap_or_else(|e| panic!("DETR_POSE_DEVICE={device_name}: {e}"));
     let model = match value("--weights") {
         Some(path) => {
             let (model, config, _) =
@@ -57,7 +61,7 @@ fn main() {
     };
     let fold = !args.iter().any(|a| a == "--no-fold");
     let model = if fold { model.fold_batch_norm() } else { model };
-    println!("DEVICE burn flex (CPU), batch norm folded: {fold}, threads: rayon default");
+    println!("DEVICE burn {device_name}, batch norm folded: {fold}");
     for (h, w) in sizes {
         let images = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
         let mask =
@@ -82,7 +86,7 @@ fn main() {
         backbone_times.sort_by(|a, b| a.total_cmp(b));
         let median = times[times.len() / 2];
         println!(
-            "RESULT burn-flex {h}x{w} s_per_img={median:.4} min={:.4} backbone={:.4} runs={}",
+            "RESULT burn-{device_name} {h}x{w} s_per_img={median:.4} min={:.4} backbone={:.4} runs={}",
             times[0],
             backbone_times[backbone_times.len() / 2],
             times.len()

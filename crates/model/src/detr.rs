@@ -7,10 +7,12 @@
 //! The padding mask is brought to the feature map by nearest interpolation, exactly as PyTorch's
 //! `F.interpolate(mask.float(), size).bool()` picks rows and columns.
 
+use burn::module::{ModuleMapper, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
+use burn::tensor::{DType, FloatDType};
 
 use crate::backbone::Backbone;
 use crate::config::{BackboneConfig, DetrPoseConfig};
@@ -30,6 +32,25 @@ pub struct LayerOutput {
     pub rotation: Option<Tensor<3>>,
     /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid); `None` without the visibility head.
     pub visibility: Option<Tensor<3>>,
+}
+
+impl LayerOutput {
+    /// Every tensor cast to f32 (unchanged when it already is).
+    fn into_f32(self) -> Self {
+        let f32 = |t: Tensor<3>| {
+            if t.dtype() == DType::F32 {
+                t
+            } else {
+                t.cast(FloatDType::F32)
+            }
+        };
+        Self {
+            logits: f32(self.logits),
+            boxes: f32(self.boxes),
+            rotation: self.rotation.map(f32),
+            visibility: self.visibility.map(f32),
+        }
+    }
 }
 
 /// The network's output: the last decoder layer's predictions and the earlier layers' (`aux`).
@@ -141,7 +162,8 @@ impl DetrPose {
     /// # Shapes
     /// - `images`: `[batch, 3, H, W]`, ImageNet-normalised, images top-left in the padded canvas.
     /// - `padding_mask`: `[batch, H, W]`, true = padding.
-    /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR).
+    /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR), in f32
+    ///   whatever the device's float type (a device configured for bf16 / f16 computes in it).
     pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
         let [batch, channels, height, width] = images.dims();
         assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
@@ -164,7 +186,10 @@ impl DetrPose {
             padding,
             self.query_embed.weight.val(),
         );
-        let mut layers: Vec<LayerOutput> = hidden.into_iter().map(|x| self.heads(x)).collect();
+        let mut layers: Vec<LayerOutput> = hidden
+            .into_iter()
+            .map(|x| self.heads(x).into_f32())
+            .collect();
         let last = layers.pop().expect("at least one decoder layer");
         DetrPoseOutput {
             logits: last.logits,
@@ -189,6 +214,25 @@ impl DetrPose {
                 .as_ref()
                 .map(|head| sigmoid(head.forward(hidden))),
         }
+    }
+
+    /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
+    /// loaded weights arrive in f32).
+    pub fn cast_parameters(self, dtype: FloatDType) -> Self {
+        struct Cast(FloatDType);
+        impl ModuleMapper for Cast {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let dtype = self.0;
+                param.map(|t| {
+                    if t.dtype() == dtype.into() {
+                        t
+                    } else {
+                        t.cast(dtype)
+                    }
+                })
+            }
+        }
+        self.map(&mut Cast(dtype))
     }
 
     /// Inference form: the backbone's frozen batch norms folded into its convolutions (same outputs

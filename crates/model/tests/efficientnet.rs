@@ -15,6 +15,14 @@ use detr_pose_model::efficientnet::EfficientNetLite;
 use detr_pose_model::import::efficientnet::{LITE0_FILE, LITE0_WEIGHTS_ENV, load_efficientnet};
 use safetensors::SafeTensors;
 
+/// The device these tests run on: `$DETR_POSE_TEST_DEVICE` (scripts/test_tch.sh sets `tch` in a
+/// `--features tch` build), else flex.
+fn test_device() -> Device {
+    let name = std::env::var("DETR_POSE_TEST_DEVICE").unwrap_or_else(|_| "flex".to_string());
+    detr_pose_model::device::parse_device(&name)
+        .unwrap_or_else(|e| panic!("DETR_POSE_TEST_DEVICE={name}: {e}"))
+}
+
 const TOLERANCE: f32 = 1e-4;
 
 fn fixture() -> PathBuf {
@@ -71,7 +79,7 @@ fn classifier(path: &Path, device: &Device) -> EfficientNetLite {
 #[test]
 fn lite0_matches_timm_and_knows_the_cat() {
     let Some(path) = weights() else { return };
-    let device = Device::flex();
+    let device = test_device();
     let net = classifier(&path, &device);
     let photo = tensor::<4>("chelsea", &device);
     let logits = net.classify(photo.clone()).expect("classifier");
@@ -108,7 +116,7 @@ fn lite0_matches_timm_and_knows_the_cat() {
 #[test]
 fn lite_backbone_takes_imagenet_normalised_input() {
     let Some(path) = weights() else { return };
-    let device = Device::flex();
+    let device = test_device();
     let mut model = DetrPoseConfig::lite().init(&device);
     let net = model
         .backbone

@@ -16,6 +16,14 @@ use detr_pose_model::error::ModelError;
 use detr_pose_model::import::{CheckpointKind, LoadRequest, load_model};
 use safetensors::SafeTensors;
 
+/// The device these tests run on: `$DETR_POSE_TEST_DEVICE` (scripts/test_tch.sh sets `tch` in a
+/// `--features tch` build), else flex.
+fn test_device() -> Device {
+    let name = std::env::var("DETR_POSE_TEST_DEVICE").unwrap_or_else(|_| "flex".to_string());
+    detr_pose_model::device::parse_device(&name)
+        .unwrap_or_else(|e| panic!("DETR_POSE_TEST_DEVICE={name}: {e}"))
+}
+
 const TOLERANCE: f32 = 1e-4;
 
 fn fixtures() -> PathBuf {
@@ -57,7 +65,7 @@ fn max_abs_diff(got: Tensor<3>, want: &(Vec<f32>, Vec<usize>)) -> f32 {
 
 /// Largest |difference| of logits and boxes against `name-reference.safetensors`.
 fn compare(model: &DetrPose, dir: &Path, name: &str) -> (f32, f32) {
-    let device = Device::flex();
+    let device = test_device();
     let (images, padding) = input(dir, &device);
     let out = model.forward(images, padding);
     let reference = dir.join(format!("{name}-reference.safetensors"));
@@ -73,7 +81,7 @@ fn load(
     DetrPoseConfig,
     detr_pose_model::import::LoadReport,
 ) {
-    load_model(path, &LoadRequest::default(), &Device::flex())
+    load_model(path, &LoadRequest::default(), &test_device())
         .unwrap_or_else(|e| panic!("loading {}: {e}", path.display()))
 }
 
@@ -100,6 +108,11 @@ fn every_kind_matches_the_pytorch_reference() {
             let BackboneShape { depths, widths } = backbone_shape(&config);
             assert_eq!((depths, widths), ([2, 1, 1, 1], [8, 16, 32, 64]));
             let (logits, boxes) = compare(&model, &dir, name);
+            println!(
+                "{} on {:?}: max |logits diff| {logits:.2e}, max |boxes diff| {boxes:.2e}",
+                file.display(),
+                test_device()
+            );
             assert!(
                 logits < TOLERANCE && boxes < TOLERANCE,
                 "{}: logits differ by {logits}, boxes by {boxes}",
@@ -141,7 +154,7 @@ fn fine_tuning_rules_fresh_class_and_pose_heads() {
         ..LoadRequest::default()
     };
     let (model, config, report) =
-        load_model(&dir.join("timm.pth"), &request, &Device::flex()).expect("loads");
+        load_model(&dir.join("timm.pth"), &request, &test_device()).expect("loads");
     assert_eq!(config.num_classes, 3);
     assert!(config.with_rotation && config.with_visibility);
     let fresh: Vec<&str> = report.initialised.iter().map(String::as_str).collect();
@@ -168,7 +181,7 @@ fn fine_tuning_rules_fresh_class_and_pose_heads() {
             "class_embed.weight".to_string()
         ]
     );
-    let (images, padding) = input(&dir, &Device::flex());
+    let (images, padding) = input(&dir, &test_device());
     let out = model.forward(images, padding);
     assert_eq!(out.logits.dims(), [2, 20, 4]);
     assert_eq!(out.rotation.map(|t| t.dims()), Some([2, 20, 2]));
@@ -201,7 +214,7 @@ fn own_checkpoint_round_trip_is_bit_exact() {
         ..LoadRequest::default()
     };
     let (model, config, _) =
-        load_model(&dir.join("notimm"), &request, &Device::flex()).expect("loads");
+        load_model(&dir.join("notimm"), &request, &test_device()).expect("loads");
     let tmp = tempfile::tempdir().expect("tempdir");
     let path = tmp.path().join("model.safetensors");
     save_checkpoint(&model, &config, &path).expect("saves");
@@ -226,7 +239,7 @@ fn own_checkpoint_round_trip_is_bit_exact() {
 }
 
 fn tiny_checkpoint(dir: &Path) -> (PathBuf, DetrPoseConfig) {
-    let device = Device::flex();
+    let device = test_device();
     device.seed(1);
     let config = DetrPoseConfig::tiny();
     let model = config.init(&device);
@@ -242,7 +255,7 @@ fn truncated_and_foreign_files_are_not_checkpoints() {
     let bytes = std::fs::read(&path).expect("readable");
     let truncated = tmp.path().join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).expect("writes");
-    let err = load_model(&truncated, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&truncated, &LoadRequest::default(), &test_device()).unwrap_err();
     let message = err.to_string();
     assert!(
         matches!(err, ModelError::NotACheckpoint { .. }),
@@ -252,7 +265,7 @@ fn truncated_and_foreign_files_are_not_checkpoints() {
 
     let text = tmp.path().join("notes.txt");
     std::fs::write(&text, "these are not weights").expect("writes");
-    let err = load_model(&text, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&text, &LoadRequest::default(), &test_device()).unwrap_err();
     assert!(
         err.to_string()
             .starts_with(&format!("{}: not a checkpoint", text.display())),
@@ -260,7 +273,7 @@ fn truncated_and_foreign_files_are_not_checkpoints() {
     );
 
     let missing = tmp.path().join("absent.safetensors");
-    let err = load_model(&missing, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&missing, &LoadRequest::default(), &test_device()).unwrap_err();
     assert!(
         matches!(err, ModelError::Io { .. }) && err.to_string().contains("absent"),
         "{err}"
@@ -311,7 +324,7 @@ fn wrong_shapes_name_the_tensor_and_both_shapes() {
             serde_json::to_string(&config).expect("json"),
         );
     });
-    let err = load_model(&wrong, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&wrong, &LoadRequest::default(), &test_device()).unwrap_err();
     let message = err.to_string();
     match err {
         ModelError::Shape {
@@ -337,7 +350,7 @@ fn wrong_shapes_name_the_tensor_and_both_shapes() {
     rewrite(&hf, &cut, |tensors, _| {
         tensors.retain(|(k, _, _)| k != gone)
     });
-    let err = load_model(&cut, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&cut, &LoadRequest::default(), &test_device()).unwrap_err();
     match &err {
         ModelError::MissingTensor { key, target, .. } => {
             assert_eq!(key, gone);
@@ -395,7 +408,7 @@ fn hugging_face_folder_reads_the_head_count_from_config_json() {
 
     json["decoder_attention_heads"] = 2.into();
     std::fs::write(folder.join("config.json"), json.to_string()).expect("writes");
-    let err = load_model(&folder, &LoadRequest::default(), &Device::flex()).unwrap_err();
+    let err = load_model(&folder, &LoadRequest::default(), &test_device()).unwrap_err();
     assert!(
         err.to_string().contains("config.json") && err.to_string().contains("differ"),
         "{err}"
