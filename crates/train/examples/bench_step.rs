@@ -7,7 +7,6 @@
 
 use std::time::Instant;
 
-use burn::prelude::*;
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::image::NormalizedImage;
 use detr_pose_model::config::DetrPoseConfig;
