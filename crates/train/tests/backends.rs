@@ -7,8 +7,10 @@
 use burn::prelude::*;
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::image::NormalizedImage;
+use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::criterion::{Criterion, CriterionConfig, ImageTargets};
+use detr_pose_model::import::{LoadRequest, load_model};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
 use detr_pose_train::optim::{
@@ -51,10 +53,11 @@ fn batch() -> (ImageBatch, Vec<ImageTargets>) {
     )
 }
 
-/// Losses of two training steps of `model` on `device`.
-fn two_steps(model: detr_pose_model::detr::DetrPose, device: &Device) -> Vec<f32> {
+/// Losses of two training steps of the checkpoint at `weights`, loaded onto `device`.
+fn two_steps(weights: &std::path::Path, device: &Device) -> Vec<f32> {
     let settings = OptimizerSettings::default();
-    let mut model = freeze_untrained(model.to_device(device), settings.lr_backbone);
+    let (model, _, _) = load_model(weights, &LoadRequest::default(), device).expect("loads");
+    let mut model = freeze_untrained(model, settings.lr_backbone);
     let mut optimizer = settings.optimizer();
     let criterion = Criterion::new(
         CriterionConfig {
@@ -83,14 +86,15 @@ fn flex_and_tch_training_steps_agree() {
         dropout: 0.0,
         ..DetrPoseConfig::tiny()
     };
-    let flex = Device::flex().autodiff();
+    // One set of weights for both: built once, saved, loaded onto each device.
+    let flex = Device::flex();
     flex.seed(11);
-    let model = config.init(&flex);
-    let tch = detr_pose_model::device::parse_device("tch")
-        .expect("tch compiled in")
-        .autodiff();
-    let on_flex = two_steps(model.clone(), &flex);
-    let on_tch = two_steps(model, &tch);
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let weights = dir.path().join("tiny.safetensors");
+    save_checkpoint(&config.init(&flex), &config, &weights).expect("saved");
+    let tch = detr_pose_model::device::parse_device("tch").expect("tch compiled in");
+    let on_flex = two_steps(&weights, &flex.autodiff());
+    let on_tch = two_steps(&weights, &tch.autodiff());
     println!("losses flex {on_flex:?}, tch {on_tch:?}");
     assert!(on_flex[1] < on_flex[0], "the step lowers the loss");
     for (a, b) in on_flex.iter().zip(&on_tch) {
