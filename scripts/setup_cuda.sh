@@ -41,9 +41,13 @@ if [[ ! -f "$prefix/.tracel-llvm-installed" ]]; then
   done
   mkdir -p "$(dirname "$prefix")"
   rm -rf "$prefix"
-  cp -a "$debs/root/usr/lib/llvm-23" "$prefix"
-  # libLLVM.so and friends live under usr/lib/x86_64-linux-gnu in the packages.
-  cp -a "$debs/root/usr/lib/x86_64-linux-gnu/." "$prefix/lib/" 2>/dev/null || true
+  # Debian's usr/lib/llvm-23 points into usr/include and usr/lib/x86_64-linux-gnu with relative links:
+  # copy with the links followed, so the prefix stands alone.
+  # (build/ holds cyclic links and is not needed.)
+  mkdir -p "$prefix"
+  for part in bin include lib share cmake; do
+    [[ -e "$debs/root/usr/lib/llvm-23/$part" ]] && cp -rL "$debs/root/usr/lib/llvm-23/$part" "$prefix/"
+  done
   "$prefix/bin/llvm-config" --version >/dev/null
   touch "$prefix/.tracel-llvm-installed"
 fi
@@ -58,6 +62,27 @@ ln -sfn "$zstd" "$links/libzstd.so"
 ln -sfn "$z3" "$links/liblibz3.so"
 ln -sfn "$z3" "$links/libz3.so"
 export LIBRARY_PATH="$links${LIBRARY_PATH:+:$LIBRARY_PATH}"
+
+# Debian sid's static LLVM was built against glibc 2.38, whose C23 headers turn strtol & co. into
+# __isoc23_strtol & co. On an older glibc (Debian 12 has 2.36) those symbols do not exist: link a three-line
+# shim to the classic functions (they differ only in C23's "0b" prefix, which LLVM does not rely on).
+glibc=$(getconf GNU_LIBC_VERSION | awk '{print $2}')
+if [[ "$(printf '%s\n' "$glibc" 2.38 | sort -V | head -n 1)" != 2.38 ]]; then
+  cat > "$links/isoc23_shim.c" <<'C'
+#include <stdlib.h>
+long __isoc23_strtol(const char *s, char **end, int base) { return strtol(s, end, base); }
+long long __isoc23_strtoll(const char *s, char **end, int base) { return strtoll(s, end, base); }
+unsigned long long __isoc23_strtoull(const char *s, char **end, int base) { return strtoull(s, end, base); }
+unsigned long __isoc23_strtoul(const char *s, char **end, int base) { return strtoul(s, end, base); }
+C
+  cc -O2 -fPIC -c "$links/isoc23_shim.c" -o "$links/isoc23_shim.o"
+  ar rcs "$links/libisoc23_shim.a" "$links/isoc23_shim.o"
+  # LLVM's link line already names -llibz3: make that a linker script pulling in libz3 and the shim, so no
+  # RUSTFLAGS change (which would rebuild every crate) is needed.
+  rm -f "$links/liblibz3.so"
+  echo "INPUT($z3 $links/libisoc23_shim.a)" > "$links/liblibz3.so"
+  echo "glibc $glibc < 2.38: -llibz3 also links $links/libisoc23_shim.a (LLVM's __isoc23_* references)"
+fi
 export XDG_DATA_HOME="$data"
 cargo build --release -p detr-pose --features cuda --target-dir target-cuda
 echo "built target-cuda/release/detr-pose with the CubeCL CUDA backend (experimental: --device cuda[:N])"
