@@ -200,6 +200,15 @@ pub fn check_device(device: &Device, name: &str) -> Result<(), DeviceError> {
                 .cloned()
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "the backend panicked".into());
+            // Backends report a missing driver in their own words ("RecvError", ...): say what to check.
+            let hint = match DeviceChoice::parse(name) {
+                Ok(DeviceChoice::Cuda(_) | DeviceChoice::TchCuda(_)) => {
+                    " (is an NVIDIA GPU with its driver present?)"
+                }
+                Ok(DeviceChoice::Wgpu) => " (is a Vulkan, Metal or DirectX 12 adapter present?)",
+                _ => "",
+            };
+            let reason = format!("{reason}{hint}");
             Err(DeviceError::Unavailable {
                 given: name.to_string(),
                 reason,
