@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod commands;
 mod device;
 mod draw;
+mod shipped;
 
 /// Position and planar orientation of every object in a bin from one RGB image (DETR-POSE-2D).
 #[derive(Parser, Debug)]
@@ -27,6 +28,8 @@ enum Command {
     Train(commands::train::Args),
     /// Score predictions against a dataset: Table 1, Fig. 5/6, COCO AP, orientation AP, report.
     Eval(commands::eval::Args),
+    /// Convert a checkpoint to this project's format, optionally f16, measuring the output change.
+    Export(commands::export::Args),
     /// Write a classical baseline's prediction file (PCA of image edges inside ground-truth boxes).
     Baseline(commands::baseline::Args),
     /// Write the network's raw outputs for one image as float32 safetensors.
@@ -48,6 +51,7 @@ fn main() {
         Command::Demo(args) => commands::demo::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Export(args) => commands::export::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Forward(args) => commands::forward::run(args),
         Command::Predict(args) => commands::predict::run(args),

@@ -1,5 +1,6 @@
-//! `detr-pose demo` end to end in a fresh folder: every file it promises is written and parses, with and
-//! without a checkpoint (a tiny model trained for one epoch by `detr-pose train` on the demo's own images).
+//! `detr-pose demo` end to end in a fresh folder: every file it promises is written and parses, with the
+//! shipped `lite` model (whose accuracy on the demo's fixed-seed images is bounded here) and with a
+//! checkpoint given by `--weights` (a tiny model trained for one epoch by `detr-pose train`).
 
 use std::path::Path;
 use std::process::Command;
@@ -55,11 +56,45 @@ fn demo_writes_every_file_it_promises() {
         stdout.contains("PCA baseline") && stdout.contains("contact sheet"),
         "{stdout}"
     );
+
+    // The shipped model ran: an overlay and a pick list per image, sorted by predicted visibility.
+    let mut found = 0;
+    for i in 0..4 {
+        let pick = json(&demo.join(format!("predict/{i:06}.json")));
+        let detections = pick["detections"].as_array().expect("detections");
+        found += detections.len();
+        let visibility: Vec<f64> = detections
+            .iter()
+            .map(|d| d["visibility"].as_f64().expect("visibility"))
+            .collect();
+        assert!(
+            visibility.windows(2).all(|w| w[0] >= w[1]),
+            "pick list sorted by visibility: {visibility:?}"
+        );
+        assert_png(&demo.join(format!("predict/{i:06}.png")));
+    }
+    assert!(found > 0, "the shipped model's overlays show detections");
+    let model = json(&demo.join("report-model/metrics.json"));
+    let angle = model["angle_error_deg"]["all"]
+        .as_f64()
+        .expect("angle error");
+    let pca = report["angle_error_deg"]["all"]
+        .as_f64()
+        .expect("angle error");
+    // Bound from the measurement in models/lite/README.md, with a margin (the shipped model does not
+    // beat the PCA baseline yet: see there).
     assert!(
-        stdout.contains("skipped"),
-        "without a checkpoint the model stage says it is skipped"
+        angle < SHIPPED_ANGLE_BOUND_DEG,
+        "shipped model: mean angle error {angle:.2} deg on the demo images (PCA {pca:.2})"
     );
+    assert!(demo.join("pose3d-model/metrics.json").exists());
+    assert!(demo.join("report-model/report.md").exists());
+    assert!(stdout.contains("lite (shipped)"), "{stdout}");
 }
+
+/// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
+/// 54.6 deg (validation set: 54.0); directions at random would give about 67.
+const SHIPPED_ANGLE_BOUND_DEG: f64 = 62.0;
 
 #[test]
 fn demo_with_a_checkpoint_runs_the_model_stages() {

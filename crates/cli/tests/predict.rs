@@ -111,6 +111,47 @@ fn forward_matches_the_pytorch_reference() {
     assert_eq!(names, vec![std::ffi::OsString::from("raw.safetensors")]);
 }
 
+/// `--precision bf16 / f16` computes in that type (the outputs move away from f32's) and stays close
+/// to the PyTorch reference: measured on this fixture, largest logit difference 4.4e-2 (bf16) and
+/// 3.4e-3 (f16) against 1.2e-6 in f32.
+#[test]
+fn forward_in_half_precision_stays_near_the_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = fixtures().join("notimm.pth");
+    let image = fixtures().join("input.png");
+    let reference = read_tensors(&fixtures().join("notimm-reference.safetensors"));
+    for (precision, lower, upper) in [("bf16", 1e-3, 0.2), ("f16", 1e-4, 0.03)] {
+        let out = dir.path().join(format!("{precision}.safetensors"));
+        let output = detr_pose(
+            &[
+                "forward",
+                "--weights",
+                weights.to_str().unwrap(),
+                "--image",
+                image.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--no-resize",
+                "--precision",
+                precision,
+            ],
+            dir.path(),
+        );
+        assert!(output.status.success(), "{output:?}");
+        let ours = read_tensors(&out);
+        let (_, values) = &ours["pred_logits"];
+        let worst = values
+            .iter()
+            .zip(&reference["pred_logits"].1)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst > lower && worst < upper,
+            "{precision}: largest logit difference {worst} outside ({lower}, {upper})"
+        );
+    }
+}
+
 #[test]
 fn forward_writes_the_pose_heads_with_their_shapes() {
     let dir = tempfile::tempdir().unwrap();
@@ -301,7 +342,17 @@ fn bad_inputs_end_in_one_line_naming_the_file() {
             ],
             "notes.txt",
         ),
-        (vec!["predict", image, "--out", out_str], "--weights"),
+        (
+            vec![
+                "predict",
+                "--weights",
+                "missing-checkpoint.safetensors",
+                image,
+                "--out",
+                out_str,
+            ],
+            "missing-checkpoint.safetensors",
+        ),
         (
             vec![
                 "predict",

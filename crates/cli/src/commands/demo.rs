@@ -2,15 +2,13 @@
 //!
 //! 1. generates four bin images from a fixed seed (10, 20, 30 and 50 objects) and draws a contact sheet
 //!    with their annotations (visible masks tinted, amodal boxes, rotation arrows, class and visibility);
-//! 2. with `--weights`, runs the model: overlays and pick lists (`predict`), and its Table 1 metrics,
-//!    Fig. 5/6, COCO AP and orientation AP (`eval`);
+//! 2. runs the model (the shipped `lite` one, or `--weights`): Fig.-7 overlays and pick lists sorted
+//!    by predicted visibility (`predict`), and its Table 1 metrics, Fig. 5/6, COCO AP and orientation
+//!    AP (`eval`);
 //! 3. runs the classical PCA baseline and scores it the same way (the reference a model must beat);
 //! 4. recovers the 6DoF pose of every object from depth (`pose3d-eval` with ground-truth boxes and
 //!    directions, and with the model's or the baseline's);
 //! 5. prints a summary table and where every file is.
-//!
-//! No model ships yet (the `lite` checkpoint is future work), so without `--weights` stage 2 is skipped
-//! and says so.
 
 use std::path::{Path, PathBuf};
 
@@ -30,7 +28,8 @@ pub struct Args {
     /// Output folder.
     #[arg(long, default_value = "detr-pose-demo")]
     pub out: PathBuf,
-    /// A checkpoint to run on the demo images (any kind `predict` takes).
+    /// A checkpoint to run on the demo images (any kind `predict` takes); default: the shipped `lite`
+    /// model.
     #[arg(long, value_name = "CKPT")]
     pub weights: Option<PathBuf>,
 }
@@ -75,6 +74,9 @@ fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) 
         num(&pose["translation_error_mm"]["median"]),
     )
 }
+
+/// Score threshold of the demo's overlays with the shipped model.
+const SHIPPED_THRESHOLD: &str = "0.4";
 
 /// The demo's fixed dataset seed.
 const DEMO_SEED: u64 = 2026;
@@ -209,8 +211,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         format!("contact sheet:  {}", sheet.display()),
     ];
 
-    if let Some(weights) = &args.weights {
-        let weights = path_str(weights)?;
+    {
+        let weights_flag: Vec<&str> = match &args.weights {
+            Some(weights) => vec!["--weights", path_str(weights)?],
+            None => Vec::new(),
+        };
+        let label = if args.weights.is_some() {
+            "model"
+        } else {
+            "lite (shipped)"
+        };
         let mut images: Vec<String> = std::fs::read_dir(data_dir.join("images"))
             .with_context(|| format!("{}: cannot list", data_dir.join("images").display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -219,20 +229,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .collect();
         images.sort();
         let predict_dir = out.join("predict");
-        let mut flags = vec!["--weights", weights, "--out", path_str(&predict_dir)?];
+        let mut flags = weights_flag.clone();
+        flags.extend(["--out", path_str(&predict_dir)?]);
+        if args.weights.is_none() {
+            // The shipped model's class scores peak near 0.5 (it is undertrained: models/lite/README.md);
+            // at predict's default 0.7 its overlays would be empty.
+            flags.extend(["--threshold", SHIPPED_THRESHOLD]);
+        }
         flags.extend(images.iter().map(String::as_str));
         crate::commands::predict::run(parse(&flags)?)?;
         let report = out.join("report-model");
-        crate::commands::eval::run(parse(&[
-            "--weights",
-            weights,
+        let mut flags = weights_flag.clone();
+        flags.extend([
             "--data",
             data,
             "--out",
             path_str(&report)?,
             "--label",
-            "model",
-        ])?)?;
+            label,
+        ]);
+        crate::commands::eval::run(parse(&flags)?)?;
         let detections = report.join("detections.json");
         let pose = out.join("pose3d-model");
         crate::commands::pose3d_eval::run(parse(&[
@@ -244,7 +260,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             path_str(&pose)?,
         ])?)?;
         rows.push(summary_row(
-            "model",
+            label,
             &read_json(&report.join("metrics.json"))?,
             &read_json(&pose.join("metrics.json"))?,
         ));
@@ -260,10 +276,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "model 6DoF:     {}",
             pose.join("report.md").display()
         ));
-    } else {
-        files.push(
-            "model:          skipped (no checkpoint ships yet; pass --weights CKPT)".to_string(),
-        );
     }
 
     let baseline = out.join("pca_predictions.json");

@@ -21,19 +21,16 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::commands::forward::{load_for_inference, resize_of};
 use crate::device::DeviceArg;
+use crate::shipped::Weights;
 
 /// Arguments of `detr-pose eval`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Prediction file: COCO results plus `rotation`, optional `visibility` and `probs` per detection.
-    #[arg(
-        long,
-        value_name = "FILE",
-        required_unless_present = "weights",
-        conflicts_with = "weights"
-    )]
+    #[arg(long, value_name = "FILE", conflicts_with = "weights")]
     pub predictions: Option<PathBuf>,
-    /// Checkpoint to run over the dataset's images instead (any kind `forward` reads).
+    /// Checkpoint to run over the dataset's images instead (any kind `forward` reads); without this
+    /// and --predictions, the shipped `lite` model runs.
     #[arg(long, value_name = "CKPT")]
     pub weights: Option<PathBuf>,
     /// Dataset folder (annotations.json, images/).
@@ -86,7 +83,7 @@ pub fn evaluate_to_report(
 /// Every query of every image of the dataset as detections, from the checkpoint at `weights`.
 fn run_model(
     dataset: &Dataset,
-    weights: &Path,
+    weights: &Weights,
     device: &DeviceArg,
 ) -> anyhow::Result<Vec<Detection>> {
     let (device, _) = device.resolve()?;
@@ -130,10 +127,12 @@ fn run_model(
 /// Runs `detr-pose eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let dataset = load_dataset(&args.data)?;
-    let (detections, source) = match (&args.predictions, &args.weights) {
-        (Some(file), _) => (read_predictions(file)?, file.clone()),
-        (None, Some(weights)) => (run_model(&dataset, weights, &args.device)?, weights.clone()),
-        (None, None) => anyhow::bail!("give --predictions FILE or --weights CKPT"),
+    let (detections, source) = match &args.predictions {
+        Some(file) => (read_predictions(file)?, file.clone()),
+        None => {
+            let weights = Weights::or_shipped(args.weights.as_deref());
+            (run_model(&dataset, &weights, &args.device)?, weights.path())
+        }
     };
     let label = args.label.clone().unwrap_or_else(|| {
         source

@@ -3,6 +3,7 @@
 //! `[Q, 1]` when the checkpoint has those heads), written atomically. Compares directly with a PyTorch
 //! DETR's `outputs["pred_logits"][0]` and `outputs["pred_boxes"][0]`.
 
+use crate::shipped::{Weights, load_shipped};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -40,19 +41,23 @@ pub fn resize_of(config: &detr_pose_model::config::DetrPoseConfig) -> ResizeConf
     }
 }
 
-/// Loads a checkpoint for inference (batch norms folded) and prints its load report to stderr.
+/// Loads a checkpoint (or the shipped model) for inference (batch norms folded) and prints its load
+/// report to stderr.
 pub fn load_for_inference(
-    weights: &Path,
+    weights: &Weights,
     device: &Device,
 ) -> anyhow::Result<(
     detr_pose_model::detr::DetrPose,
     detr_pose_model::config::DetrPoseConfig,
 )> {
     let request = detr_pose_model::import::LoadRequest::default();
-    let (model, config, report) = detr_pose_model::import::load_model(weights, &request, device)?;
+    let (model, config, report) = match weights {
+        Weights::File(path) => detr_pose_model::import::load_model(path, &request, device)?,
+        Weights::Shipped => load_shipped(&request, device)?,
+    };
     eprintln!(
         "{}: {} checkpoint, {} tensors loaded, {} initialised, {} unused",
-        weights.display(),
+        weights.display_name(),
         report
             .kind
             .map(|k| format!("{k:?}"))
@@ -70,7 +75,15 @@ pub fn load_for_inference(
     if !report.unused.is_empty() {
         eprintln!("  unused keys in the file: {}", report.unused.join(", "));
     }
-    Ok((model.fold_batch_norm(), config))
+    let model = model.fold_batch_norm();
+    // A device configured for bf16 / f16 (--precision) computes in it: bring the f32 weights along.
+    let dtype = Tensor::<1>::zeros([1], device).dtype();
+    let model = match dtype {
+        burn::tensor::DType::BF16 => model.cast_parameters(burn::tensor::FloatDType::BF16),
+        burn::tensor::DType::F16 => model.cast_parameters(burn::tensor::FloatDType::F16),
+        _ => model,
+    };
+    Ok((model, config))
 }
 
 /// One `[1, Q, k]` tensor as `(shape [Q, k], little-endian f32 bytes)`.
@@ -129,7 +142,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (device, _) = args.device.resolve()?;
     // Read the image before the (slow) model, so a bad image fails fast.
     let rgb = detr_pose_dataset::image::load_rgb(&args.image)?;
-    let (model, config) = load_for_inference(&args.weights, &device)?;
+    let (model, config) = load_for_inference(&Weights::File(args.weights.clone()), &device)?;
     let image = if args.no_resize {
         normalize_imagenet(&rgb)
     } else {

@@ -3,6 +3,7 @@
 pub mod baseline;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod forward;
 pub mod generate;
 pub mod merge;

@@ -13,6 +13,7 @@ use detr_pose_model::postprocess::PostProcessConfig;
 use crate::commands::forward::{load_for_inference, resize_of};
 use crate::commands::predict::detect;
 use crate::device::DeviceArg;
+use crate::shipped::Weights;
 use detr_pose_pose3d::{
     Camera, DepthImage, Detection, ObjectPose, Pose3dConfig, PoseStatus, RobustFit, SampleRadius,
     estimate_pose,
@@ -92,7 +93,8 @@ pub fn config_of(args: &FitArgs) -> anyhow::Result<Pose3dConfig> {
 /// Arguments of `detr-pose pose3d`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Checkpoint to detect with (any kind `predict` takes); or pass --detections.
+    /// Checkpoint to detect with (any kind `predict` takes; default: the shipped `lite` model); or
+    /// pass --detections.
     #[arg(long, value_name = "CKPT", conflicts_with = "detections")]
     pub weights: Option<PathBuf>,
     /// Detections under this score are ignored (with --weights).
@@ -172,13 +174,13 @@ pub fn poses_with_timing(
 }
 
 /// Runs the checkpoint on `--image` and turns its detections (with a rotation) into stage-2 inputs.
-fn model_detections(weights: &Path, args: &Args) -> anyhow::Result<Vec<Detection>> {
+fn model_detections(weights: &Weights, args: &Args) -> anyhow::Result<Vec<Detection>> {
     let (device, _) = args.device.resolve()?;
     let (model, model_config) = load_for_inference(weights, &device)?;
     anyhow::ensure!(
         model_config.with_rotation,
         "{}: the model has no rotation head, so stage 2 has no direction to lift",
-        weights.display()
+        weights.display_name()
     );
     let rgb = load_rgb(&args.image)?;
     let postprocess = PostProcessConfig {
@@ -293,9 +295,6 @@ fn predict_result_detections(
 /// Runs `detr-pose pose3d`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_of(&args.fit)?;
-    if args.detections.is_none() && args.weights.is_none() {
-        bail!("pass --weights CKPT (run the model) or --detections FILE");
-    }
     let camera = Camera::load_json(&args.camera)?;
     let (width, height) = image::image_dimensions(&args.image)
         .with_context(|| format!("{}: cannot read image", args.image.display()))?;
@@ -310,10 +309,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let depth = DepthImage::load_png(&args.depth, camera.depth_scale)?;
     depth.check_size(camera.width, camera.height, &args.depth)?;
-    let detections = match (&args.detections, &args.weights) {
-        (Some(path), _) => read_detections(path, args.image_id)?,
-        (None, Some(weights)) => model_detections(weights, &args)?,
-        (None, None) => unreachable!("checked above"),
+    let detections = match &args.detections {
+        Some(path) => read_detections(path, args.image_id)?,
+        None => model_detections(&Weights::or_shipped(args.weights.as_deref()), &args)?,
     };
     let objects = poses_with_timing(&detections, &depth, &camera, &config);
     if args.json {

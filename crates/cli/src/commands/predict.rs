@@ -15,11 +15,12 @@ use serde::Serialize;
 use crate::commands::forward::{load_for_inference, resize_of, write_atomic};
 use crate::device::DeviceArg;
 use crate::draw;
+use crate::shipped::Weights;
 
 /// Arguments of `detr-pose predict`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Checkpoint (any kind `forward` reads). Required until the lite model ships with the binary.
+    /// Checkpoint (any kind `forward` reads); default: the shipped `lite` model.
     #[arg(long, value_name = "CKPT")]
     pub weights: Option<PathBuf>,
     /// Input images (PNG or JPEG).
@@ -68,16 +69,12 @@ struct ImageResult<'a> {
 }
 
 /// Checks the flags before any work: threshold range, weights given, inputs exist with distinct stems.
-fn validate(args: &Args) -> anyhow::Result<(PathBuf, Vec<String>)> {
+fn validate(args: &Args) -> anyhow::Result<(Weights, Vec<String>)> {
     if !(0.0..=1.0).contains(&args.threshold) {
         bail!("--threshold {}: must be in [0, 1]", args.threshold);
     }
-    let Some(weights) = args.weights.clone() else {
-        bail!(
-            "--weights CKPT is needed: no model ships with this binary yet (pass a checkpoint of this \
-             project, the official DETR .pth or a Hugging Face DETR)"
-        );
-    };
+    // A missing checkpoint fails when it loads (after the device check), before any output.
+    let weights = Weights::or_shipped(args.weights.as_deref());
     let mut stems = Vec::new();
     let mut seen = BTreeSet::new();
     for image in &args.images {

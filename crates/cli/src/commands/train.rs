@@ -197,6 +197,11 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
 /// Runs `detr-pose train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_from_args(&args)?;
+    anyhow::ensure!(
+        args.device.precision == crate::device::Precision::F32,
+        "--precision {:?}: training runs in f32 (bf16 / f16 are for inference)",
+        args.device.precision
+    );
     let (device, _) = args.device.resolve()?;
     let start = match (&args.init, args.resume) {
         (_, true) => Start::Resume,
