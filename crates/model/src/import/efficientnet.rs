@@ -24,7 +24,7 @@ use burn::store::ModuleSnapshot;
 use burn::store::burn_pack::Tensor as PackTensor;
 use burn::tensor::{Bytes, DType};
 
-use super::{LoadReport, pytorch};
+use super::{LoadReport, apply_listing_unused, pytorch};
 use crate::efficientnet::EfficientNetLite;
 use crate::error::ModelError;
 
@@ -124,19 +124,7 @@ pub fn load_efficientnet(
         used.insert(key);
         report.loaded.push(target.name.clone());
     }
-    let result = net.apply(tensors, None, None, true);
-    if !result.errors.is_empty() {
-        return Err(ModelError::Architecture {
-            path: path.to_path_buf(),
-            reason: format!("applying tensors failed: {:?}", result.errors),
-        });
-    }
-    report.unused = source
-        .tensors
-        .keys()
-        .filter(|k| !used.contains(*k))
-        .cloned()
-        .collect();
+    report.unused = apply_listing_unused(net, tensors, &source, &used)?;
     Ok(report)
 }
 

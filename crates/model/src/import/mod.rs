@@ -462,20 +462,30 @@ pub fn apply_source(
         used.insert(reference.key);
         report.loaded.push(path);
     }
-    let result = model.apply(tensors, None, None, true);
+    report.unused = apply_listing_unused(model, tensors, source, &used)?;
+    Ok(report)
+}
+
+/// Applies `tensors` (burn paths) to `module` and returns the keys of `source` that no parameter used.
+pub(crate) fn apply_listing_unused<M: ModuleSnapshot>(
+    module: &mut M,
+    tensors: Vec<PackTensor>,
+    source: &Source,
+    used: &BTreeSet<String>,
+) -> Result<Vec<String>, ModelError> {
+    let result = module.apply(tensors, None, None, true);
     if !result.errors.is_empty() {
         return Err(ModelError::Architecture {
             path: source.path.clone(),
             reason: format!("applying tensors failed: {:?}", result.errors),
         });
     }
-    report.unused = source
+    Ok(source
         .tensors
         .keys()
         .filter(|k| !used.contains(*k))
         .cloned()
-        .collect();
-    Ok(report)
+        .collect())
 }
 
 #[cfg(test)]
