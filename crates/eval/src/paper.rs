@@ -167,6 +167,8 @@ fn match_one_image(
         rotation: &target_rotation,
         visibility: &target_visibility,
         flip: &flip,
+        // Table 1 matches with every term, as the paper; undefined angles are only left out of the means.
+        rotation_defined: &[],
     };
     match_image(&settings.matcher, &input, &targets).map_err(|source| EvalError::Match {
         image_id: image.id,

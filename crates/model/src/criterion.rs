@@ -144,6 +144,9 @@ pub struct ImageTargets {
     pub visibility: Vec<f32>,
     /// `[n]` true for classes with flip symmetry (v ~ -v).
     pub flip: Vec<bool>,
+    /// `[n]` whether the direction is defined (projected axis long enough): an undefined one gets no
+    /// rotation loss and no rotation matching cost. Empty: every direction is defined.
+    pub rotation_defined: Vec<bool>,
 }
 
 impl ImageTargets {
@@ -165,6 +168,7 @@ impl ImageTargets {
             rotation: &self.rotation,
             visibility: &self.visibility,
             flip: &self.flip,
+            rotation_defined: &self.rotation_defined,
         }
     }
 
@@ -185,6 +189,15 @@ impl ImageTargets {
                     found,
                 });
             }
+        }
+        let defined = self.rotation_defined.len();
+        if defined != 0 && defined != n {
+            return Err(CriterionError::Targets {
+                image,
+                what: "rotation_defined",
+                expected: n,
+                found: defined,
+            });
         }
         if let Some(&label) = self.labels.iter().find(|&&l| l >= num_classes) {
             return Err(CriterionError::Targets {
@@ -410,6 +423,8 @@ struct Gathered {
     rotation: Vec<f32>,
     visibility: Vec<f32>,
     flip: Vec<bool>,
+    /// 1 where the direction is defined, 0 where it is not (no rotation loss).
+    rotation_weight: Vec<f32>,
     /// `[batch * queries]` target class per query (no-object where unmatched).
     classes: Vec<i64>,
 }
@@ -583,7 +598,8 @@ impl Criterion {
                 let direct = huber(src.clone() - tgt.clone(), 1.0).sum_dim(1); // [n, 1]
                 let opposite = huber(src + tgt, 1.0).sum_dim(1); // [n, 1]
                 let per_object = direct.clone().mask_where(flip, direct.min_pair(opposite));
-                per_object.sum() / num_boxes
+                let weight = target(&gathered.rotation_weight, 1);
+                (per_object * weight).sum() / num_boxes
             });
             let visibility = layer.visibility.map(|v| {
                 let src = pick(v, 1);
@@ -643,6 +659,7 @@ fn gather(
         rotation: Vec::new(),
         visibility: Vec::new(),
         flip: Vec::new(),
+        rotation_weight: Vec::new(),
         classes: vec![num_classes as i64; matches.len() * queries],
     };
     for (b, (pairs, t)) in matches.iter().zip(targets).enumerate() {
@@ -654,6 +671,8 @@ fn gather(
             g.rotation.extend_from_slice(&t.rotation[j * 2..j * 2 + 2]);
             g.visibility.push(t.visibility[j]);
             g.flip.push(t.flip[j]);
+            let defined = t.rotation_defined.get(j).copied().unwrap_or(true);
+            g.rotation_weight.push(if defined { 1.0 } else { 0.0 });
         }
     }
     g
@@ -705,6 +724,7 @@ mod tests {
             rotation: rotation.to_vec(),
             visibility: vec![vis],
             flip: vec![label != 1],
+            rotation_defined: Vec::new(),
         }
     }
 
@@ -794,6 +814,14 @@ mod tests {
         let total = ce + 5.0 * 0.1 + 2.0 * (1.0 - giou) + 5.0 * 0.125 + 0.125;
         assert!((value(&got.total) - total).abs() < 1e-5);
         assert_eq!(got.num_boxes, 1.0);
+        // The same object seen end-on (direction undefined): no rotation loss, the rest unchanged.
+        let mut end_on = one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75);
+        end_on.rotation_defined = vec![false];
+        let without = criterion.forward(&out, &[end_on]).expect("valid");
+        let terms_without = without.final_layer.values();
+        assert_eq!(terms_without.rotation, 0.0);
+        assert!((terms_without.bbox - terms.bbox).abs() < 1e-7);
+        assert!((value(&without.total) - (total - 5.0 * 0.125)).abs() < 1e-5);
         // Without the no-object down-weighting CE is the plain mean.
         let plain = Criterion::new(
             CriterionConfig {
@@ -994,6 +1022,7 @@ mod tests {
                 boxes: f32s(&t["boxes"]),
                 rotation: f32s(&t["rotation"]),
                 visibility: f32s(&t["visibility"]),
+                rotation_defined: Vec::new(),
                 flip: t["flip"]
                     .as_array()
                     .expect("array")

@@ -321,7 +321,8 @@ mod tests {
 
     #[test]
     fn freezing_stops_at_stride_four() {
-        let device = Device::flex();
+        // Only parameters on an autodiff device require gradients at all.
+        let device = Device::flex().autodiff();
         let net = EfficientNetLiteConfig::lite0()
             .init(&device)
             .freeze_up_to_stride(4);

@@ -227,6 +227,9 @@ pub struct MatchTargets<'a> {
     pub visibility: &'a [f32],
     /// `[n]` true for classes with flip symmetry (v ~ -v). May be empty without a rotation term.
     pub flip: &'a [bool],
+    /// `[n]` whether the target's image direction is defined (its projected axis is long enough); the
+    /// rotation cost of an undefined one is 0. Empty: every direction is defined.
+    pub rotation_defined: &'a [bool],
 }
 
 impl MatchTargets<'_> {
@@ -307,7 +310,8 @@ pub fn cost_matrix(
             // C = -w_class p + w_bbox L1 - w_giou GIoU (+ w_rot dist + w_vis |dv|)
             let mut c =
                 -config.cost_class * p_class + config.cost_bbox * l1 - config.cost_giou * giou;
-            if let Some(r) = rotation {
+            let defined = targets.rotation_defined.get(j).copied().unwrap_or(true);
+            if let Some(r) = rotation.filter(|_| defined) {
                 let d = rotation_distance(
                     two(r, i),
                     two(targets.rotation, j),
@@ -611,6 +615,7 @@ mod tests {
                 rotation: &self.t_rotation,
                 visibility: &self.t_visibility,
                 flip: &self.flip,
+                rotation_defined: &[],
             }
         }
     }
@@ -714,6 +719,7 @@ mod tests {
                 rotation: &v,
                 visibility: &[],
                 flip: &[flip],
+                rotation_defined: &[],
             };
             for preset in [Preset::S2, Preset::S3, Preset::S5] {
                 let pairs = match_image(&preset.config(), &input, &targets).expect("valid");
@@ -742,6 +748,7 @@ mod tests {
             rotation: &[0.0, -1.0],
             visibility: &[0.75],
             flip: &[false],
+            rotation_defined: &[],
         };
         let giou = 0.0225f32 / 0.0575 - 0.005 / 0.0625;
         let s1 = cost_matrix(&Preset::S1.config(), &input, &targets).expect("valid")[0];
@@ -758,6 +765,13 @@ mod tests {
         };
         let s5f = cost_matrix(&Preset::S5.config(), &input, &flipped).expect("valid")[0];
         assert!((s5f - s1 - 5.0).abs() < 1e-5);
+        // An undefined direction (axis too short) costs nothing.
+        let undefined = MatchTargets {
+            rotation_defined: &[false],
+            ..targets
+        };
+        let s5u = cost_matrix(&Preset::S5.config(), &input, &undefined).expect("valid")[0];
+        assert!((s5u - s1).abs() < 1e-5);
     }
 
     #[test]

@@ -106,7 +106,7 @@ impl TrainSet {
 }
 
 /// Converts the pixel targets of an image `width` x `height` into the criterion's form: boxes (cx, cy, w, h)
-/// normalised by the unpadded image size, as DETR's targets.
+/// normalised by the unpadded image size, as DETR's targets, and which directions are defined.
 pub fn image_targets(targets: &[Target], width: u32, height: u32) -> ImageTargets {
     let (w, h) = (width as f32, height as f32);
     let mut out = ImageTargets::default();
@@ -122,6 +122,8 @@ pub fn image_targets(targets: &[Target], width: u32, height: u32) -> ImageTarget
         out.rotation.extend(t.rotation);
         out.visibility.push(t.visibility);
         out.flip.push(t.flip);
+        // End-on objects (projected axis under `min_axis_px`) have no direction to learn.
+        out.rotation_defined.push(t.angle_defined);
     }
     out
 }
