@@ -53,6 +53,14 @@ fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, 
         .collect()
 }
 
+/// Largest |a - b| over `ours` and the leading values of `reference` (the reference batch's first image).
+fn largest_difference(ours: &[f32], reference: &[f32]) -> f32 {
+    ours.iter()
+        .zip(&reference[..ours.len()])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+}
+
 fn stderr_line(output: &Output) -> String {
     let stderr = String::from_utf8_lossy(&output.stderr).trim().to_string();
     assert_eq!(
@@ -95,12 +103,7 @@ fn forward_matches_the_pytorch_reference() {
         let (shape, values) = &ours[name];
         let (reference_shape, reference_values) = &reference[name];
         assert_eq!(shape[..], reference_shape[1..], "{name}");
-        let first = &reference_values[..values.len()];
-        let worst = values
-            .iter()
-            .zip(first)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = largest_difference(values, reference_values);
         assert!(worst < 1e-4, "{name}: largest difference {worst}");
     }
     // Written atomically: no temporary file left behind.
@@ -139,12 +142,7 @@ fn forward_in_half_precision_stays_near_the_reference() {
         );
         assert!(output.status.success(), "{output:?}");
         let ours = read_tensors(&out);
-        let (_, values) = &ours["pred_logits"];
-        let worst = values
-            .iter()
-            .zip(&reference["pred_logits"].1)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = largest_difference(&ours["pred_logits"].1, &reference["pred_logits"].1);
         assert!(
             worst > lower && worst < upper,
             "{precision}: largest logit difference {worst} outside ({lower}, {upper})"

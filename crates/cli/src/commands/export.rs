@@ -33,7 +33,8 @@ pub struct Args {
     /// Run source and export on this image and print the largest output differences.
     #[arg(long, value_name = "IMG")]
     pub image: Option<PathBuf>,
-    /// With --image: fail (and remove the export) if any output differs by more than this.
+    /// With --image: fail (and remove the export) if class probabilities, boxes or visibility differ by
+    /// more than this (the rotation difference, in degrees, is printed only).
     #[arg(long, value_name = "D", requires = "image")]
     pub max_diff: Option<f32>,
 }

@@ -3,7 +3,6 @@
 //! `[Q, 1]` when the checkpoint has those heads), written atomically. Compares directly with a PyTorch
 //! DETR's `outputs["pred_logits"][0]` and `outputs["pred_boxes"][0]`.
 
-use crate::shipped::{Weights, load_shipped};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -12,6 +11,7 @@ use burn::prelude::*;
 use detr_pose_dataset::image::{ResizeConfig, normalize_imagenet, resize_keep_aspect};
 
 use crate::device::DeviceArg;
+use crate::shipped::{Weights, load_shipped};
 
 /// Arguments of `detr-pose forward`.
 #[derive(clap::Args, Debug)]
@@ -76,13 +76,9 @@ pub fn load_for_inference(
         eprintln!("  unused keys in the file: {}", report.unused.join(", "));
     }
     let model = model.fold_batch_norm();
-    // A device configured for bf16 / f16 (--precision) computes in it: bring the f32 weights along.
-    let dtype = Tensor::<1>::zeros([1], device).dtype();
-    let model = match dtype {
-        burn::tensor::DType::BF16 => model.cast_parameters(burn::tensor::FloatDType::BF16),
-        burn::tensor::DType::F16 => model.cast_parameters(burn::tensor::FloatDType::F16),
-        _ => model,
-    };
+    // A device configured for bf16 / f16 (--precision) computes in it: bring the f32 weights along
+    // (a no-op on an f32 device).
+    let model = model.cast_parameters(device.settings().float_dtype);
     Ok((model, config))
 }
 

@@ -301,8 +301,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let summary = summary?;
     if let Some((loaded, initialised, unused)) = summary.init_report {
+        let source = if args.init.is_some() {
+            "--init"
+        } else {
+            "backbone weights"
+        };
         eprintln!(
-            "--init: {loaded} tensors loaded, {initialised} initialised afresh, {unused} in the file unused"
+            "{source}: {loaded} tensors loaded, {initialised} initialised afresh, {unused} in the file unused"
         );
     }
     let metrics = args.out.join(files::METRICS);
