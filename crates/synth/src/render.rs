@@ -1,10 +1,14 @@
 //! Ray-cast renderer (parry3d): RGB with shading and shadows, depth and instance ids from the same rays.
 //!
 //! The scene's parts (object parts from [`crate::shapes::parts`], the bin's cuboids and a table
-//! under the bin) go into one parry [`Bvh`]; every ray walks it best-first. Leaves are intersected
-//! in closed form where the part is a cuboid, cylinder, cone, ball or convex polyhedron (the bottle
-//! shoulder), which is several times faster than parry's generic GJK ray cast for support-map
-//! shapes; any other shape falls back to parry's own `RayCast`.
+//! under the bin) go into one parry [`Bvh`], which [`SceneGeometry::cast`] and
+//! [`SceneGeometry::occluded`] walk best-first. [`render`] takes exact 2-D bins instead (module
+//! `bins`): its camera rays look up the primitives of their screen tile, nearest first, and its
+//! shadow rays those of their cell in a light buffer per light; the hits are the BVH's (up to
+//! exact ties). Parts are intersected in closed form where the part is a cuboid, cylinder, cone,
+//! ball or convex polyhedron (the bottle shoulder), which is several times faster than parry's
+//! generic GJK ray cast for support-map shapes; any other shape falls back to parry's own
+//! `RayCast`.
 //!
 //! Per pixel the ray through the pixel centre gives the instance id and the depth; the colour is
 //! ambient + for each light (hard shadow by a shadow ray) Lambert diffuse + Blinn-Phong specular,
@@ -31,6 +35,10 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::scene::{Camera, Intrinsics, Material, ObjectClass, Scene};
 use crate::shapes::{self, PartKind};
+
+mod bins;
+
+use bins::{CameraBins, LightBuffer};
 
 /// Instance id of pixels that see the bin (floor or walls).
 pub const BIN_ID: u16 = u16::MAX - 1;
@@ -306,8 +314,21 @@ struct Primitive {
 }
 
 impl Primitive {
+    /// First entry of the world ray `origin + t dir` with `0 < t < max_t`: `(t, outward normal,
+    /// world frame)`.
     fn cast_world(&self, origin: Vector, dir: Vector, max_t: f32) -> Option<(f32, Vector)> {
-        let local_origin = self.part_from_world.transform_point(origin);
+        self.cast_from_part_origin(self.part_from_world.transform_point(origin), dir, max_t)
+    }
+
+    /// [`Primitive::cast_world`] for a ray whose origin is given in the part frame (as
+    /// `part_from_world` maps it) and whose direction is in the world frame: rays from one point
+    /// (the camera's) transform their origin once per primitive.
+    fn cast_from_part_origin(
+        &self,
+        local_origin: Vector,
+        dir: Vector,
+        max_t: f32,
+    ) -> Option<(f32, Vector)> {
         let local_dir = self.part_from_world.transform_vector(dir);
         let (t, normal) = self.shape.cast(local_origin, local_dir, max_t)?;
         Some((t, self.world_from_part.transform_vector(normal)))
@@ -317,8 +338,8 @@ impl Primitive {
 /// A ray's first hit.
 #[derive(Clone, Copy, Debug)]
 pub struct Hit {
-    /// Ray parameter of the hit (the ray's direction need not be unit; for camera rays built by
-    /// [`SceneGeometry::camera_ray`] it is the depth in metres).
+    /// Ray parameter of the hit (the ray's direction need not be unit; for camera rays from the
+    /// camera centre along [`pixel_direction_camera`] it is the depth in metres).
     pub t: f32,
     /// Unit outward surface normal, world frame.
     pub normal_world: Vector,
@@ -565,6 +586,7 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
     let intrinsics = &scene.camera.intrinsics;
     let (width, height) = (intrinsics.width as usize, intrinsics.height as usize);
     let rays = CameraRays::new(&scene.camera);
+    let bins = CameraBins::new(&scene.camera, geometry);
     let shader = Shader::new(scene, geometry);
     let n = width * height;
     let mut linear = vec![[0.0f32; 3]; n];
@@ -574,8 +596,9 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
     for y in 0..height {
         for x in 0..width {
             let i = y * width + x;
-            let dir = rays.dir(intrinsics, x as f32, y as f32);
-            if let Some(hit) = geometry.cast(rays.origin, dir, MAX_DEPTH_M) {
+            let (u, v) = (x as f32, y as f32);
+            let dir = rays.dir(intrinsics, u, v);
+            if let Some(hit) = bins.cast(geometry, u, v, dir, MAX_DEPTH_M) {
                 depth_m[i] = hit.t;
                 instance[i] = hit.surface.instance_id();
                 cos_incidence[i] = hit.normal_world.dot(dir).abs() / dir.length();
@@ -592,8 +615,9 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
             let (x, y) = ((i % width) as f32, (i / width) as f32);
             let mut sum = [0.0f32; 3];
             for (dx, dy) in [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)] {
-                let dir = rays.dir(intrinsics, x + dx, y + dy);
-                let c = match geometry.cast(rays.origin, dir, MAX_DEPTH_M) {
+                let (u, v) = (x + dx, y + dy);
+                let dir = rays.dir(intrinsics, u, v);
+                let c = match bins.cast(geometry, u, v, dir, MAX_DEPTH_M) {
                     Some(hit) => shader.shade(rays.origin, dir, &hit),
                     None => shader.sky(),
                 };
@@ -690,6 +714,8 @@ fn table_material() -> Material {
 struct Shader<'a> {
     scene: &'a Scene,
     geometry: &'a SceneGeometry,
+    /// One light buffer per light of the scene, in [`Scene::lights`] order.
+    light_buffers: Vec<LightBuffer>,
     object_from_world: Vec<Pose>,
     table: Material,
 }
@@ -699,6 +725,11 @@ impl<'a> Shader<'a> {
         Shader {
             scene,
             geometry,
+            light_buffers: scene
+                .lights
+                .iter()
+                .map(|light| LightBuffer::new(light.position_world, geometry))
+                .collect(),
             object_from_world: scene
                 .objects
                 .iter()
@@ -782,7 +813,7 @@ impl<'a> Shader<'a> {
             ambient[2] * albedo[2],
         ];
         let shadow_origin = p + n * SHADOW_BIAS;
-        for light in &self.scene.lights {
+        for (light, buffer) in self.scene.lights.iter().zip(&self.light_buffers) {
             let to_light = light.position_world - shadow_origin;
             let distance = to_light.length();
             let l = to_light / distance;
@@ -791,7 +822,7 @@ impl<'a> Shader<'a> {
                 continue;
             }
             // Unit parameter = the light: anything hit before 1 casts the shadow.
-            if self.geometry.occluded(shadow_origin, to_light, 1.0) {
+            if buffer.occluded(self.geometry, shadow_origin) {
                 continue;
             }
             let half = (l + view).normalize_or_zero();
