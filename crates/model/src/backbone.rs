@@ -110,6 +110,17 @@ pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// See [`IMAGENET_MEAN`].
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// ImageNet-normalised images -> `(x - 0.5) / 0.5` units, EfficientNet-Lite's training input:
+/// `x * 2 std + (2 mean - 1)` per channel.
+fn imagenet_to_unit_range(images: Tensor<4>) -> Tensor<4> {
+    let device = images.device();
+    let scale = IMAGENET_STD.map(|s| 2.0 * s);
+    let shift = IMAGENET_MEAN.map(|m| 2.0 * m - 1.0);
+    let scale = Tensor::<1>::from_floats(scale, &device).reshape([1, 3, 1, 1]);
+    let shift = Tensor::<1>::from_floats(shift, &device).reshape([1, 3, 1, 1]);
+    images * scale + shift
+}
+
 /// The backbone of a [`crate::detr::DetrPose`].
 // One per model, never in a collection: the size difference of the variants costs nothing.
 #[allow(clippy::large_enum_variant)]
@@ -131,13 +142,17 @@ impl Backbone {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
         match self {
             Self::ResNet(net) => net.forward(images),
+            Self::EfficientNetLite(net) => net.forward_features(imagenet_to_unit_range(images)),
+        }
+    }
+
+    /// The stride-16 map and [`Backbone::forward`]'s map from one pass (EfficientNet-Lite only: the
+    /// ResNet panics, which [`crate::config::DetrPoseConfig::validate`] rules out).
+    pub fn forward_stride16_and_features(&self, images: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        match self {
+            Self::ResNet(_) => panic!("token stride 16 is built for EfficientNet-Lite only"),
             Self::EfficientNetLite(net) => {
-                let device = images.device();
-                let scale = IMAGENET_STD.map(|s| 2.0 * s);
-                let shift = IMAGENET_MEAN.map(|m| 2.0 * m - 1.0);
-                let scale = Tensor::<1>::from_floats(scale, &device).reshape([1, 3, 1, 1]);
-                let shift = Tensor::<1>::from_floats(shift, &device).reshape([1, 3, 1, 1]);
-                net.forward_features(images * scale + shift)
+                net.forward_stride16_and_features(imagenet_to_unit_range(images))
             }
         }
     }

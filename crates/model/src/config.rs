@@ -109,6 +109,19 @@ impl EfficientNetLiteConfig {
         }
     }
 
+    /// Channels of the map at output stride 16 (the last block there), `None` if never reached.
+    pub fn channels_at_stride16(&self) -> Option<usize> {
+        let mut stride = 2;
+        let mut channels = None;
+        for block in &self.blocks {
+            stride *= block.stride;
+            if stride == 16 {
+                channels = Some(block.channels_out);
+            }
+        }
+        channels
+    }
+
     /// Channels of the feature map (the head's width, else the last block's).
     pub fn out_channels(&self) -> usize {
         self.head_width.unwrap_or_else(|| {
@@ -170,6 +183,21 @@ pub struct DetrPoseConfig {
     pub image_short_side: usize,
     /// Image long side cap, pixels (DETR: 1333).
     pub image_long_side: usize,
+    /// Output stride of the token map the transformer sees: 32 (DETR: the backbone's last map) or 16
+    /// (EfficientNet-Lite only: the stride-16 map plus the stride-32 map brought up to it, each
+    /// projected to `d_model`). Checkpoints written before this field read as 32.
+    #[serde(default = "default_token_stride")]
+    pub token_stride: usize,
+    /// Two-stage query selection with box refinement (false = DETR's learnt query positions): every
+    /// encoder token proposes a class and a box relative to its own cell, the `queries`
+    /// highest-scoring proposals give the decoder its query positions (learnt content), and each
+    /// decoder layer refines the box before it. See [`crate::query_selection`].
+    #[serde(default)]
+    pub query_selection: bool,
+}
+
+fn default_token_stride() -> usize {
+    32
 }
 
 impl DetrPoseConfig {
@@ -190,6 +218,8 @@ impl DetrPoseConfig {
             with_visibility: true,
             image_short_side: 800,
             image_long_side: 1333,
+            token_stride: 32,
+            query_selection: false,
         }
     }
 
@@ -215,6 +245,8 @@ impl DetrPoseConfig {
             with_visibility: true,
             image_short_side: 160,
             image_long_side: 267,
+            token_stride: 32,
+            query_selection: false,
         }
     }
 
@@ -237,6 +269,8 @@ impl DetrPoseConfig {
             with_visibility: true,
             image_short_side: 320,
             image_long_side: 427,
+            token_stride: 16,
+            query_selection: true,
         }
     }
 
@@ -294,6 +328,21 @@ impl DetrPoseConfig {
         if self.decoder_layers == 0 || self.queries == 0 || self.ffn == 0 {
             return Err("decoder_layers, queries and ffn must be positive".to_string());
         }
+        match (self.token_stride, &self.backbone) {
+            (32, _) => {}
+            (16, BackboneConfig::EfficientNetLite(net)) if net.channels_at_stride16().is_some() => {
+            }
+            (16, _) => {
+                return Err("token_stride 16 needs an EfficientNet-Lite backbone".to_string());
+            }
+            (other, _) => return Err(format!("token_stride {other} is not 16 or 32")),
+        }
+        if self.query_selection && !self.d_model.is_multiple_of(8) {
+            return Err(format!(
+                "d_model {} must be a multiple of 8 (query selection's box encoding)",
+                self.d_model
+            ));
+        }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err(format!("dropout {} is outside [0, 1)", self.dropout));
         }
@@ -320,6 +369,10 @@ mod tests {
         assert_eq!(DetrPoseConfig::r50().backbone.out_channels(), 2048);
         assert_eq!(DetrPoseConfig::tiny().backbone.out_channels(), 256);
         assert_eq!(DetrPoseConfig::lite().backbone.out_channels(), 320);
+        assert_eq!(
+            EfficientNetLiteConfig::lite0().channels_at_stride16(),
+            Some(112)
+        );
         assert_eq!(
             EfficientNetLiteConfig::lite0_classifier().out_channels(),
             1280

@@ -303,7 +303,8 @@ pub struct CriterionOutput {
     pub total: Tensor<1>,
     /// The final decoder layer's terms.
     pub final_layer: LayerLosses,
-    /// The earlier layers' terms, first to last-but-one (empty when `aux` is off).
+    /// The earlier layers' terms, first to last-but-one, then the encoder proposals' when the model
+    /// has query selection (empty when `aux` is off).
     pub aux: Vec<LayerLosses>,
     /// The final layer's matches, per image: `(query, target)` sorted by query.
     pub matches: Matches,
@@ -442,7 +443,13 @@ impl Criterion {
         targets: &[ImageTargets],
     ) -> Result<CriterionOutput, CriterionError> {
         let aux: Vec<LayerPredictions> = if self.config.aux {
-            output.aux.iter().map(LayerPredictions::from).collect()
+            // Query selection's kept encoder proposals are matched and scored like one more layer.
+            output
+                .aux
+                .iter()
+                .chain(output.encoder.as_ref())
+                .map(LayerPredictions::from)
+                .collect()
         } else {
             Vec::new()
         };
@@ -714,6 +721,7 @@ mod tests {
             rotation: Some(tensor3(rotation, [1, q, 2], device)),
             visibility: Some(tensor3(visibility, [1, q, 1], device)),
             aux: Vec::new(),
+            encoder: None,
         }
     }
 
@@ -1048,6 +1056,7 @@ mod tests {
                 rotation: last.rotation.clone(),
                 visibility: last.visibility.clone(),
                 aux: vec![aux],
+                encoder: None,
             };
             let criterion = Criterion::new(config, preset.config());
             let got = criterion.forward(&output, &targets).expect("valid");

@@ -18,6 +18,7 @@ use crate::backbone::Backbone;
 use crate::config::{BackboneConfig, DetrPoseConfig};
 use crate::heads::{MlpHead, MlpHeadConfig};
 use crate::position_encoding::sine_position_encoding;
+use crate::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
 use crate::transformer::{Transformer, TransformerConfig};
 
 /// One decoder layer's predictions.
@@ -66,6 +67,9 @@ pub struct DetrPoseOutput {
     pub visibility: Option<Tensor<3>>,
     /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses).
     pub aux: Vec<LayerOutput>,
+    /// With query selection, the kept encoder proposals (trained with the same matched losses as a
+    /// decoder layer); `None` otherwise.
+    pub encoder: Option<LayerOutput>,
 }
 
 /// DETR-POSE-2D.
@@ -75,8 +79,14 @@ pub struct DetrPose {
     pub backbone: Backbone,
     /// 1x1 convolution `backbone channels -> d_model`, with bias.
     pub input_proj: Conv2d,
-    /// Learnt query positions `[queries, d_model]` (`query_embed.weight`).
+    /// With token stride 16: 1x1 convolution `stride-16 channels -> d_model`, with bias (the
+    /// stride-32 map, projected by `input_proj`, is added to it at that resolution).
+    pub input_proj_stride16: Option<Conv2d>,
+    /// Learnt query positions `[queries, d_model]` (`query_embed.weight`); with query selection, the
+    /// queries' learnt initial content instead (positions come from the proposals).
     pub query_embed: Embedding,
+    /// Two-stage query selection (`lite`); `None` in DETR's layout.
+    pub query_selection: Option<QuerySelection>,
     /// Encoder + decoder.
     pub transformer: Transformer,
     /// Class head `d_model -> num_classes + 1`.
@@ -113,13 +123,33 @@ impl DetrPoseConfig {
             BackboneConfig::EfficientNetLite(net) => Backbone::EfficientNetLite(net.init(device)),
         };
         let d = self.d_model;
+        let input_proj_stride16 = match (&self.backbone, self.token_stride) {
+            (BackboneConfig::EfficientNetLite(net), 16) => {
+                let channels = net.channels_at_stride16().expect("validated");
+                Some(Conv2dConfig::new([channels, d], [1, 1]).init(device))
+            }
+            _ => None,
+        };
+        let mut bbox_embed = MlpHeadConfig::three_layers(d, 4).init(device);
+        if self.query_selection {
+            // Refinement: a fresh decoder layer keeps its reference box.
+            zero_last_layer(&mut bbox_embed);
+        }
         DetrPose {
             backbone,
             input_proj: Conv2dConfig::new([self.backbone.out_channels(), d], [1, 1]).init(device),
+            input_proj_stride16,
             query_embed: EmbeddingConfig::new(self.queries, d).init(device),
+            query_selection: self.query_selection.then(|| {
+                QuerySelectionConfig {
+                    d_model: d,
+                    num_classes: self.num_classes,
+                }
+                .init(device)
+            }),
             transformer: self.transformer().init(device),
             class_embed: LinearConfig::new(d, self.num_classes + 1).init(device),
-            bbox_embed: MlpHeadConfig::three_layers(d, 4).init(device),
+            bbox_embed,
             rotation_head: self
                 .with_rotation
                 .then(|| MlpHeadConfig::three_layers(d, 2).init(device)),
@@ -172,24 +202,31 @@ impl DetrPose {
             [batch, height, width],
             "mask must be [batch, H, W]"
         );
-        let features = self.backbone.forward(images); // [batch, C, h, w]
-        let [_, _, h, w] = features.dims();
-        let mask = downsample_mask(padding_mask, h, w); // [batch, h, w]
-        let d_model = self.query_embed.weight.dims()[1];
+        let (src, mask) = self.token_map(images, padding_mask); // [batch, d, h, w], [batch, h, w]
+        let [_, d_model, h, w] = src.dims();
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
-        let src = self.input_proj.forward(features); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
-        let padding = mask.reshape([batch, h * w]);
-        let hidden = self.transformer.forward(
-            tokens(src),
-            tokens(pos),
-            padding,
-            self.query_embed.weight.val(),
-        );
-        let mut layers: Vec<LayerOutput> = hidden
-            .into_iter()
-            .map(|x| self.heads(x).into_f32())
-            .collect();
+        let padding = mask.clone().reshape([batch, h * w]);
+        let (mut layers, encoder) = match &self.query_selection {
+            None => {
+                let hidden = self.transformer.forward(
+                    tokens(src),
+                    tokens(pos),
+                    padding,
+                    self.query_embed.weight.val(),
+                );
+                let layers: Vec<LayerOutput> = hidden
+                    .into_iter()
+                    .map(|x| self.heads(x).into_f32())
+                    .collect();
+                (layers, None)
+            }
+            Some(selection) => {
+                let (layers, encoder) =
+                    self.decode_selected(selection, tokens(src), tokens(pos), &mask, padding);
+                (layers, Some(encoder))
+            }
+        };
         let last = layers.pop().expect("at least one decoder layer");
         DetrPoseOutput {
             logits: last.logits,
@@ -197,14 +234,102 @@ impl DetrPose {
             rotation: last.rotation,
             visibility: last.visibility,
             aux: layers,
+            encoder,
         }
     }
 
-    /// All heads on one decoder layer's output `[batch, queries, d_model]`.
-    pub fn heads(&self, hidden: Tensor<3>) -> LayerOutput {
+    /// The backbone's map projected to `d_model`, with the padding mask brought to its size.
+    ///
+    /// # Shapes
+    /// `[batch, 3, H, W]`, `[batch, H, W]` -> `[batch, d_model, h, w]`, `[batch, h, w]` with
+    /// `h = ceil(H / s)` for the token stride s (32: the backbone's last map; 16: the stride-16 map
+    /// projected by `input_proj_stride16` plus the stride-32 map projected by `input_proj` and
+    /// repeated 2x2 (nearest), cropped to the stride-16 size).
+    fn token_map(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+    ) -> (Tensor<4>, Tensor<3, Bool>) {
+        let (src, h, w) = match &self.input_proj_stride16 {
+            None => {
+                let features = self.backbone.forward(images); // [batch, C, h, w]
+                let [_, _, h, w] = features.dims();
+                (self.input_proj.forward(features), h, w)
+            }
+            Some(proj16) => {
+                let (fine, coarse) = self.backbone.forward_stride16_and_features(images);
+                let [batch, _, h, w] = fine.dims();
+                let coarse = self.input_proj.forward(coarse);
+                let [_, d, hc, wc] = coarse.dims();
+                let up = coarse
+                    .reshape([batch, d, hc, 1, wc, 1])
+                    .expand([batch, d, hc, 2, wc, 2])
+                    .reshape([batch, d, 2 * hc, 2 * wc])
+                    .slice([0..batch, 0..d, 0..h, 0..w]);
+                (proj16.forward(fine) + up, h, w)
+            }
+        };
+        (src, downsample_mask(padding_mask, h, w))
+    }
+
+    /// Query selection's encoder and refining decoder ([`crate::query_selection`]): every decoder
+    /// layer's outputs, first to last, and the kept encoder proposals' outputs.
+    fn decode_selected(
+        &self,
+        selection: &QuerySelection,
+        src: Tensor<3>,
+        pos: Tensor<3>,
+        mask: &Tensor<3, Bool>,
+        padding: Tensor<2, Bool>,
+    ) -> (Vec<LayerOutput>, LayerOutput) {
+        let [batch, _, d_model] = src.dims();
+        let memory = self.transformer.encode(src, pos.clone(), padding.clone());
+        let queries = self.query_embed.weight.dims()[0];
+        let proposals = selection.propose(memory.clone(), mask, queries);
+        let kept = proposals.box_logits.dims()[1];
+        let encoder = self
+            .pose_heads(
+                LayerOutput {
+                    logits: proposals.logits,
+                    boxes: sigmoid(proposals.box_logits.clone()),
+                    rotation: None,
+                    visibility: None,
+                },
+                proposals.features,
+            )
+            .into_f32();
+        let mut reference = proposals.box_logits.detach(); // [batch, kept, 4], logit space
+        let mut tgt = self
+            .query_embed
+            .weight
+            .val()
+            .slice([0..kept, 0..d_model])
+            .unsqueeze_dim::<3>(0)
+            .expand([batch, kept, d_model]);
+        let mut layers = Vec::with_capacity(self.transformer.decoder.layers.len());
+        for layer in &self.transformer.decoder.layers {
+            let query_pos = selection.query_position(reference.clone());
+            tgt = layer.forward(tgt, query_pos, memory.clone(), pos.clone(), padding.clone());
+            let hidden = self.transformer.decoder.norm.forward(tgt.clone());
+            let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
+            reference = box_logits.clone().detach();
+            let out = self.pose_heads(
+                LayerOutput {
+                    logits: self.class_embed.forward(hidden.clone()),
+                    boxes: sigmoid(box_logits),
+                    rotation: None,
+                    visibility: None,
+                },
+                hidden,
+            );
+            layers.push(out.into_f32());
+        }
+        (layers, encoder)
+    }
+
+    /// `out` with the rotation and visibility heads' outputs on `hidden` `[batch, queries, d]`.
+    fn pose_heads(&self, out: LayerOutput, hidden: Tensor<3>) -> LayerOutput {
         LayerOutput {
-            logits: self.class_embed.forward(hidden.clone()),
-            boxes: sigmoid(self.bbox_embed.forward(hidden.clone())),
             rotation: self
                 .rotation_head
                 .as_ref()
@@ -213,7 +338,20 @@ impl DetrPose {
                 .visibility_head
                 .as_ref()
                 .map(|head| sigmoid(head.forward(hidden))),
+            ..out
         }
+    }
+
+    /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
+    /// `sigmoid(bbox_embed(hidden))`).
+    pub fn heads(&self, hidden: Tensor<3>) -> LayerOutput {
+        let out = LayerOutput {
+            logits: self.class_embed.forward(hidden.clone()),
+            boxes: sigmoid(self.bbox_embed.forward(hidden.clone())),
+            rotation: None,
+            visibility: None,
+        };
+        self.pose_heads(out, hidden)
     }
 
     /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
@@ -316,6 +454,125 @@ mod tests {
             "frozen batch norm gets no gradient"
         );
         assert!(grads.get::<1>(bn.running_var.id).is_none());
+    }
+
+    /// A small EfficientNet-Lite (stride 32 in four stride-2 blocks) with query selection at token
+    /// stride 16.
+    fn small_selecting_config() -> DetrPoseConfig {
+        use crate::config::{EfficientNetLiteConfig, MbConvConfig};
+        let block = |channels_in, channels_out, stride| MbConvConfig {
+            channels_in,
+            channels_out,
+            expand_ratio: 2,
+            kernel: 3,
+            stride,
+        };
+        DetrPoseConfig {
+            backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
+                stem_width: 8,
+                blocks: vec![
+                    block(8, 8, 2),
+                    block(8, 12, 2),
+                    block(12, 16, 2),
+                    block(16, 16, 1),
+                    block(16, 24, 2),
+                ],
+                head_width: None,
+                classes: None,
+            }),
+            d_model: 32,
+            heads: 4,
+            token_stride: 16,
+            query_selection: true,
+            queries: 10,
+            ..DetrPoseConfig::tiny()
+        }
+    }
+
+    #[test]
+    fn query_selection_refines_the_kept_proposals() {
+        let device = Device::flex();
+        device.seed(21);
+        let config = small_selecting_config();
+        config.validate().expect("valid");
+        let model = config.init(&device);
+        assert!(model.input_proj_stride16.is_some());
+        // 70 x 100 -> stride 16: 5 x 7 = 35 tokens; the second image is padded to 50 x 60.
+        let images = Tensor::<4>::random([2, 3, 70, 100], Distribution::Normal(0.0, 1.0), &device);
+        let mask: Vec<bool> = (0..2 * 70 * 100)
+            .map(|i| {
+                let (b, y, x) = (i / 7000, (i / 100) % 70, i % 100);
+                b == 1 && (y >= 50 || x >= 60)
+            })
+            .collect();
+        let mask = Tensor::<3, Bool>::from_data(TensorData::new(mask, [2, 70, 100]), &device);
+        let out = model.forward(images, mask);
+        let encoder = out.encoder.as_ref().expect("encoder proposals");
+        assert_eq!(encoder.boxes.dims(), [2, 10, 4]);
+        assert_eq!(out.boxes.dims(), [2, 10, 4]);
+        assert_eq!(out.aux.len(), config.decoder_layers - 1);
+        assert!(encoder.rotation.is_some() && encoder.visibility.is_some());
+        // Fresh model: the box heads' last layers are zero, so every decoder layer returns the
+        // proposal it started from, and every proposal is an anchor of side ANCHOR_SIDE.
+        let read = |t: &Tensor<3>| -> Vec<f32> { t.clone().into_data().try_to_vec().expect("f32") };
+        let proposals = read(&encoder.boxes);
+        for layer in out.aux.iter().map(|l| &l.boxes).chain([&out.boxes]) {
+            let got = read(layer);
+            let diff = got
+                .iter()
+                .zip(&proposals)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                diff < 1e-6,
+                "a fresh decoder layer moved its reference by {diff}"
+            );
+        }
+        for b in proposals.chunks(4) {
+            assert!(
+                (b[2] - crate::query_selection::ANCHOR_SIDE).abs() < 1e-5,
+                "{b:?}"
+            );
+            assert!((0.0..1.0).contains(&b[0]) && (0.0..1.0).contains(&b[1]));
+        }
+        // The padded image has 4 x 5 real tokens of 5 x 7 (nearest mask), so its 10 kept anchors
+        // are real ones: centres (x + 0.5) / 5 and (y + 0.5) / 4 stay below 1 (a padded cell's
+        // would be clamped to the edge).
+        for b in proposals[40..].chunks(4) {
+            assert!(
+                b[0] <= 0.9 + 1e-5 && b[1] <= 0.875 + 1e-5,
+                "a padded token was kept: {b:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn query_selection_heads_get_gradients() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(22);
+        let model = small_selecting_config().init(&device);
+        let images = Tensor::<4>::random([1, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        let encoder = out.encoder.expect("encoder proposals");
+        let loss = out.boxes.sum() + out.logits.sum() + encoder.boxes.sum() + encoder.logits.sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let selection = model.query_selection.as_ref().expect("selection");
+        let has2 = |id| grads.get::<2>(id).is_some();
+        assert!(has2(selection.enc_class_embed.weight.id));
+        assert!(has2(selection.enc_bbox_embed.layers[2].weight.id));
+        assert!(has2(selection.ref_point_head.layers[0].weight.id));
+        assert!(
+            has2(model.query_embed.weight.id),
+            "learnt query content trains"
+        );
+        let proj16 = model.input_proj_stride16.as_ref().expect("stride 16");
+        assert!(grads.get::<4>(proj16.weight.id).is_some());
+        assert!(grads.get::<4>(model.input_proj.weight.id).is_some());
     }
 
     #[test]

@@ -18,6 +18,7 @@ pub mod input;
 pub mod matcher;
 pub mod position_encoding;
 pub mod postprocess;
+pub mod query_selection;
 pub mod resnet;
 pub mod rotation;
 pub mod transformer;

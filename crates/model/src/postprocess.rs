@@ -344,6 +344,7 @@ mod tests {
                 &device,
             )),
             aux: Vec::new(),
+            encoder: None,
         };
         let raws = RawPredictions::from_output(&output);
         assert_eq!(raws.len(), 2);
