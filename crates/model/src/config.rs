@@ -250,10 +250,11 @@ impl DetrPoseConfig {
         }
     }
 
-    /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (320-channel stride-32 map, no head), and a
-    /// narrow transformer sized by measurement on 2 cores (README, "The lite model"): d 128, 8 heads,
-    /// 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects), short side 320 (long 427: 640x480
-    /// images at half size).
+    /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (no head) feeding tokens at stride 16
+    /// (its 112-channel stride-16 map plus the 320-channel stride-32 map), two-stage query selection
+    /// with box refinement, and a narrow transformer sized by measurement on 2 cores (README, "The
+    /// lite model"): d 128, 8 heads, 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects),
+    /// short side 320 (long 427: 640x480 images at half size).
     pub fn lite() -> Self {
         Self {
             backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig::lite0()),

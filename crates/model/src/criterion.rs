@@ -1160,4 +1160,44 @@ mod tests {
         assert!(aux_part > value(&with_aux.final_layer.weighted(&cfg)));
         assert!((value(&with_aux.total) - final_only - aux_part).abs() < 1e-5);
     }
+
+    #[test]
+    fn encoder_proposals_are_scored_after_the_decoder_layers() {
+        let device = Device::flex();
+        let b = [0.5, 0.5, 0.2, 0.3];
+        let mut out = output(&[0.0, 1.0, 0.0, 0.0, 0.0], &b, &[0.6, 0.8], &[0.5], &device);
+        let layer = |scale: f32, rot: &Option<Tensor<3>>| LayerOutput {
+            logits: out.logits.clone(),
+            boxes: out.boxes.clone() * scale,
+            rotation: rot.clone(),
+            visibility: out.visibility.clone(),
+        };
+        let aux = layer(0.9, &out.rotation);
+        // The proposals point the other way: a larger rotation term than the decoder layer's.
+        let encoder = layer(0.7, &out.rotation.clone().map(|r| r.neg()));
+        out.aux = vec![aux];
+        out.encoder = Some(encoder);
+        let t = [one_target(1, b, [0.6, 0.8], 0.5)];
+        let got = Criterion::default().forward(&out, &t).expect("valid");
+        assert_eq!(got.aux.len(), 2, "one decoder layer, then the proposals");
+        let cfg = CriterionConfig::default();
+        let parts: f32 = [&got.final_layer, &got.aux[0], &got.aux[1]]
+            .iter()
+            .map(|l| value(&l.weighted(&cfg)))
+            .sum();
+        assert!((value(&got.total) - parts).abs() < 1e-5);
+        let rotation = |l: &LayerLosses| value(l.rotation.as_ref().expect("rotation term"));
+        assert!(rotation(&got.aux[1]) > rotation(&got.aux[0]) + 0.1);
+        // Off with the auxiliary losses, as the decoder layers.
+        let without = Criterion::new(
+            CriterionConfig {
+                aux: false,
+                ..CriterionConfig::default()
+            },
+            MatcherConfig::default(),
+        )
+        .forward(&out, &t)
+        .expect("valid");
+        assert!(without.aux.is_empty());
+    }
 }

@@ -26,7 +26,8 @@ pub enum ModelPreset {
     R50,
     /// Small ResNet, d 64, 2+2 layers, 20 queries, short side 160: CPU tests and quick experiments.
     Tiny,
-    /// ImageNet EfficientNet-Lite0, d 128, 3+3 layers, 64 queries, short side 320: trainable on a CPU.
+    /// ImageNet EfficientNet-Lite0, stride-16 tokens, query selection, d 128, 3+3 layers, 64 queries,
+    /// short side 320: trainable on a CPU.
     Lite,
 }
 
