@@ -457,6 +457,19 @@ impl SceneGeometry {
         best
     }
 
+    /// Object `index` as seen from world point `origin`, for [`ObjectFromPoint::hit_by`].
+    fn object_from(&self, index: usize, origin: Vector) -> ObjectFromPoint {
+        let parts = self.object_ranges[index].clone();
+        ObjectFromPoint {
+            origin_in_part: parts
+                .clone()
+                .map(|p| self.primitives[p].part_from_world.transform_point(origin))
+                .collect(),
+            parts,
+            origin,
+        }
+    }
+
     /// World-frame bounding box of object `index`.
     pub fn object_aabb(&self, index: usize) -> Aabb {
         let range = self.object_ranges[index].clone();
@@ -470,6 +483,33 @@ impl SceneGeometry {
     /// Number of objects.
     pub fn num_objects(&self) -> usize {
         self.object_ranges.len()
+    }
+}
+
+/// One object's parts and a ray origin shared by many rays (the camera centre), transformed into
+/// each part's frame once.
+struct ObjectFromPoint {
+    /// The object's primitive indices.
+    parts: std::ops::Range<usize>,
+    /// The origin, world frame.
+    origin: Vector,
+    /// The origin in each part's frame, in `parts` order.
+    origin_in_part: Vec<Vector>,
+}
+
+impl ObjectFromPoint {
+    /// Whether the ray from the origin along world `dir` meets the object with `0 < t <
+    /// MAX_DEPTH_M`: the same answer as `cast_object(..).is_some()`, from the first part hit.
+    fn hit_by(&self, geometry: &SceneGeometry, dir: Vector) -> bool {
+        self.parts
+            .clone()
+            .zip(&self.origin_in_part)
+            .any(|(p, &local_origin)| {
+                aabb_ray_entry(&geometry.aabbs[p], self.origin, dir, MAX_DEPTH_M).is_some()
+                    && geometry.primitives[p]
+                        .cast_from_part_origin(local_origin, dir, MAX_DEPTH_M)
+                        .is_some()
+            })
     }
 }
 
@@ -946,13 +986,14 @@ pub fn render_alone(scene: &Scene, geometry: &SceneGeometry, index: usize) -> Al
     let y1 = rect[3].clamp(-h, 2 * h).max(y0);
     let (cw, ch) = ((x1 - x0) as u32, (y1 - y0) as u32);
     let rays = CameraRays::new(&scene.camera);
+    let object = geometry.object_from(index, rays.origin);
     let mut mask = vec![false; (cw * ch) as usize];
     for j in 0..ch {
         for i in 0..cw {
             let u = (x0 + i as i32) as f32;
             let v = (y0 + j as i32) as f32;
             let dir = rays.dir(intrinsics, u, v);
-            mask[(j * cw + i) as usize] = geometry.cast_object(index, rays.origin, dir).is_some();
+            mask[(j * cw + i) as usize] = object.hit_by(geometry, dir);
         }
     }
     AloneMask {
@@ -1393,6 +1434,45 @@ mod tests {
         assert!(holes > 20 && holes < r.depth_m.len() / 10, "{holes} holes");
         let raw = depth_to_u16(&r.depth_m, 0.1);
         assert_eq!(raw[45 * 120 + 60], 9000);
+    }
+
+    /// The alone mask's any-part test from the camera answers as `cast_object(..).is_some()`.
+    #[test]
+    fn object_hit_from_the_camera_matches_cast_object() {
+        let config = crate::sample::SceneConfig {
+            classes: ObjectClass::ALL.to_vec(),
+            object_counts: vec![20],
+            ..crate::sample::SceneConfig::default()
+        };
+        let scene = crate::sample::sample_scene(&config, 4, 1).expect("scene");
+        let geometry = SceneGeometry::new(&scene);
+        let rays = CameraRays::new(&scene.camera);
+        let k = &scene.camera.intrinsics;
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut hits = 0;
+        let camera_from_world = scene.camera.world_from_camera.inverse();
+        for index in 0..geometry.num_objects() {
+            let object = geometry.object_from(index, rays.origin);
+            // Rays within 40 px of the object's box centre.
+            let centre = camera_from_world.transform_point(geometry.object_aabb(index).center());
+            let [cu, cv] = project_camera_point(k, centre);
+            for _ in 0..2000 {
+                let u = cu + 40.0 * uniform(&mut rng);
+                let v = cv + 40.0 * uniform(&mut rng);
+                let dir = rays.dir(k, u, v);
+                let expected = geometry.cast_object(index, rays.origin, dir).is_some();
+                assert_eq!(
+                    object.hit_by(&geometry, dir),
+                    expected,
+                    "object {index} at ({u}, {v})"
+                );
+                hits += expected as usize;
+            }
+        }
+        assert!(
+            hits > 5000 && hits < 35_000,
+            "{hits} hits of 40000: too few of one kind"
+        );
     }
 
     #[test]
