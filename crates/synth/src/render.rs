@@ -677,7 +677,7 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
             } else {
                 value
             };
-            rgb.push((noisy.clamp(0.0, 1.0) * 255.0).round() as u8);
+            rgb.push(round_to_u8(noisy.clamp(0.0, 1.0) * 255.0));
         }
     }
     Render {
@@ -728,6 +728,25 @@ pub fn standard_normal(rng: &mut impl Rng) -> f32 {
     let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
     let u2: f32 = rng.random::<f32>();
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+/// `x.round() as u8` (half away from zero) for `x` in [0, 255] or NaN, without a call to libm's
+/// `roundf` (baseline x86-64 has no rounding instruction): truncation, plus one where the dropped
+/// fraction, which `x - trunc(x)` gives exactly, is at least a half.
+fn round_to_u8(x: f32) -> u8 {
+    let whole = x as u8;
+    whole + u8::from(x - f32::from(whole) >= 0.5)
+}
+
+/// `x.floor() as i64` (saturating, NaN to 0) without a call to libm's `floorf`: truncation
+/// towards zero, minus one where that rounded a negative fraction up.
+fn floor_to_i64(x: f32) -> i64 {
+    let whole = x as i64;
+    if (whole as f32) > x {
+        whole.saturating_sub(1)
+    } else {
+        whole
+    }
 }
 
 /// Linear [0, 1] -> sRGB [0, 1] (IEC 61966-2-1).
@@ -802,7 +821,7 @@ impl<'a> Shader<'a> {
                         albedo = label.albedo;
                         if label.stripes > 0 {
                             let turn = q.y.atan2(q.x) / std::f32::consts::TAU + 0.5;
-                            let stripe = (turn * 2.0 * label.stripes as f32).floor() as i64;
+                            let stripe = floor_to_i64(turn * 2.0 * label.stripes as f32);
                             if stripe % 2 == 1 {
                                 // Alternate stripes mix the label with the main colour.
                                 albedo = std::array::from_fn(|k| {
@@ -818,7 +837,7 @@ impl<'a> Shader<'a> {
                 let bin = &self.scene.bin;
                 let mut albedo = bin.material.albedo;
                 if bin.texture_cell > 0.0 {
-                    let cell = |v: f32| (v / bin.texture_cell).floor() as i64;
+                    let cell = |v: f32| floor_to_i64(v / bin.texture_cell);
                     // The floor top is z = 0: nudge so it sits inside one layer of cells.
                     if (cell(p.x) + cell(p.y) + cell(p.z - 1e-4)).rem_euclid(2) == 1 {
                         albedo = albedo.map(|a| 0.7 * a);
@@ -827,7 +846,7 @@ impl<'a> Shader<'a> {
                 (albedo, &bin.material)
             }
             Surface::Table => {
-                let cell = |v: f32| (v / 0.25).floor() as i64;
+                let cell = |v: f32| floor_to_i64(v / 0.25);
                 let mut albedo = self.table.albedo;
                 if (cell(p.x) + cell(p.y)).rem_euclid(2) == 1 {
                     albedo = albedo.map(|a| 0.85 * a);
@@ -1256,6 +1275,42 @@ mod tests {
                 "{:?}: too few hits ({hits}) to test",
                 shape.shape_type()
             );
+        }
+    }
+
+    /// The libm-free rounding helpers agree with `round` and `floor` everywhere they are used,
+    /// halves and their neighbours included.
+    #[test]
+    fn rounding_helpers_match_std() {
+        let neighbours = |x: f32| {
+            [
+                f32::from_bits(x.to_bits().saturating_sub(1)),
+                x,
+                f32::from_bits(x.to_bits() + 1),
+            ]
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut values: Vec<f32> = (0..=510).flat_map(|k| neighbours(0.5 * k as f32)).collect();
+        values.extend((0..100_000).map(|_| 255.0 * rng.random::<f32>()));
+        for x in values.into_iter().filter(|x| (0.0..=255.0).contains(x)) {
+            assert_eq!(round_to_u8(x), x.round() as u8, "round {x}");
+        }
+        assert_eq!(round_to_u8(f32::NAN), f32::NAN.round() as u8);
+        let mut values: Vec<f32> = (-300..=300)
+            .flat_map(|k| neighbours(0.5 * k as f32))
+            .chain(neighbours(-0.0))
+            .chain([
+                f32::NAN,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                1e20,
+                -1e20,
+                9.2e18,
+            ])
+            .collect();
+        values.extend((0..100_000).map(|_| 1e4 * uniform(&mut rng)));
+        for x in values {
+            assert_eq!(floor_to_i64(x), x.floor() as i64, "floor {x}");
         }
     }
 
