@@ -26,7 +26,7 @@
 use std::cell::Cell;
 
 use parry3d::bounding_volume::Aabb;
-use parry3d::math::{Pose, Vector};
+use parry3d::math::{Mat3, Pose, Vector};
 use parry3d::partitioning::{Bvh, BvhBuildStrategy};
 use parry3d::query::Ray;
 use parry3d::shape::SharedShape;
@@ -308,9 +308,35 @@ fn cast_planes(
 /// One leaf of the acceleration structure.
 struct Primitive {
     surface: Surface,
-    world_from_part: Pose,
-    part_from_world: Pose,
+    world_from_part: RigidMatrix,
+    part_from_world: RigidMatrix,
     shape: LocalShape,
+}
+
+/// A rigid transform `x -> rotation x + translation` with its rotation as a matrix: applying it
+/// takes 9 multiplications per vector, against about 15 by the unit quaternion of a [`Pose`]
+/// (the two agree to rounding, about 1e-7 relative).
+#[derive(Clone, Copy, Debug)]
+struct RigidMatrix {
+    rotation: Mat3,
+    translation: Vector,
+}
+
+impl RigidMatrix {
+    fn from_pose(pose: &Pose) -> RigidMatrix {
+        RigidMatrix {
+            rotation: Mat3::from_quat(pose.rotation),
+            translation: pose.translation,
+        }
+    }
+
+    fn transform_point(&self, p: Vector) -> Vector {
+        self.rotation * p + self.translation
+    }
+
+    fn transform_vector(&self, v: Vector) -> Vector {
+        self.rotation * v
+    }
 }
 
 impl Primitive {
@@ -370,8 +396,8 @@ impl SceneGeometry {
             aabbs.push(shape.compute_aabb(&pose));
             primitives.push(Primitive {
                 surface,
-                world_from_part: pose,
-                part_from_world: pose.inverse(),
+                world_from_part: RigidMatrix::from_pose(&pose),
+                part_from_world: RigidMatrix::from_pose(&pose.inverse()),
                 shape: LocalShape::from_shared(shape),
             });
         };
