@@ -5,9 +5,11 @@
 //! box may cover it, sorted by a lower bound of where along a ray they can be met:
 //!
 //! - [`CameraBins`]: the camera's pinhole projection onto the image, in square screen tiles; a
-//!   primitive's bound is the least camera depth of its box, which is the least ray parameter at
-//!   which a camera ray can meet it (camera rays have parameter = depth). A camera ray walks its
-//!   tile's list in that order and stops once the bound passes the nearest hit found.
+//!   primitive's bound in a tile is the least camera depth of its box, raised where the tile's
+//!   rays cross the plane of a box face farther away (see [`tile_depth_bound`]): a least ray
+//!   parameter at which a ray of the tile can meet it (camera rays have parameter = depth). A
+//!   camera ray walks its tile's list in that order and stops once the bound passes the nearest
+//!   hit found.
 //! - [`LightBuffer`]: Haines and Greenberg's light buffer (1986) for one point light: projection
 //!   from the light onto the plane one metre below it, `(x, y) / depth below the light`; a
 //!   primitive's bound is the least depth below the light of its box. A shadow ray towards the
@@ -22,7 +24,7 @@
 use parry3d::bounding_volume::Aabb;
 use parry3d::math::{Pose, Vector};
 
-use super::{Hit, SceneGeometry};
+use super::{Hit, SceneGeometry, pixel_direction_camera};
 use crate::scene::Camera;
 
 /// Side of a screen tile of [`CameraBins`], pixels.
@@ -123,6 +125,30 @@ impl BinGrid {
         grid
     }
 
+    /// Raises the bound of each entry of each cell to `bound(cell, entry)` where that is higher
+    /// (`cell` = `[column, row]`), then restores each cell's ascending order.
+    fn raise_bounds(&mut self, bound: impl Fn([usize; 2], &Entry) -> f32) {
+        for row in 0..self.cells[1] {
+            for column in 0..self.cells[0] {
+                let k = row * self.cells[0] + column;
+                let cell = &mut self.entries[self.starts[k] as usize..self.starts[k + 1] as usize];
+                for entry in cell.iter_mut() {
+                    entry.bound = entry.bound.max(bound([column, row], entry));
+                }
+                cell.sort_by(|a, b| a.bound.total_cmp(&b.bound));
+            }
+        }
+    }
+
+    /// Whether plane point `(x, y)` lies on the grid's rectangle (not clamped to a border cell).
+    fn holds(&self, x: f32, y: f32) -> bool {
+        let inside = |axis: usize, c: f32| {
+            let k = (c - self.origin[axis]) * self.inv_cell[axis];
+            k >= 0.0 && k <= self.cells[axis] as f32
+        };
+        inside(0, x) && inside(1, y)
+    }
+
     /// Column (axis 0) or row (axis 1) of plane coordinate `c`, clamped to the grid (monotone in
     /// `c`; infinities go to the border).
     fn index(&self, axis: usize, c: f32) -> usize {
@@ -185,6 +211,8 @@ const EVERYWHERE: [f32; 4] = [
 /// bounding boxes (see the module docs).
 pub(super) struct CameraBins {
     grid: BinGrid,
+    /// The camera centre, world frame.
+    origin: Vector,
     /// The camera centre in each primitive's part frame.
     origin_in_part: Vec<Vector>,
 }
@@ -221,8 +249,32 @@ impl CameraBins {
             (k.height as f32 / TILE_PX).ceil().max(1.0) as usize,
         ];
         let origin = camera.world_from_camera.translation;
+        let mut grid = BinGrid::new(entries, [-0.5, -0.5], [TILE_PX, TILE_PX], cells);
+        // World directions (camera z = 1) of the rays through the tile corners, row by row.
+        let corner = |column: usize, row: usize| {
+            let (u, v) = (-0.5 + TILE_PX * column as f32, -0.5 + TILE_PX * row as f32);
+            camera
+                .world_from_camera
+                .transform_vector(pixel_direction_camera(k, u, v))
+        };
+        let corners: Vec<Vector> = (0..=cells[1])
+            .flat_map(|row| (0..=cells[0]).map(move |column| (column, row)))
+            .map(|(column, row)| corner(column, row))
+            .collect();
+        grid.raise_bounds(|[column, row], entry| {
+            let at = |c: usize, r: usize| corners[r * (cells[0] + 1) + c];
+            let tile = [
+                at(column, row),
+                at(column + 1, row),
+                at(column, row + 1),
+                at(column + 1, row + 1),
+            ];
+            let bound = tile_depth_bound(&geometry.aabbs[entry.primitive as usize], origin, tile);
+            bound - BOUND_MARGIN_M * bound.abs().max(1.0)
+        });
         CameraBins {
-            grid: BinGrid::new(entries, [-0.5, -0.5], [TILE_PX, TILE_PX], cells),
+            grid,
+            origin,
             origin_in_part: geometry
                 .primitives
                 .iter()
@@ -242,6 +294,10 @@ impl CameraBins {
         dir: Vector,
         max_t: f32,
     ) -> Option<Hit> {
+        // Tile bounds hold for the rays through their tile only.
+        if !self.grid.holds(u, v) {
+            return geometry.cast(self.origin, dir, max_t);
+        }
         let mut best: Option<(f32, Vector, u32)> = None;
         let mut best_t = max_t;
         for entry in self.grid.cell(u, v) {
@@ -269,6 +325,40 @@ impl CameraBins {
             surface: geometry.primitives[primitive as usize].surface,
         })
     }
+}
+
+/// Lower bound of the ray parameter at which rays from `origin` with directions inside the
+/// pyramid of the four `corner_dirs` (a tile's corner rays) can meet `aabb`; minus infinity where
+/// there is none. The box lies beyond the plane of each of its faces that `origin` sees from
+/// outside, and a ray crosses such a plane at the parameter `gap / d`, whose reciprocal is linear
+/// in the direction `d`: over the pyramid it is least at a corner ray, provided every corner ray
+/// moves towards the plane.
+fn tile_depth_bound(aabb: &Aabb, origin: Vector, corner_dirs: [Vector; 4]) -> f32 {
+    let mut bound = f32::NEG_INFINITY;
+    for axis in 0..3 {
+        let plane = if origin[axis] < aabb.mins[axis] {
+            aabb.mins[axis]
+        } else if origin[axis] > aabb.maxs[axis] {
+            aabb.maxs[axis]
+        } else {
+            continue;
+        };
+        let gap = plane - origin[axis];
+        let nearest =
+            corner_dirs
+                .iter()
+                .map(|d| gap / d[axis])
+                .fold(f32::INFINITY, |nearest, t| {
+                    // A corner ray moving away from the plane (or NaN) leaves no bound.
+                    if t > 0.0 {
+                        nearest.min(t)
+                    } else {
+                        f32::NEG_INFINITY
+                    }
+                });
+        bound = bound.max(nearest);
+    }
+    bound
 }
 
 /// The eight corners of `aabb` in the frame `frame_from_world` maps to.
@@ -441,10 +531,15 @@ mod tests {
                     check(x as f32, y as f32);
                 }
             }
-            // Sub-pixel points anywhere on the image, its border included.
+            // Sub-pixel points anywhere on the image, its border included, and a few beyond it.
             for _ in 0..100_000 {
                 let u = rng.random::<f32>() * k.width as f32 - 0.5;
                 let v = rng.random::<f32>() * k.height as f32 - 0.5;
+                check(u, v);
+            }
+            for _ in 0..1000 {
+                let u = rng.random::<f32>() * 1.2 * k.width as f32 - 0.1 * k.width as f32;
+                let v = rng.random::<f32>() * 1.2 * k.height as f32 - 0.1 * k.height as f32;
                 check(u, v);
             }
         }
