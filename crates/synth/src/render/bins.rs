@@ -460,8 +460,8 @@ impl LightBuffer {
 
 /// Plane coordinates of world point `p` (below the light) as seen from `light_world`.
 fn light_plane_point(light_world: Vector, p: Vector) -> [f32; 2] {
-    let depth = light_world.z - p.z;
-    [(p.x - light_world.x) / depth, (p.y - light_world.y) / depth]
+    let inv_depth = 1.0 / (light_world.z - p.z);
+    [(p.x - light_world.x) * inv_depth, (p.y - light_world.y) * inv_depth]
 }
 
 #[cfg(test)]
