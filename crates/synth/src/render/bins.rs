@@ -15,11 +15,13 @@
 //!   primitive's bound is the least depth below the light of its box. A shadow ray towards the
 //!   light tests the primitives of its cell that reach above its origin, stopping at the first hit.
 //!
-//! Every cast is the same closed-form [`super::Primitive::cast_world`] as the BVH walk of
-//! [`SceneGeometry`], so the first hit is the BVH's (up to exact ties between primitives). The
-//! projected rectangles and the bounds carry margins far above the rounding of their computation,
-//! and a primitive whose box reaches the projection's singular plane (the camera plane, the light's
-//! horizontal plane) covers every cell with a bound of minus infinity.
+//! Every cast is the same closed-form cast of [`super::Primitive`] as in the BVH walk of
+//! [`SceneGeometry`], so the first hit is the BVH's (up to exact ties between primitives, and rays
+//! grazing an edge, which the BVH's own box test may drop). The projected rectangles and the bounds
+//! carry margins far above the rounding of their computation; a primitive whose box reaches the
+//! projection's singular plane (the camera plane, the light's horizontal plane) covers every cell;
+//! rays off the grids (camera rays beyond the image, shadow rays from about the light's height)
+//! take the BVH.
 
 use parry3d::bounding_volume::Aabb;
 use parry3d::math::{Pose, Vector};
@@ -27,13 +29,13 @@ use parry3d::math::{Pose, Vector};
 use super::{Hit, SceneGeometry, pixel_direction_camera};
 use crate::scene::Camera;
 
-/// Side of a screen tile of [`CameraBins`], pixels.
+/// Side of a screen tile of [`CameraBins`], pixels (4 and 16 render as fast at 640x480).
 const TILE_PX: f32 = 8.0;
 /// Margin added around a primitive's projected rectangle in the image, pixels.
 const SCREEN_MARGIN_PX: f32 = 1.0;
 /// Boxes reaching nearer than this to the camera plane (metres of depth) cover the whole image.
 const CAMERA_NEAR_M: f32 = 1e-3;
-/// Cells per side of a [`LightBuffer`].
+/// Cells per side of a [`LightBuffer`] (32 and 128 measured no faster).
 const LIGHT_CELLS: usize = 64;
 /// Margin added around a primitive's rectangle on a light's projection plane, in its units
 /// (horizontal metres per metre below the light).
@@ -461,7 +463,10 @@ impl LightBuffer {
 /// Plane coordinates of world point `p` (below the light) as seen from `light_world`.
 fn light_plane_point(light_world: Vector, p: Vector) -> [f32; 2] {
     let inv_depth = 1.0 / (light_world.z - p.z);
-    [(p.x - light_world.x) * inv_depth, (p.y - light_world.y) * inv_depth]
+    [
+        (p.x - light_world.x) * inv_depth,
+        (p.y - light_world.y) * inv_depth,
+    ]
 }
 
 #[cfg(test)]
