@@ -269,11 +269,97 @@ pub fn pick(dataset: &Dataset, detections: &[Detection], settings: &PickSettings
     }
 }
 
+/// metrics.json's `localised`: the angle error where a detection has found its object.
+///
+/// Table 1's Hungarian pairs take every query of the model, so with a rotation cost in the matcher a
+/// model whose queries point in many directions is paired with the query that happens to point the
+/// object's way, wherever its box is; its Table 1 angle error can be low while no detection that
+/// localises an object knows its direction. Here each object is judged by the detection that
+/// claims it in the greedy matching by score at IoU 0.5 (as COCO and orientation AP, no angle
+/// condition), every detection a candidate.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Localised {
+    /// Objects claimed by a detection of their class at IoU >= 0.5.
+    pub n_matched: usize,
+    /// `n_matched` over the objects, `None` without objects.
+    pub recall: Option<f64>,
+    /// Mean angle error (degrees) of the claimed objects with a defined angle, per category name and
+    /// `"all"`.
+    pub angle_error_deg: BTreeMap<String, Option<f64>>,
+    /// Claimed objects whose angle is undefined.
+    pub n_angle_excluded: usize,
+}
+
+/// The localised angle error (see [`Localised`]).
+pub fn localised(dataset: &Dataset, detections: &[Detection], axis_px_min: f64) -> Localised {
+    let claims = greedy_match(dataset, detections, None, axis_px_min);
+    // (category id, angle error) of every claimed object.
+    let claimed: Vec<(u64, Option<f64>)> = claims
+        .iter()
+        .enumerate()
+        .filter_map(|(d, claim)| {
+            let object = &dataset.file.annotations[(*claim)?];
+            let angle = angle_error_deg(dataset, &detections[d], object, axis_px_min);
+            Some((object.category_id, angle))
+        })
+        .collect();
+    let mut angle_error_deg: BTreeMap<String, Option<f64>> = dataset
+        .categories()
+        .iter()
+        .map(|c| {
+            let errors = claimed
+                .iter()
+                .filter(|(id, _)| *id == c.id)
+                .filter_map(|(_, a)| *a);
+            (c.name.clone(), mean(errors))
+        })
+        .collect();
+    angle_error_deg.insert(
+        "all".to_string(),
+        mean(claimed.iter().filter_map(|(_, a)| *a)),
+    );
+    let objects = dataset.file.annotations.len();
+    Localised {
+        n_matched: claimed.len(),
+        recall: (objects > 0).then(|| claimed.len() as f64 / objects as f64),
+        angle_error_deg,
+        n_angle_excluded: claimed.iter().filter(|(_, a)| a.is_none()).count(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::paper::tests::{ann, dataset_with, perfect};
     use serde_json::json;
+
+    #[test]
+    fn localised_angles_follow_the_detection_that_finds_the_object() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.5),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        // The bottle's detection is 40 degrees off; a lower-scored decoy far from every object
+        // points exactly the bottle's way (Table 1's Hungarian pairs could take it, this may not).
+        rotate(&mut dets[0], 40.0);
+        let mut decoy = perfect(&data.file.annotations[0]);
+        decoy.bbox = [200.0, 200.0, 20.0, 40.0];
+        decoy.score = 0.1;
+        dets.push(decoy);
+        let m = localised(&data, &dets, 10.0);
+        assert_eq!(m.n_matched, 2);
+        assert_eq!(m.recall, Some(1.0));
+        // (angles are computed in f32)
+        assert!((m.angle_error_deg["bottle"].expect("bottle") - 40.0).abs() < 1e-3);
+        assert!(m.angle_error_deg["can"].expect("can") < 1e-3);
+        assert!((m.angle_error_deg["all"].expect("all") - 20.0).abs() < 1e-3);
+        // Without the can's detection, half the objects are found.
+        dets.remove(1);
+        let m = localised(&data, &dets, 10.0);
+        assert_eq!((m.n_matched, m.recall), (1, Some(0.5)));
+        assert!(m.angle_error_deg["can"].is_none());
+    }
 
     fn rotate(det: &mut Detection, deg: f64) {
         let (s, c) = deg.to_radians().sin_cos();

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::coco_ap::{CocoMetrics, coco_ap};
 use crate::error::EvalError;
-use crate::greedy::{Pick, PickSettings, orientation_ap, pick};
+use crate::greedy::{Localised, Pick, PickSettings, localised, orientation_ap, pick};
 use crate::paper::{
     PairMetrics, PairSettings, RankBy, RankPoint, match_pairs, pair_metrics, rank_curve,
 };
@@ -62,6 +62,9 @@ pub struct Metrics {
     pub orientation_ap: BTreeMap<String, Option<f64>>,
     /// The most visible 1 and 3 predictions per image.
     pub pick: Pick,
+    /// Angle error of the objects found at IoU 0.5 (absent from reports written before it).
+    #[serde(default)]
+    pub localised: Localised,
     /// The settings used.
     pub settings: EvalSettings,
     /// Images in the dataset.
@@ -125,6 +128,7 @@ pub fn evaluate(
         coco: coco_ap(dataset, detections)?,
         orientation_ap: orientation,
         pick: pick(dataset, detections, &pick_settings),
+        localised: localised(dataset, detections, settings.axis_px_min),
         settings: *settings,
         n_images: dataset.images().len(),
         n_objects: dataset.file.annotations.len(),
@@ -304,6 +308,36 @@ fn markdown(all: &[&Metrics]) -> String {
             at("5"),
             at("10"),
             at("20")
+        );
+    }
+    let _ = writeln!(md, "\n## Angle error of the objects found at IoU 0.5\n");
+    let _ = writeln!(
+        md,
+        "Each object is judged by the detection that claims it (greedy by score at IoU >= 0.5, as COCO, \
+         every detection a candidate), not by its Hungarian pair, which with a rotation cost in the matcher \
+         can be any query that points its way.\n"
+    );
+    let mut header = String::from("| model | found (recall) |");
+    for class in &classes {
+        let _ = write!(header, " angle {class} (deg) |");
+    }
+    header.push_str(" angle all (deg) |");
+    let _ = writeln!(md, "{header}");
+    let _ = writeln!(md, "|{}", "---|".repeat(classes.len() + 3));
+    for m in all {
+        let l = &m.localised;
+        let mut row = format!("| {} | {} ({}) |", m.label, l.n_matched, cell(l.recall, 3));
+        for class in &classes {
+            let _ = write!(
+                row,
+                " {} |",
+                cell(l.angle_error_deg.get(*class).copied().flatten(), 2)
+            );
+        }
+        let _ = writeln!(
+            md,
+            "{row} {} |",
+            cell(l.angle_error_deg.get("all").copied().flatten(), 2)
         );
     }
     let _ = writeln!(md, "\n## Pick: the most visible predictions per image\n");

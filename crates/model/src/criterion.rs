@@ -1129,6 +1129,17 @@ mod tests {
         }
     }
 
+    /// The default criterion with the auxiliary losses off.
+    fn without_aux() -> Criterion {
+        Criterion::new(
+            CriterionConfig {
+                aux: false,
+                ..CriterionConfig::default()
+            },
+            MatcherConfig::default(),
+        )
+    }
+
     #[test]
     fn aux_off_uses_the_final_layer_only() {
         let device = Device::flex();
@@ -1142,15 +1153,7 @@ mod tests {
         }];
         let t = [one_target(1, b, [0.6, 0.8], 0.5)];
         let with_aux = Criterion::default().forward(&out, &t).expect("valid");
-        let without = Criterion::new(
-            CriterionConfig {
-                aux: false,
-                ..CriterionConfig::default()
-            },
-            MatcherConfig::default(),
-        )
-        .forward(&out, &t)
-        .expect("valid");
+        let without = without_aux().forward(&out, &t).expect("valid");
         assert_eq!(with_aux.aux.len(), 1);
         assert!(without.aux.is_empty());
         let cfg = CriterionConfig::default();
@@ -1189,15 +1192,7 @@ mod tests {
         let rotation = |l: &LayerLosses| value(l.rotation.as_ref().expect("rotation term"));
         assert!(rotation(&got.aux[1]) > rotation(&got.aux[0]) + 0.1);
         // Off with the auxiliary losses, as the decoder layers.
-        let without = Criterion::new(
-            CriterionConfig {
-                aux: false,
-                ..CriterionConfig::default()
-            },
-            MatcherConfig::default(),
-        )
-        .forward(&out, &t)
-        .expect("valid");
+        let without = without_aux().forward(&out, &t).expect("valid");
         assert!(without.aux.is_empty());
     }
 }

@@ -63,10 +63,11 @@ fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
 fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) -> String {
     let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.2}"));
     format!(
-        "{label:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        "{label:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
         num(&eval["angle_error_deg"]["bottle"]),
         num(&eval["angle_error_deg"]["can"]),
         num(&eval["angle_error_deg"]["all"]),
+        num(&eval["localised"]["angle_error_deg"]["all"]),
         num(&eval["center_error_px"]),
         num(&eval["coco"]["AP"]),
         num(&eval["orientation_ap"]["10"]),
@@ -332,13 +333,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     ));
 
     println!();
+    // Angles: Table 1 (Hungarian pairs) per class and all, then over the objects found at IoU 0.5.
     println!(
-        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
-        "2-D source", "bottle", "can", "all", "centre", "AP", "oAP@10", "axis3D", "t (mm)"
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        "2-D source", "bottle", "can", "all", "found", "centre", "AP", "oAP@10", "axis3D", "t (mm)"
     );
     println!(
-        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
-        "", "deg", "deg", "deg", "px", "", "", "med deg", "median"
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
+        "", "deg", "deg", "deg", "deg", "px", "", "", "med deg", "median"
     );
     for row in rows {
         println!("{row}");

@@ -3,6 +3,7 @@
 //! writes the report folder (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG);
 //! `--compare` draws other reports' curves in the same figures and rows in the same tables.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -161,18 +162,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// The headline numbers on stdout.
 fn print_summary(m: &Metrics, out: &Path) {
     let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
-    let angles: Vec<String> = m
-        .pairs
-        .angle_error_deg
-        .iter()
-        .map(|(class, v)| format!("{class} {}", show(*v)))
-        .collect();
+    let by_class = |angles: &BTreeMap<String, Option<f64>>| -> String {
+        let shown: Vec<String> = angles
+            .iter()
+            .map(|(class, v)| format!("{class} {}", show(*v)))
+            .collect();
+        shown.join(", ")
+    };
     println!(
         "{}: {} matched ({} without angle); angle error deg: {}",
         m.label,
         m.pairs.n_matched,
         m.pairs.n_angle_excluded,
-        angles.join(", ")
+        by_class(&m.pairs.angle_error_deg)
     );
     println!(
         "centre {} px, class {} %, visibility {}; COCO AP {:.3} AP50 {:.3}; orientation AP 5/10/20: {}/{}/{}",
@@ -204,6 +206,14 @@ fn print_summary(m: &Metrics, out: &Path) {
                 .flatten()
                 .map(|v| v * 100.0)
         ),
+    );
+    println!(
+        "found at IoU 0.5: {} objects (recall {}); their angle error deg: {}",
+        m.localised.n_matched,
+        m.localised
+            .recall
+            .map_or("-".to_string(), |r| format!("{r:.3}")),
+        by_class(&m.localised.angle_error_deg)
     );
     println!("report: {}", out.join("report.md").display());
 }
