@@ -7,18 +7,26 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` (Flex backend: on these 2 cores it measured faster than LibTorch for the
-#      lite network, whose depthwise convolutions LibTorch's CPU backward handles slowly);
-#   4. score best.safetensors on the validation set (Table 1 s5, Fig. 5/6, COCO AP, orientation AP)
-#      beside the PCA baseline on the same images.
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS, BATCH (the figures in models/lite/README.md
-# are for the defaults).
+#   3. train `--model lite` in two parts, batch 4, lr 2e-4 (backbone 2e-5):
+#      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario);
+#      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
+#         lr 10x lower in the second. Part (a) alone learns boxes but not directions: with a rotation
+#         cost in the matcher, each object is paired with whichever query already points its way,
+#         so the rotation head need not read the image (README, "The lite model"). Both parts run on
+#         the Flex backend: on these 2 cores it measured faster than LibTorch for this network,
+#         whose depthwise convolutions LibTorch's CPU backward handles slowly;
+#   4. score (b)'s last.safetensors (after the lr drop; best.safetensors is picked by an angle error
+#      that did not move) on the validation set (Table 1 s5, the angle of the objects found at
+#      IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline on the same images.
+# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, BATCH (the figures in
+# models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
 train_images="${TRAIN_IMAGES:-2000}"
 val_images="${VAL_IMAGES:-200}"
-epochs="${EPOCHS:-5}"
+epochs_s5="${EPOCHS_S5:-2}"
+epochs_s1="${EPOCHS_S1:-2}"
 batch="${BATCH:-4}"
 threads="${THREADS:-2}"
 
@@ -34,17 +42,25 @@ stamp "generating $train_images training and $val_images validation images"
 
 weights="$(bash scripts/get_efficientnet_lite0.sh | tail -n 1)"
 
-stamp "training lite for $epochs epochs, batch $batch"
+stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
 resume=()
 [[ -f "$run/model/state.json" ]] && resume=(--resume)
 "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model" \
     "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --backbone-weights "$weights") \
-    --epochs "$epochs" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 4 \
+    --epochs "$epochs_s5" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 100 \
     --matcher s5 --seed 42 --workers 2
+
+stamp "training lite: $epochs_s1 more epochs with matcher s1"
+resume=()
+[[ -f "$run/model-s1/state.json" ]] && resume=(--resume)
+"$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model-s1" \
+    "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --init "$run/model/last.safetensors") \
+    --epochs "$epochs_s1" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 1 \
+    --matcher s1 --seed 43 --workers 2
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model/best.safetensors" --data "$run/val" --out "$run/report-lite" \
+"$bin" eval --weights "$run/model-s1/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
-stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model/loss_curve.png"
+stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model/loss_curve.png, $run/model-s1/loss_curve.png"

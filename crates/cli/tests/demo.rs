@@ -81,11 +81,24 @@ fn demo_writes_every_file_it_promises() {
     let pca = report["angle_error_deg"]["all"]
         .as_f64()
         .expect("angle error");
-    // Bound from the measurement in models/lite/README.md, with a margin (the shipped model does not
-    // beat the PCA baseline yet: see there).
+    // Bounds from the measurements in models/lite/README.md, with margins (the shipped model does not
+    // know directions yet: see there).
     assert!(
         angle < SHIPPED_ANGLE_BOUND_DEG,
         "shipped model: mean angle error {angle:.2} deg on the demo images (PCA {pca:.2})"
+    );
+    let centre = model["center_error_px"].as_f64().expect("centre error");
+    assert!(
+        centre < SHIPPED_CENTRE_BOUND_PX,
+        "shipped model: centre error {centre:.1} px on the demo images"
+    );
+    let ap = model["coco"]["AP"].as_f64().expect("COCO AP");
+    assert!(ap > SHIPPED_AP_MIN, "shipped model: COCO AP {ap:.3}");
+    // The objects the model finds at IoU 0.5 are counted, with their angle error.
+    assert!(
+        model["localised"]["n_matched"]
+            .as_u64()
+            .is_some_and(|n| n > 0)
     );
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(demo.join("report-model/report.md").exists());
@@ -93,8 +106,14 @@ fn demo_writes_every_file_it_promises() {
 }
 
 /// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
-/// 54.6 deg (validation set: 54.0); directions at random would give about 67.
-const SHIPPED_ANGLE_BOUND_DEG: f64 = 62.0;
+/// 34.4 deg (validation set: 31.3; the previous checkpoint 54.6).
+const SHIPPED_ANGLE_BOUND_DEG: f64 = 42.0;
+/// Mean centre error over the Hungarian pairs: measured 21.1 px (validation set: 24.2; the previous
+/// checkpoint 134).
+const SHIPPED_CENTRE_BOUND_PX: f64 = 35.0;
+/// COCO AP the shipped model must stay above: measured 0.06 (validation set: 0.048; the previous
+/// checkpoint 0.001).
+const SHIPPED_AP_MIN: f64 = 0.02;
 
 #[test]
 fn demo_with_a_checkpoint_runs_the_model_stages() {

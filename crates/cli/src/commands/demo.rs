@@ -76,8 +76,10 @@ fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) 
     )
 }
 
-/// Score threshold of the demo's overlays with the shipped model.
-const SHIPPED_THRESHOLD: &str = "0.4";
+/// Score threshold of the demo's overlays with the shipped model: its class scores sit between 0.45
+/// and 0.7 for every query (it does not yet suppress duplicates), so at 0.4 a 50-object bin shows
+/// all 64; at 0.55 about 17.
+const SHIPPED_THRESHOLD: &str = "0.55";
 
 /// The demo's fixed dataset seed.
 const DEMO_SEED: u64 = 2026;
