@@ -1,5 +1,5 @@
 //! The model that ships inside the binary: models/lite/detr-pose-lite.safetensors (the `lite`
-//! preset trained by scripts/train_lite_cpu.sh, stored in f16; its card is models/lite/README.md).
+//! preset trained by scripts/train_lite_cpu.sh, stored in f32; its card is models/lite/README.md).
 //! `predict`, `eval`, `pose3d` and `demo` use it when `--weights` is not given, so one `cargo run`
 //! on a fresh machine has a model without a download.
 
