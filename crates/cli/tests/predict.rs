@@ -24,6 +24,21 @@ fn detr_pose(args: &[&str], dir: &Path) -> Output {
         .expect("the binary runs")
 }
 
+/// `detr-pose forward --weights W --image I --out O EXTRA...` in `dir`.
+fn forward(weights: &Path, image: &Path, out: &Path, extra: &[&str], dir: &Path) -> Output {
+    let mut args = vec![
+        "forward",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    detr_pose(&args, dir)
+}
+
 /// A tiny random DETR-POSE-2D (both pose heads, 20 queries) saved as this project's checkpoint.
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
     let device = Device::flex();
@@ -77,19 +92,7 @@ fn forward_matches_the_pytorch_reference() {
     let out = dir.path().join("raw.safetensors");
     let weights = fixtures().join("notimm.pth");
     let image = fixtures().join("input.png");
-    let output = detr_pose(
-        &[
-            "forward",
-            "--weights",
-            weights.to_str().unwrap(),
-            "--image",
-            image.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--no-resize",
-        ],
-        dir.path(),
-    );
+    let output = forward(&weights, &image, &out, &["--no-resize"], dir.path());
     assert!(output.status.success(), "{output:?}");
     let ours = read_tensors(&out);
     // A DETR without pose heads: exactly the two DETR outputs.
@@ -125,21 +128,8 @@ fn forward_in_half_precision_stays_near_the_reference() {
     let reference = read_tensors(&fixtures().join("notimm-reference.safetensors"));
     for (precision, lower, upper) in [("bf16", 1e-3, 0.2), ("f16", 1e-4, 0.03)] {
         let out = dir.path().join(format!("{precision}.safetensors"));
-        let output = detr_pose(
-            &[
-                "forward",
-                "--weights",
-                weights.to_str().unwrap(),
-                "--image",
-                image.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-                "--no-resize",
-                "--precision",
-                precision,
-            ],
-            dir.path(),
-        );
+        let extra = ["--no-resize", "--precision", precision];
+        let output = forward(&weights, &image, &out, &extra, dir.path());
         assert!(output.status.success(), "{output:?}");
         let ours = read_tensors(&out);
         let worst = largest_difference(&ours["pred_logits"].1, &reference["pred_logits"].1);
@@ -156,18 +146,7 @@ fn forward_writes_the_pose_heads_with_their_shapes() {
     let weights = tiny_checkpoint(dir.path());
     let out = dir.path().join("raw.safetensors");
     let image = fixtures().join("input.png");
-    let output = detr_pose(
-        &[
-            "forward",
-            "--weights",
-            weights.to_str().unwrap(),
-            "--image",
-            image.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        dir.path(),
-    );
+    let output = forward(&weights, &image, &out, &[], dir.path());
     assert!(output.status.success(), "{output:?}");
     let tensors = read_tensors(&out);
     let shape = |name: &str| tensors[name].0.clone();
