@@ -135,6 +135,10 @@ impl QuerySelection {
             .expect("a bool mask reads as bool");
         let kept = queries.min(tokens);
         let index = select_tokens(&object_prob, &padded, batch, tokens, kept);
+        let anchors = Tensor::<3>::from_data(
+            TensorData::new(anchor_logits(&padded, h, w, &index), [batch, kept, 4]),
+            &device,
+        );
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [batch * kept]), &device);
         let gather = |x: Tensor<3>| {
             let [_, _, c] = x.dims();
@@ -142,9 +146,8 @@ impl QuerySelection {
                 .select(0, index.clone())
                 .reshape([batch, kept, c])
         };
-        let anchors = anchor_logits(&padded, batch, h, w, &device);
         let features = gather(features);
-        let box_logits = self.enc_bbox_embed.forward(features.clone()) + gather(anchors);
+        let box_logits = self.enc_bbox_embed.forward(features.clone()) + anchors;
         Proposals {
             logits: gather(logits),
             box_logits,
@@ -194,36 +197,29 @@ pub fn select_tokens(
     index
 }
 
-/// Every token's anchor box in logit space, `[batch, h * w, 4]`: centre
-/// `((x + 0.5) / valid_w, (y + 0.5) / valid_h)` of its cell, where the valid extents are counted from
-/// the padding mask (so boxes are fractions of the unpadded image, as the targets), and side
-/// [`ANCHOR_SIDE`]. Padded cells (centres beyond 1) are clamped to the image edge.
-pub fn anchor_logits(
-    padded: &[bool],
-    batch: usize,
-    h: usize,
-    w: usize,
-    device: &Device,
-) -> Tensor<3> {
+/// The anchor boxes of the tokens at flat indices `index` (`b * h * w + t`), in logit space, 4 values
+/// each: centre `((x + 0.5) / valid_w, (y + 0.5) / valid_h)` of the token's cell, where the valid
+/// extents are counted from the padding mask `[batch, h, w]` (so boxes are fractions of the unpadded
+/// image, as the targets), and side [`ANCHOR_SIDE`]. Padded cells (centres beyond 1) are clamped to
+/// the image edge.
+pub fn anchor_logits(padded: &[bool], h: usize, w: usize, index: &[i64]) -> Vec<f32> {
     let logit = |p: f32| {
         let p = p.clamp(EPS, 1.0 - EPS);
         (p / (1.0 - p)).ln()
     };
     let side = logit(ANCHOR_SIDE);
-    let mut values = Vec::with_capacity(batch * h * w * 4);
-    for b in 0..batch {
-        let image = &padded[b * h * w..(b + 1) * h * w];
+    let tokens = h * w;
+    let mut values = Vec::with_capacity(index.len() * 4);
+    for &flat in index {
+        let (b, t) = (flat as usize / tokens, flat as usize % tokens);
+        let image = &padded[b * tokens..(b + 1) * tokens];
         let valid_w = (0..w).filter(|&x| !image[x]).count().max(1);
         let valid_h = (0..h).filter(|&y| !image[y * w]).count().max(1);
-        for y in 0..h {
-            for x in 0..w {
-                let cx = (x as f32 + 0.5) / valid_w as f32;
-                let cy = (y as f32 + 0.5) / valid_h as f32;
-                values.extend([logit(cx), logit(cy), side, side]);
-            }
-        }
+        let cx = ((t % w) as f32 + 0.5) / valid_w as f32;
+        let cy = ((t / w) as f32 + 0.5) / valid_h as f32;
+        values.extend([logit(cx), logit(cy), side, side]);
     }
-    Tensor::from_data(TensorData::new(values, [batch, h * w, 4]), device)
+    values
 }
 
 /// Sine encoding of boxes in [0, 1] `[batch, q, 4]` -> `[batch, q, d_model]`: each coordinate
@@ -272,11 +268,10 @@ mod tests {
 
     #[test]
     fn anchors_centre_on_cells_of_the_unpadded_image() {
-        let device = Device::flex();
         // 1 image, 2 x 3 tokens, last column padded: valid width 2, height 2.
         let padded = [false, false, true, false, false, true];
         let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
-        let anchors = read_f32(anchor_logits(&padded, 1, 2, 3, &device));
+        let anchors = anchor_logits(&padded, 2, 3, &[0, 1, 2, 3, 4, 5]);
         let token =
             |t: usize| -> Vec<f32> { anchors[4 * t..4 * t + 4].iter().map(|&v| sig(v)).collect() };
         let close = |a: f32, b: f32| (a - b).abs() < 1e-5;
@@ -332,7 +327,8 @@ mod tests {
             .forward(selection.enc_output.forward(memory));
         let all_logits = read_f32(selection.enc_class_embed.forward(feats));
         let kept_logits = read_f32(p.logits);
-        let anchors = read_f32(anchor_logits(&[false; 12], 2, 2, 3, &device));
+        let every_token: Vec<i64> = (0..12).collect();
+        let anchors = anchor_logits(&[false; 12], 2, 3, &every_token);
         let boxes = read_f32(p.box_logits);
         for b in 0..2 {
             // Recompute the kept token of each slot by matching its logits.
