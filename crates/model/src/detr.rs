@@ -288,13 +288,9 @@ impl DetrPose {
         let proposals = selection.propose(memory.clone(), mask, queries);
         let kept = proposals.box_logits.dims()[1];
         let encoder = self
-            .pose_heads(
-                LayerOutput {
-                    logits: proposals.logits,
-                    boxes: sigmoid(proposals.box_logits.clone()),
-                    rotation: None,
-                    visibility: None,
-                },
+            .layer_output(
+                proposals.logits,
+                proposals.box_logits.clone(),
                 proposals.features,
             )
             .into_f32();
@@ -313,23 +309,23 @@ impl DetrPose {
             let hidden = self.transformer.decoder.norm.forward(tgt.clone());
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
-            let out = self.pose_heads(
-                LayerOutput {
-                    logits: self.class_embed.forward(hidden.clone()),
-                    boxes: sigmoid(box_logits),
-                    rotation: None,
-                    visibility: None,
-                },
-                hidden,
-            );
-            layers.push(out.into_f32());
+            let logits = self.class_embed.forward(hidden.clone());
+            layers.push(self.layer_output(logits, box_logits, hidden).into_f32());
         }
         (layers, encoder)
     }
 
-    /// `out` with the rotation and visibility heads' outputs on `hidden` `[batch, queries, d]`.
-    fn pose_heads(&self, out: LayerOutput, hidden: Tensor<3>) -> LayerOutput {
+    /// One layer's outputs from its class logits, its boxes in logit space and the features the
+    /// rotation and visibility heads read, `hidden` `[batch, queries, d]`.
+    fn layer_output(
+        &self,
+        logits: Tensor<3>,
+        box_logits: Tensor<3>,
+        hidden: Tensor<3>,
+    ) -> LayerOutput {
         LayerOutput {
+            logits,
+            boxes: sigmoid(box_logits),
             rotation: self
                 .rotation_head
                 .as_ref()
@@ -338,20 +334,15 @@ impl DetrPose {
                 .visibility_head
                 .as_ref()
                 .map(|head| sigmoid(head.forward(hidden))),
-            ..out
         }
     }
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
     /// `sigmoid(bbox_embed(hidden))`).
     pub fn heads(&self, hidden: Tensor<3>) -> LayerOutput {
-        let out = LayerOutput {
-            logits: self.class_embed.forward(hidden.clone()),
-            boxes: sigmoid(self.bbox_embed.forward(hidden.clone())),
-            rotation: None,
-            visibility: None,
-        };
-        self.pose_heads(out, hidden)
+        let logits = self.class_embed.forward(hidden.clone());
+        let box_logits = self.bbox_embed.forward(hidden.clone());
+        self.layer_output(logits, box_logits, hidden)
     }
 
     /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
