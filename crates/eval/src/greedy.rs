@@ -221,9 +221,13 @@ pub struct Pick {
     pub top3: PickStats,
 }
 
-/// The pick metric (see the module doc).
-pub fn pick(dataset: &Dataset, detections: &[Detection], settings: &PickSettings) -> Pick {
-    let claims = greedy_match(dataset, detections, None, settings.axis_px_min);
+/// The pick metric (see the module doc); `claims` is [`greedy_match`] without the angle condition.
+pub fn pick(
+    dataset: &Dataset,
+    detections: &[Detection],
+    claims: &[Option<usize>],
+    settings: &PickSettings,
+) -> Pick {
     let by_visibility = detections.iter().all(|d| d.visibility.is_some());
     let key = |d: &Detection| {
         if by_visibility {
@@ -290,9 +294,14 @@ pub struct Localised {
     pub n_angle_excluded: usize,
 }
 
-/// The localised angle error (see [`Localised`]).
-pub fn localised(dataset: &Dataset, detections: &[Detection], axis_px_min: f64) -> Localised {
-    let claims = greedy_match(dataset, detections, None, axis_px_min);
+/// The localised angle error (see [`Localised`]); `claims` is [`greedy_match`] without the angle
+/// condition.
+pub fn localised(
+    dataset: &Dataset,
+    detections: &[Detection],
+    claims: &[Option<usize>],
+    axis_px_min: f64,
+) -> Localised {
     // (category id, angle error) of every claimed object.
     let claimed: Vec<(u64, Option<f64>)> = claims
         .iter()
@@ -347,7 +356,7 @@ mod tests {
         decoy.bbox = [200.0, 200.0, 20.0, 40.0];
         decoy.score = 0.1;
         dets.push(decoy);
-        let m = localised(&data, &dets, 10.0);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
         assert_eq!(m.n_matched, 2);
         assert_eq!(m.recall, Some(1.0));
         // (angles are computed in f32)
@@ -356,7 +365,7 @@ mod tests {
         assert!((m.angle_error_deg["all"].expect("all") - 20.0).abs() < 1e-3);
         // Without the can's detection, half the objects are found.
         dets.remove(1);
-        let m = localised(&data, &dets, 10.0);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
         assert_eq!((m.n_matched, m.recall), (1, Some(0.5)));
         assert!(m.angle_error_deg["can"].is_none());
     }
@@ -447,7 +456,8 @@ mod tests {
             score_min: 0.5,
             axis_px_min: 10.0,
         };
-        let p = pick(&data, &dets, &settings);
+        let claims = greedy_match(&data, &dets, None, settings.axis_px_min);
+        let p = pick(&data, &dets, &claims, &settings);
         assert_eq!(p.ranked_by, "visibility");
         assert_eq!((p.top1.n_picked, p.top1.n_matched), (1, 1));
         assert!((p.top1.true_visibility.expect("vis") - 0.3).abs() < 1e-12);

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::coco_ap::{CocoMetrics, coco_ap};
 use crate::error::EvalError;
-use crate::greedy::{Localised, Pick, PickSettings, localised, orientation_ap, pick};
+use crate::greedy::{Localised, Pick, PickSettings, greedy_match, localised, orientation_ap, pick};
 use crate::paper::{
     PairMetrics, PairSettings, RankBy, RankPoint, match_pairs, pair_metrics, rank_curve,
 };
@@ -116,6 +116,8 @@ pub fn evaluate(
             )
         })
         .collect();
+    // Pick and the localised angles read the same greedy matching at IoU 0.5 (no angle condition).
+    let claims = greedy_match(dataset, detections, None, settings.axis_px_min);
     let pick_settings = PickSettings {
         score_min: settings.pick_score_min,
         axis_px_min: settings.axis_px_min,
@@ -127,8 +129,8 @@ pub fn evaluate(
         fig6: rank_curve(&pairs, RankBy::PredictedVisibility),
         coco: coco_ap(dataset, detections)?,
         orientation_ap: orientation,
-        pick: pick(dataset, detections, &pick_settings),
-        localised: localised(dataset, detections, settings.axis_px_min),
+        pick: pick(dataset, detections, &claims, &pick_settings),
+        localised: localised(dataset, detections, &claims, settings.axis_px_min),
         settings: *settings,
         n_images: dataset.images().len(),
         n_objects: dataset.file.annotations.len(),
