@@ -157,6 +157,22 @@ impl Backbone {
         }
     }
 
+    /// EfficientNet-Lite's maps at each output stride in `strides` and its last map, from one pass
+    /// ([`EfficientNetLite::forward_strides`]). Panics for a ResNet (the config validation rules
+    /// that out).
+    pub fn forward_strides(
+        &self,
+        images: Tensor<4>,
+        strides: &[usize],
+    ) -> (Vec<Option<Tensor<4>>>, Tensor<4>) {
+        match self {
+            Self::ResNet(_) => panic!("multi-stride maps are built for EfficientNet-Lite only"),
+            Self::EfficientNetLite(net) => {
+                net.forward_strides(imagenet_to_unit_range(images), strides)
+            }
+        }
+    }
+
     /// Every frozen batch norm folded into its convolution (inference only).
     pub fn fold_batch_norm(self) -> Self {
         match self {

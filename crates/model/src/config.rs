@@ -111,11 +111,17 @@ impl EfficientNetLiteConfig {
 
     /// Channels of the map at output stride 16 (the last block there), `None` if never reached.
     pub fn channels_at_stride16(&self) -> Option<usize> {
+        self.channels_at_stride(16)
+    }
+
+    /// Channels of the map at output `stride` (the last block there; the stem's 32 channels at
+    /// stride 2 when no block runs there), `None` if never reached.
+    pub fn channels_at_stride(&self, target: usize) -> Option<usize> {
         let mut stride = 2;
-        let mut channels = None;
+        let mut channels = (target == 2).then_some(self.stem_width);
         for block in &self.blocks {
             stride *= block.stride;
-            if stride == 16 {
+            if stride == target {
                 channels = Some(block.channels_out);
             }
         }
@@ -194,7 +200,16 @@ pub struct DetrPoseConfig {
     /// decoder layer refines the box before it. See [`crate::query_selection`].
     #[serde(default)]
     pub query_selection: bool,
+    /// Rotation head on the object's pixels (0 = the paper's MLP on the decoder output): the side
+    /// of the lattice at which the backbone's stride-8 map is sampled inside each predicted box
+    /// (EfficientNet-Lite only). See [`crate::roi_rotation`]. Checkpoints written before this
+    /// field read as 0.
+    #[serde(default)]
+    pub rotation_roi_grid: usize,
 }
+
+/// Output stride of the map the rotation head on the object's pixels samples.
+pub const ROI_STRIDE: usize = 8;
 
 fn default_token_stride() -> usize {
     32
@@ -220,6 +235,7 @@ impl DetrPoseConfig {
             image_long_side: 1333,
             token_stride: 32,
             query_selection: false,
+            rotation_roi_grid: 0,
         }
     }
 
@@ -247,6 +263,7 @@ impl DetrPoseConfig {
             image_long_side: 267,
             token_stride: 32,
             query_selection: false,
+            rotation_roi_grid: 0,
         }
     }
 
@@ -272,6 +289,7 @@ impl DetrPoseConfig {
             image_long_side: 427,
             token_stride: 16,
             query_selection: true,
+            rotation_roi_grid: 7,
         }
     }
 
@@ -343,6 +361,19 @@ impl DetrPoseConfig {
                 "d_model {} must be a multiple of 8 (query selection's box encoding)",
                 self.d_model
             ));
+        }
+        if self.rotation_roi_grid > 0 {
+            let stride8 = match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) => net.channels_at_stride(ROI_STRIDE),
+                BackboneConfig::ResNet(_) => None,
+            };
+            if stride8.is_none() || !self.with_rotation {
+                return Err(format!(
+                    "rotation_roi_grid {} needs the rotation head and an EfficientNet-Lite backbone \
+                     with a stride-{ROI_STRIDE} map",
+                    self.rotation_roi_grid
+                ));
+            }
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err(format!("dropout {} is outside [0, 1)", self.dropout));

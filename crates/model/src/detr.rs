@@ -15,10 +15,11 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{DType, FloatDType};
 
 use crate::backbone::Backbone;
-use crate::config::{BackboneConfig, DetrPoseConfig};
+use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE};
 use crate::heads::{MlpHead, MlpHeadConfig};
 use crate::position_encoding::sine_position_encoding;
 use crate::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
+use crate::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
 use crate::transformer::{Transformer, TransformerConfig};
 
 /// One decoder layer's predictions.
@@ -93,8 +94,11 @@ pub struct DetrPose {
     pub class_embed: Linear,
     /// Box MLP `d_model -> 4` (3 layers), sigmoid applied in `forward`.
     pub bbox_embed: MlpHead,
-    /// Rotation MLP `d_model -> 2` (3 layers), no activation.
+    /// Rotation MLP `d_model -> 2` (3 layers), no activation; `None` without the rotation head or
+    /// when `rotation_roi` replaces it.
     pub rotation_head: Option<MlpHead>,
+    /// The rotation head on the object's pixels (config `rotation_roi_grid` > 0; `lite`).
+    pub rotation_roi: Option<RoiRotationHead>,
     /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
     pub visibility_head: Option<MlpHead>,
 }
@@ -150,9 +154,20 @@ impl DetrPoseConfig {
             transformer: self.transformer().init(device),
             class_embed: LinearConfig::new(d, self.num_classes + 1).init(device),
             bbox_embed,
-            rotation_head: self
-                .with_rotation
+            rotation_head: (self.with_rotation && self.rotation_roi_grid == 0)
                 .then(|| MlpHeadConfig::three_layers(d, 2).init(device)),
+            rotation_roi: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.rotation_roi_grid > 0 => Some(
+                    RoiRotationConfig {
+                        channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                        d_model: d,
+                        grid: self.rotation_roi_grid,
+                        d_hidden: 2 * d,
+                    }
+                    .init(device),
+                ),
+                _ => None,
+            },
             visibility_head: self
                 .with_visibility
                 .then(|| MlpHeadConfig::three_layers(d, 1).init(device)),
@@ -202,7 +217,9 @@ impl DetrPose {
             [batch, height, width],
             "mask must be [batch, H, W]"
         );
-        let (src, mask) = self.token_map(images, padding_mask); // [batch, d, h, w], [batch, h, w]
+        // [batch, d, h, w], [batch, h, w], and the stride-8 map for the rotation head on pixels
+        let (src, mask, roi) = self.token_map(images, padding_mask);
+        let roi = roi.as_ref();
         let [_, d_model, h, w] = src.dims();
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
@@ -217,13 +234,13 @@ impl DetrPose {
                 );
                 let layers: Vec<LayerOutput> = hidden
                     .into_iter()
-                    .map(|x| self.heads(x).into_f32())
+                    .map(|x| self.heads(x, roi).into_f32())
                     .collect();
                 (layers, None)
             }
             Some(selection) => {
                 let (layers, encoder) =
-                    self.decode_selected(selection, tokens(src), tokens(pos), &mask, padding);
+                    self.decode_selected(selection, tokens(src), tokens(pos), &mask, padding, roi);
                 (layers, Some(encoder))
             }
         };
@@ -238,7 +255,8 @@ impl DetrPose {
         }
     }
 
-    /// The backbone's map projected to `d_model`, with the padding mask brought to its size.
+    /// The backbone's map projected to `d_model`, with the padding mask brought to its size, and
+    /// (with the rotation head on pixels) the stride-8 map it samples.
     ///
     /// # Shapes
     /// `[batch, 3, H, W]`, `[batch, H, W]` -> `[batch, d_model, h, w]`, `[batch, h, w]` with
@@ -249,17 +267,24 @@ impl DetrPose {
         &self,
         images: Tensor<4>,
         padding_mask: Tensor<3, Bool>,
-    ) -> (Tensor<4>, Tensor<3, Bool>) {
-        let (src, h, w) = match &self.input_proj_stride16 {
-            None => {
-                let features = self.backbone.forward(images); // [batch, C, h, w]
-                let [_, _, h, w] = features.dims();
-                (self.input_proj.forward(features), h, w)
+    ) -> (Tensor<4>, Tensor<3, Bool>, Option<RoiMap>) {
+        let fine_stride = self.input_proj_stride16.as_ref().map(|_| 16);
+        let roi_stride = self.rotation_roi.as_ref().map(|_| ROI_STRIDE);
+        let (fine, coarse, roi) = match (fine_stride, roi_stride) {
+            (None, None) => (None, self.backbone.forward(images), None),
+            _ => {
+                let strides: Vec<usize> = [fine_stride, roi_stride].into_iter().flatten().collect();
+                let (mut maps, last) = self.backbone.forward_strides(images, &strides);
+                let roi = roi_stride.map(|_| maps.pop().flatten().expect("validated: stride 8"));
+                let fine = fine_stride.map(|_| maps.remove(0).expect("validated: stride 16"));
+                (fine, last, roi)
             }
-            Some(proj16) => {
-                let (fine, coarse) = self.backbone.forward_stride16_and_features(images);
+        };
+        let roi = roi.map(|map| RoiMap::new(map, &padding_mask, ROI_STRIDE));
+        let coarse = self.input_proj.forward(coarse);
+        let (src, h, w) = match (fine, &self.input_proj_stride16) {
+            (Some(fine), Some(proj16)) => {
                 let [batch, _, h, w] = fine.dims();
-                let coarse = self.input_proj.forward(coarse);
                 let [_, d, hc, wc] = coarse.dims();
                 let up = coarse
                     .reshape([batch, d, hc, 1, wc, 1])
@@ -268,8 +293,12 @@ impl DetrPose {
                     .slice([0..batch, 0..d, 0..h, 0..w]);
                 (proj16.forward(fine) + up, h, w)
             }
+            _ => {
+                let [_, _, h, w] = coarse.dims();
+                (coarse, h, w)
+            }
         };
-        (src, downsample_mask(padding_mask, h, w))
+        (src, downsample_mask(padding_mask, h, w), roi)
     }
 
     /// Query selection's encoder and refining decoder ([`crate::query_selection`]): every decoder
@@ -281,6 +310,7 @@ impl DetrPose {
         pos: Tensor<3>,
         mask: &Tensor<3, Bool>,
         padding: Tensor<2, Bool>,
+        roi: Option<&RoiMap>,
     ) -> (Vec<LayerOutput>, LayerOutput) {
         let [batch, _, d_model] = src.dims();
         let memory = self.transformer.encode(src, pos.clone(), padding.clone());
@@ -292,6 +322,7 @@ impl DetrPose {
                 proposals.logits,
                 proposals.box_logits.clone(),
                 proposals.features,
+                roi,
             )
             .into_f32();
         let mut reference = proposals.box_logits.detach(); // [batch, kept, 4], logit space
@@ -310,26 +341,35 @@ impl DetrPose {
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
             let logits = self.class_embed.forward(hidden.clone());
-            layers.push(self.layer_output(logits, box_logits, hidden).into_f32());
+            layers.push(
+                self.layer_output(logits, box_logits, hidden, roi)
+                    .into_f32(),
+            );
         }
         (layers, encoder)
     }
 
     /// One layer's outputs from its class logits, its boxes in logit space and the features the
-    /// rotation and visibility heads read, `hidden` `[batch, queries, d]`.
+    /// rotation and visibility heads read, `hidden` `[batch, queries, d]` (and, for the rotation
+    /// head on pixels, the map it samples in each box).
     fn layer_output(
         &self,
         logits: Tensor<3>,
         box_logits: Tensor<3>,
         hidden: Tensor<3>,
+        roi: Option<&RoiMap>,
     ) -> LayerOutput {
+        let boxes = sigmoid(box_logits);
+        let rotation = match (&self.rotation_head, &self.rotation_roi, roi) {
+            (Some(head), _, _) => Some(head.forward(hidden.clone())),
+            (None, Some(head), Some(map)) => Some(head.forward(map, &boxes, hidden.clone())),
+            (None, Some(_), None) => unreachable!("token_map samples the map for rotation_roi"),
+            (None, None, _) => None,
+        };
         LayerOutput {
             logits,
-            boxes: sigmoid(box_logits),
-            rotation: self
-                .rotation_head
-                .as_ref()
-                .map(|head| head.forward(hidden.clone())),
+            boxes,
+            rotation,
             visibility: self
                 .visibility_head
                 .as_ref()
@@ -339,10 +379,10 @@ impl DetrPose {
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
     /// `sigmoid(bbox_embed(hidden))`).
-    pub fn heads(&self, hidden: Tensor<3>) -> LayerOutput {
+    fn heads(&self, hidden: Tensor<3>, roi: Option<&RoiMap>) -> LayerOutput {
         let logits = self.class_embed.forward(hidden.clone());
         let box_logits = self.bbox_embed.forward(hidden.clone());
-        self.layer_output(logits, box_logits, hidden)
+        self.layer_output(logits, box_logits, hidden, roi)
     }
 
     /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
@@ -564,6 +604,102 @@ mod tests {
         let proj16 = model.input_proj_stride16.as_ref().expect("stride 16");
         assert!(grads.get::<4>(proj16.weight.id).is_some());
         assert!(grads.get::<4>(model.input_proj.weight.id).is_some());
+    }
+
+    #[test]
+    fn rotation_on_pixels_replaces_the_mlp_and_trains_the_backbone() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(23);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..small_selecting_config()
+        };
+        config.validate().expect("valid");
+        let model = config.init(&device);
+        assert!(model.rotation_head.is_none());
+        let head = model.rotation_roi.as_ref().expect("rotation on pixels");
+        // The small backbone's stride-8 map has 12 channels: 3 x 3 samples of 12.
+        assert_eq!(head.roi_proj.weight.dims(), [9 * 12, 64]);
+        let images = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 64 * 96], [2, 64, 96]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        let rotation = out.rotation.expect("rotation");
+        assert_eq!(rotation.dims(), [2, 10, 2]);
+        let encoder = out.encoder.expect("encoder proposals");
+        let loss = rotation.sum() + encoder.rotation.expect("encoder rotation").sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        assert!(grads.get::<2>(head.roi_proj.weight.id).is_some());
+        assert!(grads.get::<2>(head.query_proj.weight.id).is_some());
+        let Backbone::EfficientNetLite(net) = &model.backbone else {
+            panic!("EfficientNet-Lite")
+        };
+        assert!(
+            grads.get::<4>(net.conv_stem.weight.id).is_some(),
+            "the sampled map trains the backbone"
+        );
+        // Without the rotation head the config is refused.
+        let refused = DetrPoseConfig {
+            with_rotation: false,
+            ..config.clone()
+        };
+        assert!(refused.validate().is_err());
+        let resnet = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..DetrPoseConfig::tiny()
+        };
+        assert!(resnet.validate().unwrap_err().contains("EfficientNet-Lite"));
+    }
+
+    #[test]
+    fn loading_an_mlp_checkpoint_with_rotation_on_pixels_keeps_all_but_the_rotation_head() {
+        use crate::checkpoint::save_checkpoint;
+        use crate::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(24);
+        let config = small_selecting_config();
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("mlp.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            rotation_roi_grid: Some(3),
+            ..LoadRequest::default()
+        };
+        let (loaded, loaded_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert_eq!(loaded_config.rotation_roi_grid, 3);
+        assert!(loaded.rotation_head.is_none() && loaded.rotation_roi.is_some());
+        assert!(!report.initialised.is_empty());
+        assert!(
+            report
+                .initialised
+                .iter()
+                .all(|p| p.starts_with("rotation_roi.")),
+            "only the new head is fresh: {:?}",
+            report.initialised
+        );
+        assert!(
+            !report.unused.is_empty()
+                && report
+                    .unused
+                    .iter()
+                    .all(|k| k.starts_with("rotation_head.")),
+            "only the old head is left: {:?}",
+            report.unused
+        );
+        let read = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec().expect("f32") };
+        assert_eq!(
+            read(loaded.class_embed.weight.val()),
+            read(model.class_embed.weight.val())
+        );
+        // As the file: the MLP stays.
+        let (kept, kept_config, _) =
+            load_model(&path, &LoadRequest::default(), &device).expect("loads");
+        assert_eq!(kept_config.rotation_roi_grid, 0);
+        assert!(kept.rotation_head.is_some() && kept.rotation_roi.is_none());
     }
 
     #[test]

@@ -186,33 +186,55 @@ impl EfficientNetLite {
     /// Images scaled to [-1, 1] (`(x - 0.5) / 0.5`) `[batch, 3, H, W]` -> the last block's output
     /// `[batch, C, ceil(H / 32), ceil(W / 32)]`, or the head's when `conv_head` exists.
     pub fn forward_features(&self, images: Tensor<4>) -> Tensor<4> {
-        self.run(images, None).1
+        self.run(images, &[]).1
     }
 
     /// The map at output stride 16 (the last block before the network goes to stride 32:
     /// `[batch, C16, ceil(H / 16), ceil(W / 16)]`) and [`EfficientNetLite::forward_features`]'s map,
     /// from one pass. Panics if the network never reaches stride 16.
     pub fn forward_stride16_and_features(&self, images: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let (stride16, last) = self.run(images, Some(16));
-        (stride16.expect("the backbone reaches stride 16"), last)
+        let (mut kept, last) = self.run(images, &[16]);
+        (
+            kept.pop()
+                .flatten()
+                .expect("the backbone reaches stride 16"),
+            last,
+        )
     }
 
-    /// Stem and blocks (and head), keeping the map of output stride `keep` (the last one there).
-    fn run(&self, images: Tensor<4>, keep: Option<usize>) -> (Option<Tensor<4>>, Tensor<4>) {
+    /// The maps at each output stride in `strides` (the last block at that stride, `[batch, C_s,
+    /// ceil(H / s), ceil(W / s)]`, `None` where the network never reaches it), in that order, and
+    /// [`EfficientNetLite::forward_features`]'s map, from one pass.
+    pub fn forward_strides(
+        &self,
+        images: Tensor<4>,
+        strides: &[usize],
+    ) -> (Vec<Option<Tensor<4>>>, Tensor<4>) {
+        self.run(images, strides)
+    }
+
+    /// Stem and blocks (and head), keeping the map of each output stride in `keep` (the last one
+    /// there).
+    fn run(&self, images: Tensor<4>, keep: &[usize]) -> (Vec<Option<Tensor<4>>>, Tensor<4>) {
         let mut x = relu6(maybe_bn(&self.bn0, same_conv(&self.conv_stem, images)));
         let mut stride = 2; // the stem's
-        let mut kept = None;
+        let mut kept: Vec<Option<Tensor<4>>> = vec![None; keep.len()];
+        let store = |x: &Tensor<4>, stride: usize, kept: &mut Vec<Option<Tensor<4>>>| {
+            for (slot, &s) in kept.iter_mut().zip(keep) {
+                if s == stride {
+                    *slot = Some(x.clone());
+                }
+            }
+        };
         for block in &self.blocks {
             let step = block.depthwise_conv.stride[0];
-            if keep == Some(stride) && step > 1 {
-                kept = Some(x.clone());
+            if step > 1 {
+                store(&x, stride, &mut kept);
             }
             x = block.forward(x);
             stride *= step;
         }
-        if keep == Some(stride) {
-            kept = Some(x.clone());
-        }
+        store(&x, stride, &mut kept);
         let last = match &self.conv_head {
             Some(head) => relu6(maybe_bn(&self.bn1, head.forward(x))),
             None => x,

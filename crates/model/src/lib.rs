@@ -20,5 +20,6 @@ pub mod position_encoding;
 pub mod postprocess;
 pub mod query_selection;
 pub mod resnet;
+pub mod roi_rotation;
 pub mod rotation;
 pub mod transformer;

@@ -56,6 +56,10 @@ pub struct LoadRequest {
     pub heads: Option<usize>,
     /// Dropout for training; `None`: the file's config (DETR 0.1 for foreign files).
     pub dropout: Option<f64>,
+    /// Lattice of the rotation head on pixels (`DetrPoseConfig::rotation_roi_grid`; a change from
+    /// the file's gives a fresh rotation head); applied to EfficientNet-Lite models only, `None`:
+    /// as the file.
+    pub rotation_roi_grid: Option<usize>,
     /// Seed of the freshly initialised parts.
     pub seed: u64,
 }
@@ -286,6 +290,11 @@ fn build(
     if let Some(dropout) = request.dropout {
         config.dropout = dropout;
     }
+    if let (Some(grid), BackboneConfig::EfficientNetLite(_)) =
+        (request.rotation_roi_grid, &config.backbone)
+    {
+        config.rotation_roi_grid = grid;
+    }
     config
         .validate()
         .map_err(|reason| ModelError::Architecture {
@@ -409,7 +418,9 @@ fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 }
 
 fn is_pose_head(path: &str) -> bool {
-    path.starts_with("rotation_head.") || path.starts_with("visibility_head.")
+    path.starts_with("rotation_head.")
+        || path.starts_with("rotation_roi.")
+        || path.starts_with("visibility_head.")
 }
 
 /// Fills `model` from `source` by the key table; returns the report (kind unset).
