@@ -235,6 +235,9 @@ pub enum TrainEvent {
         loss: f32,
         /// Mean loss over the epoch so far.
         running_loss: f64,
+        /// Mean unweighted rotation term of the final layer over the epoch so far (0 without the
+        /// rotation head): the figure to watch while the boxes already converge.
+        running_rotation: f64,
         /// Images per second so far in this epoch.
         images_per_s: f64,
     },
@@ -401,6 +404,10 @@ pub fn train(
                         // Files without a head count are DETR's: 8 (the loader's default).
                         heads: None,
                         dropout: Some(config.model.dropout),
+                        // The preset's rotation head on pixels (`lite`) replaces an older file's
+                        // MLP; a preset without one keeps what the file has.
+                        rotation_roi_grid: (config.model.rotation_roi_grid > 0)
+                            .then_some(config.model.rotation_roi_grid),
                         seed: config.seed,
                     };
                     let (model, loaded, report) = load_model(path, &request, &autodiff)?;
@@ -498,6 +505,7 @@ pub fn train(
                 steps: steps_per_epoch,
                 loss: total,
                 running_loss: state.partial.mean(state.partial.total),
+                running_rotation: state.partial.mean(state.partial.rotation),
                 images_per_s: state.partial.images as f64 / state.partial.seconds.max(1e-9),
             });
             if stop.load(Ordering::SeqCst) && state.batches_done < steps_per_epoch {

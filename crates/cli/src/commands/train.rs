@@ -58,6 +58,10 @@ pub struct Args {
     /// Continue the run in --out exactly where it stopped (same flags).
     #[arg(long)]
     pub resume: bool,
+    /// Lattice side of the rotation head on the object's pixels (`lite`: 7; 0 = the paper's MLP on
+    /// the decoder output). With --init, a value other than the file's gives a fresh rotation head.
+    #[arg(long, value_name = "N")]
+    pub rotation_roi_grid: Option<usize>,
     /// Matcher scenario of the paper (s1..s5); the --cost-* flags override its weights.
     #[arg(long, default_value = "s5")]
     pub matcher: String,
@@ -135,6 +139,12 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         let ratio = model.image_long_side as f64 / model.image_short_side as f64;
         model.image_short_side = short;
         model.image_long_side = (short as f64 * ratio).round() as usize;
+    }
+    if let Some(grid) = args.rotation_roi_grid {
+        model.rotation_roi_grid = grid;
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--rotation-roi-grid {grid}: {reason}"))?;
     }
     let preset: Preset = args
         .matcher
@@ -269,12 +279,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 epoch,
                 step,
                 running_loss,
+                running_rotation,
                 images_per_s,
                 ..
             } => {
                 bar.set_prefix(format!("{epoch}/{}", config.epochs));
                 bar.set_position(step as u64);
-                bar.set_message(format!("loss {running_loss:.4}  {images_per_s:.2} img/s"));
+                bar.set_message(format!(
+                    "loss {running_loss:.4}  rotation {running_rotation:.4}  {images_per_s:.2} img/s"
+                ));
             }
             TrainEvent::Validating { epoch } => {
                 bar.set_message(format!("validating epoch {epoch}"))
