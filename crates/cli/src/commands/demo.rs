@@ -202,6 +202,45 @@ pub fn generated_contact_sheet(out: &Path) -> anyhow::Result<PathBuf> {
     Ok(sheet_path)
 }
 
+/// Scores one source of 2-D detections on the demo's images: `eval` with `source` (`--weights W`,
+/// none for the shipped model, or `--predictions P`) and `label` into `OUT/report-NAME`, then stage 2
+/// on the detections it wrote into `OUT/pose3d-NAME`. Returns the summary row (named `row_label`)
+/// and the two folders.
+fn score(
+    out: &Path,
+    data: &str,
+    name: &str,
+    (label, row_label): (&str, &str),
+    source: &[&str],
+) -> anyhow::Result<(String, PathBuf, PathBuf)> {
+    let report = out.join(format!("report-{name}"));
+    let mut flags = source.to_vec();
+    flags.extend([
+        "--data",
+        data,
+        "--out",
+        path_str(&report)?,
+        "--label",
+        label,
+    ]);
+    crate::commands::eval::run(parse(&flags)?)?;
+    let pose = out.join(format!("pose3d-{name}"));
+    crate::commands::pose3d_eval::run(parse(&[
+        "--data",
+        data,
+        "--predictions",
+        path_str(&report.join("detections.json"))?,
+        "--out",
+        path_str(&pose)?,
+    ])?)?;
+    let row = summary_row(
+        row_label,
+        &read_json(&report.join("metrics.json"))?,
+        &read_json(&pose.join("metrics.json"))?,
+    );
+    Ok((row, report, pose))
+}
+
 /// Runs `detr-pose demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let out = &args.out;
@@ -241,32 +280,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         flags.extend(images.iter().map(String::as_str));
         crate::commands::predict::run(parse(&flags)?)?;
-        let report = out.join("report-model");
-        let mut flags = weights_flag.clone();
-        flags.extend([
-            "--data",
-            data,
-            "--out",
-            path_str(&report)?,
-            "--label",
-            label,
-        ]);
-        crate::commands::eval::run(parse(&flags)?)?;
-        let detections = report.join("detections.json");
-        let pose = out.join("pose3d-model");
-        crate::commands::pose3d_eval::run(parse(&[
-            "--data",
-            data,
-            "--predictions",
-            path_str(&detections)?,
-            "--out",
-            path_str(&pose)?,
-        ])?)?;
-        rows.push(summary_row(
-            label,
-            &read_json(&report.join("metrics.json"))?,
-            &read_json(&pose.join("metrics.json"))?,
-        ));
+        let (row, report, pose) = score(out, data, "model", (label, label), &weights_flag)?;
+        rows.push(row);
         files.push(format!(
             "model overlays: {} (PNG + JSON pick lists)",
             predict_dir.display()
@@ -289,33 +304,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "--out",
         path_str(&baseline)?,
     ])?)?;
-    let report = out.join("report-pca");
-    crate::commands::eval::run(parse(&[
-        "--predictions",
-        path_str(&baseline)?,
-        "--data",
+    let (row, report, pose_pca) = score(
+        out,
         data,
-        "--out",
-        path_str(&report)?,
-        "--label",
         "pca",
-    ])?)?;
-    let pose_pca = out.join("pose3d-pca");
-    crate::commands::pose3d_eval::run(parse(&[
-        "--data",
-        data,
-        "--predictions",
-        path_str(&baseline)?,
-        "--out",
-        path_str(&pose_pca)?,
-    ])?)?;
+        ("pca", "PCA baseline (GT boxes)"),
+        &["--predictions", path_str(&baseline)?],
+    )?;
     let pose_gt = out.join("pose3d-gt");
     crate::commands::pose3d_eval::run(parse(&["--data", data, "--out", path_str(&pose_gt)?])?)?;
-    rows.push(summary_row(
-        "PCA baseline (GT boxes)",
-        &read_json(&report.join("metrics.json"))?,
-        &read_json(&pose_pca.join("metrics.json"))?,
-    ));
+    rows.push(row);
     rows.push(summary_row(
         "ground truth",
         &serde_json::Value::Null,
