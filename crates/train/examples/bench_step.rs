@@ -7,16 +7,15 @@
 
 use std::time::Instant;
 
-use detr_pose_dataset::batch::ImageBatch;
-use detr_pose_dataset::image::NormalizedImage;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{Criterion, CriterionConfig, ImageTargets};
+use detr_pose_model::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::device::{DEVICE_ENV, parse_device};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
 use detr_pose_train::optim::{
     GroupedGradients, OptimizerSettings, clip_global_norm, freeze_untrained, step,
 };
+use detr_pose_train::synthetic::synthetic_batch;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -50,32 +49,7 @@ fn main() {
         Preset::S5.config(),
     );
     // Deterministic pseudo-random pixels and 10 objects per image.
-    let images: Vec<NormalizedImage> = (0..batch)
-        .map(|b| NormalizedImage {
-            pixels: (0..3 * height * width)
-                .map(|i| (((i * 7919 + b * 104729) % 1000) as f32 / 500.0) - 1.0)
-                .collect(),
-            height,
-            width,
-        })
-        .collect();
-    let image_batch = ImageBatch::from_images(&images).expect("benchmark images are consistent");
-    let targets: Vec<ImageTargets> = (0..batch)
-        .map(|b| {
-            let n = 10;
-            let mut t = ImageTargets::default();
-            for k in 0..n {
-                let f = (k + b) as f32 / n as f32;
-                t.labels.push(1 + k % 2);
-                t.boxes.extend([0.1 + 0.8 * f, 0.5, 0.1, 0.2]);
-                let angle = f * std::f32::consts::TAU;
-                t.rotation.extend([angle.cos(), angle.sin()]);
-                t.visibility.push(0.5 + 0.5 * f);
-                t.flip.push(k % 2 == 1);
-            }
-            t
-        })
-        .collect();
+    let (image_batch, targets) = synthetic_batch(&vec![(height, width); batch], 10);
     println!(
         "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}",
         rayon_threads()

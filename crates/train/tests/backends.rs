@@ -5,53 +5,16 @@
 #![cfg(feature = "tch")]
 
 use burn::prelude::*;
-use detr_pose_dataset::batch::ImageBatch;
-use detr_pose_dataset::image::NormalizedImage;
 use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{Criterion, CriterionConfig, ImageTargets};
+use detr_pose_model::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::import::{LoadRequest, load_model};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
 use detr_pose_train::optim::{
     GroupedGradients, OptimizerSettings, clip_global_norm, freeze_untrained, step,
 };
-
-fn batch() -> (ImageBatch, Vec<ImageTargets>) {
-    let (height, width) = (96, 128);
-    let images: Vec<NormalizedImage> = (0..2)
-        .map(|b| NormalizedImage {
-            pixels: (0..3 * height * width)
-                .map(|i| (((i * 7919 + b * 104729) % 1000) as f32 / 500.0) - 1.0)
-                .collect(),
-            height: height - 16 * b,
-            width,
-        })
-        .map(|mut image| {
-            image.pixels.truncate(3 * image.height * image.width);
-            image
-        })
-        .collect();
-    let targets = (0..2)
-        .map(|b| {
-            let mut t = ImageTargets::default();
-            for k in 0..6 {
-                let f = (k + b) as f32 / 6.0;
-                t.labels.push(1 + k % 2);
-                t.boxes.extend([0.15 + 0.7 * f, 0.5, 0.1, 0.2]);
-                let angle = f * std::f32::consts::TAU;
-                t.rotation.extend([angle.cos(), angle.sin()]);
-                t.visibility.push(0.4 + 0.5 * f);
-                t.flip.push(k % 2 == 1);
-            }
-            t
-        })
-        .collect();
-    (
-        ImageBatch::from_images(&images).expect("consistent images"),
-        targets,
-    )
-}
+use detr_pose_train::synthetic::synthetic_batch;
 
 /// Losses of two training steps of the checkpoint at `weights`, loaded onto `device`.
 fn two_steps(weights: &std::path::Path, device: &Device) -> Vec<f32> {
@@ -66,7 +29,8 @@ fn two_steps(weights: &std::path::Path, device: &Device) -> Vec<f32> {
         },
         Preset::S5.config(),
     );
-    let (images, targets) = batch();
+    // Two images of different heights: a padded batch.
+    let (images, targets) = synthetic_batch(&[(96, 128), (80, 128)], 6);
     let mut losses = Vec::new();
     for _ in 0..2 {
         let (pixels, mask) = batch_tensors(&images, device);
