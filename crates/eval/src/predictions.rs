@@ -20,7 +20,7 @@
 //! For the paper's metrics (Hungarian matching over every query) a model's file holds every query of
 //! every image with its `probs`; for COCO AP it may hold fewer (at most 100 per image are scored).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use detr_pose_dataset::coco::Dataset;
 use serde::{Deserialize, Serialize};
@@ -89,13 +89,10 @@ pub fn write_predictions(path: &Path, detections: &[Detection]) -> Result<(), Ev
     write_atomic(path, text.as_bytes())
 }
 
-/// Writes `bytes` to `path` via `path.tmp` and a rename, so no partial file is left behind.
+/// Writes `bytes` to `path` through a temporary file and a rename, so no partial file is left
+/// behind ([`detr_pose_fsio::write_atomic`]).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).map_err(|e| EvalError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| EvalError::io(path, e))
+    detr_pose_fsio::write_atomic(path, bytes).map_err(|e| EvalError::io(&e.path, e.source))
 }
 
 /// Checks detections against the dataset: known image and category, finite numbers, non-negative box
@@ -263,7 +260,7 @@ mod tests {
         let text = std::fs::read_to_string(&path).expect("read");
         assert_eq!(text.matches("visibility").count(), 1);
         assert_eq!(read_predictions(&path).expect("read back"), dets);
-        assert!(!dir.path().join("predictions.json.tmp").exists());
+        assert!(!dir.path().join(".predictions.json.tmp").exists());
     }
 
     #[test]

@@ -6,7 +6,7 @@
 
 use std::collections::HashMap;
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::store::ModuleSnapshot;
 use burn::tensor::DType;
@@ -57,13 +57,6 @@ pub fn save_checkpoint_as(
             path: path.to_path_buf(),
         });
     }
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |source| ModelError::Io {
-            path: p,
-            error: source,
-        }
-    };
     let mut stored: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     for tensor in model.collect(None, None, true) {
         if tensor.dtype != DType::F32 {
@@ -118,11 +111,10 @@ pub fn save_checkpoint_as(
             path: path.to_path_buf(),
             reason: format!("serialising: {e}"),
         })?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    detr_pose_fsio::write_atomic(path, &bytes).map_err(|e| ModelError::Io {
+        path: e.path,
+        error: e.source,
+    })
 }
 
 /// Whether `path` is a safetensors file with our `format` marker (reads the header only).

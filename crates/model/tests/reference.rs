@@ -218,7 +218,7 @@ fn own_checkpoint_round_trip_is_bit_exact() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let path = tmp.path().join("model.safetensors");
     save_checkpoint(&model, &config, &path).expect("saves");
-    assert!(!tmp.path().join("model.safetensors.tmp").exists());
+    assert!(!tmp.path().join(".model.safetensors.tmp").exists());
     let (back, back_config, report) = load(&path);
     assert_eq!(report.kind, Some(CheckpointKind::Own));
     assert_eq!(back_config, config);

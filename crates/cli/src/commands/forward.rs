@@ -121,16 +121,7 @@ pub fn write_safetensors_atomic(
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let file_name = path
-        .file_name()
-        .with_context(|| format!("{}: not a file path", path.display()))?;
-    let mut temporary_name = std::ffi::OsString::from(".");
-    temporary_name.push(file_name);
-    temporary_name.push(".tmp");
-    let temporary = path.with_file_name(temporary_name);
-    std::fs::write(&temporary, bytes).with_context(|| format!("{}", temporary.display()))?;
-    std::fs::rename(&temporary, path).with_context(|| format!("{}", path.display()))?;
-    Ok(())
+    Ok(detr_pose_fsio::write_atomic(path, bytes)?)
 }
 
 /// Runs `detr-pose forward`.

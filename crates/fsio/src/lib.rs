@@ -1,0 +1,90 @@
+//! Atomic file writes: every file detr-pose leaves behind (datasets, checkpoints, run state, reports,
+//! detections) is written to a hidden sibling `.NAME.tmp` and renamed into place, so a reader, or a
+//! job resumed after a crash, sees the old file or the new one and never a partial one.
+#![warn(missing_docs)]
+
+use std::ffi::OsString;
+use std::fs;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+/// A failed atomic write: the file the failing operation touched and the operating system's error.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {source}", path.display())]
+pub struct WriteError {
+    /// The temporary file (creating or writing it failed) or the destination (the rename failed).
+    pub path: PathBuf,
+    /// The error.
+    #[source]
+    pub source: io::Error,
+}
+
+/// The temporary sibling [`write_atomic`] writes `path` through: `.NAME.tmp` in the same folder (a
+/// rename is atomic within one file system only).
+pub fn temporary_path(path: &Path) -> PathBuf {
+    let mut name = OsString::from(".");
+    name.push(path.file_name().unwrap_or_default());
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+/// Writes `bytes` to `path` through [`temporary_path`] and a rename, creating the folder if needed.
+/// On failure the temporary file is removed and `path` is as it was.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+    let fail = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| WriteError { path, source }
+    };
+    if path.file_name().is_none() {
+        return Err(WriteError {
+            path: path.to_path_buf(),
+            source: io::Error::new(io::ErrorKind::InvalidInput, "not a file path"),
+        });
+    }
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        fs::create_dir_all(parent).map_err(fail(parent))?;
+    }
+    let tmp = temporary_path(path);
+    let written = fs::File::create(&tmp).and_then(|mut file| file.write_all(bytes));
+    if let Err(source) = written {
+        let _ = fs::remove_file(&tmp);
+        return Err(WriteError { path: tmp, source });
+    }
+    fs::rename(&tmp, path).map_err(|source| {
+        let _ = fs::remove_file(&tmp);
+        WriteError {
+            path: path.to_path_buf(),
+            source,
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn replaces_the_file_and_leaves_no_temporary() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("sub/out.json");
+        write_atomic(&path, b"first").expect("written");
+        write_atomic(&path, b"second").expect("rewritten");
+        assert_eq!(fs::read(&path).expect("read"), b"second");
+        assert_eq!(temporary_path(&path), dir.path().join("sub/.out.json.tmp"));
+        assert!(!temporary_path(&path).exists());
+    }
+
+    #[test]
+    fn a_failed_rename_keeps_the_old_state_and_names_the_file() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        // A folder where the file should go: the rename fails.
+        let path = dir.path().join("taken");
+        fs::create_dir_all(path.join("inside")).expect("folder");
+        let err = write_atomic(&path, b"bytes").expect_err("cannot replace a folder");
+        assert_eq!(err.path, path);
+        assert!(err.to_string().starts_with(&path.display().to_string()));
+        assert!(path.join("inside").is_dir());
+        assert!(!temporary_path(&path).exists());
+        assert!(write_atomic(Path::new("/"), b"x").is_err());
+    }
+}
