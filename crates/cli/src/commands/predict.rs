@@ -192,10 +192,10 @@ fn colour(category_id: usize) -> [u8; 3] {
     }
 }
 
-/// Image pixels per font pixel of the overlay labels: 8x8 glyphs on small images, 16x16 from
-/// 480 pixels wide.
+/// Image pixels per font pixel of the overlay labels: 8x8 glyphs up to HD, 16x16 from 1280 pixels
+/// wide (at 640x480, 16x16 labels of a full bin covered the objects they name).
 fn label_scale(image: &RgbImage) -> u32 {
-    if image.width() >= 480 { 2 } else { 1 }
+    if image.width() >= 1280 { 2 } else { 1 }
 }
 
 /// The overlay: for each detection its box, an arrow through the box centre along the predicted
