@@ -7,18 +7,23 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in two parts, batch 4, lr 2e-4 (backbone 2e-5):
-#      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario);
+#   3. train `--model lite` in three parts, batch 4, lr 2e-4 (backbone 2e-5):
+#      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
+#         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
 #         lr 10x lower in the second. Part (a) alone learns boxes but not directions: with a rotation
 #         cost in the matcher, each object is paired with whichever query already points its way,
-#         so the rotation head need not read the image (README, "The lite model"). Both parts run on
-#         the Flex backend: on these 2 cores it measured faster than LibTorch for this network,
-#         whose depthwise convolutions LibTorch's CPU backward handles slowly;
-#   4. score (b)'s last.safetensors (after the lr drop; best.safetensors is picked by an angle error
-#      that did not move) on the validation set (Table 1 s5, the angle of the objects found at
-#      IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline on the same images.
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, BATCH (the figures in
+#         so the rotation head need not read the image (README, "The lite model");
+#      c. EPOCHS_ROI (4) epochs from (b)'s last checkpoint with matcher s1 and the rotation head on
+#         the object's pixels (lite's default, 7x7 samples of the stride-8 map in each box; fresh
+#         here, every other weight from (b)), the lr 10x lower in the last. (b)'s MLP head never
+#         learnt directions (its loss stayed at the value of predicting none).
+#      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
+#      network, whose depthwise convolutions LibTorch's CPU backward handles slowly;
+#   4. score (c)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
+#      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
+#      on the same images.
+# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, BATCH (the figures in
 # models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,6 +32,7 @@ train_images="${TRAIN_IMAGES:-2000}"
 val_images="${VAL_IMAGES:-200}"
 epochs_s5="${EPOCHS_S5:-2}"
 epochs_s1="${EPOCHS_S1:-2}"
+epochs_roi="${EPOCHS_ROI:-4}"
 batch="${BATCH:-4}"
 threads="${THREADS:-2}"
 
@@ -48,7 +54,7 @@ resume=()
 "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model" \
     "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --backbone-weights "$weights") \
     --epochs "$epochs_s5" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 100 \
-    --matcher s5 --seed 42 --workers 2
+    --matcher s5 --seed 42 --workers 2 --rotation-roi-grid 0
 
 stamp "training lite: $epochs_s1 more epochs with matcher s1"
 resume=()
@@ -56,11 +62,19 @@ resume=()
 "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model-s1" \
     "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --init "$run/model/last.safetensors") \
     --epochs "$epochs_s1" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 1 \
-    --matcher s1 --seed 43 --workers 2
+    --matcher s1 --seed 43 --workers 2 --rotation-roi-grid 0
+
+stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
+resume=()
+[[ -f "$run/model-roi/state.json" ]] && resume=(--resume)
+"$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model-roi" \
+    "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --init "$run/model-s1/last.safetensors") \
+    --epochs "$epochs_roi" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 \
+    --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44 --workers 2
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model-s1/last.safetensors" --data "$run/val" --out "$run/report-lite" \
+"$bin" eval --weights "$run/model-roi/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
-stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model/loss_curve.png, $run/model-s1/loss_curve.png"
+stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"

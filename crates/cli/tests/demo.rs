@@ -81,8 +81,7 @@ fn demo_writes_every_file_it_promises() {
     let pca = report["angle_error_deg"]["all"]
         .as_f64()
         .expect("angle error");
-    // Bounds from the measurements in models/lite/README.md, with margins (the shipped model does not
-    // know directions yet: see there).
+    // Bounds from the measurements in models/lite/README.md, with margins.
     assert!(
         angle < SHIPPED_ANGLE_BOUND_DEG,
         "shipped model: mean angle error {angle:.2} deg on the demo images (PCA {pca:.2})"
@@ -94,11 +93,21 @@ fn demo_writes_every_file_it_promises() {
     );
     let ap = model["coco"]["AP"].as_f64().expect("COCO AP");
     assert!(ap > SHIPPED_AP_MIN, "shipped model: COCO AP {ap:.3}");
-    // The objects the model finds at IoU 0.5 are counted, with their angle error.
+    // The objects the model finds at IoU 0.5, each judged by the detection that claims it: a
+    // pairing the matcher's rotation cost cannot choose.
+    let found = model["localised"]["n_matched"]
+        .as_u64()
+        .expect("found count");
     assert!(
-        model["localised"]["n_matched"]
-            .as_u64()
-            .is_some_and(|n| n > 0)
+        found >= SHIPPED_FOUND_MIN,
+        "shipped model: {found} objects found at IoU 0.5"
+    );
+    let found_angle = model["localised"]["angle_error_deg"]["all"]
+        .as_f64()
+        .expect("found angle error");
+    assert!(
+        found_angle < SHIPPED_FOUND_ANGLE_BOUND_DEG,
+        "shipped model: angle error {found_angle:.2} deg of the objects found at IoU 0.5"
     );
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(demo.join("report-model/report.md").exists());
@@ -106,14 +115,20 @@ fn demo_writes_every_file_it_promises() {
 }
 
 /// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
-/// 34.4 deg (validation set: 31.3; the previous checkpoint 54.6).
-const SHIPPED_ANGLE_BOUND_DEG: f64 = 42.0;
-/// Mean centre error over the Hungarian pairs: measured 21.1 px (validation set: 24.2; the previous
-/// checkpoint 134).
-const SHIPPED_CENTRE_BOUND_PX: f64 = 35.0;
-/// COCO AP the shipped model must stay above: measured 0.06 (validation set: 0.048; the previous
-/// checkpoint 0.001).
-const SHIPPED_AP_MIN: f64 = 0.02;
+/// 22.0 deg (validation set: 18.4; the previous checkpoint, whose rotation head read only the
+/// decoder output, 34.4).
+const SHIPPED_ANGLE_BOUND_DEG: f64 = 30.0;
+/// Mean centre error over the Hungarian pairs: measured 28.4 px (validation set: 27.1; the previous
+/// checkpoint 21.1).
+const SHIPPED_CENTRE_BOUND_PX: f64 = 38.0;
+/// COCO AP the shipped model must stay above: measured 0.127 (validation set: 0.132; the previous
+/// checkpoint 0.06).
+const SHIPPED_AP_MIN: f64 = 0.06;
+/// Objects of the demo's 108 found at IoU 0.5: measured 61.
+const SHIPPED_FOUND_MIN: u64 = 40;
+/// Their mean angle error: measured 41.4 deg (validation set: 31.1; the previous checkpoint 66.5,
+/// random directions).
+const SHIPPED_FOUND_ANGLE_BOUND_DEG: f64 = 50.0;
 
 #[test]
 fn demo_with_a_checkpoint_runs_the_model_stages() {

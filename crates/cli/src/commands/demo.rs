@@ -76,11 +76,6 @@ fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) 
     )
 }
 
-/// Score threshold of the demo's overlays with the shipped model: its class scores sit between 0.45
-/// and 0.7 for every query (it does not yet suppress duplicates), so at 0.4 a 50-object bin shows
-/// all 64; at 0.55 about 17.
-const SHIPPED_THRESHOLD: &str = "0.55";
-
 /// The demo's fixed dataset seed.
 const DEMO_SEED: u64 = 2026;
 
@@ -273,11 +268,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let predict_dir = out.join("predict");
         let mut flags = weights_flag.clone();
         flags.extend(["--out", path_str(&predict_dir)?]);
-        if args.weights.is_none() {
-            // The shipped model's class scores peak near 0.5 (it is undertrained: models/lite/README.md);
-            // at predict's default 0.7 its overlays would be empty.
-            flags.extend(["--threshold", SHIPPED_THRESHOLD]);
-        }
         flags.extend(images.iter().map(String::as_str));
         crate::commands::predict::run(parse(&flags)?)?;
         let (row, report, pose) = score(out, data, "model", (label, label), &weights_flag)?;
