@@ -146,17 +146,6 @@ impl Backbone {
         }
     }
 
-    /// The stride-16 map and [`Backbone::forward`]'s map from one pass (EfficientNet-Lite only: the
-    /// ResNet panics, which [`crate::config::DetrPoseConfig::validate`] rules out).
-    pub fn forward_stride16_and_features(&self, images: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        match self {
-            Self::ResNet(_) => panic!("token stride 16 is built for EfficientNet-Lite only"),
-            Self::EfficientNetLite(net) => {
-                net.forward_stride16_and_features(imagenet_to_unit_range(images))
-            }
-        }
-    }
-
     /// EfficientNet-Lite's maps at each output stride in `strides` and its last map, from one pass
     /// ([`EfficientNetLite::forward_strides`]). Panics for a ResNet (the config validation rules
     /// that out).

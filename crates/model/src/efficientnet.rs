@@ -189,19 +189,6 @@ impl EfficientNetLite {
         self.run(images, &[]).1
     }
 
-    /// The map at output stride 16 (the last block before the network goes to stride 32:
-    /// `[batch, C16, ceil(H / 16), ceil(W / 16)]`) and [`EfficientNetLite::forward_features`]'s map,
-    /// from one pass. Panics if the network never reaches stride 16.
-    pub fn forward_stride16_and_features(&self, images: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let (mut kept, last) = self.run(images, &[16]);
-        (
-            kept.pop()
-                .flatten()
-                .expect("the backbone reaches stride 16"),
-            last,
-        )
-    }
-
     /// The maps at each output stride in `strides` (the last block at that stride, `[batch, C_s,
     /// ceil(H / s), ceil(W / s)]`, `None` where the network never reaches it), in that order, and
     /// [`EfficientNetLite::forward_features`]'s map, from one pass.
