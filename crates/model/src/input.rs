@@ -18,6 +18,19 @@ pub fn batch_tensors(batch: &ImageBatch, device: &Device) -> (Tensor<4>, Tensor<
     (images, mask)
 }
 
+/// Each image's unpadded `(width, height)` in cells of a padding mask `[batch, h, w]` (row-major,
+/// true = padding; images sit top-left, so the first row and column count it), at least 1 each.
+pub fn unpadded_sizes(padded: &[bool], h: usize, w: usize) -> Vec<(usize, usize)> {
+    padded
+        .chunks_exact(h * w)
+        .map(|image| {
+            let width = (0..w).filter(|&x| !image[x]).count().max(1);
+            let height = (0..h).filter(|&y| !image[y * w]).count().max(1);
+            (width, height)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -40,5 +53,6 @@ mod tests {
         assert_eq!(padding, batch.padding_mask);
         // Image 1 occupies only (0, 0).
         assert_eq!(padding[6..12], [false, true, true, true, true, true]);
+        assert_eq!(unpadded_sizes(&padding, 2, 3), vec![(3, 2), (1, 1)]);
     }
 }

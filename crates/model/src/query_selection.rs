@@ -26,6 +26,7 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
 use crate::heads::{MlpHead, MlpHeadConfig};
+use crate::input::unpadded_sizes;
 use crate::position_encoding::{SCALE, TEMPERATURE};
 
 /// Side of every anchor box as a fraction of the unpadded image (both width and height): about the
@@ -209,12 +210,11 @@ pub fn anchor_logits(padded: &[bool], h: usize, w: usize, index: &[i64]) -> Vec<
     };
     let side = logit(ANCHOR_SIDE);
     let tokens = h * w;
+    let valid = unpadded_sizes(padded, h, w);
     let mut values = Vec::with_capacity(index.len() * 4);
     for &flat in index {
         let (b, t) = (flat as usize / tokens, flat as usize % tokens);
-        let image = &padded[b * tokens..(b + 1) * tokens];
-        let valid_w = (0..w).filter(|&x| !image[x]).count().max(1);
-        let valid_h = (0..h).filter(|&y| !image[y * w]).count().max(1);
+        let (valid_w, valid_h) = valid[b];
         let cx = ((t % w) as f32 + 0.5) / valid_w as f32;
         let cy = ((t / w) as f32 + 0.5) / valid_h as f32;
         values.extend([logit(cx), logit(cy), side, side]);

@@ -24,6 +24,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use crate::heads::{MlpHead, MlpHeadConfig};
+use crate::input::unpadded_sizes;
 
 /// Sizes of a [`RoiRotationHead`].
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -97,13 +98,9 @@ impl RoiMap {
             .into_data()
             .try_into_vec()
             .expect("a bool mask reads as bool");
-        let valid_px = (0..batch)
-            .map(|b| {
-                let image = &padded[b * height * width..(b + 1) * height * width];
-                let valid_w = (0..width).filter(|&x| !image[x]).count().max(1);
-                let valid_h = (0..height).filter(|&y| !image[y * width]).count().max(1);
-                (valid_w as f32, valid_h as f32)
-            })
+        let valid_px = unpadded_sizes(&padded, height, width)
+            .into_iter()
+            .map(|(w, h)| (w as f32, h as f32))
             .collect();
         let rows = map
             .swap_dims(1, 2)
