@@ -48,29 +48,29 @@ stamp "generating $train_images training and $val_images validation images"
 
 weights="$(bash scripts/get_efficientnet_lite0.sh | tail -n 1)"
 
+# train_part OUT START... -- ARGS...: one part of the recipe into $run/OUT. A fresh part starts with
+# START (--backbone-weights PTH or --init CKPT); a part whose state.json exists resumes instead.
+train_part() {
+    local out="$run/$1" start=()
+    shift
+    while [[ "$1" != "--" ]]; do start+=("$1"); shift; done
+    shift
+    [[ -f "$out/state.json" ]] && start=(--resume)
+    "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
+        --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --workers 2 "$@"
+}
+
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
-resume=()
-[[ -f "$run/model/state.json" ]] && resume=(--resume)
-"$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model" \
-    "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --backbone-weights "$weights") \
-    --epochs "$epochs_s5" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 100 \
-    --matcher s5 --seed 42 --workers 2 --rotation-roi-grid 0
+train_part model --backbone-weights "$weights" -- \
+    --epochs "$epochs_s5" --lr-drop 100 --matcher s5 --seed 42 --rotation-roi-grid 0
 
 stamp "training lite: $epochs_s1 more epochs with matcher s1"
-resume=()
-[[ -f "$run/model-s1/state.json" ]] && resume=(--resume)
-"$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model-s1" \
-    "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --init "$run/model/last.safetensors") \
-    --epochs "$epochs_s1" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --lr-drop 1 \
-    --matcher s1 --seed 43 --workers 2 --rotation-roi-grid 0
+train_part model-s1 --init "$run/model/last.safetensors" -- \
+    --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --rotation-roi-grid 0
 
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
-resume=()
-[[ -f "$run/model-roi/state.json" ]] && resume=(--resume)
-"$bin" train --model lite --train "$run/train" --val "$run/val" --out "$run/model-roi" \
-    "${resume[@]}" ${resume[@]+} $([[ ${#resume[@]} -eq 0 ]] && echo --init "$run/model-s1/last.safetensors") \
-    --epochs "$epochs_roi" --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 \
-    --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44 --workers 2
+train_part model-roi --init "$run/model-s1/last.safetensors" -- \
+    --epochs "$epochs_roi" --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
