@@ -21,7 +21,7 @@
 
 use std::collections::BTreeMap;
 
-use detr_pose_dataset::coco::{Annotation, Dataset};
+use detr_pose_dataset::coco::{Annotation, Dataset, Symmetry};
 use detr_pose_model::box_ops::iou_xyxy;
 
 use crate::paper::{angle_error_deg, mean};
@@ -292,6 +292,29 @@ pub struct Localised {
     pub angle_error_deg: BTreeMap<String, Option<f64>>,
     /// Claimed objects whose angle is undefined.
     pub n_angle_excluded: usize,
+    /// Median angle error (degrees) of the claimed objects with a defined angle, per category name
+    /// and `"all"`: the mean of a directed class is dominated by its reversed directions.
+    #[serde(default)]
+    pub median_angle_error_deg: BTreeMap<String, Option<f64>>,
+    /// Per category without flip symmetry (a bottle's base -> neck): the share of its claimed
+    /// objects with a defined angle whose direction is reversed (error over 90 degrees).
+    #[serde(default)]
+    pub reversed: BTreeMap<String, Option<f64>>,
+    /// Per category without flip symmetry: the mean error of the axis alone, the sign ignored
+    /// (`min(e, 180 - e)`), what a parallel gripper needs.
+    #[serde(default)]
+    pub axis_error_deg: BTreeMap<String, Option<f64>>,
+}
+
+/// The median of the values, `None` when there are none.
+fn median(mut values: Vec<f64>) -> Option<f64> {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(values[n / 2]),
+        _ => Some((values[n / 2 - 1] + values[n / 2]) / 2.0),
+    }
 }
 
 /// The localised angle error (see [`Localised`]); `claims` is [`greedy_match`] without the angle
@@ -327,12 +350,40 @@ pub fn localised(
         "all".to_string(),
         mean(claimed.iter().filter_map(|(_, a)| *a)),
     );
+    let defined_of = |id: Option<u64>| -> Vec<f64> {
+        claimed
+            .iter()
+            .filter(|(c, _)| id.is_none_or(|id| *c == id))
+            .filter_map(|(_, a)| *a)
+            .collect()
+    };
+    let mut median_angle_error_deg = BTreeMap::new();
+    let mut reversed = BTreeMap::new();
+    let mut axis_error_deg = BTreeMap::new();
+    for c in dataset.categories() {
+        let errors = defined_of(Some(c.id));
+        if c.symmetry != Symmetry::Flip {
+            let n = errors.len();
+            let n_reversed = errors.iter().filter(|&&e| e > 90.0).count();
+            reversed.insert(
+                c.name.clone(),
+                (n > 0).then(|| n_reversed as f64 / n as f64),
+            );
+            let axis = errors.iter().map(|&e| e.min(180.0 - e));
+            axis_error_deg.insert(c.name.clone(), mean(axis));
+        }
+        median_angle_error_deg.insert(c.name.clone(), median(errors));
+    }
+    median_angle_error_deg.insert("all".to_string(), median(defined_of(None)));
     let objects = dataset.file.annotations.len();
     Localised {
         n_matched: claimed.len(),
         recall: (objects > 0).then(|| claimed.len() as f64 / objects as f64),
         angle_error_deg,
         n_angle_excluded: claimed.iter().filter(|(_, a)| a.is_none()).count(),
+        median_angle_error_deg,
+        reversed,
+        axis_error_deg,
     }
 }
 
@@ -363,6 +414,17 @@ mod tests {
         assert!((m.angle_error_deg["bottle"].expect("bottle") - 40.0).abs() < 1e-3);
         assert!(m.angle_error_deg["can"].expect("can") < 1e-3);
         assert!((m.angle_error_deg["all"].expect("all") - 20.0).abs() < 1e-3);
+        assert!((m.median_angle_error_deg["all"].expect("median") - 20.0).abs() < 1e-3);
+        assert_eq!(m.reversed["bottle"], Some(0.0));
+        assert!((m.axis_error_deg["bottle"].expect("axis") - 40.0).abs() < 1e-3);
+        // Only directed classes have a sign to get wrong.
+        assert!(!m.reversed.contains_key("can") && !m.axis_error_deg.contains_key("can"));
+        // The bottle reversed (40 + 110 = 150 degrees off): its axis is 30 degrees off.
+        rotate(&mut dets[0], 110.0);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
+        assert!((m.angle_error_deg["bottle"].expect("bottle") - 150.0).abs() < 1e-3);
+        assert_eq!(m.reversed["bottle"], Some(1.0));
+        assert!((m.axis_error_deg["bottle"].expect("axis") - 30.0).abs() < 1e-3);
         // Without the can's detection, half the objects are found.
         dets.remove(1);
         let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);

@@ -342,6 +342,39 @@ fn markdown(all: &[&Metrics]) -> String {
             cell(l.angle_error_deg.get("all").copied().flatten(), 2)
         );
     }
+    let directed: Vec<&String> = all
+        .iter()
+        .flat_map(|m| m.localised.reversed.keys())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    if !directed.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nThe same objects, classes with a sign (a bottle's base -> neck): the median error, the share \
+             reversed (over 90 deg off) and the error of the axis alone, the sign ignored.\n"
+        );
+        let _ = writeln!(
+            md,
+            "| model | class | median angle (deg) | reversed (%) | axis error (deg) |"
+        );
+        let _ = writeln!(md, "|---|---|---|---|---|");
+        for m in all {
+            let l = &m.localised;
+            for class in &directed {
+                let get = |map: &BTreeMap<String, Option<f64>>| map.get(*class).copied().flatten();
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} |",
+                    m.label,
+                    class,
+                    cell(get(&l.median_angle_error_deg), 2),
+                    cell(get(&l.reversed).map(|r| 100.0 * r), 1),
+                    cell(get(&l.axis_error_deg), 2)
+                );
+            }
+        }
+    }
     let _ = writeln!(md, "\n## Pick: the most visible predictions per image\n");
     let _ = writeln!(
         md,
@@ -422,6 +455,22 @@ mod tests {
         let md = std::fs::read_to_string(&files.markdown).expect("report.md");
         assert!(md.contains("| perfect | 0.00 | - | 0.00 |"), "{md}");
         assert!(md.contains("| other |"));
+        // Only the bottle has a sign: one row per report, none reversed, the axis exact.
+        assert!(
+            md.contains("| perfect | bottle | 0.00 | 0.0 | 0.00 |"),
+            "{md}"
+        );
+        assert!(!md.contains("| perfect | can |"), "{md}");
+        // A metrics.json written before the direction fields still reads.
+        let mut old = value.clone();
+        for key in ["median_angle_error_deg", "reversed", "axis_error_deg"] {
+            old["localised"]
+                .as_object_mut()
+                .expect("localised")
+                .remove(key);
+        }
+        let old: Metrics = serde_json::from_value(old).expect("older metrics.json");
+        assert!(old.localised.reversed.is_empty());
         for figure in &files.figures {
             assert!(figure.is_file(), "{}", figure.display());
         }

@@ -215,5 +215,20 @@ fn print_summary(m: &Metrics, out: &Path) {
             .map_or("-".to_string(), |r| format!("{r:.3}")),
         by_class(&m.localised.angle_error_deg)
     );
+    for (class, share) in &m.localised.reversed {
+        let axis = m.localised.axis_error_deg.get(class).copied().flatten();
+        let median = m
+            .localised
+            .median_angle_error_deg
+            .get(class)
+            .copied()
+            .flatten();
+        println!(
+            "  found {class}s: median {} deg, reversed {} %, axis alone {} deg",
+            show(median),
+            show(share.map(|r| 100.0 * r)),
+            show(axis)
+        );
+    }
     println!("report: {}", out.join("report.md").display());
 }
