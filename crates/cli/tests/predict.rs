@@ -185,6 +185,8 @@ fn predict_writes_sorted_json_and_an_overlay() {
             out.to_str().unwrap(),
             "--threshold",
             "0",
+            "--duplicate-iou",
+            "1",
             "--json",
         ],
         dir.path(),
@@ -199,7 +201,7 @@ fn predict_writes_sorted_json_and_an_overlay() {
     assert_eq!(result["width"], input.width());
     assert_eq!(result["height"], input.height());
     let detections = result["detections"].as_array().unwrap();
-    // Threshold 0 keeps every query of the random model.
+    // Threshold 0 and no duplicate suppression keep every query of the random model.
     assert_eq!(detections.len(), 20);
     let mut previous_visibility = f64::INFINITY;
     for detection in detections {
@@ -241,6 +243,72 @@ fn predict_writes_sorted_json_and_an_overlay() {
         changed > 100,
         "the overlay draws on the image ({changed} pixels)"
     );
+}
+
+/// IoU of two `[x0, y0, x1, y1]` boxes.
+fn iou(a: &[f64], b: &[f64]) -> f64 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
+    w * h / (area(a) + area(b) - w * h)
+}
+
+#[test]
+fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let image = fixtures().join("input.png");
+    let run = |iou: Option<&str>| {
+        let mut args = vec![
+            "predict",
+            "--weights",
+            weights.to_str().unwrap(),
+            image.to_str().unwrap(),
+            "--threshold",
+            "0",
+            "--json",
+        ];
+        args.extend(iou.map(|v| ["--duplicate-iou", v]).into_iter().flatten());
+        let output = detr_pose(&args, dir.path());
+        assert!(output.status.success(), "{output:?}");
+        let printed: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        printed[0]["detections"].as_array().unwrap().clone()
+    };
+    let boxes = |d: &serde_json::Value| -> Vec<f64> {
+        serde_json::from_value(d["bbox_xyxy_px"].clone()).unwrap()
+    };
+    let all = run(Some("1"));
+    for (bound, flag) in [(0.7, None), (0.3, Some("0.3"))] {
+        let kept = run(flag);
+        // The random model's 20 queries overlap: the bound must have something to drop.
+        assert!(
+            kept.len() < all.len(),
+            "{bound}: {} of {}",
+            kept.len(),
+            all.len()
+        );
+        for (i, a) in kept.iter().enumerate() {
+            for b in &kept[i + 1..] {
+                assert!(
+                    iou(&boxes(a), &boxes(b)) <= bound + 1e-6,
+                    "{bound}: {a} ~ {b}"
+                );
+            }
+        }
+        // Every dropped detection overlaps a kept one with a score at least its own.
+        for d in &all {
+            if kept.iter().any(|k| k["query"] == d["query"]) {
+                continue;
+            }
+            let score = d["score"].as_f64().unwrap();
+            assert!(
+                kept.iter()
+                    .any(|k| iou(&boxes(k), &boxes(d)) > bound
+                        && k["score"].as_f64().unwrap() >= score),
+                "{bound}: {d} dropped without a better overlapping detection"
+            );
+        }
+    }
 }
 
 #[test]
@@ -342,6 +410,19 @@ fn bad_inputs_end_in_one_line_naming_the_file() {
                 "cuda:x",
             ],
             "cuda:x",
+        ),
+        (
+            vec![
+                "predict",
+                "--weights",
+                weights,
+                image,
+                "--out",
+                out_str,
+                "--duplicate-iou",
+                "0",
+            ],
+            "--duplicate-iou 0",
         ),
         (
             vec![

@@ -7,12 +7,14 @@
 //! (x0, y0, x1, y1) and COCO (x, y, w, h) pixels (not clipped, as DETR); rotation normalised to a unit
 //! vector (as `F.normalize`, eps 1e-12: a zero vector stays zero); visibility as predicted. What DETR
 //! does not do: a score threshold, and the detections sorted by predicted visibility, highest first
-//! (the order a robot should pick in; by score when the model has no visibility head).
+//! (the order a robot should pick in; by score when the model has no visibility head), and, when
+//! asked, duplicates suppressed: a detection whose box overlaps a higher-scored one's by more than
+//! `duplicate_iou` is dropped, whatever the two classes (one physical object, two queries).
 
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::box_ops::cxcywh_to_xyxy;
+use crate::box_ops::{cxcywh_to_xyxy, iou_xyxy};
 use crate::detr::DetrPoseOutput;
 
 /// Smallest norm the rotation vector is divided by (`F.normalize`'s eps).
@@ -23,16 +25,27 @@ const NORMALIZE_EPS: f32 = 1e-12;
 pub struct PostProcessConfig {
     /// Detections with a score at or below this are dropped; 0.7 as DETR's demo notebook.
     pub score_threshold: f32,
+    /// Drop a detection whose box IoU with a higher-scored kept one is above this (any classes);
+    /// `None` keeps every detection, as DETR, whose set loss is meant to make this needless.
+    #[serde(default)]
+    pub duplicate_iou: Option<f32>,
 }
 
 impl Default for PostProcessConfig {
-    /// Score threshold 0.7.
+    /// Score threshold 0.7, no duplicate suppression.
     fn default() -> Self {
         Self {
             score_threshold: 0.7,
+            duplicate_iou: None,
         }
     }
 }
+
+/// The duplicate IoU `predict` and `pose3d` use by default. Real objects rarely overlap this much: in
+/// the `lite` validation set (200 bins, 4508 objects) 0.7 % of the ground-truth boxes overlap another
+/// by more than 0.7, while 26 % of the shipped model's detections above score 0.7 overlap a
+/// higher-scored one by more than 0.6, and 47 of the 200 pick lists had a duplicate in their top 3.
+pub const PICK_DUPLICATE_IOU: f32 = 0.7;
 
 /// One image's raw predictions as plain arrays (row-major), the input of [`postprocess`].
 #[derive(Debug, Clone, PartialEq)]
@@ -190,8 +203,27 @@ pub fn postprocess(
             query,
         });
     }
+    if let Some(iou_max) = config.duplicate_iou {
+        detections = suppress_duplicates(detections, iou_max);
+    }
     sort_by_pick_order(&mut detections);
     detections
+}
+
+/// Greedy suppression, highest score first (ties by query): keeps a detection unless its pixel box's
+/// IoU with an already kept one is above `iou_max`. Returns the kept ones in score order.
+pub fn suppress_duplicates(mut detections: Vec<Detection>, iou_max: f32) -> Vec<Detection> {
+    detections.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.query.cmp(&b.query)));
+    let mut kept: Vec<Detection> = Vec::with_capacity(detections.len());
+    for detection in detections {
+        let duplicate = kept
+            .iter()
+            .any(|k| iou_xyxy(k.bbox_xyxy_px, detection.bbox_xyxy_px) > iou_max);
+        if !duplicate {
+            kept.push(detection);
+        }
+    }
+    kept
 }
 
 /// Sorts detections in pick order: visibility highest first (missing visibility sorts last), then
@@ -303,9 +335,40 @@ mod tests {
     }
 
     #[test]
+    fn duplicates_go_to_the_higher_score_whatever_their_class() {
+        let mut raw = raw();
+        // Query 1 becomes a can on query 0's bottle, shifted by 0.02 (IoU 0.82), scoring lower
+        // (~0.78 against ~0.97) but more visible, so without suppression it would be picked first.
+        raw.logits[5..10].copy_from_slice(&[0.0, 0.0, 3.0, 0.0, 1.0]);
+        raw.boxes[4..8].copy_from_slice(&[0.52, 0.5, 0.2, 0.4]);
+        let queries = |iou: Option<f32>| {
+            let config = PostProcessConfig {
+                duplicate_iou: iou,
+                ..PostProcessConfig::default()
+            };
+            postprocess(&raw, [100, 200], &config)
+                .iter()
+                .map(|d| d.query)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(queries(None), vec![1, 2, 0]);
+        assert_eq!(queries(Some(0.7)), vec![2, 0]);
+        // At a bound above their overlap both stay; query 2's box overlaps neither.
+        assert_eq!(queries(Some(0.9)), vec![1, 2, 0]);
+        let kept = suppress_duplicates(
+            postprocess(&raw, [100, 200], &PostProcessConfig::default()),
+            0.7,
+        );
+        assert_eq!(kept.iter().map(|d| d.query).collect::<Vec<_>>(), vec![0, 2]);
+    }
+
+    #[test]
     fn threshold_drops_low_scores() {
         let threshold = |t: f32| {
-            let config = PostProcessConfig { score_threshold: t };
+            let config = PostProcessConfig {
+                score_threshold: t,
+                ..PostProcessConfig::default()
+            };
             postprocess(&raw(), [100, 200], &config)
                 .iter()
                 .map(|d| d.query)
@@ -352,6 +415,7 @@ mod tests {
         assert_eq!(raws[1].visibility, Some(vec![0.3, 0.4]));
         let config = PostProcessConfig {
             score_threshold: 0.5,
+            ..PostProcessConfig::default()
         };
         let all = postprocess_output(&output, &[[10, 10], [20, 20]], &config);
         // Image 0: query 0 (class 1, p = e^3 / (e^3 + 2)); query 1 is no object.

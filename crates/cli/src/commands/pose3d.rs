@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use detr_pose_dataset::image::load_rgb;
-use detr_pose_model::postprocess::PostProcessConfig;
+use detr_pose_model::postprocess::{PICK_DUPLICATE_IOU, PostProcessConfig};
 
 use crate::commands::forward::{load_for_inference, resize_of};
 use crate::commands::predict::detect;
@@ -100,6 +100,10 @@ pub struct Args {
     /// Detections under this score are ignored (with --weights).
     #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
     pub threshold: f32,
+    /// With --weights: drop a detection whose box overlaps a higher-scored one's by more than this
+    /// IoU (as `predict`); 1 keeps every detection.
+    #[arg(long, value_name = "IOU", default_value_t = PICK_DUPLICATE_IOU)]
+    pub duplicate_iou: f32,
     /// Compute device for --weights.
     #[command(flatten)]
     pub device: DeviceArg,
@@ -185,6 +189,7 @@ fn model_detections(weights: &Weights, args: &Args) -> anyhow::Result<Vec<Detect
     let rgb = load_rgb(&args.image)?;
     let postprocess = PostProcessConfig {
         score_threshold: args.threshold,
+        duplicate_iou: crate::commands::predict::duplicate_iou(args.duplicate_iou)?,
     };
     let found = detect(
         &model,

@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use burn::prelude::*;
 use detr_pose_dataset::image::{RgbImage, load_rgb, normalize_imagenet, resize_keep_aspect};
-use detr_pose_model::postprocess::{Detection, PostProcessConfig, RawPredictions, postprocess};
+use detr_pose_model::postprocess::{
+    Detection, PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess,
+};
 use serde::Serialize;
 
 use crate::commands::forward::{load_for_inference, resize_of, write_atomic};
@@ -32,11 +34,25 @@ pub struct Args {
     /// Keep detections whose class probability is above this, in [0, 1].
     #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
     pub threshold: f32,
+    /// Drop a detection whose box overlaps a higher-scored one's by more than this IoU, whatever
+    /// their classes (the model still yields duplicates; real objects in a bin rarely overlap this
+    /// much); 1 keeps every detection.
+    #[arg(long, value_name = "IOU", default_value_t = PICK_DUPLICATE_IOU)]
+    pub duplicate_iou: f32,
     /// Also print all results as one JSON array on stdout.
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
     pub device: DeviceArg,
+}
+
+/// `--duplicate-iou` as [`PostProcessConfig::duplicate_iou`]: 1 (no IoU is above it) turns it off;
+/// outside (0, 1] it is an error.
+pub fn duplicate_iou(iou: f32) -> anyhow::Result<Option<f32>> {
+    if !(iou > 0.0 && iou <= 1.0) {
+        bail!("--duplicate-iou {iou}: must be in (0, 1] (1 keeps every detection)");
+    }
+    Ok((iou < 1.0).then_some(iou))
 }
 
 /// Category names by id (this project's data: bottle 1, can 2, box 3).
@@ -73,6 +89,7 @@ fn validate(args: &Args) -> anyhow::Result<(Weights, Vec<String>)> {
     if !(0.0..=1.0).contains(&args.threshold) {
         bail!("--threshold {}: must be in [0, 1]", args.threshold);
     }
+    duplicate_iou(args.duplicate_iou)?;
     // A missing checkpoint fails when it loads (after the device check), before any output.
     let weights = Weights::or_shipped(args.weights.as_deref());
     let mut stems = Vec::new();
@@ -110,6 +127,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let resize = resize_of(&config);
     let postprocess_config = PostProcessConfig {
         score_threshold: args.threshold,
+        duplicate_iou: duplicate_iou(args.duplicate_iou)?,
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     let mut all = Vec::new();
