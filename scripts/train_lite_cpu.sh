@@ -17,14 +17,16 @@
 #      c. EPOCHS_ROI (4) epochs from (b)'s last checkpoint with matcher s1 and the rotation head on
 #         the object's pixels (lite's default, 7x7 samples of the stride-8 map in each box; fresh
 #         here, every other weight from (b)), the lr 10x lower in the last. (b)'s MLP head never
-#         learnt directions (its loss stayed at the value of predicting none).
+#         learnt directions (its loss stayed at the value of predicting none);
+#      d. EPOCHS_ROI2 (4) more epochs from (c)'s last checkpoint, the same schedule again (the lr back
+#         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly;
-#   4. score (c)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
+#   4. score (d)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
 #      on the same images.
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, BATCH (the figures in
-# models/lite/README.md are for the defaults).
+# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, BATCH
+# (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -33,6 +35,7 @@ val_images="${VAL_IMAGES:-200}"
 epochs_s5="${EPOCHS_S5:-2}"
 epochs_s1="${EPOCHS_S1:-2}"
 epochs_roi="${EPOCHS_ROI:-4}"
+epochs_roi2="${EPOCHS_ROI2:-4}"
 batch="${BATCH:-4}"
 threads="${THREADS:-2}"
 
@@ -57,24 +60,28 @@ train_part() {
     shift
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
-        --batch-size "$batch" --lr 2e-4 --lr-backbone 2e-5 --workers 2 "$@"
+        --batch-size "$batch" --lr 2e-4 --workers 2 "$@"
 }
 
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
 train_part model --backbone-weights "$weights" -- \
-    --epochs "$epochs_s5" --lr-drop 100 --matcher s5 --seed 42 --rotation-roi-grid 0
+    --epochs "$epochs_s5" --lr-drop 100 --matcher s5 --seed 42 --lr-backbone 2e-5 --rotation-roi-grid 0
 
 stamp "training lite: $epochs_s1 more epochs with matcher s1"
 train_part model-s1 --init "$run/model/last.safetensors" -- \
-    --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --rotation-roi-grid 0
+    --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --lr-backbone 2e-5 --rotation-roi-grid 0
 
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
 train_part model-roi --init "$run/model-s1/last.safetensors" -- \
-    --epochs "$epochs_roi" --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44
+    --epochs "$epochs_roi" --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44 --lr-backbone 2e-5
+
+stamp "training lite: $epochs_roi2 more epochs, the schedule of the last part again"
+train_part model-roi2 --init "$run/model-roi/last.safetensors" -- \
+    --epochs "$epochs_roi2" --lr-drop $(( epochs_roi2 > 1 ? epochs_roi2 - 1 : 1 )) --matcher s1 --seed 45
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model-roi/last.safetensors" --data "$run/val" --out "$run/report-lite" \
+"$bin" eval --weights "$run/model-roi2/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
 stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"

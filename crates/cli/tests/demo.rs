@@ -115,20 +115,20 @@ fn demo_writes_every_file_it_promises() {
 }
 
 /// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
-/// 22.0 deg (validation set: 18.4; the previous checkpoint, whose rotation head read only the
-/// decoder output, 34.4).
-const SHIPPED_ANGLE_BOUND_DEG: f64 = 30.0;
-/// Mean centre error over the Hungarian pairs: measured 28.4 px (validation set: 27.1; the previous
-/// checkpoint 21.1).
-const SHIPPED_CENTRE_BOUND_PX: f64 = 38.0;
-/// COCO AP the shipped model must stay above: measured 0.127 (validation set: 0.132; the previous
-/// checkpoint 0.06).
-const SHIPPED_AP_MIN: f64 = 0.06;
-/// Objects of the demo's 108 found at IoU 0.5: measured 61.
-const SHIPPED_FOUND_MIN: u64 = 40;
-/// Their mean angle error: measured 41.4 deg (validation set: 31.1; the previous checkpoint 66.5,
-/// random directions).
-const SHIPPED_FOUND_ANGLE_BOUND_DEG: f64 = 50.0;
+/// 21.6 deg (validation set: 16.6; the previous checkpoint 22.0, and 34.4 for the one whose rotation
+/// head read only the decoder output).
+const SHIPPED_ANGLE_BOUND_DEG: f64 = 28.0;
+/// Mean centre error over the Hungarian pairs: measured 25.9 px (validation set: 27.0; the previous
+/// checkpoint 28.4).
+const SHIPPED_CENTRE_BOUND_PX: f64 = 34.0;
+/// COCO AP the shipped model must stay above: measured 0.161 (validation set: 0.165; the previous
+/// checkpoint 0.127).
+const SHIPPED_AP_MIN: f64 = 0.10;
+/// Objects of the demo's 108 found at IoU 0.5: measured 65 (the previous checkpoint 61).
+const SHIPPED_FOUND_MIN: u64 = 50;
+/// Their mean angle error: measured 29.6 deg (validation set: 27.2; the previous checkpoint 41.4, and
+/// 66.5, random directions, for the one before).
+const SHIPPED_FOUND_ANGLE_BOUND_DEG: f64 = 40.0;
 
 #[test]
 fn demo_with_a_checkpoint_runs_the_model_stages() {
