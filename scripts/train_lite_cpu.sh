@@ -77,7 +77,7 @@ train_part model-roi --init "$run/model-s1/last.safetensors" -- \
 
 stamp "training lite: $epochs_roi2 more epochs, the schedule of the last part again"
 train_part model-roi2 --init "$run/model-roi/last.safetensors" -- \
-    --epochs "$epochs_roi2" --lr-drop $(( epochs_roi2 > 1 ? epochs_roi2 - 1 : 1 )) --matcher s1 --seed 45
+    --epochs "$epochs_roi2" --lr-drop $(( epochs_roi2 > 1 ? epochs_roi2 - 1 : 1 )) --matcher s1 --seed 45 --lr-backbone 2e-5
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
