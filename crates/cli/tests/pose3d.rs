@@ -290,6 +290,21 @@ fn bad_input_ends_in_one_line_naming_the_file() {
     let line = stderr_line(&run("colour-depth.png", "broken.json"));
     assert!(line.contains("broken.json"), "{line}");
     let line = stderr_line(&detr_pose(
+        &[
+            "pose3d",
+            "--image",
+            "rgb.png",
+            "--depth",
+            "colour-depth.png",
+            "--camera",
+            "camera.json",
+            "--duplicate-iou",
+            "1.5",
+        ],
+        path,
+    ));
+    assert!(line.contains("--duplicate-iou 1.5"), "{line}");
+    let line = stderr_line(&detr_pose(
         &["pose3d-eval", "--data", "nowhere", "--out", "report"],
         path,
     ));

@@ -300,6 +300,7 @@ fn predict_result_detections(
 /// Runs `detr-pose pose3d`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_of(&args.fit)?;
+    crate::commands::predict::duplicate_iou(args.duplicate_iou)?;
     let camera = Camera::load_json(&args.camera)?;
     let (width, height) = image::image_dimensions(&args.image)
         .with_context(|| format!("{}: cannot read image", args.image.display()))?;
