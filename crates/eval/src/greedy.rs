@@ -335,21 +335,7 @@ pub fn localised(
             Some((object.category_id, angle))
         })
         .collect();
-    let mut angle_error_deg: BTreeMap<String, Option<f64>> = dataset
-        .categories()
-        .iter()
-        .map(|c| {
-            let errors = claimed
-                .iter()
-                .filter(|(id, _)| *id == c.id)
-                .filter_map(|(_, a)| *a);
-            (c.name.clone(), mean(errors))
-        })
-        .collect();
-    angle_error_deg.insert(
-        "all".to_string(),
-        mean(claimed.iter().filter_map(|(_, a)| *a)),
-    );
+    // The defined angle errors of the claimed objects of one category, or of all with `None`.
     let defined_of = |id: Option<u64>| -> Vec<f64> {
         claimed
             .iter()
@@ -357,6 +343,7 @@ pub fn localised(
             .filter_map(|(_, a)| *a)
             .collect()
     };
+    let mut angle_error_deg = BTreeMap::new();
     let mut median_angle_error_deg = BTreeMap::new();
     let mut reversed = BTreeMap::new();
     let mut axis_error_deg = BTreeMap::new();
@@ -372,9 +359,12 @@ pub fn localised(
             let axis = errors.iter().map(|&e| e.min(180.0 - e));
             axis_error_deg.insert(c.name.clone(), mean(axis));
         }
+        angle_error_deg.insert(c.name.clone(), mean(errors.iter().copied()));
         median_angle_error_deg.insert(c.name.clone(), median(errors));
     }
-    median_angle_error_deg.insert("all".to_string(), median(defined_of(None)));
+    let all = defined_of(None);
+    angle_error_deg.insert("all".to_string(), mean(all.iter().copied()));
+    median_angle_error_deg.insert("all".to_string(), median(all));
     let objects = dataset.file.annotations.len();
     Localised {
         n_matched: claimed.len(),
