@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use burn::prelude::*;
+use detr_pose_model::box_ops::iou_xyxy;
 use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
 
@@ -245,14 +246,6 @@ fn predict_writes_sorted_json_and_an_overlay() {
     );
 }
 
-/// IoU of two `[x0, y0, x1, y1]` boxes.
-fn iou(a: &[f64], b: &[f64]) -> f64 {
-    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
-    w * h / (area(a) + area(b) - w * h)
-}
-
 #[test]
 fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
     let dir = tempfile::tempdir().unwrap();
@@ -274,11 +267,11 @@ fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
         let printed: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
         printed[0]["detections"].as_array().unwrap().clone()
     };
-    let boxes = |d: &serde_json::Value| -> Vec<f64> {
+    let boxes = |d: &serde_json::Value| -> [f32; 4] {
         serde_json::from_value(d["bbox_xyxy_px"].clone()).unwrap()
     };
     let all = run(Some("1"));
-    for (bound, flag) in [(0.7, None), (0.3, Some("0.3"))] {
+    for (bound, flag) in [(0.7f32, None), (0.3, Some("0.3"))] {
         let kept = run(flag);
         // The random model's 20 queries overlap: the bound must have something to drop.
         assert!(
@@ -290,7 +283,7 @@ fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
         for (i, a) in kept.iter().enumerate() {
             for b in &kept[i + 1..] {
                 assert!(
-                    iou(&boxes(a), &boxes(b)) <= bound + 1e-6,
+                    iou_xyxy(boxes(a), boxes(b)) <= bound + 1e-6,
                     "{bound}: {a} ~ {b}"
                 );
             }
@@ -302,9 +295,8 @@ fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
             }
             let score = d["score"].as_f64().unwrap();
             assert!(
-                kept.iter()
-                    .any(|k| iou(&boxes(k), &boxes(d)) > bound
-                        && k["score"].as_f64().unwrap() >= score),
+                kept.iter().any(|k| iou_xyxy(boxes(k), boxes(d)) > bound
+                    && k["score"].as_f64().unwrap() >= score),
                 "{bound}: {d} dropped without a better overlapping detection"
             );
         }

@@ -178,7 +178,11 @@ pub fn poses_with_timing(
 }
 
 /// Runs the checkpoint on `--image` and turns its detections (with a rotation) into stage-2 inputs.
-fn model_detections(weights: &Weights, args: &Args) -> anyhow::Result<Vec<Detection>> {
+fn model_detections(
+    weights: &Weights,
+    args: &Args,
+    postprocess: &PostProcessConfig,
+) -> anyhow::Result<Vec<Detection>> {
     let (device, _) = args.device.resolve()?;
     let (model, model_config) = load_for_inference(weights, &device)?;
     anyhow::ensure!(
@@ -187,15 +191,11 @@ fn model_detections(weights: &Weights, args: &Args) -> anyhow::Result<Vec<Detect
         weights.display_name()
     );
     let rgb = load_rgb(&args.image)?;
-    let postprocess = PostProcessConfig {
-        score_threshold: args.threshold,
-        duplicate_iou: crate::commands::predict::duplicate_iou(args.duplicate_iou)?,
-    };
     let found = detect(
         &model,
         &rgb,
         &resize_of(&model_config),
-        &postprocess,
+        postprocess,
         &device,
     )?;
     Ok(found
@@ -300,7 +300,11 @@ fn predict_result_detections(
 /// Runs `detr-pose pose3d`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_of(&args.fit)?;
-    crate::commands::predict::duplicate_iou(args.duplicate_iou)?;
+    // Checked before any work, used with --weights.
+    let postprocess = PostProcessConfig {
+        score_threshold: args.threshold,
+        duplicate_iou: crate::commands::predict::duplicate_iou(args.duplicate_iou)?,
+    };
     let camera = Camera::load_json(&args.camera)?;
     let (width, height) = image::image_dimensions(&args.image)
         .with_context(|| format!("{}: cannot read image", args.image.display()))?;
@@ -317,7 +321,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     depth.check_size(camera.width, camera.height, &args.depth)?;
     let detections = match &args.detections {
         Some(path) => read_detections(path, args.image_id)?,
-        None => model_detections(&Weights::or_shipped(args.weights.as_deref()), &args)?,
+        None => model_detections(
+            &Weights::or_shipped(args.weights.as_deref()),
+            &args,
+            &postprocess,
+        )?,
     };
     let objects = poses_with_timing(&detections, &depth, &camera, &config);
     if args.json {

@@ -84,12 +84,16 @@ struct ImageResult<'a> {
     detections: Vec<NamedDetection<'a>>,
 }
 
-/// Checks the flags before any work: threshold range, weights given, inputs exist with distinct stems.
-fn validate(args: &Args) -> anyhow::Result<(Weights, Vec<String>)> {
+/// Checks the flags before any work: threshold and duplicate IoU ranges, weights given, inputs exist
+/// with distinct stems. Returns the weights, the stems and the post-processing settings.
+fn validate(args: &Args) -> anyhow::Result<(Weights, Vec<String>, PostProcessConfig)> {
     if !(0.0..=1.0).contains(&args.threshold) {
         bail!("--threshold {}: must be in [0, 1]", args.threshold);
     }
-    duplicate_iou(args.duplicate_iou)?;
+    let postprocess_config = PostProcessConfig {
+        score_threshold: args.threshold,
+        duplicate_iou: duplicate_iou(args.duplicate_iou)?,
+    };
     // A missing checkpoint fails when it loads (after the device check), before any output.
     let weights = Weights::or_shipped(args.weights.as_deref());
     let mut stems = Vec::new();
@@ -110,12 +114,12 @@ fn validate(args: &Args) -> anyhow::Result<(Weights, Vec<String>)> {
         }
         stems.push(stem);
     }
-    Ok((weights, stems))
+    Ok((weights, stems, postprocess_config))
 }
 
 /// Runs `detr-pose predict`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (weights, stems) = validate(&args)?;
+    let (weights, stems, postprocess_config) = validate(&args)?;
     let (device, _) = args.device.resolve()?;
     // Decode every image first: a corrupt one fails before the model loads and before any output.
     let images = args
@@ -125,10 +129,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let (model, config) = load_for_inference(&weights, &device)?;
     let resize = resize_of(&config);
-    let postprocess_config = PostProcessConfig {
-        score_threshold: args.threshold,
-        duplicate_iou: duplicate_iou(args.duplicate_iou)?,
-    };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     let mut all = Vec::new();
     for ((path, rgb), stem) in args.images.iter().zip(&images).zip(&stems) {
