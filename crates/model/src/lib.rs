@@ -10,6 +10,7 @@ pub mod config;
 pub mod criterion;
 pub mod detr;
 pub mod device;
+pub mod dropout;
 pub mod efficientnet;
 pub mod error;
 pub mod heads;

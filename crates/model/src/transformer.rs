@@ -5,12 +5,16 @@
 //! from zeros; the decoder returns every layer's output through the shared final LayerNorm (the
 //! auxiliary-loss outputs). There is no encoder final norm (post-norm). Dropout (DETR 0.1) on attention
 //! weights, after each residual branch and inside the feed-forward acts only on an autodiff device
-//! (burn's `Dropout`), so inference pays nothing for it. Tensors are batch-first `[batch, tokens, d]`.
+//! ([`crate::dropout`]), so inference pays nothing for it. Attention is burn's `MultiHeadAttention`
+//! layer run by [`attend`], so that its weights' dropout draws its masks the same way.
+//! Tensors are batch-first `[batch, tokens, d]`.
 
-use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{quiet_softmax, relu, softmax};
+
+use crate::dropout::dropout;
 
 /// Sizes of the transformer.
 #[derive(Clone, Debug, PartialEq)]
@@ -45,8 +49,52 @@ fn layer_norm(d_model: usize, device: &Device) -> LayerNorm {
 }
 
 /// Feed-forward branch: linear2(dropout(relu(linear1(x)))).
-fn feed_forward(linear1: &Linear, dropout: &Dropout, linear2: &Linear, x: Tensor<3>) -> Tensor<3> {
-    linear2.forward(dropout.forward(relu(linear1.forward(x))))
+fn feed_forward(linear1: &Linear, layer: &Dropout, linear2: &Linear, x: Tensor<3>) -> Tensor<3> {
+    linear2.forward(dropout(layer, relu(linear1.forward(x))))
+}
+
+/// Multi-head scaled dot-product attention with `mha`'s projections: per head
+/// softmax(q k^T / sqrt(d_k)) v, padded keys set to `min_float` before the softmax, the weights'
+/// dropout from [`dropout`]. The same operations, in the same order, as burn's
+/// `MultiHeadAttention::forward`, which draws its dropout masks only from the device.
+///
+/// # Shapes
+/// - `query`: `[batch, queries, d_model]`; `key`, `value`: `[batch, keys, d_model]`.
+/// - `padding`: `[batch, keys]`, true = padding.
+/// - returns `[batch, queries, d_model]`.
+pub fn attend(
+    mha: &MultiHeadAttention,
+    query: Tensor<3>,
+    key: Tensor<3>,
+    value: Tensor<3>,
+    padding: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [batch, queries, d_model] = query.dims();
+    let [_, keys, _] = key.dims();
+    // [batch, len, d_model] -> [batch, heads, len, d_k]
+    let split_heads = |x: Tensor<3>, projection: &Linear, len: usize| -> Tensor<4> {
+        projection
+            .forward(x)
+            .reshape([batch, len, mha.n_heads, mha.d_k])
+            .swap_dims(1, 2)
+    };
+    let q = split_heads(query, &mha.query, queries);
+    let k = split_heads(key, &mha.key, keys);
+    let v = split_heads(value, &mha.value, keys);
+    let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
+    if let Some(padding) = padding {
+        scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
+    }
+    let weights = if mha.quiet_softmax {
+        quiet_softmax(scores, 3)
+    } else {
+        softmax(scores, 3)
+    };
+    let context = dropout(&mha.dropout, weights)
+        .matmul(v)
+        .swap_dims(1, 2)
+        .reshape([batch, queries, d_model]);
+    mha.output.forward(context)
 }
 
 /// One encoder layer (DETR's `TransformerEncoderLayer.forward_post`).
@@ -82,11 +130,10 @@ impl EncoderLayer {
     /// - returns `[batch, tokens, d_model]`.
     pub fn forward(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
         let q = src.clone() + pos;
-        let input = MhaInput::new(q.clone(), q, src.clone()).mask_pad(padding);
-        let attended = self.self_attn.forward(input).context;
-        let src = self.norm1.forward(src + self.dropout.forward(attended));
+        let attended = attend(&self.self_attn, q.clone(), q, src.clone(), Some(padding));
+        let src = self.norm1.forward(src + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, src.clone());
-        self.norm2.forward(src + self.dropout.forward(branch))
+        self.norm2.forward(src + dropout(&self.dropout, branch))
     }
 }
 
@@ -137,17 +184,18 @@ impl DecoderLayer {
         padding: Tensor<2, Bool>,
     ) -> Tensor<3> {
         let q = tgt.clone() + query_pos.clone();
-        let attended = self
-            .self_attn
-            .forward(MhaInput::new(q.clone(), q, tgt.clone()))
-            .context;
-        let tgt = self.norm1.forward(tgt + self.dropout.forward(attended));
-        let cross =
-            MhaInput::new(tgt.clone() + query_pos, memory.clone() + pos, memory).mask_pad(padding);
-        let attended = self.multihead_attn.forward(cross).context;
-        let tgt = self.norm2.forward(tgt + self.dropout.forward(attended));
+        let attended = attend(&self.self_attn, q.clone(), q, tgt.clone(), None);
+        let tgt = self.norm1.forward(tgt + dropout(&self.dropout, attended));
+        let attended = attend(
+            &self.multihead_attn,
+            tgt.clone() + query_pos,
+            memory.clone() + pos,
+            memory,
+            Some(padding),
+        );
+        let tgt = self.norm2.forward(tgt + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, tgt.clone());
-        self.norm3.forward(tgt + self.dropout.forward(branch))
+        self.norm3.forward(tgt + dropout(&self.dropout, branch))
     }
 }
 

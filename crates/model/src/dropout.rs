@@ -1,0 +1,119 @@
+//! Dropout masks that stay the same whichever thread draws them first (data-parallel training).
+//!
+//! burn's `Dropout` draws its Bernoulli masks from the device's one generator. Two shards of a batch
+//! trained on two threads would share that generator in an order that depends on scheduling, so the
+//! masks, and the whole run, would change from run to run. Inside [`with_mask_seed`] the masks come
+//! instead from a generator owned by the calling thread (ChaCha8 from that seed), so a shard's masks
+//! depend on its seed alone. Outside it they come from the device, drawn exactly as
+//! `Dropout::forward` draws them (a single-threaded run is unchanged, draw for draw; tested in
+//! `tests/device_rng.rs`, a process of its own, as the device generator is global).
+
+use std::cell::RefCell;
+
+use burn::nn::Dropout;
+use burn::prelude::*;
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+thread_local! {
+    /// The calling thread's mask generator, set by [`with_mask_seed`].
+    static MASKS: RefCell<Option<ChaCha8Rng>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's dropout masks drawn from a ChaCha8 generator seeded with `seed`; the
+/// previous generator (usually none) is back afterwards, also when `f` panics.
+pub fn with_mask_seed<R>(seed: u64, f: impl FnOnce() -> R) -> R {
+    struct Restore(Option<ChaCha8Rng>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            let previous = self.0.take();
+            MASKS.with(|m| *m.borrow_mut() = previous);
+        }
+    }
+    let previous = MASKS.with(|m| m.replace(Some(ChaCha8Rng::seed_from_u64(seed))));
+    let _restore = Restore(previous);
+    f()
+}
+
+/// `layer` applied to `input`: identity off the autodiff device, for a frozen layer and at
+/// probability 0; otherwise `input * mask / (1 - p)` with mask ~ Bernoulli(1 - p), the mask from
+/// [`with_mask_seed`]'s generator when one is set, else from the device (burn's `Dropout::forward`).
+pub fn dropout<const D: usize>(layer: &Dropout, input: Tensor<D>) -> Tensor<D> {
+    if !layer.training.is_enabled() || !input.device().is_autodiff() || layer.prob == 0.0 {
+        return input;
+    }
+    let shape = input.shape();
+    let keep = 1.0 - layer.prob;
+    let Some(mask) = MASKS.with(|m| {
+        m.borrow_mut()
+            .as_mut()
+            .map(|rng| bernoulli(rng, shape.num_elements(), keep))
+    }) else {
+        return layer.forward(input);
+    };
+    let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &input.device());
+    input * mask * (1.0 / keep)
+}
+
+/// `count` draws of Bernoulli(`keep`) as 0.0 / 1.0, from 32-bit uniforms (`u < keep * 2^32`).
+fn bernoulli(rng: &mut ChaCha8Rng, count: usize, keep: f64) -> Vec<f32> {
+    let threshold = (keep * 4_294_967_296.0).min(u32::MAX as f64) as u32;
+    (0..count)
+        .map(|_| f32::from(u8::from(rng.next_u32() < threshold)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::DropoutConfig;
+
+    fn ones(device: &Device) -> Tensor<2> {
+        Tensor::<2>::ones([64, 128], device)
+    }
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn a_seeded_mask_depends_on_the_seed_alone_and_keeps_one_minus_p() {
+        let device = Device::flex().autodiff();
+        let layer = DropoutConfig::new(0.25).init();
+        let a = with_mask_seed(7, || values(dropout(&layer, ones(&device))));
+        // Another thread, and the device generator reseeded in between: the same mask.
+        device.seed(123);
+        let b = std::thread::spawn({
+            let device = device.clone();
+            let layer = layer.clone();
+            move || with_mask_seed(7, || values(dropout(&layer, ones(&device))))
+        })
+        .join()
+        .unwrap();
+        assert_eq!(a, b);
+        let c = with_mask_seed(8, || values(dropout(&layer, ones(&device))));
+        assert_ne!(a, c);
+        // Kept values are scaled by 1 / (1 - p); about 3/4 are kept.
+        let kept = a.iter().filter(|&&v| v != 0.0).count() as f64 / a.len() as f64;
+        assert!((kept - 0.75).abs() < 0.02, "kept share {kept}");
+        assert!(a.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.75).abs() < 1e-6));
+    }
+
+    #[test]
+    fn identity_off_the_autodiff_device_and_when_frozen() {
+        let layer = DropoutConfig::new(0.5).init();
+        let plain = Device::flex();
+        assert!(
+            with_mask_seed(3, || values(dropout(&layer, ones(&plain))))
+                .iter()
+                .all(|&v| v == 1.0)
+        );
+        let frozen = layer.freeze();
+        let device = Device::flex().autodiff();
+        assert!(
+            with_mask_seed(3, || values(dropout(&frozen, ones(&device))))
+                .iter()
+                .all(|&v| v == 1.0)
+        );
+    }
+}
