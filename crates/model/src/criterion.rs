@@ -242,6 +242,17 @@ pub struct LossValues {
 }
 
 impl LossValues {
+    /// Term by term sum (the parts of a batch from [`Criterion::forward_part`] add up to the whole).
+    pub fn add(&self, other: &LossValues) -> LossValues {
+        LossValues {
+            ce: self.ce + other.ce,
+            bbox: self.bbox + other.bbox,
+            giou: self.giou + other.giou,
+            rotation: self.rotation + other.rotation,
+            visibility: self.visibility + other.visibility,
+        }
+    }
+
     /// The terms with their names (`ce`, `bbox`, `giou`, `rotation`, `visibility`), for logs.
     pub fn terms(&self) -> [(&'static str, f32); 5] {
         [
@@ -442,18 +453,48 @@ impl Criterion {
         output: &DetrPoseOutput,
         targets: &[ImageTargets],
     ) -> Result<CriterionOutput, CriterionError> {
-        let aux: Vec<LayerPredictions> = if self.config.aux {
-            // Query selection's kept encoder proposals are matched and scored like one more layer.
-            output
-                .aux
-                .iter()
-                .chain(output.encoder.as_ref())
-                .map(LayerPredictions::from)
-                .collect()
-        } else {
-            Vec::new()
-        };
+        let aux = self.aux_layers(output);
         self.forward_layers(LayerPredictions::from(output), &aux, targets)
+    }
+
+    /// The layers scored besides the final one: every earlier decoder layer, then query selection's
+    /// kept encoder proposals (matched and scored like one more layer); none with `aux` off.
+    fn aux_layers<'a>(&self, output: &'a DetrPoseOutput) -> Vec<LayerPredictions<'a>> {
+        if !self.config.aux {
+            return Vec::new();
+        }
+        output
+            .aux
+            .iter()
+            .chain(output.encoder.as_ref())
+            .map(LayerPredictions::from)
+            .collect()
+    }
+
+    /// [`Criterion::forward`] for one part of a batch (a shard of data-parallel training):
+    /// `whole_batch` holds the target count of every image of the whole batch, this part's included.
+    /// The divisors are the whole batch's (N for the box, rotation and visibility sums, as DETR's
+    /// all-reduced `num_boxes`; the total class weight for CE), so the parts' `total`s, their terms
+    /// and their gradients add up to those of the whole batch in one call.
+    pub fn forward_part(
+        &self,
+        output: &DetrPoseOutput,
+        targets: &[ImageTargets],
+        whole_batch: &[usize],
+    ) -> Result<CriterionOutput, CriterionError> {
+        if whole_batch.len() < targets.len() {
+            return Err(CriterionError::BatchSize {
+                predictions: whole_batch.len(),
+                targets: targets.len(),
+            });
+        }
+        let aux = self.aux_layers(output);
+        self.forward_with(
+            LayerPredictions::from(output),
+            &aux,
+            targets,
+            Some(whole_batch),
+        )
     }
 
     /// [`Criterion::forward`] on borrowed layers: `final_layer` and `aux` (first to
@@ -463,6 +504,18 @@ impl Criterion {
         final_layer: LayerPredictions<'_>,
         aux: &[LayerPredictions<'_>],
         targets: &[ImageTargets],
+    ) -> Result<CriterionOutput, CriterionError> {
+        self.forward_with(final_layer, aux, targets, None)
+    }
+
+    /// The losses with the divisors of `whole_batch` (target counts per image) when given, else of
+    /// `targets`.
+    fn forward_with(
+        &self,
+        final_layer: LayerPredictions<'_>,
+        aux: &[LayerPredictions<'_>],
+        targets: &[ImageTargets],
+        whole_batch: Option<&[usize]>,
     ) -> Result<CriterionOutput, CriterionError> {
         let [batch, _, _] = final_layer.logits.dims();
         if batch != targets.len() {
@@ -475,15 +528,24 @@ impl Criterion {
             t.check(image, self.config.num_classes)?;
         }
         // DETR: num_boxes = targets in the batch, clamped >= 1, shared by every layer.
-        let num_boxes = (targets.iter().map(ImageTargets::len).sum::<usize>() as f32).max(1.0);
+        // A part of a batch divides by the whole batch's sums; a whole batch by its own (the CE
+        // weight summed over its queries, as PyTorch does).
+        let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        let num_boxes = (whole_batch.unwrap_or(&counts).iter().sum::<usize>() as f32).max(1.0);
+        let divisors = |layer: &LayerPredictions<'_>| Divisors {
+            num_boxes,
+            class_weight: whole_batch
+                .and_then(|whole| self.class_weight_sum(layer.logits.dims()[1], whole)),
+        };
         let (final_detached, matches) = self.match_layer(final_layer, targets)?;
-        let final_losses = self.losses_for_matches(final_layer, targets, &matches, num_boxes)?;
+        let final_losses =
+            self.layer_losses(final_layer, targets, &matches, divisors(&final_layer))?;
         let stats = MatchStats::new(&final_detached, targets, &matches);
         let mut total = final_losses.weighted(&self.config);
         let mut aux_losses = Vec::with_capacity(aux.len());
         for layer in aux {
             let (_, layer_matches) = self.match_layer(*layer, targets)?;
-            let losses = self.losses_for_matches(*layer, targets, &layer_matches, num_boxes)?;
+            let losses = self.layer_losses(*layer, targets, &layer_matches, divisors(layer))?;
             total = total + losses.weighted(&self.config);
             aux_losses.push(losses);
         }
@@ -534,6 +596,37 @@ impl Criterion {
         matches: &[Vec<(usize, usize)>],
         num_boxes: f32,
     ) -> Result<LayerLosses, CriterionError> {
+        let divisors = Divisors {
+            num_boxes,
+            class_weight: None,
+        };
+        self.layer_losses(layer, targets, matches, divisors)
+    }
+
+    /// The total CE class weight of a batch with these target counts per image, when every
+    /// target is matched (queries >= targets, as the Hungarian matching then does): matched queries
+    /// weigh 1, the others `eos_coef`. `None` when an image has more targets than queries.
+    fn class_weight_sum(&self, queries: usize, target_counts: &[usize]) -> Option<f32> {
+        target_counts
+            .iter()
+            .map(|&n| {
+                (n <= queries).then(|| n as f32 + (queries - n) as f32 * self.config.eos_coef)
+            })
+            .sum()
+    }
+
+    /// [`Criterion::losses_for_matches`] with its divisors.
+    fn layer_losses(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+        divisors: Divisors,
+    ) -> Result<LayerLosses, CriterionError> {
+        let Divisors {
+            num_boxes,
+            class_weight,
+        } = divisors;
         let [batch, queries, classes] = layer.logits.dims();
         if classes != self.config.num_classes + 1 {
             return Err(CriterionError::Classes {
@@ -563,7 +656,7 @@ impl Criterion {
         let gathered = gather(matches, targets, queries, self.config.num_classes);
         let n = gathered.query_index.len();
 
-        let ce = self.classification_loss(layer.logits.clone(), &gathered.classes);
+        let ce = self.classification_loss(layer.logits.clone(), &gathered.classes, class_weight);
         let losses = if n == 0 {
             // No targets: every matched-pair sum is empty, so 0 (DETR: 0 / max(N, 1)).
             let zero = || Tensor::<1>::zeros([1], &device);
@@ -626,8 +719,14 @@ impl Criterion {
 
     /// CE over all queries with class weights (1, .., 1, eos_coef):
     /// sum_i w_{c_i} (-log softmax(x_i)_{c_i}) / sum_i w_{c_i}, as PyTorch's weighted
-    /// `F.cross_entropy` (DETR's `empty_weight`).
-    fn classification_loss(&self, logits: Tensor<3>, target_classes: &[i64]) -> Tensor<1> {
+    /// `F.cross_entropy` (DETR's `empty_weight`); `weight_sum` replaces the denominator (the whole
+    /// batch's when these queries are a part of it).
+    fn classification_loss(
+        &self,
+        logits: Tensor<3>,
+        target_classes: &[i64],
+        weight_sum: Option<f32>,
+    ) -> Tensor<1> {
         let [batch, queries, classes] = logits.dims();
         let device = logits.device();
         let rows = batch * queries;
@@ -642,7 +741,7 @@ impl Criterion {
                 }
             })
             .collect();
-        let weight_sum: f32 = weights.iter().sum();
+        let weight_sum: f32 = weight_sum.unwrap_or_else(|| weights.iter().sum());
         let index = Tensor::<2, Int>::from_data(
             TensorData::new(target_classes.to_vec(), [rows, 1]),
             &device,
@@ -652,6 +751,15 @@ impl Criterion {
         let nll = log_probs.gather(1, index).reshape([rows]).neg(); // [rows]
         (nll * weights).sum() / weight_sum.max(f32::MIN_POSITIVE)
     }
+}
+
+/// The divisors of one layer's loss sums.
+#[derive(Clone, Copy, Debug)]
+struct Divisors {
+    /// N: target boxes in the (whole) batch, clamped >= 1.
+    num_boxes: f32,
+    /// The (whole) batch's total CE class weight; `None`: this call's own.
+    class_weight: Option<f32>,
 }
 
 fn gather(
@@ -993,18 +1101,13 @@ mod tests {
         }
     }
 
-    /// Against PyTorch: DETR's matcher and SetCriterion plus the rotation and visibility terms
-    /// (tests/data/criterion_reference.json, made by scripts/make_criterion_fixture.py): matches,
-    /// every term of both layers, the total and its gradients to the final layer's inputs.
-    #[test]
-    fn equals_pytorch_reference() {
+    /// tests/data/criterion_reference.json, made by scripts/make_criterion_fixture.py: the document,
+    /// the criterion settings it was made with and its targets.
+    fn reference_fixture() -> (Value, CriterionConfig, Vec<ImageTargets>) {
         let doc: Value =
             serde_json::from_str(include_str!("../tests/data/criterion_reference.json"))
                 .expect("fixture is JSON");
-        let device = Device::flex().autodiff();
         let num_classes = doc["num_classes"].as_u64().expect("int") as usize;
-        let batch = doc["batch"].as_u64().expect("int") as usize;
-        let queries = doc["queries"].as_u64().expect("int") as usize;
         let w = &doc["weights"];
         let config = CriterionConfig {
             num_classes,
@@ -1039,6 +1142,18 @@ mod tests {
                     .collect(),
             })
             .collect();
+        (doc, config, targets)
+    }
+
+    /// Against PyTorch: DETR's matcher and SetCriterion plus the rotation and visibility terms:
+    /// matches, every term of both layers, the total and its gradients to the final layer's inputs.
+    #[test]
+    fn equals_pytorch_reference() {
+        let (doc, config, targets) = reference_fixture();
+        let device = Device::flex().autodiff();
+        let num_classes = config.num_classes;
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
         let layers = doc["layers"].as_array().expect("array");
         let cases = doc["cases"].as_array().expect("array");
         assert_eq!(cases.len(), 4);
@@ -1127,6 +1242,127 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A batch cut into parts (data-parallel shards), each part's losses divided by the whole batch's
+    /// sums: the parts' totals and terms add up to PyTorch's for the whole batch, and each part's
+    /// gradient is the whole batch's gradient for its images.
+    #[test]
+    fn parts_of_a_batch_add_up_to_the_pytorch_whole() {
+        let (doc, config, targets) = reference_fixture();
+        let device = Device::flex().autodiff();
+        let classes = config.num_classes + 1;
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let layers = doc["layers"].as_array().expect("array");
+        let whole: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        // The fixture's images hold 2, 0 and 2 targets: parts {0} and {1, 2}.
+        assert_eq!(whole, [2, 0, 2]);
+        for case in doc["cases"].as_array().expect("array") {
+            let preset: Preset = case["preset"]
+                .as_str()
+                .expect("str")
+                .parse()
+                .expect("preset");
+            let criterion = Criterion::new(config, preset.config());
+            let grad_want = &case["grad_final"];
+            let mut total = 0.0;
+            let mut terms = [0.0f32; 5];
+            for images in [0..1, 1..batch] {
+                let slice = |layer: &LayerOutput, require_grad: bool| {
+                    let part = |t: &Tensor<3>| {
+                        let t = t.clone().slice([images.clone(), 0..queries]).detach();
+                        if require_grad { t.require_grad() } else { t }
+                    };
+                    LayerOutput {
+                        logits: part(&layer.logits),
+                        boxes: part(&layer.boxes),
+                        rotation: layer.rotation.as_ref().map(part),
+                        visibility: layer.visibility.as_ref().map(part),
+                    }
+                };
+                let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
+                let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+                let (aux, last) = (slice(&aux, false), slice(&last, true));
+                let output = DetrPoseOutput {
+                    logits: last.logits.clone(),
+                    boxes: last.boxes.clone(),
+                    rotation: last.rotation.clone(),
+                    visibility: last.visibility.clone(),
+                    aux: vec![aux],
+                    encoder: None,
+                };
+                let got = criterion
+                    .forward_part(&output, &targets[images.clone()], &whole)
+                    .expect("valid");
+                total += value(&got.total);
+                for (sum, (_, v)) in terms.iter_mut().zip(got.final_layer.values().terms()) {
+                    *sum += v;
+                }
+                let grads = got.total.backward();
+                for (name, t, width) in [
+                    ("logits", &last.logits, classes),
+                    ("boxes", &last.boxes, 4),
+                    ("rotation", last.rotation.as_ref().expect("head"), 2),
+                    ("visibility", last.visibility.as_ref().expect("head"), 1),
+                ] {
+                    let g = floats(t.grad(&grads).expect("gradient reaches the input"));
+                    let per_image = queries * width;
+                    let w =
+                        &f32s(&grad_want[name])[images.start * per_image..images.end * per_image];
+                    for (i, (a, b)) in g.iter().zip(w).enumerate() {
+                        assert!(
+                            (a - b).abs() < 1e-5,
+                            "{preset} {name}[{i}] of part {images:?}: {a} vs {b}"
+                        );
+                    }
+                }
+            }
+            let want_total = case["total"].as_f64().expect("number") as f32;
+            assert!(
+                (total - want_total).abs() < 1e-5,
+                "{preset} total {total} vs {want_total}"
+            );
+            let want = &case["layers"][1];
+            for ((name, want_name), got) in ["ce", "bbox", "giou", "rotation", "visibility"]
+                .iter()
+                .map(|n| (n, want[*n].as_f64().expect("number") as f32))
+                .zip(terms)
+            {
+                assert!(
+                    (got - want_name).abs() < 1e-5,
+                    "{preset} {name}: {got} vs {want_name}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_part_needs_the_whole_batch_counts() {
+        let device = Device::flex();
+        let out = output(
+            &[0.0; 10],
+            &[0.5; 8],
+            &[1.0, 0.0, 1.0, 0.0],
+            &[0.5; 2],
+            &device,
+        );
+        let target = one_target(1, [0.5, 0.5, 0.2, 0.2], [1.0, 0.0], 1.0);
+        let criterion = without_aux();
+        // One image of a batch of two, the other image with 3 targets: N is 4, not 1.
+        let part = criterion
+            .forward_part(&out, std::slice::from_ref(&target), &[1, 3])
+            .unwrap();
+        let alone = criterion
+            .forward(&out, std::slice::from_ref(&target))
+            .unwrap();
+        assert_eq!(part.num_boxes, 4.0);
+        let ratio = part.final_layer.values().bbox / alone.final_layer.values().bbox;
+        assert!((ratio - 0.25).abs() < 1e-6, "{ratio}");
+        assert!(matches!(
+            criterion.forward_part(&out, &[target], &[]),
+            Err(CriterionError::BatchSize { .. })
+        ));
     }
 
     /// The default criterion with the auxiliary losses off.
