@@ -85,6 +85,20 @@ impl ImageBatch {
     pub fn mask_dims(&self) -> [usize; 3] {
         [self.batch_size(), self.height, self.width]
     }
+
+    /// The images `images` of the batch, still padded to the whole batch's size (a shard of a
+    /// data-parallel step sees the pixels and padding it would have seen in the whole batch).
+    /// Panics when the range is out of the batch.
+    pub fn slice(&self, images: std::ops::Range<usize>) -> ImageBatch {
+        let plane = self.height * self.width;
+        ImageBatch {
+            pixels: self.pixels[images.start * 3 * plane..images.end * 3 * plane].to_vec(),
+            padding_mask: self.padding_mask[images.start * plane..images.end * plane].to_vec(),
+            image_sizes: self.image_sizes[images].to_vec(),
+            height: self.height,
+            width: self.width,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -106,6 +120,21 @@ mod tests {
             height,
             width,
         }
+    }
+
+    #[test]
+    fn a_slice_keeps_its_images_and_the_whole_batchs_padding() {
+        let images = [image(2, 5, 0.0), image(4, 3, 0.5), image(1, 1, 0.25)];
+        let whole = ImageBatch::from_images(&images).unwrap();
+        let part = whole.slice(1..3);
+        assert_eq!(part.pixel_dims(), [2, 3, 4, 5]);
+        assert_eq!(part.image_sizes, vec![[4, 3], [1, 1]]);
+        let plane = 4 * 5;
+        assert_eq!(part.pixels, whole.pixels[3 * plane..]);
+        assert_eq!(part.padding_mask, whole.padding_mask[plane..]);
+        // The middle image alone would be padded to its own size; its slice is not.
+        assert_eq!(ImageBatch::from_images(&images[1..2]).unwrap().width, 3);
+        assert_eq!(whole.slice(1..2).width, 5);
     }
 
     #[test]
