@@ -157,6 +157,8 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
             "2",
             "--short-side",
             "96",
+            "--replicas",
+            "2",
         ],
     );
     assert!(
@@ -164,6 +166,32 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
         "{}",
         String::from_utf8_lossy(&train.stderr)
     );
+    let config = json(&dir.path().join("run/config.json"));
+    assert_eq!(config["replicas"], 2, "two replicas, each with one image");
+    // More replicas than images per step: one line naming the flag, and no run folder.
+    let bad = detr_pose(
+        dir.path(),
+        &[
+            "train",
+            "--train",
+            "first/dataset",
+            "--val",
+            "first/dataset",
+            "--out",
+            "bad-run",
+            "--model",
+            "tiny",
+            "--batch-size",
+            "2",
+            "--replicas",
+            "3",
+        ],
+    );
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success());
+    assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+    assert!(stderr.contains("--replicas"), "{stderr}");
+    assert!(!dir.path().join("bad-run").exists(), "{stderr}");
     for name in [
         "last.safetensors",
         "metrics.jsonl",

@@ -3,19 +3,20 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas]`
+//!
+//! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`.
 
 use std::time::Instant;
 
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::device::{DEVICE_ENV, parse_device};
-use detr_pose_model::input::batch_tensors;
 use detr_pose_model::matcher::Preset;
-use detr_pose_train::optim::{
-    GroupedGradients, OptimizerSettings, clip_global_norm, freeze_untrained, step,
-};
+use detr_pose_train::data::TrainBatch;
+use detr_pose_train::optim::{OptimizerSettings, clip_global_norm, freeze_untrained, step};
 use detr_pose_train::synthetic::synthetic_batch;
+use detr_pose_train::trainer::{StepGradients, forward_backward};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -33,6 +34,7 @@ fn main() {
         number(4, config.image_short_side * 4 / 3),
     );
     let steps = number(5, 6);
+    let replicas = number(6, 1);
     let device_name = std::env::var(DEVICE_ENV).unwrap_or_else(|_| "flex".to_string());
     let device = parse_device(&device_name)
         .expect("DETR_POSE_DEVICE names a compiled-in device")
@@ -49,19 +51,26 @@ fn main() {
         Preset::S5.config(),
     );
     // Deterministic pseudo-random pixels and 10 objects per image.
-    let (image_batch, targets) = synthetic_batch(&vec![(height, width); batch], 10);
+    let (images, targets) = synthetic_batch(&vec![(height, width); batch], 10);
+    let batch_data = TrainBatch {
+        images,
+        targets,
+        angle_defined: Vec::new(),
+        indices: (0..batch).collect(),
+    };
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s)",
         rayon_threads()
     );
     let mut times = Vec::new();
     for i in 0..steps {
         let started = Instant::now();
-        let (pixels, mask) = batch_tensors(&image_batch, &device);
-        let output = model.forward(pixels, mask);
-        let losses = criterion.forward(&output, &targets).expect("loss");
-        let loss: f32 = losses.total.clone().into_scalar();
-        let mut grads = GroupedGradients::split(losses.total.backward(), &model);
+        let StepGradients {
+            mut grads,
+            total: loss,
+            ..
+        } = forward_backward(&model, &criterion, &batch_data, &device, replicas, i as u64)
+            .expect("loss");
         clip_global_norm(&model, &mut grads, settings.clip_max_norm);
         model = step(
             &mut optimizer,
@@ -79,7 +88,7 @@ fn main() {
     times.sort_by(f64::total_cmp);
     let median = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
     println!(
-        "RESULT burn-{device_name} {preset} train step median {median:.3} s ({:.3} s per image)",
+        "RESULT burn-{device_name} {preset} train step median {median:.3} s ({:.3} s per image, {replicas} replica(s))",
         median / batch as f64
     );
 }

@@ -91,6 +91,40 @@ impl GroupedGradients {
     }
 }
 
+impl GroupedGradients {
+    /// The sum of two steps' (or two replicas') gradients, parameter by parameter (`model`: any copy
+    /// of the model with the same parameter ids).
+    pub fn add(mut self, mut other: GroupedGradients, model: &DetrPose) -> GroupedGradients {
+        let mut visitor = SumVisitor {
+            into: [&mut self.backbone, &mut self.rest],
+            from: [&mut other.backbone, &mut other.rest],
+        };
+        model.visit(&mut visitor);
+        self
+    }
+}
+
+/// Visits every float parameter: moves its gradient from `from` into `into`, adding it to the one there.
+struct SumVisitor<'a> {
+    into: [&'a mut GradientsParams; 2],
+    from: [&'a mut GradientsParams; 2],
+}
+
+impl ModuleVisitor for SumVisitor<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        for (into, from) in self.into.iter_mut().zip(self.from.iter_mut()) {
+            let Some(grad) = from.remove::<D>(param.id) else {
+                continue;
+            };
+            let sum = match into.remove::<D>(param.id) {
+                Some(mine) => mine + grad,
+                None => grad,
+            };
+            into.register(param.id, sum);
+        }
+    }
+}
+
 /// Visits every float parameter: sums the squared gradient norms (first pass) or scales the gradients
 /// (second pass).
 struct NormVisitor<'a> {

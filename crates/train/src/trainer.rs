@@ -10,8 +10,16 @@
 //! - `metrics.jsonl`: one [`EpochStats`] line per epoch.
 //!
 //! Exact resumption: the data order and augmentation come from `(seed, epoch, image)`, dropout from the
-//! device RNG reseeded with `(seed, step)` before every step, and the optimiser state is reloaded under
-//! the ids the parameters had, so 2 epochs == 1 epoch + resume + 1 epoch, bit for bit on a CPU.
+//! device RNG reseeded with `(seed, step)` before every step (with several replicas: from each
+//! replica's own generator, seeded with `(seed, step, replica)`), and the optimiser state is reloaded
+//! under the ids the parameters had, so 2 epochs == 1 epoch + resume + 1 epoch, bit for bit on a CPU.
+//!
+//! Data parallelism (`replicas` > 1), as DETR's distributed training: the batch is cut into that many
+//! consecutive parts, each part runs forward and backward on its own thread through its own copy of
+//! the model (`fork`: the same parameters and ids, its own autodiff graph), with the loss divisors of
+//! the whole batch ([`Criterion::forward_part`]), and the parts' gradients are summed before clipping
+//! and the optimiser step. The sum is the whole batch's gradient; only the dropout masks differ from a
+//! one-replica run.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -22,11 +30,15 @@ use std::time::Instant;
 use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
+use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::load_dataset;
 use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{Criterion, CriterionConfig, LossValues};
+use detr_pose_model::criterion::{
+    Criterion, CriterionConfig, CriterionError, ImageTargets, LossValues,
+};
 use detr_pose_model::detr::DetrPose;
+use detr_pose_model::dropout::with_mask_seed;
 use detr_pose_model::import::efficientnet::load_efficientnet;
 use detr_pose_model::import::{LoadRequest, load_model};
 use detr_pose_model::input::batch_tensors;
@@ -64,6 +76,14 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Loader threads.
     pub workers: usize,
+    /// Model replicas per step, each on its own thread with its share of the batch, their gradients
+    /// summed (data-parallel training on the CPU's cores). 1: the whole batch on one thread.
+    #[serde(default = "one_replica")]
+    pub replicas: usize,
+}
+
+fn one_replica() -> usize {
+    1
 }
 
 impl TrainConfig {
@@ -80,6 +100,12 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return invalid("--batch-size", "must be at least 1");
+        }
+        if self.replicas == 0 || self.replicas > self.batch_size {
+            return invalid(
+                "--replicas",
+                &format!("must be between 1 and the batch size ({})", self.batch_size),
+            );
         }
         if self.optimizer.lr.is_nan() || self.optimizer.lr <= 0.0 {
             return invalid("--lr", "must be positive");
@@ -471,20 +497,17 @@ pub fn train(
         for batch in loader {
             let batch = batch?;
             let started = Instant::now();
-            autodiff.seed(step_seed(config.seed, state.global_step));
-            let (images, mask) = batch_tensors(&batch.images, &autodiff);
-            let output = model.forward(images, mask);
-            let losses =
-                criterion
-                    .forward(&output, &batch.targets)
-                    .map_err(|e| TrainError::Loss {
-                        step: state.global_step + 1,
-                        problem: e.to_string(),
-                    })?;
-            let total: f32 = losses.total.clone().into_scalar();
-            let terms = losses.final_layer.values();
+            let seed = step_seed(config.seed, state.global_step);
+            let StepGradients {
+                mut grads,
+                total,
+                terms,
+            } = forward_backward(&model, &criterion, &batch, &autodiff, config.replicas, seed)
+                .map_err(|e| TrainError::Loss {
+                    step: state.global_step + 1,
+                    problem: e.to_string(),
+                })?;
             check_finite(state.global_step + 1, total, &terms)?;
-            let mut grads = GroupedGradients::split(losses.total.backward(), &model);
             clip_global_norm(&model, &mut grads, config.optimizer.clip_max_norm);
             model = step(&mut optimizer, model, grads, lr, lr_backbone);
             state.global_step += 1;
@@ -571,6 +594,124 @@ pub fn train(
     })
 }
 
+/// One step's gradients and its loss read back (the whole batch's, also when computed in parts).
+pub struct StepGradients {
+    /// The gradients, by parameter group.
+    pub grads: GroupedGradients,
+    /// The total loss.
+    pub total: f32,
+    /// The final decoder layer's terms.
+    pub terms: LossValues,
+}
+
+/// Forward and backward of one batch on `replicas` threads (see the module doc) on the autodiff
+/// `device`; `seed` is the step's dropout seed: with one replica the device generator is reseeded
+/// with it, with more each replica's own generator is seeded from it and the replica's index.
+pub fn forward_backward(
+    model: &DetrPose,
+    criterion: &Criterion,
+    batch: &TrainBatch,
+    device: &Device,
+    replicas: usize,
+    seed: u64,
+) -> Result<StepGradients, CriterionError> {
+    if replicas <= 1 {
+        device.seed(seed);
+        return replica_step(
+            model,
+            criterion,
+            &batch.images,
+            &batch.targets,
+            None,
+            device,
+        );
+    }
+    let whole: Vec<usize> = batch.targets.iter().map(ImageTargets::len).collect();
+    let parts = consecutive_parts(batch.targets.len(), replicas);
+    let results: Vec<Result<StepGradients, CriterionError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = parts
+            .iter()
+            .enumerate()
+            .map(|(replica, images)| {
+                let model = model.clone().fork(device);
+                let (pixels, targets) = (
+                    batch.images.slice(images.clone()),
+                    &batch.targets[images.clone()],
+                );
+                let whole = &whole;
+                scope.spawn(move || {
+                    with_mask_seed(step_seed(seed, replica), || {
+                        replica_step(&model, criterion, &pixels, targets, Some(whole), device)
+                    })
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            })
+            .collect()
+    });
+    let mut sum: Option<StepGradients> = None;
+    for part in results {
+        let part = part?;
+        sum = Some(match sum {
+            None => part,
+            Some(acc) => StepGradients {
+                grads: acc.grads.add(part.grads, model),
+                total: acc.total + part.total,
+                terms: acc.terms.add(&part.terms),
+            },
+        });
+    }
+    Ok(sum.expect("at least one part"))
+}
+
+/// One replica's forward and backward over `images` (all of the batch, or the part `whole`'s counts
+/// say it is of).
+fn replica_step(
+    model: &DetrPose,
+    criterion: &Criterion,
+    images: &ImageBatch,
+    targets: &[ImageTargets],
+    whole: Option<&[usize]>,
+    device: &Device,
+) -> Result<StepGradients, CriterionError> {
+    let (pixels, mask) = batch_tensors(images, device);
+    let output = model.forward(pixels, mask);
+    let losses = match whole {
+        None => criterion.forward(&output, targets)?,
+        Some(whole) => criterion.forward_part(&output, targets, whole)?,
+    };
+    let total: f32 = losses.total.clone().into_scalar();
+    let terms = losses.final_layer.values();
+    let grads = GroupedGradients::split(losses.total.backward(), model);
+    Ok(StepGradients {
+        grads,
+        total,
+        terms,
+    })
+}
+
+/// `len` items cut into at most `parts` consecutive ranges whose sizes differ by at most one, the
+/// larger first.
+fn consecutive_parts(len: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = parts.clamp(1, len.max(1));
+    let (size, extra) = (len / parts, len % parts);
+    let mut start = 0;
+    (0..parts)
+        .map(|k| {
+            let end = start + size + usize::from(k < extra);
+            let range = start..end;
+            start = end;
+            range
+        })
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
 /// A NaN or infinite loss stops the run, naming the step and the term.
 fn check_finite(step: usize, total: f32, terms: &LossValues) -> Result<(), TrainError> {
     let named = [
@@ -623,12 +764,15 @@ fn resume(
     device: &Device,
 ) -> Result<(DetrPose, ModuleOptimizer, RunState), TrainError> {
     let saved: TrainConfig = read_json(&run.join(files::CONFIG))?;
-    if saved.seed != config.seed || saved.batch_size != config.batch_size {
+    if saved.seed != config.seed
+        || saved.batch_size != config.batch_size
+        || saved.replicas != config.replicas
+    {
         return Err(TrainError::RunFile {
             path: run.join(files::CONFIG),
             problem: format!(
-                "the run was started with --seed {} --batch-size {}; resume with the same settings",
-                saved.seed, saved.batch_size
+                "the run was started with --seed {} --batch-size {} --replicas {}; resume with the same settings",
+                saved.seed, saved.batch_size, saved.replicas
             ),
         });
     }

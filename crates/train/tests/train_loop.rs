@@ -12,7 +12,9 @@ use detr_pose_model::criterion::Criterion;
 use detr_pose_model::input::batch_tensors;
 use detr_pose_train::data::{EpochPlan, Loader, TrainSet};
 use detr_pose_train::optim::{GroupedGradients, clip_global_norm, freeze_untrained, step};
-use detr_pose_train::trainer::{EpochStats, RunPaths, Start, TrainEvent, files, train};
+use detr_pose_train::trainer::{
+    EpochStats, RunPaths, Start, TrainEvent, files, forward_backward, train,
+};
 
 use common::{same_weights, small_config, write_bar_dataset};
 
@@ -161,6 +163,178 @@ fn a_stop_request_checkpoints_mid_epoch_and_resumes_exactly() {
         ),
         "a stop and resume changed the result"
     );
+}
+
+/// Every gradient of `grads` in the model's parameter order, flattened (missing ones: none).
+fn flat_gradients(
+    model: &detr_pose_model::detr::DetrPose,
+    grads: &GroupedGradients,
+) -> Vec<Vec<f32>> {
+    use burn::module::{ModuleVisitor, Param};
+    struct Flatten<'a>(&'a GroupedGradients, Vec<Vec<f32>>);
+    impl ModuleVisitor for Flatten<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let grad = self
+                .0
+                .backbone
+                .get::<D>(param.id)
+                .or(self.0.rest.get::<D>(param.id));
+            self.1.push(grad.map_or_else(Vec::new, |g| {
+                g.into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .expect("f32")
+            }));
+        }
+    }
+    let mut flatten = Flatten(grads, Vec::new());
+    model.visit(&mut flatten);
+    flatten.1
+}
+
+/// Data parallelism: the batch cut into 2 or 3 parts on as many threads gives the whole batch's loss
+/// and gradient (no dropout, so the masks cannot differ), to float rounding.
+#[test]
+fn replicas_sum_to_the_whole_batch_gradient() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    write_bar_dataset(&dir.path().join("train"), 5, 64, 48, 3);
+    let mut config = small_config(1);
+    config.model.dropout = 0.0;
+    let device = Device::flex().autodiff();
+    device.seed(5);
+    let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
+    let set = std::sync::Arc::new(TrainSet::from_dataset(
+        &detr_pose_dataset::coco::load_dataset(&dir.path().join("train")).expect("dataset"),
+        &config.targets,
+    ));
+    let plan = EpochPlan {
+        batch_size: 5,
+        augment: Some(AugmentConfig::for_short_side(48, 64)),
+        seed: 1,
+        epoch: 0,
+        shuffle: true,
+        skip_batches: 0,
+        workers: 1,
+    };
+    let batch = Loader::start(set, plan)
+        .next()
+        .expect("one batch")
+        .expect("batch loads");
+    let counts: Vec<usize> = batch.targets.iter().map(|t| t.len()).collect();
+    assert!(
+        counts
+            .iter()
+            .collect::<std::collections::HashSet<_>>()
+            .len()
+            > 1,
+        "{counts:?}"
+    );
+    let criterion = Criterion::new(config.criterion, config.matcher);
+    let whole = forward_backward(&model, &criterion, &batch, &device, 1, 7).expect("loss");
+    let want = flat_gradients(&model, &whole.grads);
+    assert!(want.iter().filter(|g| !g.is_empty()).count() > 10);
+    for replicas in [2, 3] {
+        let parts =
+            forward_backward(&model, &criterion, &batch, &device, replicas, 7).expect("loss");
+        assert!(
+            (parts.total - whole.total).abs() < 1e-5 * whole.total.abs(),
+            "{replicas} replicas: loss {} vs {}",
+            parts.total,
+            whole.total
+        );
+        assert!((parts.terms.bbox - whole.terms.bbox).abs() < 1e-5 * whole.terms.bbox);
+        let got = flat_gradients(&model, &parts.grads);
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g.len(), w.len(), "parameter {i}");
+            let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+            let worst = g.iter().zip(w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            // Parameters whose gradient is 0 in exact arithmetic (an attention key's bias: the
+            // softmax ignores a shift) hold rounding noise alone: an absolute floor for those.
+            assert!(
+                worst <= 1e-4 * scale + 1e-8,
+                "{replicas} replicas, parameter {i}: off by {worst} (largest {scale})"
+            );
+        }
+    }
+}
+
+/// Two replicas with dropout on: a run is the same bit for bit however the threads are scheduled,
+/// and stops and resumes exactly; `--replicas` outside 1..=batch and a resume with another count are
+/// errors.
+#[test]
+fn two_replica_runs_are_deterministic_and_resume_exactly() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+    let never = AtomicBool::new(false);
+    let config = |epochs| {
+        let mut c = small_config(epochs);
+        c.replicas = 2;
+        c
+    };
+    let straight = paths(dir.path(), "straight");
+    train(
+        &config(2),
+        &straight,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("trains");
+    let resumed = paths(dir.path(), "resumed");
+    train(
+        &config(1),
+        &resumed,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("trains");
+    let mut other = config(2);
+    other.replicas = 1;
+    let err = train(&other, &resumed, Start::Resume, &device, &never, |_| {})
+        .expect_err("another replica count");
+    assert!(err.to_string().contains("--replicas 2"), "{err}");
+    train(&config(2), &resumed, Start::Resume, &device, &never, |_| {}).expect("resumes");
+    assert!(
+        same_weights(
+            &straight.run.join(files::LAST),
+            &resumed.run.join(files::LAST)
+        ),
+        "two replicas: 2 epochs differ from 1 epoch + resume + 1 epoch"
+    );
+    let one = paths(dir.path(), "one-replica");
+    train(
+        &small_config(2),
+        &one,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("trains");
+    assert!(
+        !same_weights(&straight.run.join(files::LAST), &one.run.join(files::LAST)),
+        "dropout masks of two replicas are their own"
+    );
+    for bad in [0, 3] {
+        let mut c = small_config(1);
+        c.replicas = bad;
+        let err = train(
+            &c,
+            &paths(dir.path(), "bad"),
+            Start::Scratch,
+            &device,
+            &never,
+            |_| {},
+        )
+        .expect_err("bad replica count");
+        assert!(err.to_string().contains("--replicas"), "{err}");
+    }
 }
 
 #[test]

@@ -121,6 +121,7 @@ pub fn small_config(epochs: usize) -> TrainConfig {
         batch_size: 2,
         seed: 11,
         workers: 2,
+        replicas: 1,
     }
 }
 
