@@ -21,12 +21,15 @@
 #      d. EPOCHS_ROI2 (4) more epochs from (c)'s last checkpoint, the same schedule again (the lr back
 #         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
-#      network, whose depthwise convolutions LibTorch's CPU backward handles slowly;
+#      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
+#      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
+#      shipped parts (a)-(d) were trained with one replica (REPLICAS=1 repeats them bit for bit);
+#      two replicas draw other dropout masks, so their runs differ slightly;
 #   4. score (d)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
 #      on the same images.
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, BATCH
-# (the figures in models/lite/README.md are for the defaults).
+# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, BATCH,
+# REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -37,6 +40,7 @@ epochs_s1="${EPOCHS_S1:-2}"
 epochs_roi="${EPOCHS_ROI:-4}"
 epochs_roi2="${EPOCHS_ROI2:-4}"
 batch="${BATCH:-4}"
+replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
 
 cargo build --release -p detr-pose
@@ -60,7 +64,7 @@ train_part() {
     shift
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
-        --batch-size "$batch" --lr 2e-4 --workers 2 "$@"
+        --batch-size "$batch" --replicas "$replicas" --lr 2e-4 --workers 2 "$@"
 }
 
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
