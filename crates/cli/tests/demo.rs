@@ -139,28 +139,32 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
         "{}",
         String::from_utf8_lossy(&first.stderr)
     );
-    let train = detr_pose(
-        dir.path(),
-        &[
-            "train",
-            "--train",
-            "first/dataset",
-            "--val",
-            "first/dataset",
-            "--out",
-            "run",
-            "--model",
-            "tiny",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "2",
-            "--short-side",
-            "96",
-            "--replicas",
-            "2",
-        ],
-    );
+    // A tiny model trained for one epoch on the demo's images, batch 2, on `replicas` threads.
+    let train_tiny = |out: &str, replicas: &str| {
+        detr_pose(
+            dir.path(),
+            &[
+                "train",
+                "--train",
+                "first/dataset",
+                "--val",
+                "first/dataset",
+                "--out",
+                out,
+                "--model",
+                "tiny",
+                "--epochs",
+                "1",
+                "--batch-size",
+                "2",
+                "--short-side",
+                "96",
+                "--replicas",
+                replicas,
+            ],
+        )
+    };
+    let train = train_tiny("run", "2");
     assert!(
         train.status.success(),
         "{}",
@@ -169,24 +173,7 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
     let config = json(&dir.path().join("run/config.json"));
     assert_eq!(config["replicas"], 2, "two replicas, each with one image");
     // More replicas than images per step: one line naming the flag, and no run folder.
-    let bad = detr_pose(
-        dir.path(),
-        &[
-            "train",
-            "--train",
-            "first/dataset",
-            "--val",
-            "first/dataset",
-            "--out",
-            "bad-run",
-            "--model",
-            "tiny",
-            "--batch-size",
-            "2",
-            "--replicas",
-            "3",
-        ],
-    );
+    let bad = train_tiny("bad-run", "3");
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success());
     assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");

@@ -1101,6 +1101,19 @@ mod tests {
         }
     }
 
+    /// A model output of two decoder layers: `last` (cloned, so its tensors keep their gradients)
+    /// after `aux`.
+    fn two_layer_output(last: &LayerOutput, aux: LayerOutput) -> DetrPoseOutput {
+        DetrPoseOutput {
+            logits: last.logits.clone(),
+            boxes: last.boxes.clone(),
+            rotation: last.rotation.clone(),
+            visibility: last.visibility.clone(),
+            aux: vec![aux],
+            encoder: None,
+        }
+    }
+
     /// tests/data/criterion_reference.json, made by scripts/make_criterion_fixture.py: the document,
     /// the criterion settings it was made with and its targets.
     fn reference_fixture() -> (Value, CriterionConfig, Vec<ImageTargets>) {
@@ -1165,14 +1178,7 @@ mod tests {
                 .expect("preset");
             let aux = layer_from_json(&layers[0], batch, queries, num_classes + 1, &device, false);
             let last = layer_from_json(&layers[1], batch, queries, num_classes + 1, &device, true);
-            let output = DetrPoseOutput {
-                logits: last.logits.clone(),
-                boxes: last.boxes.clone(),
-                rotation: last.rotation.clone(),
-                visibility: last.visibility.clone(),
-                aux: vec![aux],
-                encoder: None,
-            };
+            let output = two_layer_output(&last, aux);
             let criterion = Criterion::new(config, preset.config());
             let got = criterion.forward(&output, &targets).expect("valid");
             let want_layers = case["layers"].as_array().expect("array");
@@ -1284,14 +1290,7 @@ mod tests {
                 let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
                 let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
                 let (aux, last) = (slice(&aux, false), slice(&last, true));
-                let output = DetrPoseOutput {
-                    logits: last.logits.clone(),
-                    boxes: last.boxes.clone(),
-                    rotation: last.rotation.clone(),
-                    visibility: last.visibility.clone(),
-                    aux: vec![aux],
-                    encoder: None,
-                };
+                let output = two_layer_output(&last, aux);
                 let got = criterion
                     .forward_part(&output, &targets[images.clone()], &whole)
                     .expect("valid");

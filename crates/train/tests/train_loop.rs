@@ -165,6 +165,33 @@ fn a_stop_request_checkpoints_mid_epoch_and_resumes_exactly() {
     );
 }
 
+/// The first batch of epoch 0 of the dataset in `data` (loader seed 1 when shuffled, 0 otherwise).
+fn first_batch(
+    data: &Path,
+    config: &detr_pose_train::trainer::TrainConfig,
+    batch_size: usize,
+    augment: AugmentConfig,
+    shuffle: bool,
+) -> detr_pose_train::data::TrainBatch {
+    let set = std::sync::Arc::new(TrainSet::from_dataset(
+        &detr_pose_dataset::coco::load_dataset(data).expect("dataset"),
+        &config.targets,
+    ));
+    let plan = EpochPlan {
+        batch_size,
+        augment: Some(augment),
+        seed: u64::from(shuffle),
+        epoch: 0,
+        shuffle,
+        skip_batches: 0,
+        workers: 1,
+    };
+    Loader::start(set, plan)
+        .next()
+        .expect("one batch")
+        .expect("batch loads")
+}
+
 /// Every gradient of `grads` in the model's parameter order, flattened (missing ones: none).
 fn flat_gradients(
     model: &detr_pose_model::detr::DetrPose,
@@ -204,23 +231,13 @@ fn replicas_sum_to_the_whole_batch_gradient() {
     let device = Device::flex().autodiff();
     device.seed(5);
     let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
-    let set = std::sync::Arc::new(TrainSet::from_dataset(
-        &detr_pose_dataset::coco::load_dataset(&dir.path().join("train")).expect("dataset"),
-        &config.targets,
-    ));
-    let plan = EpochPlan {
-        batch_size: 5,
-        augment: Some(AugmentConfig::for_short_side(48, 64)),
-        seed: 1,
-        epoch: 0,
-        shuffle: true,
-        skip_batches: 0,
-        workers: 1,
-    };
-    let batch = Loader::start(set, plan)
-        .next()
-        .expect("one batch")
-        .expect("batch loads");
+    let batch = first_batch(
+        &dir.path().join("train"),
+        &config,
+        5,
+        AugmentConfig::for_short_side(48, 64),
+        true,
+    );
     let counts: Vec<usize> = batch.targets.iter().map(|t| t.len()).collect();
     assert!(
         counts
@@ -346,23 +363,13 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
     let device = Device::flex().autodiff();
     device.seed(3);
     let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
-    let set = std::sync::Arc::new(TrainSet::from_dataset(
-        &detr_pose_dataset::coco::load_dataset(&dir.path().join("train")).expect("dataset"),
-        &config.targets,
-    ));
-    let plan = EpochPlan {
-        batch_size: 4,
-        augment: Some(AugmentConfig::none(48, 64)),
-        seed: 0,
-        epoch: 0,
-        shuffle: false,
-        skip_batches: 0,
-        workers: 1,
-    };
-    let batch = Loader::start(set, plan)
-        .next()
-        .expect("one batch")
-        .expect("batch loads");
+    let batch = first_batch(
+        &dir.path().join("train"),
+        &config,
+        4,
+        AugmentConfig::none(48, 64),
+        false,
+    );
     let (images, mask) = batch_tensors(&batch.images, &device);
     let criterion = Criterion::new(config.criterion, config.matcher);
     let losses = criterion
