@@ -115,19 +115,19 @@ fn demo_writes_every_file_it_promises() {
 }
 
 /// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
-/// 21.6 deg (validation set: 16.6; the previous checkpoint 22.0, and 34.4 for the one whose rotation
-/// head read only the decoder output).
-const SHIPPED_ANGLE_BOUND_DEG: f64 = 28.0;
-/// Mean centre error over the Hungarian pairs: measured 25.9 px (validation set: 27.0; the previous
-/// checkpoint 28.4).
+/// 17.2 deg (validation set: 14.7; the previous checkpoints 21.6 and 22.0, and 34.4 for the one whose
+/// rotation head read only the decoder output).
+const SHIPPED_ANGLE_BOUND_DEG: f64 = 24.0;
+/// Mean centre error over the Hungarian pairs: measured 28.7 px (validation set: 26.9; the previous
+/// checkpoint 25.9).
 const SHIPPED_CENTRE_BOUND_PX: f64 = 34.0;
-/// COCO AP the shipped model must stay above: measured 0.161 (validation set: 0.165; the previous
-/// checkpoint 0.127).
+/// COCO AP the shipped model must stay above: measured 0.163 (validation set: 0.175; the previous
+/// checkpoint 0.161).
 const SHIPPED_AP_MIN: f64 = 0.10;
-/// Objects of the demo's 108 found at IoU 0.5: measured 65 (the previous checkpoint 61).
+/// Objects of the demo's 108 found at IoU 0.5: measured 65 (the previous checkpoint 65).
 const SHIPPED_FOUND_MIN: u64 = 50;
-/// Their mean angle error: measured 29.6 deg (validation set: 27.2; the previous checkpoint 41.4, and
-/// 66.5, random directions, for the one before).
+/// Their mean angle error: measured 30.6 deg (validation set: 24.7; the previous checkpoints 29.6 and
+/// 41.4, and 66.5, random directions, for the one before).
 const SHIPPED_FOUND_ANGLE_BOUND_DEG: f64 = 40.0;
 
 #[test]
