@@ -7,7 +7,7 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in three parts, batch 4, lr 2e-4 (backbone 2e-5):
+#   3. train `--model lite` in six parts, batch 4, lr 2e-4 (backbone 2e-5):
 #      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
 #         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
@@ -21,16 +21,17 @@
 #      d. EPOCHS_ROI2 (4) more epochs from (c)'s last checkpoint, the same schedule again (the lr back
 #         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      e. EPOCHS_ROI3 (4) more epochs from (d)'s, the same schedule once more (seed 46);
+#      f. EPOCHS_ROI4 (4) more epochs from (e)'s, the same schedule once more (seed 47);
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
-#      shipped parts (a)-(d) were trained with one replica, (e) with two (REPLICAS=1 repeats (a)-(d)
-#      bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (e)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
+#      shipped parts (a)-(d) were trained with one replica, (e) and (f) with two (REPLICAS=1 repeats
+#      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
+#   4. score (f)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
 #      on the same images.
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3, BATCH,
-# REPLICAS (the figures in models/lite/README.md are for the defaults).
+# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3,
+# EPOCHS_ROI4, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -41,6 +42,7 @@ epochs_s1="${EPOCHS_S1:-2}"
 epochs_roi="${EPOCHS_ROI:-4}"
 epochs_roi2="${EPOCHS_ROI2:-4}"
 epochs_roi3="${EPOCHS_ROI3:-4}"
+epochs_roi4="${EPOCHS_ROI4:-4}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
@@ -89,9 +91,13 @@ stamp "training lite: $epochs_roi3 more epochs, the same schedule once more"
 train_part model-roi3 --init "$run/model-roi2/last.safetensors" -- \
     --epochs "$epochs_roi3" --lr-drop $(( epochs_roi3 > 1 ? epochs_roi3 - 1 : 1 )) --matcher s1 --seed 46 --lr-backbone 2e-5
 
+stamp "training lite: $epochs_roi4 more epochs, the same schedule a fourth time"
+train_part model-roi4 --init "$run/model-roi3/last.safetensors" -- \
+    --epochs "$epochs_roi4" --lr-drop $(( epochs_roi4 > 1 ? epochs_roi4 - 1 : 1 )) --matcher s1 --seed 47 --lr-backbone 2e-5
+
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model-roi3/last.safetensors" --data "$run/val" --out "$run/report-lite" \
+"$bin" eval --weights "$run/model-roi4/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
 stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"
