@@ -79,21 +79,22 @@ stamp "training lite: $epochs_s1 more epochs with matcher s1"
 train_part model-s1 --init "$run/model/last.safetensors" -- \
     --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --lr-backbone 2e-5 --rotation-roi-grid 0
 
+# pixel_part OUT FROM EPOCHS SEED: parts (c)-(f), matcher s1 with the rotation head on pixels, EPOCHS
+# epochs from FROM's last checkpoint, the lr 10x lower in the last epoch.
+pixel_part() {
+    local epochs="$3"
+    train_part "$1" --init "$run/$2/last.safetensors" -- \
+        --epochs "$epochs" --lr-drop $(( epochs > 1 ? epochs - 1 : 1 )) --matcher s1 --seed "$4" --lr-backbone 2e-5
+}
+
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
-train_part model-roi --init "$run/model-s1/last.safetensors" -- \
-    --epochs "$epochs_roi" --lr-drop $(( epochs_roi > 1 ? epochs_roi - 1 : 1 )) --matcher s1 --seed 44 --lr-backbone 2e-5
-
+pixel_part model-roi model-s1 "$epochs_roi" 44
 stamp "training lite: $epochs_roi2 more epochs, the schedule of the last part again"
-train_part model-roi2 --init "$run/model-roi/last.safetensors" -- \
-    --epochs "$epochs_roi2" --lr-drop $(( epochs_roi2 > 1 ? epochs_roi2 - 1 : 1 )) --matcher s1 --seed 45 --lr-backbone 2e-5
-
+pixel_part model-roi2 model-roi "$epochs_roi2" 45
 stamp "training lite: $epochs_roi3 more epochs, the same schedule once more"
-train_part model-roi3 --init "$run/model-roi2/last.safetensors" -- \
-    --epochs "$epochs_roi3" --lr-drop $(( epochs_roi3 > 1 ? epochs_roi3 - 1 : 1 )) --matcher s1 --seed 46 --lr-backbone 2e-5
-
+pixel_part model-roi3 model-roi2 "$epochs_roi3" 46
 stamp "training lite: $epochs_roi4 more epochs, the same schedule a fourth time"
-train_part model-roi4 --init "$run/model-roi3/last.safetensors" -- \
-    --epochs "$epochs_roi4" --lr-drop $(( epochs_roi4 > 1 ? epochs_roi4 - 1 : 1 )) --matcher s1 --seed 47 --lr-backbone 2e-5
+pixel_part model-roi4 model-roi3 "$epochs_roi4" 47
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
