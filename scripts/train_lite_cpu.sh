@@ -7,7 +7,7 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in six parts, batch 4, lr 2e-4 (backbone 2e-5):
+#   3. train `--model lite` in seven parts, batch 4, lr 2e-4 (backbone 2e-5) but for the last:
 #      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
 #         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
@@ -22,16 +22,19 @@
 #         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      e. EPOCHS_ROI3 (4) more epochs from (d)'s, the same schedule once more (seed 46);
 #      f. EPOCHS_ROI4 (4) more epochs from (e)'s, the same schedule once more (seed 47);
+#      g. EPOCHS_LOW (5) more epochs from (f)'s at (f)'s low rate, lr 2e-5 (backbone 2e-6), 10x lower
+#         again in the last (seed 48): each part's one low-rate epoch gave most of its gain, and the
+#         restarts at 2e-4 undid part of it;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
 #      shipped parts (a)-(d) were trained with one replica, (e) and (f) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (f)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
+#   4. score (g)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
 #      on the same images.
 # Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3,
-# EPOCHS_ROI4, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
+# EPOCHS_ROI4, EPOCHS_LOW, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -43,6 +46,7 @@ epochs_roi="${EPOCHS_ROI:-4}"
 epochs_roi2="${EPOCHS_ROI2:-4}"
 epochs_roi3="${EPOCHS_ROI3:-4}"
 epochs_roi4="${EPOCHS_ROI4:-4}"
+epochs_low="${EPOCHS_LOW:-5}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
@@ -61,6 +65,7 @@ weights="$(bash scripts/get_efficientnet_lite0.sh | tail -n 1)"
 
 # train_part OUT START... -- ARGS...: one part of the recipe into $run/OUT. A fresh part starts with
 # START (--backbone-weights PTH or --init CKPT); a part whose state.json exists resumes instead.
+# ARGS carry the part's --lr and --lr-backbone.
 train_part() {
     local out="$run/$1" start=()
     shift
@@ -68,23 +73,27 @@ train_part() {
     shift
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
-        --batch-size "$batch" --replicas "$replicas" --lr 2e-4 --workers 2 "$@"
+        --batch-size "$batch" --replicas "$replicas" --workers 2 "$@"
 }
 
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
 train_part model --backbone-weights "$weights" -- \
-    --epochs "$epochs_s5" --lr-drop 100 --matcher s5 --seed 42 --lr-backbone 2e-5 --rotation-roi-grid 0
+    --epochs "$epochs_s5" --lr-drop 100 --matcher s5 --seed 42 --lr 2e-4 --lr-backbone 2e-5 \
+    --rotation-roi-grid 0
 
 stamp "training lite: $epochs_s1 more epochs with matcher s1"
 train_part model-s1 --init "$run/model/last.safetensors" -- \
-    --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --lr-backbone 2e-5 --rotation-roi-grid 0
+    --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --lr 2e-4 --lr-backbone 2e-5 \
+    --rotation-roi-grid 0
 
-# pixel_part OUT FROM EPOCHS SEED: parts (c)-(f), matcher s1 with the rotation head on pixels, EPOCHS
-# epochs from FROM's last checkpoint, the lr 10x lower in the last epoch.
+# pixel_part OUT FROM EPOCHS SEED [LR LR_BACKBONE]: parts (c)-(g), matcher s1 with the rotation head
+# on pixels, EPOCHS epochs from FROM's last checkpoint at LR (2e-4; backbone 2e-5), 10x lower in the
+# last epoch.
 pixel_part() {
     local epochs="$3"
     train_part "$1" --init "$run/$2/last.safetensors" -- \
-        --epochs "$epochs" --lr-drop $(( epochs > 1 ? epochs - 1 : 1 )) --matcher s1 --seed "$4" --lr-backbone 2e-5
+        --epochs "$epochs" --lr-drop $(( epochs > 1 ? epochs - 1 : 1 )) --matcher s1 --seed "$4" \
+        --lr "${5:-2e-4}" --lr-backbone "${6:-2e-5}"
 }
 
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
@@ -95,10 +104,12 @@ stamp "training lite: $epochs_roi3 more epochs, the same schedule once more"
 pixel_part model-roi3 model-roi2 "$epochs_roi3" 46
 stamp "training lite: $epochs_roi4 more epochs, the same schedule a fourth time"
 pixel_part model-roi4 model-roi3 "$epochs_roi4" 47
+stamp "training lite: $epochs_low more epochs at the low rate"
+pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6
 
 stamp "evaluating"
 "$bin" baseline pca --data "$run/val" --out "$run/pca.json"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model-roi4/last.safetensors" --data "$run/val" --out "$run/report-lite" \
+"$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
 stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"
