@@ -28,7 +28,7 @@
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
-#      shipped parts (a)-(d) were trained with one replica, (e) and (f) with two (REPLICAS=1 repeats
+#      shipped parts (a)-(d) were trained with one replica, (e)-(g) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
 #   4. score (g)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
