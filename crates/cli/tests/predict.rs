@@ -246,6 +246,106 @@ fn predict_writes_sorted_json_and_an_overlay() {
     );
 }
 
+/// `predict --threshold 0 --duplicate-iou 1 EXTRA... IMAGE` with `weights`: every query's detection.
+fn every_detection(
+    weights: &Path,
+    image: &Path,
+    extra: &[&str],
+    dir: &Path,
+) -> Vec<serde_json::Value> {
+    let out = dir.join("every");
+    let mut args = vec![
+        "predict",
+        "--weights",
+        weights.to_str().unwrap(),
+        image.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--threshold",
+        "0",
+        "--duplicate-iou",
+        "1",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let output = detr_pose(&args, dir);
+    assert!(output.status.success(), "{output:?}");
+    let printed: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    printed[0]["detections"].as_array().unwrap().clone()
+}
+
+/// For each detection of `a`, the smallest difference to a detection of `b` mirrored back (box
+/// corners in pixels, unit vector, score, visibility); the largest of those over `a`.
+fn mirror_gap(a: &[serde_json::Value], b: &[serde_json::Value], width: f64) -> f64 {
+    let values = |d: &serde_json::Value, mirror: bool| -> Vec<f64> {
+        let f = |key: &str| -> Vec<f64> { serde_json::from_value(d[key].clone()).unwrap() };
+        let (xyxy, r) = (f("bbox_xyxy_px"), f("rotation"));
+        let (x0, x1, dx) = if mirror {
+            (width - xyxy[2], width - xyxy[0], -r[0])
+        } else {
+            (xyxy[0], xyxy[2], r[0])
+        };
+        vec![
+            x0,
+            xyxy[1],
+            x1,
+            xyxy[3],
+            dx,
+            r[1],
+            d["score"].as_f64().unwrap(),
+            d["visibility"].as_f64().unwrap(),
+        ]
+    };
+    a.iter()
+        .map(|da| {
+            let va = values(da, false);
+            b.iter()
+                .map(|db| {
+                    let vb = values(db, true);
+                    va.iter()
+                        .zip(&vb)
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0.0, f64::max)
+                })
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn predict_with_flip_tta_mirrors_with_the_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let image = fixtures().join("input.png");
+    let input = image::open(&image).unwrap().to_rgb8();
+    let mirrored = dir.path().join("mirrored.png");
+    image::imageops::flip_horizontal(&input)
+        .save(&mirrored)
+        .unwrap();
+    let width = f64::from(input.width());
+    let tta = ["--tta", "flip"];
+    let (a, b) = (
+        every_detection(&weights, &image, &tta, dir.path()),
+        every_detection(&weights, &mirrored, &tta, dir.path()),
+    );
+    assert_eq!((a.len(), b.len()), (20, 20), "one detection per query");
+    // The merge treats the two views alike, so mirroring the input mirrors the detections (up to
+    // f32 sums in the other batch slot and the resize's rounding).
+    let with = mirror_gap(&a, &b, width);
+    assert!(with < 1e-3, "largest gap with --tta flip: {with}");
+    // The network alone is not mirror-symmetric: without the flag the same check fails.
+    let (a, b) = (
+        every_detection(&weights, &image, &[], dir.path()),
+        every_detection(&weights, &mirrored, &[], dir.path()),
+    );
+    let without = mirror_gap(&a, &b, width);
+    eprintln!("largest mirror gap: {with:.2e} with --tta flip, {without:.2e} without");
+    assert!(
+        without > 10.0 * with.max(1e-3),
+        "without: {without}, with: {with}"
+    );
+}
+
 #[test]
 fn predict_drops_duplicates_by_default_keeping_the_higher_score() {
     let dir = tempfile::tempdir().unwrap();

@@ -13,6 +13,7 @@ pub mod device;
 pub mod dropout;
 pub mod efficientnet;
 pub mod error;
+pub mod flip_tta;
 pub mod heads;
 pub mod import;
 pub mod input;

@@ -7,20 +7,18 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use detr_pose_dataset::batch::ImageBatch;
-use detr_pose_dataset::coco::{Dataset, load_dataset};
+use detr_pose_dataset::coco::{Dataset, Symmetry, load_dataset};
 use detr_pose_dataset::image::{load_rgb, normalize_imagenet, resize_keep_aspect};
 use detr_pose_eval::predictions::Detection;
 use detr_pose_eval::{
     EvalSettings, Metrics, RawOutputs, detections_from_raw, evaluate, read_metrics,
     read_predictions, write_report,
 };
-use detr_pose_model::input::batch_tensors;
+use detr_pose_model::flip_tta::forward_image;
 use detr_pose_model::matcher::Preset;
-use detr_pose_model::postprocess::RawPredictions;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::commands::forward::{load_for_inference, resize_of};
+use crate::commands::forward::{TtaArg, load_for_inference, resize_of};
 use crate::device::DeviceArg;
 use crate::shipped::Weights;
 
@@ -55,6 +53,10 @@ pub struct Args {
     /// Detections under this score are not candidates for the `pick` metric.
     #[arg(long, value_name = "SCORE", default_value_t = EvalSettings::default().pick_score_min)]
     pub pick_score_min: f64,
+    /// With --weights (or the shipped model): test-time augmentation, none or flip (the image and
+    /// its mirror, averaged; 1.6x the time).
+    #[arg(long, value_enum, default_value_t = TtaArg::None, conflicts_with = "predictions")]
+    pub tta: TtaArg,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -85,6 +87,7 @@ pub fn evaluate_to_report(
 fn run_model(
     dataset: &Dataset,
     weights: &Weights,
+    tta: TtaArg,
     device: &DeviceArg,
 ) -> anyhow::Result<Vec<Detection>> {
     let (device, _) = device.resolve()?;
@@ -96,15 +99,19 @@ fn run_model(
             .expect("valid progress template"),
     );
     let category_ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
+    let flip: Vec<u64> = dataset
+        .categories()
+        .iter()
+        .filter(|c| c.symmetry == Symmetry::Flip)
+        .map(|c| c.id)
+        .collect();
+    let flip_symmetric = |class: usize| flip.contains(&(class as u64));
     let mut detections = Vec::new();
     for image in dataset.images() {
         let path = dataset.image_path(image);
         let rgb = load_rgb(&path)?;
         let input = normalize_imagenet(&resize_keep_aspect(&rgb, &resize));
-        let batch = ImageBatch::from_images(&[input])?;
-        let (images, mask) = batch_tensors(&batch, &device);
-        let output = model.forward(images, mask);
-        let raw = &RawPredictions::from_output(&output)[0];
+        let raw = &forward_image(&model, &input, tta.into(), &flip_symmetric, &device)?;
         let outputs = RawOutputs {
             logits: &raw.logits,
             boxes: &raw.boxes,
@@ -132,7 +139,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(file) => (read_predictions(file)?, file.clone()),
         None => {
             let weights = Weights::or_shipped(args.weights.as_deref());
-            (run_model(&dataset, &weights, &args.device)?, weights.path())
+            (
+                run_model(&dataset, &weights, args.tta, &args.device)?,
+                weights.path(),
+            )
         }
     };
     let label = args.label.clone().unwrap_or_else(|| {

@@ -33,6 +33,26 @@ pub struct Args {
     pub device: DeviceArg,
 }
 
+/// `--tta`: the test-time augmentation of inference (`predict`, `eval --weights`, `pose3d`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TtaArg {
+    /// The image alone, as DETR.
+    #[default]
+    None,
+    /// The image and its horizontal mirror, predictions paired and averaged: twice the network's work;
+    /// measured effect in the README, "Test-time mirror".
+    Flip,
+}
+
+impl From<TtaArg> for detr_pose_model::flip_tta::TestTimeAugmentation {
+    fn from(arg: TtaArg) -> Self {
+        match arg {
+            TtaArg::None => Self::None,
+            TtaArg::Flip => Self::Flip,
+        }
+    }
+}
+
 /// The model's resize rule from its config (short side, long-side cap).
 pub fn resize_of(config: &detr_pose_model::config::DetrPoseConfig) -> ResizeConfig {
     ResizeConfig {

@@ -10,7 +10,7 @@ use anyhow::{Context, bail};
 use detr_pose_dataset::image::load_rgb;
 use detr_pose_model::postprocess::{PICK_DUPLICATE_IOU, PostProcessConfig};
 
-use crate::commands::forward::{load_for_inference, resize_of};
+use crate::commands::forward::{TtaArg, load_for_inference, resize_of};
 use crate::commands::predict::detect;
 use crate::device::DeviceArg;
 use crate::shipped::Weights;
@@ -104,6 +104,9 @@ pub struct Args {
     /// IoU (as `predict`); 1 keeps every detection.
     #[arg(long, value_name = "IOU", default_value_t = PICK_DUPLICATE_IOU)]
     pub duplicate_iou: f32,
+    /// With --weights: test-time augmentation, none or flip (as `predict`).
+    #[arg(long, value_enum, default_value_t = TtaArg::None)]
+    pub tta: TtaArg,
     /// Compute device for --weights.
     #[command(flatten)]
     pub device: DeviceArg,
@@ -196,6 +199,7 @@ fn model_detections(
         &rgb,
         &resize_of(&model_config),
         postprocess,
+        args.tta,
         &device,
     )?;
     Ok(found

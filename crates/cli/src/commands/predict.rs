@@ -9,12 +9,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use burn::prelude::*;
 use detr_pose_dataset::image::{RgbImage, load_rgb, normalize_imagenet, resize_keep_aspect};
-use detr_pose_model::postprocess::{
-    Detection, PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess,
-};
+use detr_pose_model::flip_tta::forward_image;
+use detr_pose_model::postprocess::{Detection, PICK_DUPLICATE_IOU, PostProcessConfig, postprocess};
 use serde::Serialize;
 
-use crate::commands::forward::{load_for_inference, resize_of, write_atomic};
+use crate::commands::forward::{TtaArg, load_for_inference, resize_of, write_atomic};
 use crate::device::DeviceArg;
 use crate::draw;
 use crate::shipped::Weights;
@@ -42,6 +41,9 @@ pub struct Args {
     /// Also print all results as one JSON array on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Test-time augmentation: none, or flip (the image and its mirror, averaged; 1.6-1.8x the time).
+    #[arg(long, value_enum, default_value_t = TtaArg::None)]
+    pub tta: TtaArg,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -63,6 +65,12 @@ pub fn category_name(category_id: usize) -> String {
         3 => "box".into(),
         other => format!("class {other}"),
     }
+}
+
+/// Whether a category's direction has no sign (DESIGN.md `symmetry` "flip"; this project's data: the
+/// can 2 and the box 3, not the bottle 1), for inputs that come without a dataset.
+pub fn flip_symmetric(category_id: usize) -> bool {
+    matches!(category_id, 2 | 3)
 }
 
 /// One detection as written to JSON: the category's name beside the model's fields.
@@ -132,7 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     let mut all = Vec::new();
     for ((path, rgb), stem) in args.images.iter().zip(&images).zip(&stems) {
-        let detections = detect(&model, rgb, &resize, &postprocess_config, &device)?;
+        let detections = detect(&model, rgb, &resize, &postprocess_config, args.tta, &device)?;
         let result = ImageResult {
             image: path.display().to_string(),
             width: rgb.width() as usize,
@@ -170,22 +178,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Resizes, runs the model on one image and post-processes to original-image pixels.
-/// Runs the model on one image and post-processes (pixel boxes of `rgb`, pick order).
+/// Runs the model on one image (under `tta`) and post-processes (pixel boxes of `rgb`, pick order).
 pub fn detect(
     model: &detr_pose_model::detr::DetrPose,
     rgb: &RgbImage,
     resize: &detr_pose_dataset::image::ResizeConfig,
     config: &PostProcessConfig,
+    tta: TtaArg,
     device: &Device,
 ) -> anyhow::Result<Vec<Detection>> {
     let image = normalize_imagenet(&resize_keep_aspect(rgb, resize));
-    let batch = detr_pose_dataset::batch::ImageBatch::from_images(&[image])?;
-    let (images, mask) = detr_pose_model::input::batch_tensors(&batch, device);
-    let output = model.forward(images, mask);
-    let raw = RawPredictions::from_output(&output);
+    let raw = forward_image(model, &image, tta.into(), &flip_symmetric, device)?;
     let original_size = [rgb.height() as usize, rgb.width() as usize];
-    Ok(postprocess(&raw[0], original_size, config))
+    Ok(postprocess(&raw, original_size, config))
 }
 
 /// Encodes `image` as PNG to a temporary name beside `path`, then renames it.
