@@ -167,6 +167,76 @@ fn perfect_predictions_give_zero_errors_and_ap_one() {
     assert!(md.contains("| perfect |") && md.contains("fig5.png"));
 }
 
+/// With a rotation cost, the matcher's pairs depend on the predicted vectors' length: each object
+/// has a short vector along its axis and a unit one 30 deg off at the same box. Raw, the matcher takes
+/// the unit one (Euclidean distance 0.52 against 0.9); scaled to unit length, the exact one.
+#[test]
+fn table_1_is_also_reported_on_unit_vectors_when_the_lengths_differ() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    let annotations = make_dataset(&data);
+    let dets: Vec<Value> = annotations
+        .iter()
+        .flat_map(|a| {
+            let mut probs = vec![0.0; 5];
+            probs[a["category_id"].as_u64().expect("category") as usize] = 1.0;
+            let g: Vec<f64> = serde_json::from_value(a["rotation"].clone()).expect("rotation");
+            let (s, c) = f64::to_radians(30.0).sin_cos();
+            let turned = [g[0] * c - g[1] * s, g[0] * s + g[1] * c];
+            [vec![0.1 * g[0], 0.1 * g[1]], turned.to_vec()].map(|rotation| {
+                json!({"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"],
+                       "score": 1.0, "rotation": rotation, "visibility": a["visibility"], "probs": probs})
+            })
+        })
+        .collect();
+    let preds = dir.path().join("raw.json");
+    std::fs::write(&preds, serde_json::to_string(&dets).expect("json")).expect("write predictions");
+    let report = dir.path().join("report");
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&preds),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = metrics(&report);
+    assert!((m["angle_error_deg"]["all"].as_f64().expect("angle") - 30.0).abs() < 1e-3);
+    let unit = m["angle_error_deg_unit_vectors"]["all"]
+        .as_f64()
+        .expect("unit-vector angle");
+    assert!(unit < 1e-3, "{unit}");
+    let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+    assert!(
+        md.contains("the angle means become: bottle -, box 0.00, can 0.00, all 0.00 deg"),
+        "{md}"
+    );
+    // Unit vectors already: no second figure.
+    let perfect = dir.path().join("perfect.json");
+    perfect_predictions(&annotations, &perfect);
+    let out = detr_pose(&[
+        "eval",
+        "--predictions",
+        path_str(&perfect),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&report),
+    ]);
+    assert!(out.status.success());
+    assert!(
+        metrics(&report)
+            .get("angle_error_deg_unit_vectors")
+            .is_none()
+    );
+}
+
 #[test]
 fn pca_baseline_recovers_directions_and_compares_in_one_report() {
     let dir = tempfile::tempdir().expect("temporary folder");

@@ -65,6 +65,11 @@ pub struct Metrics {
     /// Angle error of the objects found at IoU 0.5 (absent from reports written before it).
     #[serde(default)]
     pub localised: Localised,
+    /// Table 1's angle means again with every predicted vector scaled to unit length before matching;
+    /// present only when some vector's length is not 1 (a model's raw rotation output). The angles
+    /// themselves do not depend on the length, but the matcher's rotation cost does, so the pairs do.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_error_deg_unit_vectors: Option<BTreeMap<String, Option<f64>>>,
     /// The settings used.
     pub settings: EvalSettings,
     /// Images in the dataset.
@@ -73,6 +78,20 @@ pub struct Metrics {
     pub n_objects: usize,
     /// Detections scored.
     pub n_detections: usize,
+}
+
+/// How far from 1 a predicted vector's length may be and still count as a unit vector.
+const UNIT_TOLERANCE: f64 = 1e-3;
+
+/// The detection with its vector scaled to unit length (a zero vector stays zero).
+fn with_unit_rotation(detection: &Detection) -> Detection {
+    let [dx, dy] = detection.rotation;
+    let length = dx.hypot(dy);
+    let mut unit = detection.clone();
+    if length > 0.0 {
+        unit.rotation = [dx / length, dy / length];
+    }
+    unit
 }
 
 /// Computes every metric of the detections against the dataset. `source` names the detections in errors
@@ -107,6 +126,16 @@ pub fn evaluate(
         num_classes,
     };
     let pairs = match_pairs(dataset, detections, &pair_settings)?;
+    let angle_error_deg_unit_vectors = if pair_settings.matcher.uses_rotation()
+        && detections
+            .iter()
+            .any(|d| (d.rotation[0].hypot(d.rotation[1]) - 1.0).abs() > UNIT_TOLERANCE)
+    {
+        let unit: Vec<Detection> = detections.iter().map(with_unit_rotation).collect();
+        Some(pair_metrics(dataset, &match_pairs(dataset, &unit, &pair_settings)?).angle_error_deg)
+    } else {
+        None
+    };
     let orientation = ORIENTATION_THRESHOLDS_DEG
         .iter()
         .map(|&t| {
@@ -131,6 +160,7 @@ pub fn evaluate(
         orientation_ap: orientation,
         pick: pick(dataset, detections, &claims, &pick_settings),
         localised: localised(dataset, detections, &claims, settings.axis_px_min),
+        angle_error_deg_unit_vectors,
         settings: *settings,
         n_images: dataset.images().len(),
         n_objects: dataset.file.annotations.len(),
@@ -276,6 +306,24 @@ fn markdown(all: &[&Metrics]) -> String {
             m.pairs.n_matched,
             m.pairs.n_angle_excluded
         );
+    }
+    for m in all {
+        if let Some(unit) = &m.angle_error_deg_unit_vectors {
+            let means: Vec<String> = classes
+                .iter()
+                .map(|class| class.as_str())
+                .chain(["all"])
+                .map(|class| format!("{class} {}", cell(unit.get(class).copied().flatten(), 2)))
+                .collect();
+            let _ = writeln!(
+                md,
+                "\n{}: the predicted vectors are not unit length, and the matcher's rotation cost depends on \
+                 the length (the angles do not). Scaled to unit length before matching, the angle means \
+                 become: {} deg.",
+                m.label,
+                means.join(", ")
+            );
+        }
     }
     let _ = writeln!(md, "\n## COCO bbox AP (hotcoco)\n");
     let _ = writeln!(
