@@ -32,7 +32,8 @@
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
 #   4. score (g)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
 #      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
-#      on the same images.
+#      on the same images, then again with `--tta flip4` (the image and its three mirrors averaged,
+#      4-5x the inference time) beside both.
 # Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3,
 # EPOCHS_ROI4, EPOCHS_LOW, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
@@ -112,4 +113,6 @@ stamp "evaluating"
 "$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
 "$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/val" --out "$run/report-lite" \
     --label lite --compare "$run/report-pca"
-stamp "done: $run/report-lite (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"
+"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/val" \
+    --out "$run/report-lite-flip4" --label "lite, flip4" --compare "$run/report-lite" "$run/report-pca"
+stamp "done: $run/report-lite and $run/report-lite-flip4 (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"

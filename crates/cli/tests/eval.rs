@@ -405,35 +405,37 @@ fn eval_runs_a_checkpoint_over_every_image() {
     let sum: f64 = probs.iter().map(|p| p.as_f64().expect("number")).sum();
     assert!((sum - 1.0).abs() < 1e-6);
     assert!(first["visibility"].as_f64().is_some() && first["rotation"].as_array().is_some());
-    // --tta flip: still one detection per query, each a merge of the two views (other values)
+    // --tta flip / flip4: still one detection per query, each a merge of the views (other values)
     let flipped = dir.path().join("report-flip");
-    let out = detr_pose(&[
-        "eval",
-        "--weights",
-        path_str(&weights),
-        "--data",
-        path_str(&data),
-        "--out",
-        path_str(&flipped),
-        "--matcher",
-        "s4",
-        "--tta",
-        "flip",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_eq!(metrics(&flipped)["n_detections"], json!(3 * config.queries));
-    let merged: Value = serde_json::from_str(
-        &std::fs::read_to_string(flipped.join("detections.json")).expect("detections"),
-    )
-    .expect("json");
-    assert_ne!(
-        merged[0]["bbox"], first["bbox"],
-        "the mirror's view took part"
-    );
+    for tta in ["flip", "flip4"] {
+        let out = detr_pose(&[
+            "eval",
+            "--weights",
+            path_str(&weights),
+            "--data",
+            path_str(&data),
+            "--out",
+            path_str(&flipped),
+            "--matcher",
+            "s4",
+            "--tta",
+            tta,
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert_eq!(metrics(&flipped)["n_detections"], json!(3 * config.queries));
+        let merged: Value = serde_json::from_str(
+            &std::fs::read_to_string(flipped.join("detections.json")).expect("detections"),
+        )
+        .expect("json");
+        assert_ne!(
+            merged[0]["bbox"], first["bbox"],
+            "{tta}: the mirrors' views took part"
+        );
+    }
     // a prediction file is not run, so --tta with it is refused
     let out = detr_pose(&[
         "eval",

@@ -1,35 +1,39 @@
-//! Test-time augmentation by a horizontal mirror (`--tta flip`): the network sees the image and its
-//! mirror in one batch of two, the mirror's predictions are mapped back into the image's frame, paired
-//! with the plain ones query by query, and each pair is averaged into one prediction.
+//! Test-time augmentation by mirrors (`--tta flip`, `--tta flip4`): the network sees the image and
+//! its mirror images in one batch, each mirror's predictions are mapped back into the image's frame,
+//! grouped with the plain view's queries, and each group is averaged into one prediction.
 //!
-//! Mapping back (boxes normalised by the unpadded input, image axes x right, y down):
+//! Views: `flip` = the image and its left-right mirror; `flip4` adds the top-bottom mirror and both
+//! (the image turned 180 degrees), the symmetries of a bin seen from above. Mapping a view's
+//! predictions back (boxes normalised by the unpadded input, image axes x right, y down):
 //!
 //! ```text
-//! cx -> 1 - cx        (dx, dy) -> (-dx, dy)        logits, cy, w, h, visibility unchanged
+//! left-right: cx -> 1 - cx, (dx, dy) -> (-dx, dy)      top-bottom: cy -> 1 - cy, (dx, dy) -> (dx, -dy)
 //! ```
 //!
-//! Pairing: the Hungarian assignment between the `Q` plain queries `i` and the `Q` mapped-back
-//! mirror queries `j` on
+//! logits, w, h and visibility unchanged. Grouping: for each other view, the Hungarian assignment
+//! between the `Q` plain queries `i` and its `Q` mapped-back queries `j` on
 //!
 //! ```text
 //! cost(i, j) = (1 - IoU(box_i, box_j)) + 1/2 sum_k |p_ik - p_jk|     p = softmax over classes + no object
 //! ```
 //!
 //! both terms in [0, 1] (the second is the total-variation distance of the class distributions). A
-//! pair with cost at most [`MAX_PAIR_COST`] is one object (or one empty slot) seen twice and becomes
-//! the mean of the two: class probabilities (stored back as logits `ln p`, so a softmax returns the
-//! mean), box (cx, cy, w, h), raw long-axis vector and visibility. For a class with flip symmetry (by
-//! the mean's label) a vector pointing against the other is turned round before the mean, to the side
-//! of the longer one. Vectors are averaged raw, not normalised: two views that disagree give a shorter
-//! vector, as the rotation head does for a direction it is unsure of. A pair above the cost is not one
-//! object: the higher-scored prediction of the two is kept unchanged. The merged prediction takes the
-//! plain query's index.
+//! pair with cost at most [`MAX_PAIR_COST`] is one object (or one empty slot) seen twice: the view's
+//! query joins the plain query's group. A group becomes the mean of its members: class probabilities
+//! (stored back as logits `ln p`, so a softmax returns the mean), box (cx, cy, w, h), raw long-axis
+//! vector and visibility. For a class with flip symmetry (by the mean's label) every vector pointing
+//! against the group's longest one is turned round first. Vectors are averaged raw, not normalised:
+//! views that disagree give a shorter vector, as the rotation head does for a direction it is unsure
+//! of. A plain query that found no partner in any view is not one object seen several times: the
+//! highest-scored of it and the queries it was assigned is kept unchanged. Each merged prediction
+//! takes the plain query's index.
 //!
-//! Every step treats the two views alike, so the merged predictions for a mirrored image are the
-//! mirror of those for the image (up to the order of the queries; tested). Measured on the `lite`
-//! validation set (README, "Test-time mirror"): the angle of the objects found at IoU 0.5 improves
-//! from 24.1 to 21.7 degrees and COCO AP from 0.192 to 0.202, for 1.6-1.8x the inference time on 2
-//! CPU cores (the two views go through as one batch).
+//! With `flip` every step treats the two views alike, so the merged predictions for a mirrored image
+//! are the mirror of those for the image (up to the order of the queries; tested). With `flip4` the
+//! plain view anchors the groups. Measured on the `lite` validation set (README, "Test-time
+//! mirrors"): the angle of the objects found at IoU 0.5 improves from 24.1 to 21.7 degrees with
+//! `flip` and to 18.6 with `flip4`, COCO AP from 0.192 to 0.202 and 0.209, at 0.33 and 0.83 s per
+//! image against 0.15 on 2 CPU cores (`predict`; the views go through as one batch).
 
 use burn::prelude::*;
 use detr_pose_dataset::batch::ImageBatch;
@@ -53,32 +57,84 @@ pub enum TestTimeAugmentation {
     /// The image alone (DETR's inference).
     #[default]
     None,
-    /// The image and its horizontal mirror, merged ([`merge_mirrored`]): twice the network's work.
+    /// The image and its left-right mirror: twice the network's work.
     Flip,
+    /// The image, its left-right and top-bottom mirrors and both (turned 180 degrees): four times.
+    Flip4,
 }
 
-/// The image mirrored left to right (each row of each channel plane reversed).
-pub fn mirror_image(image: &NormalizedImage) -> NormalizedImage {
+/// One view of the image: which mirrors it applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Mirror {
+    /// Left to right (x -> width - x).
+    pub left_right: bool,
+    /// Top to bottom (y -> height - y).
+    pub top_bottom: bool,
+}
+
+impl TestTimeAugmentation {
+    /// The views the network sees, the plain image first.
+    pub fn views(self) -> Vec<Mirror> {
+        let view = |left_right, top_bottom| Mirror {
+            left_right,
+            top_bottom,
+        };
+        match self {
+            Self::None => vec![view(false, false)],
+            Self::Flip => vec![view(false, false), view(true, false)],
+            Self::Flip4 => vec![
+                view(false, false),
+                view(true, false),
+                view(false, true),
+                view(true, true),
+            ],
+        }
+    }
+}
+
+/// The image seen through `mirror` (each is its own inverse).
+pub fn mirror_image(image: &NormalizedImage, mirror: Mirror) -> NormalizedImage {
+    let (h, w) = (image.height, image.width);
     let mut pixels = image.pixels.clone();
-    for row in pixels.chunks_exact_mut(image.width.max(1)) {
-        row.reverse();
+    if mirror.left_right {
+        for row in pixels.chunks_exact_mut(w.max(1)) {
+            row.reverse();
+        }
+    }
+    if mirror.top_bottom {
+        for plane in pixels.chunks_exact_mut((h * w).max(1)) {
+            for y in 0..h / 2 {
+                let (top, bottom) = plane.split_at_mut((h - 1 - y) * w);
+                top[y * w..(y + 1) * w].swap_with_slice(&mut bottom[..w]);
+            }
+        }
     }
     NormalizedImage {
         pixels,
-        height: image.height,
-        width: image.width,
+        height: h,
+        width: w,
     }
 }
 
-/// Predictions made on a mirrored image, expressed in the frame of the image itself.
-pub fn mirror_back(raw: &RawPredictions) -> RawPredictions {
+/// Predictions made on the image seen through `mirror`, expressed in the frame of the image itself.
+pub fn mirror_back(raw: &RawPredictions, mirror: Mirror) -> RawPredictions {
     let mut out = raw.clone();
     for b in out.boxes.chunks_exact_mut(4) {
-        b[0] = 1.0 - b[0];
+        if mirror.left_right {
+            b[0] = 1.0 - b[0];
+        }
+        if mirror.top_bottom {
+            b[1] = 1.0 - b[1];
+        }
     }
     if let Some(rotation) = out.rotation.as_mut() {
         for v in rotation.chunks_exact_mut(2) {
-            v[0] = -v[0];
+            if mirror.left_right {
+                v[0] = -v[0];
+            }
+            if mirror.top_bottom {
+                v[1] = -v[1];
+            }
         }
     }
     out
@@ -107,84 +163,128 @@ fn label_and_score(p: &[f64]) -> (usize, f64) {
         })
 }
 
-/// Merges the predictions on an image (`plain`) with those on its mirror mapped back
-/// (`mirrored`, see [`mirror_back`]) as the module describes. `flip_symmetric(class)` says whether a
-/// class's direction has no sign (cans, boxes). Both must have the same shape.
-pub fn merge_mirrored(
-    plain: &RawPredictions,
-    mirrored: &RawPredictions,
+/// The pairing cost of query `i` of `a` and query `j` of `b` (module doc), given their class
+/// probabilities.
+fn pair_cost(
+    a: &RawPredictions,
+    i: usize,
+    pa: &[f64],
+    b: &RawPredictions,
+    j: usize,
+    pb: &[f64],
+) -> f64 {
+    let xyxy = |raw: &RawPredictions, q: usize| {
+        let x = &raw.boxes[4 * q..4 * q + 4];
+        cxcywh_to_xyxy([x[0], x[1], x[2], x[3]])
+    };
+    let overlap = f64::from(iou_xyxy(xyxy(a, i), xyxy(b, j)));
+    let tv = 0.5 * pa.iter().zip(pb).map(|(x, y)| (x - y).abs()).sum::<f64>();
+    (1.0 - overlap) + tv
+}
+
+/// Merges the predictions of several views of one image, each already mapped back (see
+/// [`mirror_back`]), `views[0]` the plain image's, as the module describes. `flip_symmetric(class)`
+/// says whether a class's direction has no sign (cans, boxes). All must have the same shape.
+pub fn merge_views(
+    views: &[RawPredictions],
     flip_symmetric: &dyn Fn(usize) -> bool,
 ) -> RawPredictions {
+    let plain = &views[0];
     let (q, classes) = (plain.queries, plain.classes_with_no_object);
     assert!(
-        mirrored.queries == q && mirrored.classes_with_no_object == classes,
-        "the two views have the same shape"
+        views
+            .iter()
+            .all(|v| v.queries == q && v.classes_with_no_object == classes),
+        "the views have the same shape"
     );
-    let (pa, pb) = (
-        probabilities(&plain.logits, classes),
-        probabilities(&mirrored.logits, classes),
-    );
-    let xyxy = |raw: &RawPredictions, i: usize| {
-        let b = &raw.boxes[4 * i..4 * i + 4];
-        cxcywh_to_xyxy([b[0], b[1], b[2], b[3]])
-    };
-    let mut cost = vec![0f32; q * q];
-    for i in 0..q {
-        for j in 0..q {
-            let overlap = iou_xyxy(xyxy(plain, i), xyxy(mirrored, j)) as f64;
-            let tv: f64 = 0.5
-                * pa[i]
-                    .iter()
-                    .zip(&pb[j])
-                    .map(|(a, b)| (a - b).abs())
-                    .sum::<f64>();
-            cost[i * q + j] = ((1.0 - overlap) + tv) as f32;
+    let probs: Vec<Vec<Vec<f64>>> = views
+        .iter()
+        .map(|v| probabilities(&v.logits, classes))
+        .collect();
+    // groups[i]: (view, query) members of plain query i's group; assigned[i]: every view's query
+    // the assignment gave it, paired or not.
+    let mut groups: Vec<Vec<(usize, usize)>> = (0..q).map(|i| vec![(0, i)]).collect();
+    let mut assigned = groups.clone();
+    for (v, view) in views.iter().enumerate().skip(1) {
+        let mut cost = vec![0f32; q * q];
+        for i in 0..q {
+            for j in 0..q {
+                cost[i * q + j] = pair_cost(plain, i, &probs[0][i], view, j, &probs[v][j]) as f32;
+            }
+        }
+        for (i, j) in linear_sum_assignment(&cost, q, q).expect("finite square cost matrix") {
+            assigned[i].push((v, j));
+            if f64::from(cost[i * q + j]) <= MAX_PAIR_COST {
+                groups[i].push((v, j));
+            }
         }
     }
-    let pairs = linear_sum_assignment(&cost, q, q).expect("finite square cost matrix");
     let mut out = plain.clone();
-    for (i, j) in pairs {
-        if cost[i * q + j] as f64 > MAX_PAIR_COST {
-            // Not one object: keep the higher-scored view as it is.
-            if label_and_score(&pb[j]).1 > label_and_score(&pa[i]).1 {
-                copy_query(&mut out, i, mirrored, j);
-            }
+    for i in 0..q {
+        if groups[i].len() == 1 {
+            // Not one object seen several times: keep the highest-scored of its candidates as is.
+            let score = |&(v, j): &(usize, usize)| label_and_score(&probs[v][j]).1;
+            let best = assigned[i]
+                .iter()
+                .copied()
+                .fold((0, i), |b, c| if score(&c) > score(&b) { c } else { b });
+            copy_query(&mut out, i, &views[best.0], best.1);
             continue;
         }
-        let mean: Vec<f64> = pa[i]
-            .iter()
-            .zip(&pb[j])
-            .map(|(a, b)| (a + b) / 2.0)
+        let n = groups[i].len() as f64;
+        let mean: Vec<f64> = (0..classes)
+            .map(|k| groups[i].iter().map(|&(v, j)| probs[v][j][k]).sum::<f64>() / n)
             .collect();
         for (k, p) in mean.iter().enumerate() {
             out.logits[i * classes + k] = (p.max(f64::from(f32::MIN_POSITIVE)).ln()) as f32;
         }
         for k in 0..4 {
-            out.boxes[4 * i + k] = (plain.boxes[4 * i + k] + mirrored.boxes[4 * j + k]) / 2.0;
+            let sum: f64 = groups[i]
+                .iter()
+                .map(|&(v, j)| f64::from(views[v].boxes[4 * j + k]))
+                .sum();
+            out.boxes[4 * i + k] = (sum / n) as f32;
         }
-        if let (Some(r), Some(ra), Some(rb)) = (
-            out.rotation.as_mut(),
-            plain.rotation.as_ref(),
-            mirrored.rotation.as_ref(),
-        ) {
-            let (mut u, mut v) = ([ra[2 * i], ra[2 * i + 1]], [rb[2 * j], rb[2 * j + 1]]);
-            if flip_symmetric(label_and_score(&mean).0) && u[0] * v[0] + u[1] * v[1] < 0.0 {
-                // Turn the shorter one round, so the result does not depend on which view is which.
-                if u[0].hypot(u[1]) >= v[0].hypot(v[1]) {
-                    v = [-v[0], -v[1]];
-                } else {
-                    u = [-u[0], -u[1]];
+        if let Some(r) = out.rotation.as_mut() {
+            let mut vectors: Vec<[f32; 2]> = groups[i]
+                .iter()
+                .map(|&(v, j)| {
+                    let r = views[v].rotation.as_ref().expect("every view has the head");
+                    [r[2 * j], r[2 * j + 1]]
+                })
+                .collect();
+            if flip_symmetric(label_and_score(&mean).0) {
+                // Turn each vector to the longest one's side, whichever view that came from.
+                let longest = vectors.iter().copied().fold([0.0, 0.0], |a: [f32; 2], b| {
+                    if b[0].hypot(b[1]) > a[0].hypot(a[1]) {
+                        b
+                    } else {
+                        a
+                    }
+                });
+                for u in &mut vectors {
+                    if u[0] * longest[0] + u[1] * longest[1] < 0.0 {
+                        *u = [-u[0], -u[1]];
+                    }
                 }
             }
-            r[2 * i] = (u[0] + v[0]) / 2.0;
-            r[2 * i + 1] = (u[1] + v[1]) / 2.0;
+            for c in 0..2 {
+                r[2 * i + c] = (vectors.iter().map(|u| f64::from(u[c])).sum::<f64>() / n) as f32;
+            }
         }
-        if let (Some(vis), Some(va), Some(vb)) = (
-            out.visibility.as_mut(),
-            plain.visibility.as_ref(),
-            mirrored.visibility.as_ref(),
-        ) {
-            vis[i] = (va[i] + vb[j]) / 2.0;
+        if let Some(vis) = out.visibility.as_mut() {
+            let sum: f64 = groups[i]
+                .iter()
+                .map(|&(v, j)| {
+                    f64::from(
+                        views[v]
+                            .visibility
+                            .as_ref()
+                            .expect("every view has the head")[j],
+                    )
+                })
+                .sum();
+            vis[i] = (sum / n) as f32;
         }
     }
     out
@@ -204,8 +304,8 @@ fn copy_query(out: &mut RawPredictions, i: usize, from: &RawPredictions, j: usiz
 }
 
 /// Runs `model` on one prepared image under `tta` and returns its raw predictions (for
-/// [`crate::postprocess::postprocess`]); with [`TestTimeAugmentation::Flip`] the image and its
-/// mirror go through the network as one batch of two and are merged by [`merge_mirrored`].
+/// [`crate::postprocess::postprocess`]); the views go through the network as one batch and are
+/// merged by [`merge_views`].
 pub fn forward_image(
     model: &DetrPose,
     image: &NormalizedImage,
@@ -213,20 +313,21 @@ pub fn forward_image(
     flip_symmetric: &dyn Fn(usize) -> bool,
     device: &Device,
 ) -> Result<RawPredictions, DatasetError> {
-    let views = match tta {
-        TestTimeAugmentation::None => vec![image.clone()],
-        TestTimeAugmentation::Flip => vec![image.clone(), mirror_image(image)],
-    };
-    // Both views have the image's size, so the batch holds no padding.
+    let mirrors = tta.views();
+    let views: Vec<NormalizedImage> = mirrors.iter().map(|&m| mirror_image(image, m)).collect();
+    // Every view has the image's size, so the batch holds no padding.
     let batch = ImageBatch::from_images(&views)?;
     let (images, mask) = batch_tensors(&batch, device);
-    let mut raws = RawPredictions::from_output(&model.forward(images, mask));
-    Ok(match tta {
-        TestTimeAugmentation::None => raws.remove(0),
-        TestTimeAugmentation::Flip => {
-            merge_mirrored(&raws[0], &mirror_back(&raws[1]), flip_symmetric)
-        }
-    })
+    let raws = RawPredictions::from_output(&model.forward(images, mask));
+    if raws.len() == 1 {
+        return Ok(raws.into_iter().next().expect("one view"));
+    }
+    let back: Vec<RawPredictions> = raws
+        .iter()
+        .zip(&mirrors)
+        .map(|(r, &m)| mirror_back(r, m))
+        .collect();
+    Ok(merge_views(&back, flip_symmetric))
 }
 
 #[cfg(test)]
@@ -238,6 +339,15 @@ mod tests {
     fn flip(class: usize) -> bool {
         class >= 2
     }
+
+    const LR: Mirror = Mirror {
+        left_right: true,
+        top_bottom: false,
+    };
+    const TB: Mirror = Mirror {
+        left_right: false,
+        top_bottom: true,
+    };
 
     fn raw(
         logits: Vec<f32>,
@@ -263,19 +373,40 @@ mod tests {
             vec![0.6, -0.8],
             vec![0.5],
         );
-        let b = mirror_back(&a);
+        let b = mirror_back(&a, LR);
         assert_eq!(b.boxes, vec![0.8, 0.3, 0.1, 0.2]);
         assert_eq!(b.rotation.as_deref(), Some(&[-0.6, -0.8][..]));
-        let back = mirror_back(&b);
+        let back = mirror_back(&b, LR);
         assert!((back.boxes[0] - 0.2).abs() < 1e-6 && back.rotation == a.rotation);
+        let c = mirror_back(&a, TB);
+        assert!((c.boxes[1] - 0.7).abs() < 1e-6 && c.boxes[0] == 0.2);
+        assert_eq!(c.rotation.as_deref(), Some(&[0.6, 0.8][..]));
         let image = NormalizedImage {
             pixels: (0..12).map(|v| v as f32).collect(),
             height: 2,
             width: 2,
         };
         assert_eq!(
-            mirror_image(&image).pixels,
+            mirror_image(&image, LR).pixels,
             vec![1., 0., 3., 2., 5., 4., 7., 6., 9., 8., 11., 10.]
+        );
+        let tall = NormalizedImage {
+            pixels: (0..9).map(|v| v as f32).collect(),
+            height: 3,
+            width: 1,
+        };
+        assert_eq!(
+            mirror_image(&tall, TB).pixels,
+            vec![2., 1., 0., 5., 4., 3., 8., 7., 6.]
+        );
+        let both = Mirror {
+            left_right: true,
+            top_bottom: true,
+        };
+        // Both mirrors: the image turned 180 degrees (the planes read backwards).
+        assert_eq!(
+            mirror_image(&image, both).pixels,
+            vec![3., 2., 1., 0., 7., 6., 5., 4., 11., 10., 9., 8.]
         );
     }
 
@@ -307,7 +438,7 @@ mod tests {
             vec![0.0, -0.4, 0.8, 0.2, 9.0, 9.0],
             vec![0.8, 0.7, 0.1],
         );
-        let merged = merge_mirrored(&plain, &mirrored, &flip);
+        let merged = merge_views(&[plain.clone(), mirrored.clone()], &flip);
         let p = probabilities(&merged.logits, 4);
         let close = |a: f64, b: f64| (a - b).abs() < 1e-5;
         assert!(close(p[0][1], 0.8) && close(p[0][3], 0.11), "{:?}", p[0]);
@@ -339,11 +470,91 @@ mod tests {
             vec![0.1, -0.8],
             vec![0.9],
         );
-        let r = merge_mirrored(&plain, &mirrored, &flip).rotation.unwrap();
+        let r = merge_views(&[plain.clone(), mirrored.clone()], &flip)
+            .rotation
+            .unwrap();
         assert!(
             (r[0] - 0.05).abs() < 1e-6 && (r[1] - 0.1).abs() < 1e-6,
             "{r:?}"
         );
+    }
+
+    #[test]
+    fn groups_of_several_views_average_and_a_lone_query_keeps_its_best_candidate() {
+        let ln = |p: [f32; 4]| p.iter().map(|v| v.ln()).collect::<Vec<_>>();
+        let can = ln([0.1, 0.1, 0.7, 0.1]);
+        let at = |cx: f32| vec![cx, 0.5, 0.2, 0.2];
+        // Query 0: a can seen in all three views, the third's vector the longest and pointing the
+        // other way; query 1: empty in the plain view, a confident bottle far away in view 1 and
+        // an unsure guess far away in view 2 (a lone query).
+        let plain = raw(
+            [can.clone(), ln([0.1, 0.1, 0.1, 0.7])].concat(),
+            [at(0.2), at(0.8)].concat(),
+            vec![0.0, 0.3, 1.0, 1.0],
+            vec![0.9, 0.1],
+        );
+        let view1 = raw(
+            [can.clone(), ln([0.02, 0.95, 0.02, 0.01])].concat(),
+            [at(0.21), vec![0.5, 0.05, 0.05, 0.05]].concat(),
+            vec![0.0, 0.6, 0.7, 0.0],
+            vec![0.6, 0.8],
+        );
+        let view2 = raw(
+            [can, ln([0.2, 0.2, 0.2, 0.4])].concat(),
+            [at(0.23), vec![0.5, 0.95, 0.05, 0.05]].concat(),
+            vec![0.0, -0.9, -1.0, 1.0],
+            vec![0.3, 0.2],
+        );
+        let merged = merge_views(&[plain, view1.clone(), view2], &flip);
+        assert!((merged.boxes[0] - (0.2 + 0.21 + 0.23) / 3.0).abs() < 1e-6);
+        let r = merged.rotation.as_ref().unwrap();
+        // Turned to the side of (0, -0.9): (0, -0.3), (0, -0.6), (0, -0.9) -> (0, -0.6).
+        assert!(r[0].abs() < 1e-6 && (r[1] + 0.6).abs() < 1e-6, "{r:?}");
+        assert!((merged.visibility.as_ref().unwrap()[0] - 0.6).abs() < 1e-6);
+        // Query 1 joined no group: view 1's bottle, the highest score among its candidates, as is.
+        assert_eq!(merged.boxes[4..8], view1.boxes[4..8]);
+        assert_eq!(r[2..4], [0.7, 0.0]);
+        assert_eq!(merged.logits[4..8], view1.logits[4..8]);
+    }
+
+    /// `flip4`'s one batch of four gives what four separate runs of the mirrored images, mapped
+    /// back and merged, give.
+    #[test]
+    fn flip4_runs_the_four_mirrors_in_one_batch() {
+        let device = Device::flex();
+        let model = DetrPoseConfig::tiny().init(&device);
+        let (height, width) = (40, 56);
+        let image = NormalizedImage {
+            pixels: (0..3 * height * width)
+                .map(|i| ((i * 104729 % 997) as f32 / 498.0) - 1.0)
+                .collect(),
+            height,
+            width,
+        };
+        let none = TestTimeAugmentation::None;
+        let separate: Vec<RawPredictions> = TestTimeAugmentation::Flip4
+            .views()
+            .into_iter()
+            .map(|m| {
+                let raw = forward_image(&model, &mirror_image(&image, m), none, &flip, &device);
+                mirror_back(&raw.unwrap(), m)
+            })
+            .collect();
+        let expected = merge_views(&separate, &flip);
+        let flip4 = TestTimeAugmentation::Flip4;
+        let got = forward_image(&model, &image, flip4, &flip, &device).unwrap();
+        let largest = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
+        };
+        assert!(largest(&got.boxes, &expected.boxes) < 1e-3);
+        assert!(largest(&got.logits, &expected.logits) < 1e-3);
+        let rotation = |r: &RawPredictions| r.rotation.clone().unwrap();
+        assert!(largest(&rotation(&got), &rotation(&expected)) < 1e-3);
+        // And it is not the plain view's alone.
+        assert!(largest(&got.boxes, &separate[0].boxes) > 1e-3);
     }
 
     /// The merged predictions of a mirrored image are the mirror of those of the image.
@@ -362,7 +573,8 @@ mod tests {
         let tta = TestTimeAugmentation::Flip;
         let a = forward_image(&model, &image, tta, &flip, &device).unwrap();
         let b = mirror_back(
-            &forward_image(&model, &mirror_image(&image), tta, &flip, &device).unwrap(),
+            &forward_image(&model, &mirror_image(&image, LR), tta, &flip, &device).unwrap(),
+            LR,
         );
         // Compare as sets: sort each query's values.
         let rows = |raw: &RawPredictions| {
@@ -390,7 +602,8 @@ mod tests {
         let none = TestTimeAugmentation::None;
         let plain = forward_image(&model, &image, none, &flip, &device).unwrap();
         let plain_mirrored = mirror_back(
-            &forward_image(&model, &mirror_image(&image), none, &flip, &device).unwrap(),
+            &forward_image(&model, &mirror_image(&image, LR), none, &flip, &device).unwrap(),
+            LR,
         );
         let largest_gap = |x: &[Vec<f32>], y: &[Vec<f32>]| {
             x.iter()

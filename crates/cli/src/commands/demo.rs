@@ -13,6 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use clap::ValueEnum;
 use detr_pose_synth::ObjectClass;
 use detr_pose_synth::coco::CocoDataset;
 use detr_pose_synth::generate::GenerateConfig;
@@ -20,6 +21,7 @@ use detr_pose_synth::rle;
 use detr_pose_synth::sample::SceneConfig;
 use image::RgbImage;
 
+use crate::commands::forward::TtaArg;
 use crate::draw;
 
 /// Flags of `detr-pose demo`.
@@ -32,6 +34,9 @@ pub struct Args {
     /// model.
     #[arg(long, value_name = "CKPT")]
     pub weights: Option<PathBuf>,
+    /// Test-time augmentation of the model's runs (`predict` and `eval`): none, flip or flip4.
+    #[arg(long, value_enum, default_value_t = TtaArg::None)]
+    pub tta: TtaArg,
 }
 
 /// Parses a subcommand's flags as the user would type them, so the demo runs exactly what the
@@ -249,15 +254,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     ];
 
     {
-        let weights_flag: Vec<&str> = match &args.weights {
+        let mut weights_flag: Vec<&str> = match &args.weights {
             Some(weights) => vec!["--weights", path_str(weights)?],
             None => Vec::new(),
         };
-        let label = if args.weights.is_some() {
+        let tta = args.tta.to_possible_value().expect("no skipped variants");
+        if args.tta != TtaArg::None {
+            weights_flag.extend(["--tta", tta.get_name()]);
+        }
+        let name = if args.weights.is_some() {
             "model"
         } else {
             "lite (shipped)"
         };
+        let label = match args.tta {
+            TtaArg::None => name.to_string(),
+            _ => format!("{name}, {}", tta.get_name()),
+        };
+        let label = label.as_str();
         let mut images: Vec<String> = std::fs::read_dir(data_dir.join("images"))
             .with_context(|| format!("{}: cannot list", data_dir.join("images").display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))

@@ -53,8 +53,8 @@ pub struct Args {
     /// Detections under this score are not candidates for the `pick` metric.
     #[arg(long, value_name = "SCORE", default_value_t = EvalSettings::default().pick_score_min)]
     pub pick_score_min: f64,
-    /// With --weights (or the shipped model): test-time augmentation, none or flip (the image and
-    /// its mirror, averaged; 1.6x the time).
+    /// With --weights (or the shipped model): test-time augmentation, none, flip (the image and its
+    /// mirror, averaged; 2x the time) or flip4 (also the top-bottom mirror and both; 4-5x).
     #[arg(long, value_enum, default_value_t = TtaArg::None, conflicts_with = "predictions")]
     pub tta: TtaArg,
     #[command(flatten)]

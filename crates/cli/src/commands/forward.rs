@@ -39,9 +39,12 @@ pub enum TtaArg {
     /// The image alone, as DETR.
     #[default]
     None,
-    /// The image and its horizontal mirror, predictions paired and averaged: twice the network's work;
-    /// measured effect in the README, "Test-time mirror".
+    /// The image and its left-right mirror, predictions grouped and averaged: twice the network's
+    /// work; measured effect in the README, "Test-time mirrors".
     Flip,
+    /// The image, its left-right and top-bottom mirrors and both (turned 180 degrees): four times
+    /// the work, the most accurate.
+    Flip4,
 }
 
 impl From<TtaArg> for detr_pose_model::flip_tta::TestTimeAugmentation {
@@ -49,6 +52,7 @@ impl From<TtaArg> for detr_pose_model::flip_tta::TestTimeAugmentation {
         match arg {
             TtaArg::None => Self::None,
             TtaArg::Flip => Self::Flip,
+            TtaArg::Flip4 => Self::Flip4,
         }
     }
 }

@@ -104,7 +104,7 @@ pub struct Args {
     /// IoU (as `predict`); 1 keeps every detection.
     #[arg(long, value_name = "IOU", default_value_t = PICK_DUPLICATE_IOU)]
     pub duplicate_iou: f32,
-    /// With --weights: test-time augmentation, none or flip (as `predict`).
+    /// With --weights: test-time augmentation, none, flip or flip4 (as `predict`).
     #[arg(long, value_enum, default_value_t = TtaArg::None)]
     pub tta: TtaArg,
     /// Compute device for --weights.

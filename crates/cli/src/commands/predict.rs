@@ -41,7 +41,8 @@ pub struct Args {
     /// Also print all results as one JSON array on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Test-time augmentation: none, or flip (the image and its mirror, averaged; 1.6-1.8x the time).
+    /// Test-time augmentation: none; flip (the image and its mirror, averaged: 2x the time); flip4
+    /// (also the top-bottom mirror and both: 5x).
     #[arg(long, value_enum, default_value_t = TtaArg::None)]
     pub tta: TtaArg,
     #[command(flatten)]
