@@ -349,6 +349,17 @@ mod tests {
         top_bottom: true,
     };
 
+    /// A deterministic image with no symmetry, values in [-1, 1).
+    fn test_image(height: usize, width: usize) -> NormalizedImage {
+        NormalizedImage {
+            pixels: (0..3 * height * width)
+                .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+                .collect(),
+            height,
+            width,
+        }
+    }
+
     fn raw(
         logits: Vec<f32>,
         boxes: Vec<f32>,
@@ -523,14 +534,7 @@ mod tests {
     fn flip4_runs_the_four_mirrors_in_one_batch() {
         let device = Device::flex();
         let model = DetrPoseConfig::tiny().init(&device);
-        let (height, width) = (40, 56);
-        let image = NormalizedImage {
-            pixels: (0..3 * height * width)
-                .map(|i| ((i * 104729 % 997) as f32 / 498.0) - 1.0)
-                .collect(),
-            height,
-            width,
-        };
+        let image = test_image(40, 56);
         let none = TestTimeAugmentation::None;
         let separate: Vec<RawPredictions> = TestTimeAugmentation::Flip4
             .views()
@@ -562,14 +566,7 @@ mod tests {
     fn flip_tta_is_mirror_equivariant() {
         let device = Device::flex();
         let model = DetrPoseConfig::tiny().init(&device);
-        let (height, width) = (48, 64);
-        let image = NormalizedImage {
-            pixels: (0..3 * height * width)
-                .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
-                .collect(),
-            height,
-            width,
-        };
+        let image = test_image(48, 64);
         let tta = TestTimeAugmentation::Flip;
         let a = forward_image(&model, &image, tta, &flip, &device).unwrap();
         let b = mirror_back(
