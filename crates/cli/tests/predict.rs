@@ -271,6 +271,11 @@ fn every_detection(
     let output = detr_pose(&args, dir);
     assert!(output.status.success(), "{output:?}");
     let printed: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let tta = extra
+        .iter()
+        .position(|&a| a == "--tta")
+        .map_or("none", |i| extra[i + 1]);
+    assert_eq!(printed[0]["tta"], tta, "the result says how it was made");
     printed[0]["detections"].as_array().unwrap().clone()
 }
 

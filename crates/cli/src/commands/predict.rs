@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use burn::prelude::*;
+use clap::ValueEnum;
 use detr_pose_dataset::image::{RgbImage, load_rgb, normalize_imagenet, resize_keep_aspect};
 use detr_pose_model::flip_tta::forward_image;
 use detr_pose_model::postprocess::{Detection, PICK_DUPLICATE_IOU, PostProcessConfig, postprocess};
@@ -89,6 +90,8 @@ struct ImageResult<'a> {
     width: usize,
     height: usize,
     score_threshold: f32,
+    /// The test-time augmentation the detections came from (`none`, `flip`, `flip4`).
+    tta: String,
     /// Sorted by visibility, highest first.
     detections: Vec<NamedDetection<'a>>,
 }
@@ -147,6 +150,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             width: rgb.width() as usize,
             height: rgb.height() as usize,
             score_threshold: args.threshold,
+            tta: args
+                .tta
+                .to_possible_value()
+                .expect("no skipped variants")
+                .get_name()
+                .to_string(),
             detections: detections
                 .iter()
                 .map(|detection| NamedDetection {
