@@ -208,6 +208,31 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
     assert!(report["n_detections"].as_u64().is_some_and(|n| n > 0));
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(String::from_utf8_lossy(&out.stdout).contains("model"));
+    // --tta reaches every model run: the pick lists, the report's label and the summary.
+    let out = detr_pose(
+        dir.path(),
+        &[
+            "demo",
+            "--out",
+            "demo-tta",
+            "--weights",
+            "run/last.safetensors",
+            "--tta",
+            "flip4",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tta = dir.path().join("demo-tta");
+    assert_eq!(json(&tta.join("predict/000000.json"))["tta"], "flip4");
+    assert_eq!(
+        json(&tta.join("report-model/metrics.json"))["label"],
+        "model, flip4"
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("model, flip4"));
 
     // Stage 2 straight from the model: every kept detection gets a status, and the JSON parses.
     let pose = detr_pose(
