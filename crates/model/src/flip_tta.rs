@@ -46,9 +46,10 @@ use crate::detr::DetrPose;
 use crate::input::batch_tensors;
 use crate::postprocess::RawPredictions;
 
-/// Largest pairing cost of two predictions that are merged (the range is [0, 2]): at 1, a pair
-/// whose boxes do not overlap at all must have identical class distributions, and two confident
-/// predictions of different classes are never merged.
+/// Largest pairing cost of two predictions that are merged (the range is [0, 2]). At 1 a pair is
+/// merged when its boxes' IoU is at least its classes' total-variation distance: boxes that do not
+/// overlap must have the same class distribution, and two predictions 0.9 sure of different classes
+/// need an IoU of 0.9 (one object the two views disagree on).
 pub const MAX_PAIR_COST: f64 = 1.0;
 
 /// Which test-time augmentation inference runs.
