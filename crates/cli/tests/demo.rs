@@ -208,7 +208,7 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
     assert!(report["n_detections"].as_u64().is_some_and(|n| n > 0));
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(String::from_utf8_lossy(&out.stdout).contains("model"));
-    // --tta reaches every model run: the pick lists, the report's label and the summary.
+    // --tta reaches every model run: the pick lists, the report and the summary.
     let out = detr_pose(
         dir.path(),
         &[
@@ -228,6 +228,9 @@ fn demo_with_a_checkpoint_runs_the_model_stages() {
     );
     let tta = dir.path().join("demo-tta");
     assert_eq!(json(&tta.join("predict/000000.json"))["tta"], "flip4");
+    // eval ran the merged views too: the same checkpoint on the same images, other detections.
+    let boxes = |demo: &Path| json(&demo.join("report-model/detections.json"))[0]["bbox"].clone();
+    assert_ne!(boxes(&tta), boxes(&demo));
     assert_eq!(
         json(&tta.join("report-model/metrics.json"))["label"],
         "model, flip4"

@@ -448,7 +448,11 @@ fn eval_runs_a_checkpoint_over_every_image() {
         "--out",
         path_str(&flipped),
     ]);
-    assert!(!out.status.success());
+    let refused = |out: &Output| {
+        !out.status.success()
+            && String::from_utf8_lossy(&out.stderr).contains("cannot be used with")
+    };
+    assert!(refused(&out), "{}", String::from_utf8_lossy(&out.stderr));
     // both flags at once is refused by the parser
     let out = detr_pose(&[
         "eval",
@@ -461,5 +465,5 @@ fn eval_runs_a_checkpoint_over_every_image() {
         "--out",
         path_str(&report),
     ]);
-    assert!(!out.status.success());
+    assert!(refused(&out), "{}", String::from_utf8_lossy(&out.stderr));
 }

@@ -190,6 +190,12 @@ fn pose3d_json_parses_and_the_chain_matches_predictions() {
     json_args.push("--json");
     let output = detr_pose(&json_args, dir.path());
     assert_success(&output, "pose3d --json");
+    // Detections from a file are not a model run: --tta beside them is refused.
+    let mut tta_args = args.to_vec();
+    tta_args.extend(["--tta", "flip"]);
+    let refused = detr_pose(&tta_args, dir.path());
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("cannot be used with"));
     let report: Value = serde_json::from_slice(&output.stdout).expect("stdout is JSON");
     let objects = report["objects"].as_array().expect("objects");
     assert_eq!(objects.len(), count);

@@ -49,7 +49,7 @@ use crate::postprocess::RawPredictions;
 /// Largest pairing cost of two predictions that are merged (the range is [0, 2]). At 1 a pair is
 /// merged when its boxes' IoU is at least its classes' total-variation distance: boxes that do not
 /// overlap must have the same class distribution, and two predictions 0.9 sure of different classes
-/// need an IoU of 0.9 (one object the two views disagree on).
+/// (a distance of 0.8 to 1, by where the rest of their mass lies) need an IoU about as high.
 pub const MAX_PAIR_COST: f64 = 1.0;
 
 /// Which test-time augmentation inference runs.
@@ -210,7 +210,9 @@ pub fn merge_views(
         let mut cost = vec![0f32; q * q];
         for i in 0..q {
             for j in 0..q {
-                cost[i * q + j] = pair_cost(plain, i, &probs[0][i], view, j, &probs[v][j]) as f32;
+                let c = pair_cost(plain, i, &probs[0][i], view, j, &probs[v][j]) as f32;
+                // A non-finite output (NaN logits, say in half precision) is never one object.
+                cost[i * q + j] = if c.is_finite() { c } else { 2.0 };
             }
         }
         for (i, j) in linear_sum_assignment(&cost, q, q).expect("finite square cost matrix") {
@@ -527,6 +529,35 @@ mod tests {
         assert_eq!(merged.boxes[4..8], view1.boxes[4..8]);
         assert_eq!(r[2..4], [0.7, 0.0]);
         assert_eq!(merged.logits[4..8], view1.logits[4..8]);
+    }
+
+    #[test]
+    fn merging_works_without_the_pose_heads_and_skips_non_finite_outputs() {
+        let ln = |p: [f32; 4]| p.iter().map(|v| v.ln()).collect::<Vec<_>>();
+        let bare = |logits: Vec<f32>, boxes: Vec<f32>| RawPredictions {
+            queries: 2,
+            classes_with_no_object: 4,
+            logits,
+            boxes,
+            rotation: None,
+            visibility: None,
+        };
+        let plain = bare(
+            [ln([0.1, 0.8, 0.05, 0.05]), vec![f32::NAN; 4]].concat(),
+            [vec![0.3, 0.3, 0.2, 0.2], vec![0.7, 0.7, 0.1, 0.1]].concat(),
+        );
+        let other = bare(
+            [ln([0.1, 0.6, 0.2, 0.1]), ln([0.1, 0.1, 0.1, 0.7])].concat(),
+            [vec![0.32, 0.3, 0.2, 0.2], vec![0.7, 0.7, 0.1, 0.1]].concat(),
+        );
+        let merged = merge_views(&[plain.clone(), other], &flip);
+        assert!(merged.rotation.is_none() && merged.visibility.is_none());
+        assert!((merged.boxes[0] - 0.31).abs() < 1e-6);
+        let p = probabilities(&merged.logits, 4);
+        assert!((p[0][1] - 0.7).abs() < 1e-6, "{:?}", p[0]);
+        // The NaN query (no finite probability, so no score) joined no group; the other view's
+        // query, its best candidate, takes its place as it is.
+        assert_eq!(merged.logits[4..8], ln([0.1, 0.1, 0.1, 0.7])[..]);
     }
 
     /// `flip4`'s one batch of four gives what four separate runs of the mirrored images, mapped

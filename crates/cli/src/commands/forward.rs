@@ -33,7 +33,8 @@ pub struct Args {
     pub device: DeviceArg,
 }
 
-/// `--tta`: the test-time augmentation of inference (`predict`, `eval --weights`, `pose3d`).
+/// `--tta`: the test-time augmentation of inference (`predict`, `eval` and `pose3d` when they run a
+/// model, `demo`).
 #[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum TtaArg {
     /// The image alone, as DETR.
@@ -43,7 +44,7 @@ pub enum TtaArg {
     /// work; measured effect in the README, "Test-time mirrors".
     Flip,
     /// The image, its left-right and top-bottom mirrors and both (turned 180 degrees): four times
-    /// the work, the most accurate.
+    /// the network's work (4-5.5x the time on 2 CPU cores), the most accurate.
     Flip4,
 }
 

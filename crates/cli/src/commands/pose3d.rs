@@ -105,7 +105,7 @@ pub struct Args {
     #[arg(long, value_name = "IOU", default_value_t = PICK_DUPLICATE_IOU)]
     pub duplicate_iou: f32,
     /// With --weights: test-time augmentation, none, flip or flip4 (as `predict`).
-    #[arg(long, value_enum, default_value_t = TtaArg::None)]
+    #[arg(long, value_enum, default_value_t = TtaArg::None, conflicts_with = "detections")]
     pub tta: TtaArg,
     /// Compute device for --weights.
     #[command(flatten)]

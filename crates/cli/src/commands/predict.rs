@@ -43,7 +43,7 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// Test-time augmentation: none; flip (the image and its mirror, averaged: 2x the time); flip4
-    /// (also the top-bottom mirror and both: 5x).
+    /// (also the top-bottom mirror and both: 5.5x).
     #[arg(long, value_enum, default_value_t = TtaArg::None)]
     pub tta: TtaArg,
     #[command(flatten)]
