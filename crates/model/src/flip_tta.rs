@@ -593,60 +593,141 @@ mod tests {
         assert!(largest(&got.boxes, &separate[0].boxes) > 1e-3);
     }
 
-    /// The merged predictions of a mirrored image are the mirror of those of the image.
+    /// Each query's values as one row: box, vector, visibility, logits.
+    fn rows(raw: &RawPredictions) -> Vec<Vec<f32>> {
+        let c = raw.classes_with_no_object;
+        (0..raw.queries)
+            .map(|i| {
+                let mut row = raw.boxes[4 * i..4 * i + 4].to_vec();
+                row.extend(&raw.rotation.as_ref().unwrap()[2 * i..2 * i + 2]);
+                row.push(raw.visibility.as_ref().unwrap()[i]);
+                row.extend(&raw.logits[i * c..(i + 1) * c]);
+                row
+            })
+            .collect()
+    }
+
+    /// The largest difference between the queries of `x` and `y` compared as sets: for each query
+    /// its nearest in the other, both ways round.
+    fn set_gap(x: &RawPredictions, y: &RawPredictions) -> f32 {
+        let one_way = |x: &[Vec<f32>], y: &[Vec<f32>]| {
+            x.iter()
+                .map(|p| {
+                    y.iter()
+                        .map(|q| {
+                            p.iter()
+                                .zip(q)
+                                .map(|(a, b)| (a - b).abs())
+                                .fold(0f32, f32::max)
+                        })
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .fold(0f32, f32::max)
+        };
+        let (x, y) = (rows(x), rows(y));
+        one_way(&x, &y).max(one_way(&y, &x))
+    }
+
+    /// The merged predictions of a mirrored image are the mirror of those of the image: the merge
+    /// treats both views alike. The two views' outputs are made up (well apart, so the sets compare
+    /// unambiguously): 10 objects seen in both, in another order and a little off, some cans
+    /// pointing the other way, and 6 queries of each view that match nothing. The end-to-end check,
+    /// through the network, is `predict`'s test.
     #[test]
-    fn flip_tta_is_mirror_equivariant() {
+    fn merging_two_views_is_mirror_equivariant() {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut uniform = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (q, shared) = (16, 10);
+        let mut random_query = |raw: &mut RawPredictions| {
+            raw.boxes.extend([
+                0.1 + 0.8 * uniform(),
+                0.1 + 0.8 * uniform(),
+                0.05 + 0.15 * uniform(),
+                0.05 + 0.15 * uniform(),
+            ]);
+            raw.logits.extend((0..4).map(|_| 4.0 * uniform() - 2.0));
+            let r = raw.rotation.as_mut().unwrap();
+            r.extend([2.0 * uniform() - 1.0, 2.0 * uniform() - 1.0]);
+            raw.visibility.as_mut().unwrap().push(uniform());
+        };
+        let empty = || raw(Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut on_image = empty();
+        for _ in 0..q {
+            random_query(&mut on_image);
+        }
+        on_image.queries = q;
+        // The mirror's queries: the shared objects mirrored, nudged and in reverse order (every
+        // third can turned round), then its own.
+        let mut on_mirror = empty();
+        let seen = mirror_back(&on_image, LR);
+        for i in (0..shared).rev() {
+            let c = 4;
+            let nudge = 0.01 * (i as f32 % 3.0 - 1.0);
+            on_mirror
+                .boxes
+                .extend(seen.boxes[4 * i..4 * i + 4].iter().map(|b| b + nudge));
+            on_mirror.logits.extend(
+                seen.logits[i * c..(i + 1) * c]
+                    .iter()
+                    .map(|l| l + 0.2 * nudge),
+            );
+            let v = &seen.rotation.as_ref().unwrap()[2 * i..2 * i + 2];
+            let turn = if i % 3 == 0 { -1.0 } else { 1.0 };
+            on_mirror
+                .rotation
+                .as_mut()
+                .unwrap()
+                .extend([turn * v[0] + nudge, turn * v[1]]);
+            on_mirror
+                .visibility
+                .as_mut()
+                .unwrap()
+                .push(seen.visibility.as_ref().unwrap()[i] + nudge);
+        }
+        for _ in shared..q {
+            random_query(&mut on_mirror);
+        }
+        on_mirror.queries = q;
+        // `--tta flip` on the image: its outputs with the mirror's mapped back; on the mirrored image
+        // the same two outputs the other way round, then mapped back to the image's frame.
+        let a = merge_views(&[on_image.clone(), mirror_back(&on_mirror, LR)], &flip);
+        let b = mirror_back(
+            &merge_views(&[on_mirror.clone(), mirror_back(&on_image, LR)], &flip),
+            LR,
+        );
+        let gap = set_gap(&a, &b);
+        assert!(gap < 1e-5, "largest gap {gap}");
+        // Without the merge the same check fails, and the merge did merge.
+        assert!(set_gap(&on_image, &mirror_back(&on_mirror, LR)) > 1e-2);
+        assert!(set_gap(&a, &on_image) > 1e-3);
+    }
+
+    /// `--tta flip` runs the image and its mirror as one batch and merges their outputs.
+    #[test]
+    fn flip_runs_the_image_and_its_mirror_in_one_batch() {
         let device = Device::flex();
         let model = DetrPoseConfig::tiny().init(&device);
         let image = test_image(48, 64);
+        let batch = ImageBatch::from_images(&[image.clone(), mirror_image(&image, LR)]).unwrap();
+        let (images, mask) = batch_tensors(&batch, &device);
+        let outputs = RawPredictions::from_output(&model.forward(images, mask));
+        let expected = merge_views(&[outputs[0].clone(), mirror_back(&outputs[1], LR)], &flip);
         let tta = TestTimeAugmentation::Flip;
-        let a = forward_image(&model, &image, tta, &flip, &device).unwrap();
-        let b = mirror_back(
-            &forward_image(&model, &mirror_image(&image, LR), tta, &flip, &device).unwrap(),
-            LR,
-        );
-        // Compare as sets: sort each query's values.
-        let rows = |raw: &RawPredictions| {
-            let c = raw.classes_with_no_object;
-            let mut rows: Vec<Vec<f32>> = (0..raw.queries)
-                .map(|i| {
-                    let mut row = raw.boxes[4 * i..4 * i + 4].to_vec();
-                    row.extend(&raw.rotation.as_ref().unwrap()[2 * i..2 * i + 2]);
-                    row.push(raw.visibility.as_ref().unwrap()[i]);
-                    row.extend(&raw.logits[i * c..(i + 1) * c]);
-                    row
-                })
-                .collect();
-            rows.sort_by(|x, y| {
-                x.iter()
-                    .zip(y)
-                    .map(|(p, q)| p.total_cmp(q))
-                    .find(|o| o.is_ne())
-                    .unwrap_or(std::cmp::Ordering::Equal)
-            });
-            rows
-        };
-        let (ra, rb) = (rows(&a), rows(&b));
-        // The network alone is not mirror-symmetric: without the merge the same check fails.
-        let none = TestTimeAugmentation::None;
-        let plain = forward_image(&model, &image, none, &flip, &device).unwrap();
-        let plain_mirrored = mirror_back(
-            &forward_image(&model, &mirror_image(&image, LR), none, &flip, &device).unwrap(),
-            LR,
-        );
-        let largest_gap = |x: &[Vec<f32>], y: &[Vec<f32>]| {
-            x.iter()
-                .zip(y)
-                .flat_map(|(p, q)| p.iter().zip(q).map(|(a, b)| (a - b).abs()))
-                .fold(0f32, f32::max)
-        };
-        assert!(largest_gap(&rows(&plain), &rows(&plain_mirrored)) > 1e-2);
-        // The two images sit in different batch slots, so f32 sums differ by ~1e-4 (logits ~2);
-        // a wrong mirror or pairing differs by tenths.
-        for (x, y) in ra.iter().zip(&rb) {
-            for (p, q) in x.iter().zip(y) {
-                assert!((p - q).abs() < 1e-3, "{x:?} vs {y:?}");
+        let got = forward_image(&model, &image, tta, &flip, &device).unwrap();
+        // Query by query: the same batch through the same model.
+        for (x, y) in rows(&got).iter().zip(rows(&expected)) {
+            for (p, q) in x.iter().zip(&y) {
+                assert!((p - q).abs() < 1e-5, "{x:?} vs {y:?}");
             }
         }
+        assert!(
+            set_gap(&got, &outputs[0]) > 1e-3,
+            "the mirror's view took part"
+        );
     }
 }
