@@ -67,8 +67,8 @@ pub struct Metrics {
     pub localised: Localised,
     /// Table 1's angle means again with every predicted vector scaled to unit length before matching;
     /// present only when the matcher has a rotation cost (s2-s5) and some vector's length is not 1 (a
-    /// model's raw rotation output). The angles
-    /// themselves do not depend on the length, but the matcher's rotation cost does, so the pairs do.
+    /// model's raw rotation output). The angles themselves do not depend on the length, but the
+    /// matcher's rotation cost does, so the pairs do.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub angle_error_deg_unit_vectors: Option<BTreeMap<String, Option<f64>>>,
     /// The settings used.

@@ -13,7 +13,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use clap::ValueEnum;
 use detr_pose_synth::ObjectClass;
 use detr_pose_synth::coco::CocoDataset;
 use detr_pose_synth::generate::GenerateConfig;
@@ -258,9 +257,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(weights) => vec!["--weights", path_str(weights)?],
             None => Vec::new(),
         };
-        let tta = args.tta.to_possible_value().expect("no skipped variants");
         if args.tta != TtaArg::None {
-            weights_flag.extend(["--tta", tta.get_name()]);
+            weights_flag.extend(["--tta", args.tta.name()]);
         }
         let name = if args.weights.is_some() {
             "model"
@@ -269,7 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         let label = match args.tta {
             TtaArg::None => name.to_string(),
-            _ => format!("{name}, {}", tta.get_name()),
+            _ => format!("{name}, {}", args.tta.name()),
         };
         let label = label.as_str();
         let mut images: Vec<String> = std::fs::read_dir(data_dir.join("images"))

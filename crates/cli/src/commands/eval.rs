@@ -99,13 +99,11 @@ fn run_model(
             .expect("valid progress template"),
     );
     let category_ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
-    let flip: Vec<u64> = dataset
-        .categories()
-        .iter()
-        .filter(|c| c.symmetry == Symmetry::Flip)
-        .map(|c| c.id)
-        .collect();
-    let flip_symmetric = |class: usize| flip.contains(&(class as u64));
+    let flip_symmetric = |class: usize| {
+        dataset
+            .category(class as u64)
+            .is_some_and(|c| c.symmetry == Symmetry::Flip)
+    };
     let mut detections = Vec::new();
     for image in dataset.images() {
         let path = dataset.image_path(image);

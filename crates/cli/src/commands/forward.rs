@@ -48,6 +48,17 @@ pub enum TtaArg {
     Flip4,
 }
 
+impl TtaArg {
+    /// The flag's value as typed (`none`, `flip`, `flip4`).
+    pub fn name(self) -> &'static str {
+        match self {
+            TtaArg::None => "none",
+            TtaArg::Flip => "flip",
+            TtaArg::Flip4 => "flip4",
+        }
+    }
+}
+
 impl From<TtaArg> for detr_pose_model::flip_tta::TestTimeAugmentation {
     fn from(arg: TtaArg) -> Self {
         match arg {
@@ -181,4 +192,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tensors.keys().cloned().collect::<Vec<_>>().join(", ")
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+
+    use super::TtaArg;
+
+    /// `TtaArg::name` spells each value as the parser reads it.
+    #[test]
+    fn tta_names_are_the_flag_values() {
+        for tta in TtaArg::value_variants() {
+            let value = tta.to_possible_value().expect("no skipped variants");
+            assert_eq!(tta.name(), value.get_name());
+            assert_eq!(TtaArg::from_str(tta.name(), false), Ok(*tta));
+        }
+    }
 }

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use burn::prelude::*;
-use clap::ValueEnum;
 use detr_pose_dataset::image::{RgbImage, load_rgb, normalize_imagenet, resize_keep_aspect};
 use detr_pose_model::flip_tta::forward_image;
 use detr_pose_model::postprocess::{Detection, PICK_DUPLICATE_IOU, PostProcessConfig, postprocess};
+use detr_pose_pose3d::ClassPrior;
 use serde::Serialize;
 
 use crate::commands::forward::{TtaArg, load_for_inference, resize_of, write_atomic};
@@ -67,12 +67,6 @@ pub fn category_name(category_id: usize) -> String {
         3 => "box".into(),
         other => format!("class {other}"),
     }
-}
-
-/// Whether a category's direction has no sign (DESIGN.md `symmetry` "flip"; this project's data: the
-/// can 2 and the box 3, not the bottle 1), for inputs that come without a dataset.
-pub fn flip_symmetric(category_id: usize) -> bool {
-    matches!(category_id, 2 | 3)
 }
 
 /// One detection as written to JSON: the category's name beside the model's fields.
@@ -150,12 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             width: rgb.width() as usize,
             height: rgb.height() as usize,
             score_threshold: args.threshold,
-            tta: args
-                .tta
-                .to_possible_value()
-                .expect("no skipped variants")
-                .get_name()
-                .to_string(),
+            tta: args.tta.name().to_string(),
             detections: detections
                 .iter()
                 .map(|detection| NamedDetection {
@@ -189,6 +178,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// Runs the model on one image (under `tta`) and post-processes (pixel boxes of `rgb`, pick order).
+/// An image comes without a dataset, so which classes have no sign (for merging views) is the
+/// project's class table, [`ClassPrior::dataset_defaults`].
 pub fn detect(
     model: &detr_pose_model::detr::DetrPose,
     rgb: &RgbImage,
@@ -198,6 +189,12 @@ pub fn detect(
     device: &Device,
 ) -> anyhow::Result<Vec<Detection>> {
     let image = normalize_imagenet(&resize_keep_aspect(rgb, resize));
+    let priors = ClassPrior::dataset_defaults();
+    let flip_symmetric = |class: usize| {
+        priors
+            .iter()
+            .any(|prior| prior.category_id as usize == class && prior.flip)
+    };
     let raw = forward_image(model, &image, tta.into(), &flip_symmetric, device)?;
     let original_size = [rgb.height() as usize, rgb.width() as usize];
     Ok(postprocess(&raw, original_size, config))
