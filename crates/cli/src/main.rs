@@ -1,12 +1,13 @@
-//! `detr-pose`: the command line over the detr-pose crates. Each subcommand lives in `commands/<name>.rs`,
-//! maps its flags onto the library configs in one place, and owns all printing and progress output.
+//! `detr-pose`: the command line over the detr-pose crates. Each subcommand lives in `commands/<name>.rs`:
+//! flags -> the library's config -> one library call (most through `detr_pose_app::Predictor`) ->
+//! printing. Flag groups shared by several commands are in `args.rs`, progress bars for long jobs in
+//! `jobs.rs`; no command calls another.
 
 use clap::{Parser, Subcommand};
 
+mod args;
 mod commands;
-mod device;
-mod draw;
-mod shipped;
+mod jobs;
 
 /// Position and planar orientation of every object in a bin from one RGB image (DETR-POSE-2D).
 #[derive(Parser, Debug)]

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use burn::prelude::*;
-use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::io::checkpoint::save_checkpoint;
 use serde_json::{Value, json};
 
 fn detr_pose(args: &[&str]) -> Output {

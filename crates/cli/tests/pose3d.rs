@@ -1,6 +1,6 @@
 //! End-to-end tests of `detr-pose pose3d` and `detr-pose pose3d-eval`, running the built binary in a fresh
 //! temporary folder each on a tiny dataset made by `detr-pose generate`: the stage-2 errors with
-//! ground-truth inputs under thresholds set from measurements (README: stage 2), clean and with
+//! ground-truth inputs under thresholds set from measurements (docs/testing.md, "Stage 2"), clean and with
 //! `--depth-noise`, the whole-chain path with a prediction file, `--json` output that parses, and bad
 //! input ending in one clear line that names the file.
 

@@ -8,8 +8,8 @@ use std::process::{Command, Output};
 
 use burn::prelude::*;
 use detr_pose_model::box_ops::iou_xyxy;
-use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::io::checkpoint::save_checkpoint;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/tests/fixtures")
@@ -42,6 +42,13 @@ fn forward(weights: &Path, image: &Path, out: &Path, extra: &[&str], dir: &Path)
 
 /// A tiny random DETR-POSE-2D (both pose heads, 20 queries) saved as this project's checkpoint.
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
+    // The device generator is one per process and the tests of this file run in parallel: seed and
+    // draw under one lock, so every test gets the same weights (without it a test's model depended on
+    // another test's draws, and the mirror check once failed with a gap of 2.0e-3).
+    static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _rng = DEVICE_RNG
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
     let device = Device::flex();
     device.seed(7);
     let config = DetrPoseConfig::tiny();

@@ -1,5 +1,5 @@
 //! The COCO+pose dataset reader: serde types for `DIR/annotations.json` (COCO plus the pose fields of
-//! DESIGN.md) and [`load_dataset`], which validates the file and names the bad annotation.
+//! docs/design.md) and [`load_dataset`], which validates the file and names the bad annotation.
 //!
 //! Checks made by [`load_dataset`], each failing with the file and the image or annotation id:
 //! malformed JSON (with line and column), duplicate image, annotation or category ids, an annotation whose

@@ -260,13 +260,24 @@ pub fn prepare_image(
     }
     let rgb = load_rgb(path)?;
     let original_size = [rgb.height() as usize, rgb.width() as usize];
-    let image = match resize {
-        Some(config) => normalize_imagenet(&resize_keep_aspect(&rgb, config)),
-        None => normalize_imagenet(&rgb),
-    };
     Ok(PreparedImage {
-        image,
+        image: prepare_rgb(&rgb, resize)?,
         original_size,
+    })
+}
+
+/// Resizes a decoded image by `resize` (none: its own size) and normalises it: the network's input.
+/// A resize rule that cannot give an image with pixels is an error, not a panic.
+pub fn prepare_rgb(
+    rgb: &RgbImage,
+    resize: Option<&ResizeConfig>,
+) -> Result<NormalizedImage, DatasetError> {
+    Ok(match resize {
+        Some(config) => {
+            config.validate()?;
+            normalize_imagenet(&resize_keep_aspect(rgb, config))
+        }
+        None => normalize_imagenet(rgb),
     })
 }
 

@@ -126,9 +126,10 @@ pub fn pca_baseline(
                     category_id: object.category_id,
                     bbox: object.bbox,
                     score: 1.0,
-                    rotation: pca_direction(&gray, object.bbox, settings),
+                    rotation: Some(pca_direction(&gray, object.bbox, settings)),
                     visibility: None,
                     probs: None,
+                    query: None,
                 });
             }
         }

@@ -42,7 +42,7 @@ pub enum EvalError {
         /// The image.
         image_id: u64,
         /// The matcher's error.
-        source: detr_pose_model::matcher::MatchError,
+        source: detr_pose_model::loss::matcher::MatchError,
     },
     /// hotcoco failed on the COCO evaluation.
     #[error("COCO evaluation: {0}")]
@@ -66,6 +66,17 @@ pub enum EvalError {
     /// A metric setting is out of range.
     #[error("invalid setting: {0}")]
     Setting(String),
+    /// A depth image or camera needed by stage 2 is unusable.
+    #[error(transparent)]
+    Pose3d(#[from] detr_pose_pose3d::Pose3dError),
+    /// An image of the dataset has no depth file (stage 2 needs one).
+    #[error("{}: image {image_id} has no depth_file", annotations.display())]
+    NoDepth {
+        /// The dataset's annotations.json.
+        annotations: PathBuf,
+        /// The image.
+        image_id: u64,
+    },
 }
 
 impl EvalError {

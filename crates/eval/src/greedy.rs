@@ -33,7 +33,7 @@ pub const MAX_DETECTIONS: usize = 100;
 pub const IOU_THRESHOLD: f64 = 0.5;
 
 /// IoU of two `[x, y, w, h]` pixel boxes.
-fn iou_xywh(a: [f64; 4], b: [f64; 4]) -> f64 {
+pub fn iou_xywh(a: [f64; 4], b: [f64; 4]) -> f64 {
     let xyxy = |v: [f64; 4]| {
         [
             v[0] as f32,
@@ -71,21 +71,46 @@ pub fn greedy_match(
             .into_iter()
             .filter(|a| a.category_id == category_id)
             .collect();
-        let mut claimed = vec![false; objects.len()];
-        for &d in det_indices.iter().take(MAX_DETECTIONS) {
-            let det = &detections[d];
+        let ranked: Vec<&Detection> = det_indices
+            .iter()
+            .take(MAX_DETECTIONS)
+            .map(|&d| &detections[d])
+            .collect();
+        let angle_ok = |det: &Detection, object: &Annotation| match angle_threshold_deg {
+            None => true,
+            Some(threshold) => {
+                angle_error_deg(dataset, det, object, axis_px_min).is_none_or(|err| err < threshold)
+            }
+        };
+        let claimed = claim_in_order(&ranked, &objects, IOU_THRESHOLD, angle_ok);
+        for (&d, claim) in det_indices.iter().zip(claimed) {
+            claims[d] = claim.map(|g| ann_index[&objects[g].id]);
+        }
+    }
+    claims
+}
+
+/// The greedy claims of `ranked` (one image and class, best first) on `objects`: each detection in
+/// turn claims the unclaimed object of the largest IoU not under `iou_threshold` (the last of equal
+/// ones), where `eligible` allows the pair (else its similarity is 0). Returns, per detection, the
+/// index in `objects` it claimed.
+pub fn claim_in_order(
+    ranked: &[&Detection],
+    objects: &[&Annotation],
+    iou_threshold: f64,
+    eligible: impl Fn(&Detection, &Annotation) -> bool,
+) -> Vec<Option<usize>> {
+    let mut claimed = vec![false; objects.len()];
+    ranked
+        .iter()
+        .map(|det| {
             let mut best: Option<usize> = None;
-            let mut best_similarity = IOU_THRESHOLD.min(1.0 - 1e-10);
+            let mut best_similarity = iou_threshold.min(1.0 - 1e-10);
             for (g, object) in objects.iter().enumerate() {
                 if claimed[g] {
                     continue;
                 }
-                let angle_ok = match angle_threshold_deg {
-                    None => true,
-                    Some(threshold) => angle_error_deg(dataset, det, object, axis_px_min)
-                        .is_none_or(|err| err < threshold),
-                };
-                let similarity = if angle_ok {
+                let similarity = if eligible(det, object) {
                     iou_xywh(det.bbox, object.bbox)
                 } else {
                     0.0
@@ -98,11 +123,10 @@ pub fn greedy_match(
             }
             if let Some(g) = best {
                 claimed[g] = true;
-                claims[d] = Some(ann_index[&objects[g].id]);
             }
-        }
-    }
-    claims
+            best
+        })
+        .collect()
 }
 
 /// Detections grouped by (image, category), each group sorted by decreasing score (stable).
@@ -424,8 +448,8 @@ mod tests {
 
     fn rotate(det: &mut Detection, deg: f64) {
         let (s, c) = deg.to_radians().sin_cos();
-        let [x, y] = det.rotation;
-        det.rotation = [c * x - s * y, s * x + c * y];
+        let [x, y] = det.direction();
+        det.rotation = Some([c * x - s * y, s * x + c * y]);
     }
 
     #[test]

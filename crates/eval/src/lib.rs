@@ -5,8 +5,9 @@
 //! [`evaluate`] returns a [`Metrics`] (metrics.json), [`write_report`] writes a report folder
 //! (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG). The pieces:
 //! [`paper`] (Hungarian-matched pairs: angle, centre, class and visibility errors, Fig. 5/6 data),
-//! [`coco_ap`] (hotcoco), [`greedy`] (COCO-style greedy matching, orientation AP, pick),
-//! [`plot`] (figures with an embedded font), [`baseline`] (direction by PCA of image edges).
+//! [`coco_ap`](mod@coco_ap) (hotcoco), [`greedy`] (COCO-style greedy matching, orientation AP, pick),
+//! [`plot`] (figures with an embedded font), [`baseline`] (direction by PCA of image edges), and
+//! [`stage2`] (the 6DoF poses of stage 2 scored against the generator's ground truth).
 #![warn(missing_docs)]
 
 pub mod baseline;
@@ -17,6 +18,7 @@ pub mod paper;
 pub mod plot;
 pub mod predictions;
 pub mod report;
+pub mod stage2;
 pub mod training_curve;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
@@ -24,4 +26,6 @@ pub use error::EvalError;
 pub use predictions::{
     Detection, RawOutputs, detections_from_raw, read_predictions, write_predictions,
 };
-pub use report::{EvalSettings, Metrics, ReportFiles, evaluate, read_metrics, write_report};
+pub use report::{
+    EvalSettings, Metrics, ReportFiles, evaluate, evaluate_to_report, read_metrics, write_report,
+};

@@ -1,13 +1,13 @@
 //! The paper's metrics over Hungarian-matched pairs (its Table 1 and Fig. 5/6).
 //!
 //! Each image's detections are matched one-to-one to its ground-truth objects by the matcher of
-//! `detr_pose_model::matcher` with the chosen preset (the paper's Eq. 9-12: the same cost that trained the
+//! `detr_pose_model::loss::matcher` with the chosen preset (the paper's Eq. 9-12: the same cost that trained the
 //! model), on inputs built from the detections: boxes (cx, cy, w, h) normalised by the image size, class
 //! probabilities from `probs` or from `score`/`category_id` (see [`crate::predictions`]), the rotation
 //! vector and the visibility. Over the matched pairs:
 //!
 //! - angle error: the symmetry-aware angle between predicted and true direction (Eq. 4-7,
-//!   `detr_pose_model::rotation::angle_error_rad`): a can or box predicted as -v is 0 degrees off, a
+//!   `detr_pose_model::loss::rotation::angle_error_rad`): a can or box predicted as -v is 0 degrees off, a
 //!   bottle 180; objects whose true `axis_px` is under [`PairSettings::axis_px_min`] have no defined angle,
 //!   are left out of the angle means and counted in `n_angle_excluded`;
 //! - centre error: Euclidean distance in pixels between the predicted and the true box centres;
@@ -21,8 +21,8 @@
 use std::collections::BTreeMap;
 
 use detr_pose_dataset::coco::{Annotation, Dataset, ImageInfo, Symmetry};
-use detr_pose_model::matcher::{MatchInput, MatchTargets, MatcherConfig, match_image};
-use detr_pose_model::rotation::angle_error_rad;
+use detr_pose_model::loss::matcher::{MatchInput, MatchTargets, MatcherConfig, match_image};
+use detr_pose_model::loss::rotation::angle_error_rad;
 
 use crate::error::EvalError;
 use crate::predictions::Detection;
@@ -141,7 +141,7 @@ fn match_one_image(
     let boxes: Vec<f32> = dets.iter().flat_map(|d| normalise(d.bbox)).collect();
     let rotation: Vec<f32> = dets
         .iter()
-        .flat_map(|d| d.rotation.map(|v| v as f32))
+        .flat_map(|d| d.direction().map(|v| v as f32))
         .collect();
     let visibility: Option<Vec<f32>> = dets
         .iter()
@@ -193,7 +193,7 @@ pub(crate) fn angle_error_deg(
     if object.axis_px < axis_px_min {
         return None;
     }
-    let pred = det.rotation.map(|v| v as f32);
+    let pred = det.direction().map(|v| v as f32);
     let truth = object.rotation.map(|v| v as f32);
     let flip = is_flip(dataset, object);
     Some(f64::from(angle_error_rad(pred, truth, flip)).to_degrees())
@@ -314,7 +314,7 @@ pub fn rank_curve(pairs: &[MatchedPair], by: RankBy) -> Vec<RankPoint> {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use detr_pose_model::matcher::Preset;
+    use detr_pose_model::loss::matcher::Preset;
     use serde_json::json;
 
     /// A dataset of one 100x100 image (id 1) with the given annotations (bottle 1, can 2, box 3), and a
@@ -360,9 +360,10 @@ pub(crate) mod tests {
             category_id: a.category_id,
             bbox: a.bbox,
             score: 1.0,
-            rotation: a.rotation,
+            rotation: Some(a.rotation),
             visibility: Some(a.visibility),
             probs: Some(probs),
+            query: None,
         }
     }
 
@@ -405,7 +406,7 @@ pub(crate) mod tests {
         let (_dir, data) = three_objects();
         let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
         for det in &mut dets {
-            det.rotation = [-det.rotation[0], -det.rotation[1]];
+            det.rotation = det.rotation.map(|[x, y]| [-x, -y]);
         }
         let pairs = match_pairs(&data, &dets, &settings()).expect("match");
         let m = pair_metrics(&data, &pairs);
@@ -420,7 +421,7 @@ pub(crate) mod tests {
         let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
         // bottle: rotated by 30 degrees, centre moved by (3, 4) px, p(bottle) 0.75, visibility 0.6 (0.3 off)
         let (s, c) = 30f64.to_radians().sin_cos();
-        dets[0].rotation = [-s, c];
+        dets[0].rotation = Some([-s, c]);
         dets[0].bbox[0] += 3.0;
         dets[0].bbox[1] += 4.0;
         dets[0].probs = Some(vec![0.0, 0.75, 0.0, 0.0, 0.25]);
@@ -479,7 +480,7 @@ pub(crate) mod tests {
         // angle errors 10, 20, 30 degrees for annotations 1, 2, 3
         for (det, deg) in dets.iter_mut().zip([10f64, 20.0, 30.0]) {
             let (s, c) = deg.to_radians().sin_cos();
-            det.rotation = [-s, c];
+            det.rotation = Some([-s, c]);
         }
         // predicted visibility reverses the true order
         dets[0].visibility = Some(0.9);

@@ -23,53 +23,11 @@
 use std::path::Path;
 
 use detr_pose_dataset::coco::Dataset;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use crate::error::EvalError;
 
-/// One detection (one query of the model, or one output of a baseline).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Detection {
-    /// The image it belongs to.
-    pub image_id: u64,
-    /// Predicted category id (argmax class).
-    pub category_id: u64,
-    /// `[x, y, w, h]` pixels.
-    pub bbox: [f64; 4],
-    /// Confidence in [0, 1] (the probability of `category_id` for a DETR query).
-    pub score: f64,
-    /// Predicted long-axis vector `[dx, dy]`, image axes; any non-zero length.
-    pub rotation: [f64; 2],
-    /// Predicted visibility in [0, 1], when the method estimates it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub visibility: Option<f64>,
-    /// Full class distribution `[num_classes + 1]`, last = no object, when available.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub probs: Option<Vec<f64>>,
-}
-
-impl Detection {
-    /// The box centre `(cx, cy)` in pixels.
-    pub fn center_px(&self) -> [f64; 2] {
-        [
-            self.bbox[0] + self.bbox[2] / 2.0,
-            self.bbox[1] + self.bbox[3] / 2.0,
-        ]
-    }
-
-    /// The class distribution `[num_classes + 1]`: `probs`, or one built from `score` and `category_id`.
-    pub fn class_probs(&self, num_classes: usize) -> Vec<f64> {
-        if let Some(probs) = &self.probs {
-            return probs.clone();
-        }
-        let mut probs = vec![0.0; num_classes + 1];
-        if let Some(p) = probs.get_mut(self.category_id as usize) {
-            *p = self.score;
-        }
-        probs[num_classes] = 1.0 - self.score;
-        probs
-    }
-}
+pub use detr_pose_dataset::Detection;
 
 /// Reads a prediction file (a JSON array of [`Detection`]).
 ///
@@ -77,7 +35,41 @@ impl Detection {
 /// [`EvalError::Io`] when unreadable, [`EvalError::Json`] (with line and column) when malformed.
 pub fn read_predictions(path: &Path) -> Result<Vec<Detection>, EvalError> {
     let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| EvalError::json(path, &e))
+    let records: Vec<Record> =
+        serde_json::from_str(&text).map_err(|e| EvalError::json(path, &e))?;
+    Ok(records.into_iter().map(Detection::from).collect())
+}
+
+/// One entry of a prediction file as read: a [`Detection`] whose `rotation` is required (every
+/// method scored here predicts a direction; the PCA baseline too).
+#[derive(Deserialize)]
+struct Record {
+    image_id: u64,
+    category_id: u64,
+    bbox: [f64; 4],
+    score: f64,
+    rotation: [f64; 2],
+    #[serde(default)]
+    visibility: Option<f64>,
+    #[serde(default)]
+    probs: Option<Vec<f64>>,
+    #[serde(default)]
+    query: Option<usize>,
+}
+
+impl From<Record> for Detection {
+    fn from(r: Record) -> Self {
+        Detection {
+            image_id: r.image_id,
+            category_id: r.category_id,
+            bbox: r.bbox,
+            score: r.score,
+            rotation: Some(r.rotation),
+            visibility: r.visibility,
+            probs: r.probs,
+            query: r.query,
+        }
+    }
 }
 
 /// Writes detections as a prediction file, through a temporary name renamed into place.
@@ -122,7 +114,12 @@ pub fn validate_detections(
         if dataset.category(det.category_id).is_none() {
             return Err(fail(format!("unknown category_id {}", det.category_id)));
         }
-        let numbers = det.bbox.iter().chain(&det.rotation).chain([&det.score]);
+        let Some(rotation) = &det.rotation else {
+            return Err(fail(
+                "no rotation (a prediction file needs one per detection)".into(),
+            ));
+        };
+        let numbers = det.bbox.iter().chain(rotation).chain([&det.score]);
         if numbers.into_iter().any(|v| !v.is_finite()) {
             return Err(fail("bbox, rotation or score is not finite".into()));
         }
@@ -218,11 +215,12 @@ pub fn detections_from_raw(
                 category_id: category,
                 bbox: [cx - bw / 2.0, cy - bh / 2.0, bw, bh],
                 score,
-                rotation: raw.rotation.map_or([1.0, 0.0], |r| {
+                rotation: Some(raw.rotation.map_or([1.0, 0.0], |r| {
                     [f64::from(r[q * 2]), f64::from(r[q * 2 + 1])]
-                }),
+                })),
                 visibility: raw.visibility.map(|v| f64::from(v[q])),
                 probs: Some(probs),
+                query: Some(q),
             }
         })
         .collect()
@@ -242,18 +240,20 @@ mod tests {
                 category_id: 2,
                 bbox: [1.0, 2.0, 3.0, 4.0],
                 score: 0.5,
-                rotation: [0.0, 1.0],
+                rotation: Some([0.0, 1.0]),
                 visibility: Some(0.25),
                 probs: Some(vec![0.0, 0.1, 0.5, 0.1, 0.3]),
+                query: None,
             },
             Detection {
                 image_id: 3,
                 category_id: 1,
                 bbox: [0.0, 0.0, 1.0, 1.0],
                 score: 0.9,
-                rotation: [1.0, 0.0],
+                rotation: Some([1.0, 0.0]),
                 visibility: None,
                 probs: None,
+                query: None,
             },
         ];
         write_predictions(&path, &dets).expect("write");
@@ -270,9 +270,10 @@ mod tests {
             category_id: 2,
             bbox: [0.0; 4],
             score: 0.8,
-            rotation: [1.0, 0.0],
+            rotation: Some([1.0, 0.0]),
             visibility: None,
             probs: None,
+            query: None,
         };
         let probs = det.class_probs(4);
         assert_eq!(probs.len(), 5);
@@ -331,7 +332,7 @@ mod tests {
         for (got, want) in can.bbox.iter().zip([80.0, 20.0, 40.0, 10.0]) {
             assert!((got - want).abs() < 1e-4, "{:?}", can.bbox);
         }
-        assert_eq!(can.rotation, [0.0, -2.0]);
+        assert_eq!(can.rotation, Some([0.0, -2.0]));
         assert!((can.visibility.expect("visibility") - 0.7).abs() < 1e-6);
         assert_eq!(
             dets[1].category_id, 3,

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use detr_pose_dataset::coco::Dataset;
-use detr_pose_model::matcher::Preset;
+use detr_pose_model::loss::matcher::Preset;
 use serde::{Deserialize, Serialize};
 
 use crate::coco_ap::{CocoMetrics, coco_ap};
@@ -43,10 +43,16 @@ impl Default for EvalSettings {
     }
 }
 
+/// The `schema` of an eval report's metrics.json.
+pub const METRICS_SCHEMA: &str = "detr-pose/eval-metrics/v1";
+
 /// Everything metrics.json holds; the paper's keys (`angle_error_deg`, `center_error_px`,
 /// `class_error_pct`, `visibility_error`, `n_matched`, `n_angle_excluded`) sit at the top level.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
+    /// [`METRICS_SCHEMA`] (empty in reports written before the field).
+    #[serde(default)]
+    pub schema: String,
     /// Name of the evaluated model or method (legend text in compared figures).
     pub label: String,
     /// Table 1 over Hungarian-matched pairs.
@@ -86,11 +92,11 @@ const UNIT_TOLERANCE: f64 = 1e-3;
 
 /// The detection with its vector scaled to unit length (a zero vector stays zero).
 fn with_unit_rotation(detection: &Detection) -> Detection {
-    let [dx, dy] = detection.rotation;
+    let [dx, dy] = detection.direction();
     let length = dx.hypot(dy);
     let mut unit = detection.clone();
     if length > 0.0 {
-        unit.rotation = [dx / length, dy / length];
+        unit.rotation = Some([dx / length, dy / length]);
     }
     unit
 }
@@ -128,10 +134,10 @@ pub fn evaluate(
     };
     let pairs = match_pairs(dataset, detections, &pair_settings)?;
     let angle_error_deg_unit_vectors = if pair_settings.matcher.uses_rotation()
-        && detections
-            .iter()
-            .any(|d| (d.rotation[0].hypot(d.rotation[1]) - 1.0).abs() > UNIT_TOLERANCE)
-    {
+        && detections.iter().any(|d| {
+            let [dx, dy] = d.direction();
+            (dx.hypot(dy) - 1.0).abs() > UNIT_TOLERANCE
+        }) {
         let unit: Vec<Detection> = detections.iter().map(with_unit_rotation).collect();
         Some(pair_metrics(dataset, &match_pairs(dataset, &unit, &pair_settings)?).angle_error_deg)
     } else {
@@ -153,6 +159,7 @@ pub fn evaluate(
         axis_px_min: settings.axis_px_min,
     };
     Ok(Metrics {
+        schema: METRICS_SCHEMA.to_string(),
         label: label.to_string(),
         pairs: pair_metrics(dataset, &pairs),
         fig5: rank_curve(&pairs, RankBy::TrueVisibility),
@@ -181,6 +188,27 @@ pub fn read_metrics(path: &Path) -> Result<Metrics, EvalError> {
     };
     let text = std::fs::read_to_string(&file).map_err(|e| EvalError::io(&file, e))?;
     serde_json::from_str(&text).map_err(|e| EvalError::json(&file, &e))
+}
+
+/// [`evaluate`] then [`write_report`] into `out`, with the reports in `compare` (folders or
+/// metrics.json files) drawn beside it: the step `eval --predictions` and `eval --weights` share.
+/// Every input is read before anything is written, so bad input leaves no partial report.
+pub fn evaluate_to_report(
+    dataset: &Dataset,
+    detections: &[Detection],
+    settings: &EvalSettings,
+    label: &str,
+    source: &Path,
+    out: &Path,
+    compare: &[std::path::PathBuf],
+) -> Result<Metrics, EvalError> {
+    let others = compare
+        .iter()
+        .map(|dir| read_metrics(dir))
+        .collect::<Result<Vec<_>, _>>()?;
+    let metrics = evaluate(dataset, detections, settings, label, source)?;
+    write_report(out, &metrics, detections, &others)?;
+    Ok(metrics)
 }
 
 /// The files a report folder holds.

@@ -13,7 +13,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::import::{LoadRequest, load_model};
+use detr_pose_model::io::import::{LoadRequest, load_model};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();

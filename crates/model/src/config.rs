@@ -1,5 +1,5 @@
 //! The network's configuration, saved as JSON with every checkpoint: backbone, transformer sizes,
-//! heads and the input size the model was trained at. Named constructors give the presets of DESIGN.md
+//! heads and the input size the model was trained at. Named constructors give the presets of docs/design.md ("Model presets")
 //! (`r50`, `tiny`, `lite`).
 
 use serde::{Deserialize, Serialize};
@@ -159,7 +159,7 @@ impl BackboneConfig {
     }
 }
 
-/// Everything needed to build a [`crate::detr::DetrPose`]; DETR's defaults unless noted.
+/// Everything needed to build a [`crate::nn::detr::DetrPose`]; DETR's defaults unless noted.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DetrPoseConfig {
     /// The backbone.
@@ -197,15 +197,21 @@ pub struct DetrPoseConfig {
     /// Two-stage query selection with box refinement (false = DETR's learnt query positions): every
     /// encoder token proposes a class and a box relative to its own cell, the `queries`
     /// highest-scoring proposals give the decoder its query positions (learnt content), and each
-    /// decoder layer refines the box before it. See [`crate::query_selection`].
+    /// decoder layer refines the box before it. See [`crate::nn::query_selection`].
     #[serde(default)]
     pub query_selection: bool,
     /// Rotation head on the object's pixels (0 = the paper's MLP on the decoder output): the side
     /// of the lattice at which the backbone's stride-8 map is sampled inside each predicted box
-    /// (EfficientNet-Lite only). See [`crate::roi_rotation`]. Checkpoints written before this
+    /// (EfficientNet-Lite only). See [`crate::nn::roi_rotation`]. Checkpoints written before this
     /// field read as 0.
     #[serde(default)]
     pub rotation_roi_grid: usize,
+    /// The classes the model was trained on (its training set's `categories`: id, name, direction
+    /// symmetry), so a checkpoint names what it detects. Empty for checkpoints written before this
+    /// field and for foreign ones; readers then fall back to the generator's table
+    /// (`detr_pose_dataset::classes::BUILTIN_CLASSES`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub categories: Vec<detr_pose_dataset::coco::Category>,
 }
 
 /// Output stride of the map the rotation head on the object's pixels samples.
@@ -216,6 +222,15 @@ fn default_token_stride() -> usize {
 }
 
 impl DetrPoseConfig {
+    /// The resize rule of the model's input: short side `image_short_side`, long side at most
+    /// `image_long_side`.
+    pub fn resize(&self) -> detr_pose_dataset::image::ResizeConfig {
+        detr_pose_dataset::image::ResizeConfig {
+            short_side: self.image_short_side,
+            max_long_side: Some(self.image_long_side),
+        }
+    }
+
     /// The paper's model: DETR-R50 (ResNet-50, d 256, 8 heads, 6+6 layers, ffn 2048, 100 queries,
     /// dropout 0.1, 800/1333 input) with both pose heads, for our 3 categories (num_classes 4).
     pub fn r50() -> Self {
@@ -236,6 +251,7 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            categories: Vec::new(),
         }
     }
 
@@ -264,12 +280,13 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            categories: Vec::new(),
         }
     }
 
     /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (no head) feeding tokens at stride 16
     /// (its 112-channel stride-16 map plus the 320-channel stride-32 map), two-stage query selection
-    /// with box refinement, and a narrow transformer sized by measurement on 2 cores (README, "The
+    /// with box refinement, and a narrow transformer sized by measurement on 2 cores (docs/training.md, "The
     /// lite model"): d 128, 8 heads, 3+3 layers, ffn 512, 64 queries (bins hold up to 50 objects),
     /// short side 320 (long 427: 640x480 images at half size).
     pub fn lite() -> Self {
@@ -290,6 +307,7 @@ impl DetrPoseConfig {
             token_stride: 16,
             query_selection: true,
             rotation_roi_grid: 7,
+            categories: Vec::new(),
         }
     }
 

@@ -79,8 +79,8 @@ pub enum ModelError {
     },
     /// The ImageNet weights a `lite` model starts from were not found.
     #[error(
-        "{path}: EfficientNet-Lite0 ImageNet weights not found; run `bash scripts/get_efficientnet_lite0.sh`, \
-         then pass --backbone-weights PATH or set DETR_POSE_LITE0_WEIGHTS"
+        "{path}: EfficientNet-Lite0 ImageNet weights not found; run `bash scripts/get_efficientnet_lite0.sh` \
+         or set DETR_POSE_LITE0_WEIGHTS to the file"
     )]
     BackboneWeightsMissing {
         /// Where they were looked for.

@@ -1,5 +1,5 @@
 //! The network's input: a padded [`ImageBatch`] (plain `f32` / `bool` buffers from the dataset crate)
-//! as the two tensors [`crate::detr::DetrPose::forward`] takes, DETR's `NestedTensor` (`tensors`,
+//! as the two tensors [`crate::nn::detr::DetrPose::forward`] takes, DETR's `NestedTensor` (`tensors`,
 //! `mask`).
 
 use burn::prelude::*;

@@ -1,27 +1,29 @@
 //! DETR-POSE-2D in burn: a DETR (backbone, sine position encoding, post-norm transformer, class and box
-//! heads) with a rotation head (unit long-axis vector in the image) and a visibility head.
+//! heads) with a rotation head (the long-axis vector of each object in the image) and a visibility
+//! head, its training losses, its inference and its checkpoints.
+//!
+//! - [`nn`]: the network. [`nn::detr::DetrPose`] (built from [`config::DetrPoseConfig`]) holds a
+//!   backbone ([`nn::resnet`], [`nn::efficientnet`], frozen batch norm in [`nn::backbone`]), the
+//!   [`nn::position_encoding`], the [`nn::transformer`], [`nn::query_selection`] (two-stage queries with
+//!   box refinement), the [`nn::heads`] and the [`nn::roi_rotation`] head on pixels; [`nn::dropout`]
+//!   draws its masks from the device seed.
+//! - [`loss`]: training. [`loss::matcher`] (the paper's costs and scenarios s1..s5) pairs queries and
+//!   objects with the Hungarian solver of [`loss::assignment`]; [`loss::criterion`] sums the losses;
+//!   [`loss::rotation`] holds the flip-symmetric angle error.
+//! - [`infer`]: inference. [`infer::postprocess`] turns raw outputs into detections in pixels;
+//!   [`infer::flip_tta`] runs and merges test-time mirrors.
+//! - [`io`]: weights. [`io::import`] reads the official DETR `.pth`, Hugging Face DETR and our own
+//!   checkpoints; [`io::checkpoint`] writes ours.
+//! - At the top: [`config`], [`box_ops`] (box formats, IoU, GIoU), [`input`] (tensors from image
+//!   batches), [`device`] (`--device` names to burn devices) and [`error`].
 #![warn(missing_docs)]
 
-pub mod assignment;
-pub mod backbone;
 pub mod box_ops;
-pub mod checkpoint;
 pub mod config;
-pub mod criterion;
-pub mod detr;
 pub mod device;
-pub mod dropout;
-pub mod efficientnet;
 pub mod error;
-pub mod flip_tta;
-pub mod heads;
-pub mod import;
+pub mod infer;
 pub mod input;
-pub mod matcher;
-pub mod position_encoding;
-pub mod postprocess;
-pub mod query_selection;
-pub mod resnet;
-pub mod roi_rotation;
-pub mod rotation;
-pub mod transformer;
+pub mod io;
+pub mod loss;
+pub mod nn;

@@ -1,4 +1,4 @@
-//! The dropout of `detr_pose_model::dropout` and the attention of `transformer::attend` against
+//! The dropout of `detr_pose_model::nn::dropout` and the attention of `transformer::attend` against
 //! burn's own layers, mask for mask, when the masks come from the device's generator. That generator is
 //! one per process, so these tests run in a binary of their own, one at a time.
 
@@ -8,8 +8,8 @@ use burn::nn::DropoutConfig;
 use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use detr_pose_model::dropout::{dropout, with_mask_seed};
-use detr_pose_model::transformer::attend;
+use detr_pose_model::nn::dropout::{dropout, with_mask_seed};
+use detr_pose_model::nn::transformer::attend;
 
 /// Held by each test: nothing else may draw from the device generator meanwhile.
 static DEVICE_RNG: Mutex<()> = Mutex::new(());

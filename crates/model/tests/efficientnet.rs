@@ -9,10 +9,10 @@
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
-use detr_pose_model::backbone::Backbone;
 use detr_pose_model::config::{DetrPoseConfig, EfficientNetLiteConfig};
-use detr_pose_model::efficientnet::EfficientNetLite;
-use detr_pose_model::import::efficientnet::{LITE0_FILE, LITE0_WEIGHTS_ENV, load_efficientnet};
+use detr_pose_model::io::import::efficientnet::{LITE0_FILE, LITE0_WEIGHTS_ENV, load_efficientnet};
+use detr_pose_model::nn::backbone::Backbone;
+use detr_pose_model::nn::efficientnet::EfficientNetLite;
 use safetensors::SafeTensors;
 
 /// The device these tests run on: `$DETR_POSE_TEST_DEVICE` (scripts/test_tch.sh sets `tch` in a

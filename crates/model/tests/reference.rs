@@ -9,11 +9,11 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use burn::store::ModuleSnapshot;
-use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::detr::DetrPose;
 use detr_pose_model::error::ModelError;
-use detr_pose_model::import::{CheckpointKind, LoadRequest, load_model};
+use detr_pose_model::io::checkpoint::save_checkpoint;
+use detr_pose_model::io::import::{CheckpointKind, LoadRequest, load_model};
+use detr_pose_model::nn::detr::DetrPose;
 use safetensors::SafeTensors;
 
 /// The device these tests run on: `$DETR_POSE_TEST_DEVICE` (scripts/test_tch.sh sets `tch` in a
@@ -79,7 +79,7 @@ fn load(
 ) -> (
     DetrPose,
     DetrPoseConfig,
-    detr_pose_model::import::LoadReport,
+    detr_pose_model::io::import::LoadReport,
 ) {
     load_model(path, &LoadRequest::default(), &test_device())
         .unwrap_or_else(|e| panic!("loading {}: {e}", path.display()))

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use detr_pose_pose3d::synthetic::{SyntheticScene, add_sensor_noise};
-use detr_pose_pose3d::{Pose3dConfig, RobustFit, estimate_pose};
+use detr_pose_pose3d::{Pose3dConfig, RobustFit, estimate_pose_sized};
 
 fn main() {
     let scenes: Vec<_> = (0..10u64)
@@ -41,8 +41,9 @@ fn main() {
                 for (scene, render, noisy_depth) in &scenes {
                     let depth = if noisy { noisy_depth } else { &render.depth };
                     for truth in render.truth.iter().flatten() {
-                        std::hint::black_box(estimate_pose(
+                        std::hint::black_box(estimate_pose_sized(
                             &truth.detection,
+                            Some(truth.half_thickness_m),
                             depth,
                             &scene.camera,
                             &config,

@@ -1,4 +1,4 @@
-//! Pinhole camera of the dataset (`camera.json`, DESIGN.md): intrinsics in pixels plus the depth scale, and
+//! Pinhole camera of the dataset (`camera.json`, docs/design.md): intrinsics in pixels plus the depth scale, and
 //! the two maps stage 2 needs, pixel -> viewing ray and (pixel, depth) -> 3-D point.
 //!
 //! Frames and units: the OpenCV camera frame (x right, y down, z forward), millimetres for points built

@@ -1,4 +1,4 @@
-//! Depth images: the dataset's uint16 PNG (millimetres = raw value * depth_scale, DESIGN.md) held as
+//! Depth images: the dataset's uint16 PNG (millimetres = raw value * depth_scale, docs/design.md) held as
 //! millimetres in `f32`, with 0 meaning "no measurement" (sensor holes, background beyond range).
 
 use std::path::{Path, PathBuf};

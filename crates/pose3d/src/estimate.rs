@@ -10,10 +10,10 @@
 //! 4. the rays through `c` and through `c + step * d` (d the unit 2-D direction) are intersected with the
 //!    plane at `S` and `S2`; the long axis is `a = (S2 - S) / |S2 - S|`, which lies in the plane and keeps
 //!    the 2-D direction's sign (base to neck for bottles);
-//! 5. rotation, object -> OpenCV camera, columns `[x, y, z] = [n, a x n, a]`: z the long axis as DESIGN.md's
+//! 5. rotation, object -> OpenCV camera, columns `[x, y, z] = [n, a x n, a]`: z the long axis as docs/design.md's
 //!    object frame, x the outward normal of the visible surface (towards the camera), y completing a
 //!    right-handed frame;
-//! 6. translation (metres): the object frame origin (its bounding-box centre, DESIGN.md) lies `h` behind
+//! 6. translation (metres): the object frame origin (its bounding-box centre, docs/design.md) lies `h` behind
 //!    the visible surface along the normal — a cylinder's axis is `r` behind every tangent plane, a box's
 //!    centre half its thickness behind its face — and on the viewing ray through its projection, so `t`
 //!    is where that ray meets the fitted plane moved by `-h n` (not `S - h n`, which for an axis tilted
@@ -31,6 +31,8 @@
 
 use std::path::Path;
 
+use detr_pose_dataset::classes::BUILTIN_CLASSES;
+use detr_pose_dataset::coco::Symmetry;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -38,24 +40,12 @@ use crate::camera::{Camera, box_centre_px};
 use crate::depth::DepthImage;
 use crate::plane::{FitFailure, RobustFit, fit_plane_robust, median};
 
-/// One object to lift to 6DoF: what stage 1 (the network, or ground truth) gives.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Detection {
-    /// COCO category id (bottle 1, can 2, box 3).
-    pub category_id: u32,
-    /// Detection confidence in [0, 1] (1 for ground truth); carried through, not used.
-    pub score: f64,
-    /// Box `[x, y, w, h]`, pixels of the full-size image (COCO `bbox`: counts whole pixels, so its centre
-    /// is at `(x + w/2 - 0.5, y + h/2 - 0.5)` in the camera's pixel coordinates, see [`box_centre_px`]).
-    pub bbox_xywh_px: [f64; 4],
-    /// Long-axis direction in the image `[dx, dy]` (x right, y down); need not be unit length.
-    pub direction: [f64; 2],
-    /// Visibility in [0, 1] when known; carried through, not used.
-    pub visibility: Option<f64>,
-    /// The object's half-thickness along the visible surface's normal, metres, when known (overrides the
-    /// class's typical value).
-    pub half_thickness_m: Option<f64>,
-}
+/// One object to lift to 6DoF: what stage 1 (the network, or ground truth) gives. Stage 2 reads its
+/// `category_id`, `bbox` (pixels of the full-size image; COCO counts whole pixels, so the centre is at
+/// `(x + w/2 - 0.5, y + h/2 - 0.5)` in the camera's pixel coordinates, see [`box_centre_px`]) and
+/// `rotation` (the long axis in the image, any non-zero length); score and visibility are carried
+/// through.
+pub use detr_pose_dataset::Detection;
 
 /// Shape family of a class, which decides its rotational freedom.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -70,7 +60,7 @@ pub enum ShapeKind {
 /// What a class's estimated pose is unique up to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PoseSymmetry {
-    /// z and -z describe the same object (DESIGN.md `flip`).
+    /// z and -z describe the same object (docs/design.md `flip`).
     pub axis_sign_ambiguous: bool,
     /// Any rotation about z describes the same object (surfaces of revolution).
     pub roll_free: bool,
@@ -80,10 +70,10 @@ pub struct PoseSymmetry {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ClassPrior {
     /// COCO category id.
-    pub category_id: u32,
+    pub category_id: u64,
     /// Category name, for reports.
     pub name: String,
-    /// DESIGN.md symmetry of the direction: `true` for "flip".
+    /// docs/design.md symmetry of the direction: `true` for "flip".
     pub flip: bool,
     /// Shape family.
     pub shape: ShapeKind,
@@ -107,35 +97,28 @@ impl ClassPrior {
     /// The dataset's three classes with typical half-thicknesses, the means of the generator's ranges
     /// (crates/synth/src/sample.rs): bottle body radius U(25, 45) mm -> 35 mm; can radius U(26, 45) mm
     /// -> 35.5 mm; box shortest side: long U(60, 200), middle U(30, long), short U(30, middle) mm, mean
-    /// short side about 55 mm -> 27.5 mm. A detection's own `half_thickness_m` (true dimensions) wins.
+    /// short side about 55 mm -> 27.5 mm; names and symmetries from the class table
+    /// ([`BUILTIN_CLASSES`]). A known half-thickness ([`estimate_pose_sized`]) wins.
     pub fn dataset_defaults() -> Vec<ClassPrior> {
-        vec![
-            ClassPrior {
-                category_id: 1,
-                name: "bottle".into(),
-                flip: false,
-                shape: ShapeKind::Revolution,
-                half_thickness_m: 0.035,
-                // Neck radius U(10, 14) mm, cap 1-3 mm wider.
-                tip_half_width_m: Some(0.014),
-            },
-            ClassPrior {
-                category_id: 2,
-                name: "can".into(),
-                flip: true,
-                shape: ShapeKind::Revolution,
-                half_thickness_m: 0.0355,
-                tip_half_width_m: None,
-            },
-            ClassPrior {
-                category_id: 3,
-                name: "box".into(),
-                flip: true,
-                shape: ShapeKind::Cuboid,
-                half_thickness_m: 0.0275,
-                tip_half_width_m: None,
-            },
-        ]
+        BUILTIN_CLASSES
+            .iter()
+            .map(|class| {
+                let (shape, half_thickness_m, tip_half_width_m) = match class.name {
+                    // Neck radius U(10, 14) mm, cap 1-3 mm wider.
+                    "bottle" => (ShapeKind::Revolution, 0.035, Some(0.014)),
+                    "can" => (ShapeKind::Revolution, 0.0355, None),
+                    _ => (ShapeKind::Cuboid, 0.0275, None),
+                };
+                ClassPrior {
+                    category_id: class.id,
+                    name: class.name.into(),
+                    flip: class.symmetry == Symmetry::Flip,
+                    shape,
+                    half_thickness_m,
+                    tip_half_width_m,
+                }
+            })
+            .collect()
     }
 }
 
@@ -153,7 +136,7 @@ pub enum SampleRadius {
 /// Settings of the estimator. `Default`: a 15 mm radius (at most half the box's shorter half-side), at
 /// most 400 points, RANSAC with 64 hypotheses and a 5 mm band; chosen on generated data (20 images,
 /// seed 11) against 10/20 mm and 3/8 mm bands and the trimmed refit: the best balance of clean and
-/// `--depth-noise` axis errors (README: stage 2).
+/// `--depth-noise` axis errors (docs/testing.md, "Stage 2").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose3dConfig {
     /// Sampling radius around the box centre.
@@ -214,7 +197,7 @@ impl Default for Pose3dConfig {
 
 impl Pose3dConfig {
     /// The prior of `category_id`, if the class is known.
-    pub fn class(&self, category_id: u32) -> Option<&ClassPrior> {
+    pub fn class(&self, category_id: u64) -> Option<&ClassPrior> {
         self.classes.iter().find(|c| c.category_id == category_id)
     }
 }
@@ -239,7 +222,7 @@ pub enum PoseStatus {
     DegenerateDirection,
 }
 
-/// A rigid transform object -> OpenCV camera frame, as DESIGN.md's `pose` annotation.
+/// A rigid transform object -> OpenCV camera frame, as docs/design.md's `pose` annotation.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RigidPose {
     /// Rotation, 9 numbers row-major; its columns are the object's x, y, z axes in the camera frame.
@@ -345,9 +328,22 @@ pub fn check_inputs(
     depth.check_size(camera.width, camera.height, depth_path)
 }
 
-/// Estimates one detection's pose (see the module's steps).
+/// Estimates one detection's pose (see the module's steps), at its class's typical half-thickness.
 pub fn estimate_pose(
     detection: &Detection,
+    depth: &DepthImage,
+    camera: &Camera,
+    config: &Pose3dConfig,
+) -> ObjectPose {
+    estimate_pose_sized(detection, None, depth, camera, config)
+}
+
+/// [`estimate_pose`] for an object whose half-thickness along the visible surface's normal is known
+/// (`known_half_thickness_m`, metres; it overrides the class's typical value): ground truth, or a
+/// part measured once.
+pub fn estimate_pose_sized(
+    detection: &Detection,
+    known_half_thickness_m: Option<f64>,
     depth: &DepthImage,
     camera: &Camera,
     config: &Pose3dConfig,
@@ -360,18 +356,17 @@ pub fn estimate_pose(
         },
         ClassPrior::symmetry,
     );
-    let [_, _, w, h] = detection.bbox_xywh_px;
-    let (cu, cv) = box_centre_px(&detection.bbox_xywh_px);
+    let [_, _, w, h] = detection.bbox;
+    let (cu, cv) = box_centre_px(&detection.bbox);
     if !(cu.is_finite() && cv.is_finite() && camera.contains(cu, cv)) {
         return ObjectPose::failed(PoseStatus::CentreOffImage, symmetry, 0.0, 0);
     }
-    let [dx, dy] = detection.direction;
+    let [dx, dy] = detection.direction();
     let direction_norm = dx.hypot(dy);
     if !(direction_norm.is_finite() && direction_norm > 1e-9) {
         return ObjectPose::failed(PoseStatus::DegenerateDirection, symmetry, 0.0, 0);
     }
-    let typical_m = detection
-        .half_thickness_m
+    let typical_m = known_half_thickness_m
         .or(prior.map(|p| p.half_thickness_m))
         .unwrap_or(0.0);
     let tip_m = prior.and_then(|p| p.tip_half_width_m);
@@ -385,7 +380,7 @@ pub fn estimate_pose(
             let px_per_m = 1000.0 * camera.fx / depth_mm;
             let (base, tip) = (half_thickness_m * px_per_m, tip * px_per_m);
             // Image length of the axis from the box side it dominates.
-            let [_, _, w, h] = detection.bbox_xywh_px;
+            let [_, _, w, h] = detection.bbox;
             let length = if ux.abs() >= uy.abs() {
                 (w - (base + tip) * uy.abs()) / ux.abs()
             } else {
@@ -484,10 +479,10 @@ pub fn estimate_pose(
     let mut half_thickness_m = typical_m;
     let mut centre_mm = centre_behind(typical_m, (su, sv));
     let measured = (config.thickness_from_box
-        && detection.half_thickness_m.is_none()
+        && known_half_thickness_m.is_none()
         && tip_m.is_none()
         && prior.is_some_and(|p| p.shape == ShapeKind::Revolution))
-    .then(|| radius_from_box_m(&detection.bbox_xywh_px, [dx, dy], centre_mm.z, camera))
+    .then(|| radius_from_box_m(&detection.bbox, [dx, dy], centre_mm.z, camera))
     .flatten()
     // The box measures the two ends' half-widths together: r_base + r_tip.
     .map(|sum_m| tip_m.map_or(sum_m, |tip| 2.0 * sum_m - tip))
@@ -661,12 +656,14 @@ mod tests {
 
     fn detection(bbox: [f64; 4], direction: [f64; 2]) -> Detection {
         Detection {
+            image_id: 0,
             category_id: 2,
+            bbox,
             score: 0.9,
-            bbox_xywh_px: bbox,
-            direction,
+            rotation: Some(direction),
             visibility: None,
-            half_thickness_m: None,
+            probs: None,
+            query: None,
         }
     }
 
@@ -680,8 +677,9 @@ mod tests {
         let scene = lone_can(rotation, Vector3::new(0.02, -0.01, 0.72));
         let render = scene.render();
         let truth = render.truth[0].as_ref().expect("the can is in view");
-        let pose = estimate_pose(
+        let pose = estimate_pose_sized(
             &truth.detection,
+            Some(truth.half_thickness_m),
             &render.depth,
             &scene.camera,
             &Pose3dConfig::default(),
@@ -722,10 +720,19 @@ mod tests {
         let render = scene.render();
         let truth = render.truth[0].as_ref().expect("in view");
         let config = Pose3dConfig::default();
-        let forward = estimate_pose(&truth.detection, &render.depth, &scene.camera, &config);
+        let sized = |detection: &Detection| {
+            estimate_pose_sized(
+                detection,
+                Some(truth.half_thickness_m),
+                &render.depth,
+                &scene.camera,
+                &config,
+            )
+        };
+        let forward = sized(&truth.detection);
         let mut reversed = truth.detection.clone();
-        reversed.direction = [-reversed.direction[0], -reversed.direction[1]];
-        let backward = estimate_pose(&reversed, &render.depth, &scene.camera, &config);
+        reversed.rotation = reversed.rotation.map(|[x, y]| [-x, -y]);
+        let backward = sized(&reversed);
         let (f, b) = (forward.fit.expect("fit"), backward.fit.expect("fit"));
         assert!(
             f.axis[0] > 0.99 && b.axis[0] < -0.99,
@@ -880,9 +887,7 @@ mod tests {
         // Can: 35.5 mm behind the wall's surface point at (0, 0, 0.8).
         let t = typical.camera_from_object.translation_m();
         assert!((t - Vector3::new(0.0, 0.0, 0.8355)).norm() < 1e-9, "{t:?}");
-        let mut own = centred.clone();
-        own.half_thickness_m = Some(0.05);
-        let t = estimate_pose(&own, &wall, &camera, &config)
+        let t = estimate_pose_sized(&centred, Some(0.05), &wall, &camera, &config)
             .fit
             .expect("fit")
             .camera_from_object

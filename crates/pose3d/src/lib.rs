@@ -10,11 +10,17 @@
 //! tests.
 //!
 //! ```
-//! use detr_pose_pose3d::{estimate_pose, Detection, Pose3dConfig, PoseStatus, synthetic::SyntheticScene};
+//! use detr_pose_pose3d::{estimate_pose_sized, Pose3dConfig, PoseStatus, synthetic::SyntheticScene};
 //! let scene = SyntheticScene::random(1, 3);
 //! let render = scene.render();
 //! let truth = render.truth[0].as_ref().expect("object 0 is in view");
-//! let pose = estimate_pose(&truth.detection, &render.depth, &scene.camera, &Pose3dConfig::default());
+//! let pose = estimate_pose_sized(
+//!     &truth.detection,
+//!     Some(truth.half_thickness_m),
+//!     &render.depth,
+//!     &scene.camera,
+//!     &Pose3dConfig::default(),
+//! );
 //! assert_eq!(pose.status, PoseStatus::Ok);
 //! ```
 #![warn(missing_docs)]
@@ -32,6 +38,6 @@ pub use depth::DepthImage;
 pub use error::Pose3dError;
 pub use estimate::{
     ClassPrior, Detection, ObjectPose, Pose3dConfig, PoseFit, PoseStatus, PoseSymmetry, RigidPose,
-    SampleRadius, ShapeKind, check_inputs, estimate_pose, estimate_poses,
+    SampleRadius, ShapeKind, check_inputs, estimate_pose, estimate_pose_sized, estimate_poses,
 };
 pub use plane::RobustFit;

@@ -1,9 +1,9 @@
 //! Analytic test scenes: cylinders and cuboids on a floor, ray-cast exactly into a z-depth map, with their
 //! true poses, boxes and 2-D directions. They check the estimator independently of the dataset generator
-//! (tests, and figures for the README), and let tests place objects exactly where a case needs them.
+//! (tests, and figures for docs/testing.md), and let tests place objects exactly where a case needs them.
 //!
 //! Frames and units: OpenCV camera frame (x right, y down, z forward); poses object -> camera in metres,
-//! depth in millimetres; object frames as DESIGN.md's (origin at the bounding-box centre, z the long axis).
+//! depth in millimetres; object frames as docs/design.md's (origin at the bounding-box centre, z the long axis).
 
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 use rand::{Rng, SeedableRng};
@@ -150,9 +150,11 @@ pub struct SyntheticRender {
 /// Ground truth of one rendered object.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SyntheticTruth {
-    /// A detection with the visible-or-not full silhouette box (clipped to the image), the unit projected
-    /// long axis and the true half-thickness.
+    /// A detection with the visible-or-not full silhouette box (clipped to the image) and the unit
+    /// projected long axis.
     pub detection: Detection,
+    /// The object's true half-thickness, metres (for [`crate::estimate_pose_sized`]).
+    pub half_thickness_m: f64,
     /// Visible pixels / pixels of the object rendered alone.
     pub visibility: f64,
     /// Object -> camera pose, metres.
@@ -373,13 +375,16 @@ impl SyntheticScene {
         let direction = (tip - centre).normalize();
         Some(SyntheticTruth {
             detection: Detection {
-                category_id: object.category_id,
+                image_id: 0,
+                category_id: u64::from(object.category_id),
+                bbox: [min_u, min_v, max_u - min_u, max_v - min_v],
                 score: 1.0,
-                bbox_xywh_px: [min_u, min_v, max_u - min_u, max_v - min_v],
-                direction: [direction.x, direction.y],
+                rotation: Some([direction.x, direction.y]),
                 visibility: Some(visible as f64 / alone as f64),
-                half_thickness_m: Some(object.shape.half_thickness_m()),
+                probs: None,
+                query: None,
             },
+            half_thickness_m: object.shape.half_thickness_m(),
             visibility: visible as f64 / alone as f64,
             pose: object.pose(),
         })

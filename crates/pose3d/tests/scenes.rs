@@ -1,10 +1,10 @@
 //! Stage 2 on analytic bin scenes (cylinders and cuboids on a floor, exact ray-cast depth) with
 //! ground-truth boxes and directions: the stage-2 error alone, exact and with sensor-like noise.
-//! The thresholds sit above the figures measured with the default config (README: stage 2).
+//! The thresholds sit above the figures measured with the default config (docs/testing.md, "Stage 2").
 
 use detr_pose_pose3d::metrics::{EvalMetrics, EvalRecord, object_errors};
 use detr_pose_pose3d::synthetic::{SyntheticScene, add_sensor_noise};
-use detr_pose_pose3d::{Pose3dConfig, PoseStatus, estimate_pose};
+use detr_pose_pose3d::{Pose3dConfig, PoseStatus, estimate_pose_sized};
 
 /// Evaluates every object with visibility >= 0.7 in `scenes` random scenes of 12 objects.
 fn evaluate(scenes: u64, noise: Option<(f64, f64)>, config: &Pose3dConfig) -> Vec<EvalRecord> {
@@ -20,10 +20,16 @@ fn evaluate(scenes: u64, noise: Option<(f64, f64)>, config: &Pose3dConfig) -> Ve
             if truth.visibility < 0.7 {
                 continue;
             }
-            let pose = estimate_pose(&truth.detection, &depth, &scene.camera, config);
+            let pose = estimate_pose_sized(
+                &truth.detection,
+                Some(truth.half_thickness_m),
+                &depth,
+                &scene.camera,
+                config,
+            );
             let prior = config.class(truth.detection.category_id);
             records.push(EvalRecord {
-                category_id: truth.detection.category_id,
+                category_id: truth.detection.category_id as u32,
                 visibility: Some(truth.visibility),
                 axis_px: None,
                 status: pose.status,

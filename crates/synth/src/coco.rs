@@ -1,4 +1,4 @@
-//! The COCO+pose annotations.json writer: the file's types (DESIGN.md "Dataset on disk") and how one
+//! The COCO+pose annotations.json writer: the file's types (docs/design.md "Dataset on disk") and how one
 //! image's annotations are made from [`ObjectAnnotation`]s.
 //!
 //! Images are numbered by their dataset index: image `i` has id `i` and the files
@@ -147,7 +147,7 @@ pub fn categories(classes: &[ObjectClass]) -> Vec<CocoCategory> {
         .map(|class| CocoCategory {
             id: class.category_id(),
             name: class.name().to_string(),
-            supercategory: "object".to_string(),
+            supercategory: detr_pose_dataset::classes::SUPERCATEGORY.to_string(),
             symmetry: class.symmetry(),
         })
         .collect()

@@ -8,7 +8,7 @@
 //! resumes by skipping those, and [`merge`] assembles shards from records without re-rendering.
 //! `annotations.json`, `camera.json` and the BOP scene files are written at the end, atomically.
 //!
-//! Folder layout (DESIGN.md): `annotations.json`, `camera.json` (the first image's camera; each
+//! Folder layout (docs/design.md): `annotations.json`, `camera.json` (the first image's camera; each
 //! image carries its own, as the sampler frames the bin per image), `images/`, `depth/`,
 //! `records/`, `generate.json` (the settings, checked on resume and merge) and with BOP `bop/`
 //! ([`crate::bop`]).

@@ -6,12 +6,14 @@
 //!
 //! Frames and units: the world frame has its origin at the centre of the bin floor, z up, metres.
 //! Object frames have their origin at the object's bounding-box centre and z along the long axis
-//! (towards the neck for bottles), as DESIGN.md fixes for the `pose` annotation.
+//! (towards the neck for bottles), as docs/design.md fixes for the `pose` annotation.
 
+use detr_pose_dataset::classes::{BUILTIN_CLASSES, ClassInfo};
 use parry3d::math::{Pose, Vector};
 use serde::{Deserialize, Serialize};
 
-/// Object classes with their COCO category ids (DESIGN.md: bottle 1, can 2, box 3).
+/// Object classes; ids, names and symmetries are the class table's
+/// (`detr_pose_dataset::classes::BUILTIN_CLASSES`: bottle 1, can 2, box 3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ObjectClass {
@@ -23,36 +25,26 @@ pub enum ObjectClass {
     Box,
 }
 
-/// Rotational symmetry of a class as it matters for the 2-D direction (DESIGN.md category `symmetry`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Symmetry {
-    /// The direction is signed: v and -v differ.
-    None,
-    /// v and -v describe the same object.
-    Flip,
-}
+/// Rotational symmetry of a class as it matters for the 2-D direction (the category's `symmetry`).
+pub use detr_pose_dataset::coco::Symmetry;
 
 impl ObjectClass {
     /// Every class, in category-id order.
     pub const ALL: [ObjectClass; 3] = [ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box];
 
+    /// The class's row of the class table ([`BUILTIN_CLASSES`], in the same order as [`Self::ALL`]).
+    fn info(self) -> &'static ClassInfo {
+        &BUILTIN_CLASSES[self as usize]
+    }
+
     /// COCO category id.
     pub fn category_id(self) -> u32 {
-        match self {
-            ObjectClass::Bottle => 1,
-            ObjectClass::Can => 2,
-            ObjectClass::Box => 3,
-        }
+        self.info().id as u32
     }
 
     /// Category name as written in annotations.json and accepted by `--classes`.
     pub fn name(self) -> &'static str {
-        match self {
-            ObjectClass::Bottle => "bottle",
-            ObjectClass::Can => "can",
-            ObjectClass::Box => "box",
-        }
+        self.info().name
     }
 
     /// Parses a `--classes` entry.
@@ -62,10 +54,7 @@ impl ObjectClass {
 
     /// Symmetry of the class's direction.
     pub fn symmetry(self) -> Symmetry {
-        match self {
-            ObjectClass::Bottle => Symmetry::None,
-            ObjectClass::Can | ObjectClass::Box => Symmetry::Flip,
-        }
+        self.info().symmetry
     }
 }
 
@@ -209,4 +198,20 @@ pub struct Scene {
     pub ambient: [f32; 3],
     /// Camera.
     pub camera: Camera,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The class table's rows follow the variants: each class's name is its serde name.
+    #[test]
+    fn classes_take_their_row_of_the_class_table() {
+        for class in ObjectClass::ALL {
+            let serde_name = serde_json::to_string(&class).expect("serialises");
+            assert_eq!(serde_name, format!("\"{}\"", class.name()));
+        }
+        assert_eq!(ObjectClass::Can.symmetry(), Symmetry::Flip);
+        assert_eq!(ObjectClass::Bottle.category_id(), 1);
+    }
 }

@@ -10,9 +10,9 @@
 use std::time::Instant;
 
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::device::{DEVICE_ENV, parse_device};
-use detr_pose_model::matcher::Preset;
+use detr_pose_model::loss::criterion::{Criterion, CriterionConfig};
+use detr_pose_model::loss::matcher::Preset;
 use detr_pose_train::data::TrainBatch;
 use detr_pose_train::optim::{OptimizerSettings, clip_global_norm, freeze_untrained, step};
 use detr_pose_train::synthetic::synthetic_batch;

@@ -13,7 +13,7 @@ use detr_pose_dataset::augment::{AugmentConfig, Sample, Target, augment};
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::{Dataset, Symmetry};
 use detr_pose_dataset::image::{load_rgb, normalize_imagenet};
-use detr_pose_model::criterion::ImageTargets;
+use detr_pose_model::loss::criterion::ImageTargets;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;

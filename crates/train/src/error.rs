@@ -12,7 +12,7 @@ pub enum TrainError {
     /// A setting is out of range.
     #[error("invalid {what}: {problem}")]
     InvalidConfig {
-        /// The flag or setting.
+        /// The setting (the command line maps it to its flag).
         what: &'static str,
         /// What is wrong with it.
         problem: String,

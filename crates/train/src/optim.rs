@@ -9,7 +9,7 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use detr_pose_model::detr::DetrPose;
+use detr_pose_model::nn::detr::DetrPose;
 use serde::{Deserialize, Serialize};
 
 /// Optimiser and schedule settings; `Default` is DETR's.

@@ -4,7 +4,7 @@
 
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::image::NormalizedImage;
-use detr_pose_model::criterion::ImageTargets;
+use detr_pose_model::loss::criterion::ImageTargets;
 
 /// One image per `(height, width)` in `sizes` (different sizes give a padded batch), each with
 /// `objects` targets: classes alternating 1 and 2 (class 2 flip-symmetric), boxes of 0.1 x 0.2 spread

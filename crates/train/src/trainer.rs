@@ -32,18 +32,18 @@ use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::load_dataset;
-use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{
+use detr_pose_model::input::batch_tensors;
+use detr_pose_model::io::checkpoint::save_checkpoint;
+use detr_pose_model::io::import::efficientnet::load_efficientnet;
+use detr_pose_model::io::import::{LoadRequest, load_model};
+use detr_pose_model::loss::criterion::{
     Criterion, CriterionConfig, CriterionError, ImageTargets, LossValues,
 };
-use detr_pose_model::detr::DetrPose;
-use detr_pose_model::dropout::with_mask_seed;
-use detr_pose_model::import::efficientnet::load_efficientnet;
-use detr_pose_model::import::{LoadRequest, load_model};
-use detr_pose_model::input::batch_tensors;
-use detr_pose_model::matcher::MatcherConfig;
-use detr_pose_model::rotation::angle_error_rad;
+use detr_pose_model::loss::matcher::MatcherConfig;
+use detr_pose_model::loss::rotation::angle_error_rad;
+use detr_pose_model::nn::detr::DetrPose;
+use detr_pose_model::nn::dropout::with_mask_seed;
 use serde::{Deserialize, Serialize};
 
 use crate::data::{EpochPlan, Loader, TargetFilter, TrainBatch, TrainSet};
@@ -96,25 +96,25 @@ impl TrainConfig {
             })
         };
         if self.epochs == 0 {
-            return invalid("--epochs", "must be at least 1");
+            return invalid("epochs", "must be at least 1");
         }
         if self.batch_size == 0 {
-            return invalid("--batch-size", "must be at least 1");
+            return invalid("batch size", "must be at least 1");
         }
         if self.replicas == 0 || self.replicas > self.batch_size {
             return invalid(
-                "--replicas",
+                "replicas",
                 &format!("must be between 1 and the batch size ({})", self.batch_size),
             );
         }
         if self.optimizer.lr.is_nan() || self.optimizer.lr <= 0.0 {
-            return invalid("--lr", "must be positive");
+            return invalid("learning rate", "must be positive");
         }
         if self.optimizer.lr_backbone < 0.0 {
-            return invalid("--lr-backbone", "must not be negative");
+            return invalid("backbone learning rate", "must not be negative");
         }
         if self.optimizer.lr_drop == 0 {
-            return invalid("--lr-drop", "must be at least 1");
+            return invalid("learning-rate drop epoch", "must be at least 1");
         }
         if self.criterion.num_classes != self.model.num_classes {
             return invalid(
@@ -302,7 +302,7 @@ pub enum Start {
     /// Weights from a checkpoint of any kind (the fine-tuning rules of the model crate apply).
     Init(PathBuf),
     /// Fresh transformer and heads (seeded) on an EfficientNet-Lite backbone filled from these ImageNet
-    /// weights (lukemelas `.pth`, see `detr_pose_model::import::efficientnet`).
+    /// weights (lukemelas `.pth`, see `detr_pose_model::io::import::efficientnet`).
     PretrainedBackbone(PathBuf),
     /// Continue the run in the run folder exactly where it stopped.
     Resume,
@@ -385,17 +385,15 @@ pub fn train(
     // The model config actually trained: `--init` takes the architecture from the file, `--resume`
     // from the run folder; it is what config.json and every checkpoint record.
     let mut config = config.clone();
-    let train_set = Arc::new(TrainSet::from_dataset(
-        &load_dataset(&paths.train)?,
-        &config.targets,
-    ));
+    let train_data = load_dataset(&paths.train)?;
+    let train_set = Arc::new(TrainSet::from_dataset(&train_data, &config.targets));
     let val_set = Arc::new(TrainSet::from_dataset(
         &load_dataset(&paths.val)?,
         &config.targets,
     ));
     if train_set.is_empty() {
         return Err(TrainError::InvalidConfig {
-            what: "--train",
+            what: "training set",
             problem: format!("{} has no images", paths.train.display()),
         });
     }
@@ -410,9 +408,9 @@ pub fn train(
             fs::create_dir_all(run).map_err(io_error(run))?;
             if run.join(files::STATE).exists() {
                 return Err(TrainError::InvalidConfig {
-                    what: "--out",
+                    what: "run folder",
                     problem: format!(
-                        "{} already holds a run; pass --resume to continue it or choose another folder",
+                        "{} already holds a run; resume it or choose another folder",
                         run.display()
                     ),
                 });
@@ -450,7 +448,7 @@ pub fn train(
                     let mut model = config.model.init(&autodiff);
                     let net = model.backbone.as_efficientnet_mut().ok_or_else(|| {
                         TrainError::InvalidConfig {
-                            what: "--backbone-weights",
+                            what: "backbone weights",
                             problem: "ImageNet backbone weights are for the EfficientNet-Lite (`lite`) model only".to_string(),
                         }
                     })?;
@@ -462,6 +460,8 @@ pub fn train(
                     (config.model.init(&autodiff), None)
                 }
             };
+            // The checkpoints name the classes they detect: the training set's table.
+            config.model.categories = train_data.categories().to_vec();
             write_json(&run.join(files::CONFIG), &config)?;
             let model = freeze_untrained(model, config.optimizer.lr_backbone);
             (

@@ -5,12 +5,12 @@
 #![cfg(feature = "tch")]
 
 use burn::prelude::*;
-use detr_pose_model::checkpoint::save_checkpoint;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::{Criterion, CriterionConfig};
-use detr_pose_model::import::{LoadRequest, load_model};
 use detr_pose_model::input::batch_tensors;
-use detr_pose_model::matcher::Preset;
+use detr_pose_model::io::checkpoint::save_checkpoint;
+use detr_pose_model::io::import::{LoadRequest, load_model};
+use detr_pose_model::loss::criterion::{Criterion, CriterionConfig};
+use detr_pose_model::loss::matcher::Preset;
 use detr_pose_train::optim::{
     GroupedGradients, OptimizerSettings, clip_global_norm, freeze_untrained, step,
 };

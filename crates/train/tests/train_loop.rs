@@ -8,8 +8,8 @@ use std::sync::atomic::AtomicBool;
 
 use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
-use detr_pose_model::criterion::Criterion;
 use detr_pose_model::input::batch_tensors;
+use detr_pose_model::loss::criterion::Criterion;
 use detr_pose_train::data::{EpochPlan, Loader, TrainSet};
 use detr_pose_train::optim::{GroupedGradients, clip_global_norm, freeze_untrained, step};
 use detr_pose_train::trainer::{
@@ -194,7 +194,7 @@ fn first_batch(
 
 /// Every gradient of `grads` in the model's parameter order, flattened (missing ones: none).
 fn flat_gradients(
-    model: &detr_pose_model::detr::DetrPose,
+    model: &detr_pose_model::nn::detr::DetrPose,
     grads: &GroupedGradients,
 ) -> Vec<Vec<f32>> {
     use burn::module::{ModuleVisitor, Param};
@@ -350,7 +350,8 @@ fn two_replica_runs_are_deterministic_and_resume_exactly() {
             |_| {},
         )
         .expect_err("bad replica count");
-        assert!(err.to_string().contains("--replicas"), "{err}");
+        // The library names the setting; the binary names the flag (crates/cli/tests/demo.rs).
+        assert!(err.to_string().contains("invalid replicas"), "{err}");
     }
 }
 
@@ -375,7 +376,7 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
     let losses = criterion
         .forward(&model.forward(images, mask), &batch.targets)
         .expect("loss");
-    let snapshot = |m: &detr_pose_model::detr::DetrPose| {
+    let snapshot = |m: &detr_pose_model::nn::detr::DetrPose| {
         let data = |t: Tensor<4>| {
             t.into_data()
                 .convert::<f32>()

@@ -3,10 +3,10 @@
 
 use std::path::PathBuf;
 
+use crate::jobs;
 use detr_pose_dataset::coco::load_dataset;
 use detr_pose_eval::baseline::{PcaSettings, pca_baseline};
 use detr_pose_eval::write_predictions;
-use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `detr-pose baseline`.
 #[derive(clap::Args, Debug)]
@@ -55,11 +55,7 @@ fn run_pca(args: PcaArgs) -> anyhow::Result<()> {
         edge_fraction: args.edge_fraction,
         min_magnitude: args.min_magnitude,
     };
-    let bar = ProgressBar::new(dataset.images().len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("pca baseline {bar:30} {pos}/{len} images {elapsed}")
-            .expect("valid progress template"),
-    );
+    let bar = jobs::bar("pca baseline", dataset.images().len());
     let detections = pca_baseline(&dataset, &settings, |done, _| bar.set_position(done as u64));
     bar.finish_and_clear();
     let detections = detections?;

@@ -13,6 +13,16 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use detr_pose_app::draw;
+use detr_pose_app::files::write_pick_list;
+use detr_pose_app::weights::describe_load;
+use detr_pose_app::{Detection, Predictor, PredictorConfig, Weights};
+use detr_pose_dataset::coco::{Dataset, load_dataset};
+use detr_pose_dataset::image::load_rgb;
+use detr_pose_eval::baseline::{PcaSettings, pca_baseline};
+use detr_pose_eval::stage2::{Stage2Metrics, Stage2Settings, evaluate_stage2, write_stage2_report};
+use detr_pose_eval::{EvalSettings, Metrics, evaluate_to_report, write_predictions};
+use detr_pose_pose3d::Pose3dConfig;
 use detr_pose_synth::ObjectClass;
 use detr_pose_synth::coco::CocoDataset;
 use detr_pose_synth::generate::GenerateConfig;
@@ -20,8 +30,8 @@ use detr_pose_synth::rle;
 use detr_pose_synth::sample::SceneConfig;
 use image::RgbImage;
 
-use crate::commands::forward::TtaArg;
-use crate::draw;
+use crate::args::TtaArg;
+use crate::jobs::generate_with_progress;
 
 /// Flags of `detr-pose demo`.
 #[derive(clap::Args, Debug)]
@@ -38,45 +48,27 @@ pub struct Args {
     pub tta: TtaArg,
 }
 
-/// Parses a subcommand's flags as the user would type them, so the demo runs exactly what the
-/// commands run.
-fn parse<T: clap::Args>(flags: &[&str]) -> anyhow::Result<T> {
-    #[derive(clap::Parser)]
-    struct Wrapper<A: clap::Args> {
-        #[command(flatten)]
-        args: A,
-    }
-    let argv = std::iter::once("detr-pose").chain(flags.iter().copied());
-    let wrapper = <Wrapper<T> as clap::Parser>::try_parse_from(argv)
-        .context("building the demo's command line")?;
-    Ok(wrapper.args)
-}
-
 fn path_str(path: &Path) -> anyhow::Result<&str> {
     path.to_str()
         .with_context(|| format!("{}: the demo needs a UTF-8 path", path.display()))
 }
 
-fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
-}
-
-/// One row of the summary table from an eval report's and a pose3d report's metrics.json.
-fn summary_row(label: &str, eval: &serde_json::Value, pose: &serde_json::Value) -> String {
-    let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.2}"));
+/// One row of the summary table from an eval report's and a stage-2 report's metrics.
+fn summary_row(label: &str, eval: Option<&Metrics>, pose: &Stage2Metrics) -> String {
+    let num = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
+    let angle =
+        |class: &str| eval.and_then(|m| m.pairs.angle_error_deg.get(class).copied().flatten());
     format!(
         "{label:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>9} {:>9}",
-        num(&eval["angle_error_deg"]["bottle"]),
-        num(&eval["angle_error_deg"]["can"]),
-        num(&eval["angle_error_deg"]["all"]),
-        num(&eval["localised"]["angle_error_deg"]["all"]),
-        num(&eval["center_error_px"]),
-        num(&eval["coco"]["AP"]),
-        num(&eval["orientation_ap"]["10"]),
-        num(&pose["axis_error_deg"]["median"]),
-        num(&pose["translation_error_mm"]["median"]),
+        num(angle("bottle")),
+        num(angle("can")),
+        num(angle("all")),
+        num(eval.and_then(|m| m.localised.angle_error_deg.get("all").copied().flatten())),
+        num(eval.and_then(|m| m.pairs.center_error_px)),
+        num(eval.map(|m| m.coco.AP)),
+        num(eval.and_then(|m| m.orientation_ap.get("10").copied().flatten())),
+        num(pose.overall.axis_error_deg.map(|s| s.median)),
+        num(pose.overall.translation_error_mm.map(|s| s.median)),
     )
 }
 
@@ -184,7 +176,7 @@ pub fn generated_contact_sheet(out: &Path) -> anyhow::Result<PathBuf> {
         images: 4,
         ..GenerateConfig::default()
     };
-    crate::commands::generate::run_job(&config, &dataset_dir, None)?;
+    generate_with_progress(&config, &dataset_dir, None)?;
     let annotations_path = dataset_dir.join("annotations.json");
     let bytes = std::fs::read(&annotations_path)
         .with_context(|| format!("{}: cannot read", annotations_path.display()))?;
@@ -201,43 +193,50 @@ pub fn generated_contact_sheet(out: &Path) -> anyhow::Result<PathBuf> {
     Ok(sheet_path)
 }
 
-/// Scores one source of 2-D detections on the demo's images: `eval` with `source` (`--weights W`,
-/// none for the shipped model, or `--predictions P`) and `label` into `OUT/report-NAME`, then stage 2
-/// on the detections it wrote into `OUT/pose3d-NAME`. Returns the summary row (named `row_label`)
-/// and the two folders.
+/// Scores one source of 2-D detections on the demo's images: the eval report (`label`) of
+/// `detections` from `source` into `OUT/report-NAME`, then stage 2 on the detections it wrote into
+/// `OUT/pose3d-NAME`. Returns the summary row (named `row_label`) and the two folders.
 fn score(
     out: &Path,
-    data: &str,
+    dataset: &Dataset,
     name: &str,
     (label, row_label): (&str, &str),
-    source: &[&str],
+    detections: &[Detection],
+    source: &Path,
 ) -> anyhow::Result<(String, PathBuf, PathBuf)> {
     let report = out.join(format!("report-{name}"));
-    let mut flags = source.to_vec();
-    flags.extend([
-        "--data",
-        data,
-        "--out",
-        path_str(&report)?,
-        "--label",
+    let metrics = evaluate_to_report(
+        dataset,
+        detections,
+        &EvalSettings::default(),
         label,
-    ]);
-    crate::commands::eval::run(parse(&flags)?)?;
+        source,
+        &report,
+        &[],
+    )?;
     let pose = out.join(format!("pose3d-{name}"));
-    crate::commands::pose3d_eval::run(parse(&[
-        "--data",
-        data,
-        "--predictions",
-        path_str(&report.join("detections.json"))?,
-        "--out",
-        path_str(&pose)?,
-    ])?)?;
-    let row = summary_row(
-        row_label,
-        &read_json(&report.join("metrics.json"))?,
-        &read_json(&pose.join("metrics.json"))?,
-    );
+    let written = report.join("detections.json");
+    let stage2 = stage2_report(dataset, Some((detections, &written)), &pose)?;
+    let row = summary_row(row_label, Some(&metrics), &stage2);
     Ok((row, report, pose))
+}
+
+/// Stage 2 on the demo's images (from `predictions`, else from the ground truth) into `out`.
+fn stage2_report(
+    dataset: &Dataset,
+    predictions: Option<(&[Detection], &Path)>,
+    out: &Path,
+) -> anyhow::Result<Stage2Metrics> {
+    let metrics = evaluate_stage2(
+        dataset,
+        &dataset.root,
+        predictions,
+        &Stage2Settings::default(),
+        &Pose3dConfig::default(),
+        |_, _| {},
+    )?;
+    write_stage2_report(out, &metrics)?;
+    Ok(metrics)
 }
 
 /// Runs `detr-pose demo`.
@@ -246,6 +245,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let sheet = generated_contact_sheet(out)?;
     let data_dir = out.join("dataset");
     let data = path_str(&data_dir)?;
+    let dataset = load_dataset(&data_dir)?;
     let mut rows = Vec::new();
     let mut files = vec![
         format!("dataset:        {data}"),
@@ -253,13 +253,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     ];
 
     {
-        let mut weights_flag: Vec<&str> = match &args.weights {
-            Some(weights) => vec!["--weights", path_str(weights)?],
-            None => Vec::new(),
-        };
-        if args.tta != TtaArg::None {
-            weights_flag.extend(["--tta", args.tta.name()]);
-        }
+        let weights = Weights::or_shipped(args.weights.as_deref());
         let name = if args.weights.is_some() {
             "model"
         } else {
@@ -269,20 +263,43 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             TtaArg::None => name.to_string(),
             _ => format!("{name}, {}", args.tta.name()),
         };
-        let label = label.as_str();
-        let mut images: Vec<String> = std::fs::read_dir(data_dir.join("images"))
-            .with_context(|| format!("{}: cannot list", data_dir.join("images").display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "png"))
-            .map(|p| p.to_string_lossy().into_owned())
-            .collect();
-        images.sort();
+        let config = PredictorConfig {
+            weights,
+            tta: args.tta.into(),
+            ..PredictorConfig::default()
+        };
+        let predictor = Predictor::new(config)?;
+        eprintln!(
+            "{}",
+            describe_load(&predictor.config().weights, predictor.load_report())
+        );
+        // The pick lists and overlays, as `predict` writes them.
         let predict_dir = out.join("predict");
-        let mut flags = weights_flag.clone();
-        flags.extend(["--out", path_str(&predict_dir)?]);
-        flags.extend(images.iter().map(String::as_str));
-        crate::commands::predict::run(parse(&flags)?)?;
-        let (row, report, pose) = score(out, data, "model", (label, label), &weights_flag)?;
+        std::fs::create_dir_all(&predict_dir)
+            .with_context(|| format!("{}", predict_dir.display()))?;
+        for info in dataset.images() {
+            let path = dataset.image_path(info);
+            let rgb = load_rgb(&path)?;
+            let detections = predictor.detect(&rgb)?;
+            let size = [rgb.width() as usize, rgb.height() as usize];
+            let list = predictor.pick_list(path.display().to_string(), size, &detections);
+            let stem = path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .with_context(|| format!("{}: no file name", path.display()))?;
+            write_pick_list(&predict_dir, &stem, &list, &rgb, &detections)?;
+        }
+        // Every query of every image, scored as `eval` scores them.
+        let detections = predictor.every_query_of_dataset(&dataset, |_, _| {})?;
+        let source = predictor.config().weights.path();
+        let (row, report, pose) = score(
+            out,
+            &dataset,
+            "model",
+            (&label, &label),
+            &detections,
+            &source,
+        )?;
         rows.push(row);
         files.push(format!(
             "model overlays: {} (PNG + JSON pick lists)",
@@ -299,28 +316,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
 
     let baseline = out.join("pca_predictions.json");
-    crate::commands::baseline::run(parse(&[
-        "pca",
-        "--data",
-        data,
-        "--out",
-        path_str(&baseline)?,
-    ])?)?;
+    let pca = pca_baseline(&dataset, &PcaSettings::default(), |_, _| {})?;
+    write_predictions(&baseline, &pca)?;
     let (row, report, pose_pca) = score(
         out,
-        data,
+        &dataset,
         "pca",
         ("pca", "PCA baseline (GT boxes)"),
-        &["--predictions", path_str(&baseline)?],
+        &pca,
+        &baseline,
     )?;
     let pose_gt = out.join("pose3d-gt");
-    crate::commands::pose3d_eval::run(parse(&["--data", data, "--out", path_str(&pose_gt)?])?)?;
+    let truth = stage2_report(&dataset, None, &pose_gt)?;
     rows.push(row);
-    rows.push(summary_row(
-        "ground truth",
-        &serde_json::Value::Null,
-        &read_json(&pose_gt.join("metrics.json"))?,
-    ));
+    rows.push(summary_row("ground truth", None, &truth));
     files.push(format!(
         "PCA report:     {}",
         report.join("report.md").display()

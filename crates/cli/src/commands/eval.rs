@@ -6,21 +6,16 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
-use detr_pose_dataset::coco::{Dataset, Symmetry, load_dataset};
-use detr_pose_dataset::image::{load_rgb, normalize_imagenet, resize_keep_aspect};
-use detr_pose_eval::predictions::Detection;
-use detr_pose_eval::{
-    EvalSettings, Metrics, RawOutputs, detections_from_raw, evaluate, read_metrics,
-    read_predictions, write_report,
-};
-use detr_pose_model::flip_tta::forward_image;
-use detr_pose_model::matcher::Preset;
-use indicatif::{ProgressBar, ProgressStyle};
+use detr_pose_app::weights::describe_load;
+use detr_pose_app::{Detection, Predictor, Weights};
+use detr_pose_dataset::coco::{Dataset, load_dataset};
+use detr_pose_eval::{EvalSettings, Metrics, evaluate_to_report, read_predictions};
+use detr_pose_model::infer::postprocess::PostProcessConfig;
+use detr_pose_model::loss::matcher::Preset;
+use detr_pose_pose3d::Pose3dConfig;
 
-use crate::commands::forward::{TtaArg, load_for_inference, resize_of};
-use crate::device::DeviceArg;
-use crate::shipped::Weights;
+use crate::args::{DeviceArg, TtaArg, predictor_config};
+use crate::jobs;
 
 /// Arguments of `detr-pose eval`.
 #[derive(clap::Args, Debug)]
@@ -61,71 +56,29 @@ pub struct Args {
     pub device: DeviceArg,
 }
 
-/// Evaluates detections (from a file or a model run) and writes the report folder: the step
-/// `eval --predictions` and `eval --weights` share. `source` names the detections in errors.
-pub fn evaluate_to_report(
-    dataset: &Dataset,
-    detections: &[Detection],
-    settings: &EvalSettings,
-    label: &str,
-    source: &Path,
-    out: &Path,
-    compare: &[PathBuf],
-) -> anyhow::Result<Metrics> {
-    // Read everything before writing anything, so bad input leaves no partial report.
-    let others = compare
-        .iter()
-        .map(|dir| read_metrics(dir).map_err(anyhow::Error::from))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let metrics = evaluate(dataset, detections, settings, label, source)?;
-    write_report(out, &metrics, detections, &others)
-        .with_context(|| format!("writing the report {}", out.display()))?;
-    Ok(metrics)
-}
-
-/// Every query of every image of the dataset as detections, from the checkpoint at `weights`.
+/// Every query of every image of the dataset as detections, from the model of `weights`.
 fn run_model(
     dataset: &Dataset,
-    weights: &Weights,
+    weights: Weights,
     tta: TtaArg,
     device: &DeviceArg,
 ) -> anyhow::Result<Vec<Detection>> {
-    let (device, _) = device.resolve()?;
-    let (model, config) = load_for_inference(weights, &device)?;
-    let resize = resize_of(&config);
-    let bar = ProgressBar::new(dataset.images().len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("eval {bar:30} {pos}/{len} images {elapsed} eta {eta}")
-            .expect("valid progress template"),
+    let (opened, choice) = device.resolve()?;
+    let config = predictor_config(
+        weights,
+        device,
+        PostProcessConfig::default(),
+        tta,
+        Pose3dConfig::default(),
     );
-    let category_ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
-    let flip_symmetric = |class: usize| {
-        dataset
-            .category(class as u64)
-            .is_some_and(|c| c.symmetry == Symmetry::Flip)
-    };
-    let mut detections = Vec::new();
-    for image in dataset.images() {
-        let path = dataset.image_path(image);
-        let rgb = load_rgb(&path)?;
-        let input = normalize_imagenet(&resize_keep_aspect(&rgb, &resize));
-        let raw = &forward_image(&model, &input, tta.into(), &flip_symmetric, &device)?;
-        let outputs = RawOutputs {
-            logits: &raw.logits,
-            boxes: &raw.boxes,
-            rotation: raw.rotation.as_deref(),
-            visibility: raw.visibility.as_deref(),
-        };
-        // Boxes are normalised by the unpadded input, which keeps the image's aspect: scale by its size.
-        detections.extend(detections_from_raw(
-            image.id,
-            rgb.width(),
-            rgb.height(),
-            &outputs,
-            &category_ids,
-        ));
-        bar.inc(1);
-    }
+    let predictor = Predictor::on_device(config, opened, choice)?;
+    eprintln!(
+        "{}",
+        describe_load(&predictor.config().weights, predictor.load_report())
+    );
+    let bar = jobs::bar("eval", dataset.images().len());
+    let detections =
+        predictor.every_query_of_dataset(dataset, |done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     Ok(detections)
 }
@@ -137,9 +90,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(file) => (read_predictions(file)?, file.clone()),
         None => {
             let weights = Weights::or_shipped(args.weights.as_deref());
+            let source = weights.path();
             (
-                run_model(&dataset, &weights, args.tta, &args.device)?,
-                weights.path(),
+                run_model(&dataset, weights, args.tta, &args.device)?,
+                source,
             )
         }
     };

@@ -10,13 +10,11 @@ use anyhow::{Context, bail};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use detr_pose_dataset::batch::ImageBatch;
-use detr_pose_dataset::image::{load_rgb, normalize_imagenet, resize_keep_aspect};
-use detr_pose_model::checkpoint::{Storage, save_checkpoint_as};
-use detr_pose_model::detr::{DetrPose, DetrPoseOutput};
-use detr_pose_model::import::{LoadRequest, load_model};
+use detr_pose_dataset::image::{load_rgb, prepare_rgb};
 use detr_pose_model::input::batch_tensors;
-
-use crate::commands::forward::resize_of;
+use detr_pose_model::io::checkpoint::{Storage, save_checkpoint_as};
+use detr_pose_model::io::import::{LoadRequest, load_model};
+use detr_pose_model::nn::detr::{DetrPose, DetrPoseOutput};
 
 /// Arguments of `detr-pose export`.
 #[derive(clap::Args, Debug)]
@@ -110,7 +108,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.weights.display()
     );
     let Some(rgb) = rgb else { return Ok(()) };
-    let image = normalize_imagenet(&resize_keep_aspect(&rgb, &resize_of(&config)));
+    let image = prepare_rgb(&rgb, Some(&config.resize()))?;
     let batch = ImageBatch::from_images(&[image])?;
     let (exported, _, _) = load_model(&args.out, &LoadRequest::default(), &device)?;
     let diff = compare(

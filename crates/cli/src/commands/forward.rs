@@ -8,10 +8,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use burn::prelude::*;
-use detr_pose_dataset::image::{ResizeConfig, normalize_imagenet, resize_keep_aspect};
+use detr_pose_app::Weights;
+use detr_pose_app::weights::describe_load;
+use detr_pose_dataset::image::prepare_rgb;
 
-use crate::device::DeviceArg;
-use crate::shipped::{Weights, load_shipped};
+use crate::args::DeviceArg;
 
 /// Arguments of `detr-pose forward`.
 #[derive(clap::Args, Debug)]
@@ -33,91 +34,6 @@ pub struct Args {
     pub device: DeviceArg,
 }
 
-/// `--tta`: the test-time augmentation of inference (`predict`, `eval` and `pose3d` when they run a
-/// model, `demo`).
-#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum TtaArg {
-    /// The image alone, as DETR.
-    #[default]
-    None,
-    /// The image and its left-right mirror, predictions grouped and averaged: twice the network's
-    /// work; measured effect in the README, "Test-time mirrors".
-    Flip,
-    /// The image, its left-right and top-bottom mirrors and both (turned 180 degrees): four times
-    /// the network's work (4-5.5x the time on 2 CPU cores), the most accurate.
-    Flip4,
-}
-
-impl TtaArg {
-    /// The flag's value as typed (`none`, `flip`, `flip4`).
-    pub fn name(self) -> &'static str {
-        match self {
-            TtaArg::None => "none",
-            TtaArg::Flip => "flip",
-            TtaArg::Flip4 => "flip4",
-        }
-    }
-}
-
-impl From<TtaArg> for detr_pose_model::flip_tta::TestTimeAugmentation {
-    fn from(arg: TtaArg) -> Self {
-        match arg {
-            TtaArg::None => Self::None,
-            TtaArg::Flip => Self::Flip,
-            TtaArg::Flip4 => Self::Flip4,
-        }
-    }
-}
-
-/// The model's resize rule from its config (short side, long-side cap).
-pub fn resize_of(config: &detr_pose_model::config::DetrPoseConfig) -> ResizeConfig {
-    ResizeConfig {
-        short_side: config.image_short_side,
-        max_long_side: Some(config.image_long_side),
-    }
-}
-
-/// Loads a checkpoint (or the shipped model) for inference (batch norms folded) and prints its load
-/// report to stderr.
-pub fn load_for_inference(
-    weights: &Weights,
-    device: &Device,
-) -> anyhow::Result<(
-    detr_pose_model::detr::DetrPose,
-    detr_pose_model::config::DetrPoseConfig,
-)> {
-    let request = detr_pose_model::import::LoadRequest::default();
-    let (model, config, report) = match weights {
-        Weights::File(path) => detr_pose_model::import::load_model(path, &request, device)?,
-        Weights::Shipped => load_shipped(&request, device)?,
-    };
-    eprintln!(
-        "{}: {} checkpoint, {} tensors loaded, {} initialised, {} unused",
-        weights.display_name(),
-        report
-            .kind
-            .map(|k| format!("{k:?}"))
-            .unwrap_or_else(|| "unknown".into()),
-        report.loaded.len(),
-        report.initialised.len(),
-        report.unused.len()
-    );
-    if !report.initialised.is_empty() {
-        eprintln!(
-            "  initialised afresh (untrained): {}",
-            report.initialised.join(", ")
-        );
-    }
-    if !report.unused.is_empty() {
-        eprintln!("  unused keys in the file: {}", report.unused.join(", "));
-    }
-    let model = model.fold_batch_norm();
-    // A device configured for bf16 / f16 (--precision) computes in it: bring the f32 weights along
-    // (a no-op on an f32 device).
-    let model = model.cast_parameters(device.settings().float_dtype);
-    Ok((model, config))
-}
-
 /// One `[1, Q, k]` tensor as `(shape [Q, k], little-endian f32 bytes)`.
 fn first_image(tensor: &Tensor<3>) -> (Vec<usize>, Vec<u8>) {
     let [_, queries, width] = tensor.dims();
@@ -134,7 +50,7 @@ fn first_image(tensor: &Tensor<3>) -> (Vec<usize>, Vec<u8>) {
 }
 
 /// Writes `tensors` as float32 safetensors to a temporary file beside `path`, then renames it.
-pub fn write_safetensors_atomic(
+fn write_safetensors_atomic(
     path: &Path,
     tensors: &BTreeMap<String, (Vec<usize>, Vec<u8>)>,
 ) -> anyhow::Result<()> {
@@ -152,12 +68,7 @@ pub fn write_safetensors_atomic(
         .with_context(|| format!("{}: building safetensors", path.display()))?;
     let bytes = safetensors::tensor::serialize(views, None)
         .with_context(|| format!("{}: serialising safetensors", path.display()))?;
-    write_atomic(path, &bytes)
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    Ok(detr_pose_fsio::write_atomic(path, bytes)?)
+    Ok(detr_pose_fsio::write_atomic(path, &bytes)?)
 }
 
 /// Runs `detr-pose forward`.
@@ -165,12 +76,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (device, _) = args.device.resolve()?;
     // Read the image before the (slow) model, so a bad image fails fast.
     let rgb = detr_pose_dataset::image::load_rgb(&args.image)?;
-    let (model, config) = load_for_inference(&Weights::File(args.weights.clone()), &device)?;
-    let image = if args.no_resize {
-        normalize_imagenet(&rgb)
-    } else {
-        normalize_imagenet(&resize_keep_aspect(&rgb, &resize_of(&config)))
-    };
+    let weights = Weights::File(args.weights.clone());
+    let (model, config, report) = weights.load_for_inference(&device)?;
+    eprintln!("{}", describe_load(&weights, &report));
+    let resize = config.resize();
+    let image = prepare_rgb(&rgb, (!args.no_resize).then_some(&resize))?;
     let batch = detr_pose_dataset::batch::ImageBatch::from_images(&[image])?;
     let (images, mask) = detr_pose_model::input::batch_tensors(&batch, &device);
     let output = model.forward(images, mask);
@@ -192,21 +102,4 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tensors.keys().cloned().collect::<Vec<_>>().join(", ")
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use clap::ValueEnum;
-
-    use super::TtaArg;
-
-    /// `TtaArg::name` spells each value as the parser reads it.
-    #[test]
-    fn tta_names_are_the_flag_values() {
-        for tta in TtaArg::value_variants() {
-            let value = tta.to_possible_value().expect("no skipped variants");
-            assert_eq!(tta.name(), value.get_name());
-            assert_eq!(TtaArg::from_str(tta.name(), false), Ok(*tta));
-        }
-    }
 }

@@ -4,9 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use detr_pose_synth::ObjectClass;
-use detr_pose_synth::generate::{GenerateConfig, GenerateReport, generate};
+use detr_pose_synth::generate::GenerateConfig;
 use detr_pose_synth::sample::SceneConfig;
-use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::jobs::generate_with_progress;
 
 /// Flags of `detr-pose generate`.
 #[derive(clap::Args, Debug)]
@@ -61,7 +62,11 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
         .iter()
         .map(|name| {
             ObjectClass::from_name(name).with_context(|| {
-                format!("invalid --classes: unknown class `{name}` (known: bottle, can, box)")
+                let known: Vec<&str> = ObjectClass::ALL.iter().map(|c| c.name()).collect();
+                format!(
+                    "invalid --classes: unknown class `{name}` (known: {})",
+                    known.join(", ")
+                )
             })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
@@ -104,34 +109,10 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
     })
 }
 
-/// Runs a job with a progress bar in a pool of `threads` (None = all cores).
-pub fn run_job(
-    config: &GenerateConfig,
-    out: &std::path::Path,
-    threads: Option<usize>,
-) -> anyhow::Result<GenerateReport> {
-    config.validate()?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(t) = threads {
-        pool = pool.num_threads(t);
-    }
-    let pool = pool.build().context("could not start the worker threads")?;
-    let bar = ProgressBar::new(config.images);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_message("generate");
-    let report = pool.install(|| generate(config, out, |done, _| bar.set_position(done)));
-    bar.finish_and_clear();
-    Ok(report?)
-}
-
 /// Runs `detr-pose generate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config(&args)?;
-    let report = run_job(&config, &args.out, args.threads)?;
+    let report = generate_with_progress(&config, &args.out, args.threads)?;
     let s = &report.seconds;
     let total = s.total().max(1e-9);
     println!(

@@ -8,16 +8,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::CriterionConfig;
-use detr_pose_model::import::efficientnet::find_lite0_weights;
-use detr_pose_model::matcher::Preset;
-use detr_pose_model::rotation::RotNorm;
+use detr_pose_model::io::import::efficientnet::find_lite0_weights;
+use detr_pose_model::loss::criterion::CriterionConfig;
+use detr_pose_model::loss::matcher::Preset;
+use detr_pose_model::loss::rotation::RotNorm;
 use detr_pose_train::data::TargetFilter;
+use detr_pose_train::error::TrainError;
 use detr_pose_train::optim::OptimizerSettings;
 use detr_pose_train::trainer::{RunPaths, Start, TrainConfig, TrainEvent, files, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::device::DeviceArg;
+use crate::args::{DeviceArg, PrecisionArg};
 
 /// Model presets of `--model`.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -210,11 +211,31 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     })
 }
 
+/// Names the flag behind a setting the library refused (its errors name settings, not flags).
+fn flag_advice(error: TrainError) -> anyhow::Error {
+    let TrainError::InvalidConfig { what, problem } = &error else {
+        return error.into();
+    };
+    let flag = match *what {
+        "epochs" => "--epochs",
+        "batch size" => "--batch-size",
+        "replicas" => "--replicas",
+        "learning rate" => "--lr",
+        "backbone learning rate" => "--lr-backbone",
+        "learning-rate drop epoch" => "--lr-drop",
+        "training set" => "--train",
+        "backbone weights" => "--backbone-weights",
+        "run folder" => return anyhow::anyhow!("invalid --out: {problem} (--resume resumes it)"),
+        _ => return error.into(),
+    };
+    anyhow::anyhow!("invalid {flag}: {problem}")
+}
+
 /// Runs `detr-pose train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_from_args(&args)?;
     anyhow::ensure!(
-        args.device.precision == crate::device::Precision::F32,
+        args.device.precision == PrecisionArg::F32,
         "--precision {:?}: training runs in f32 (bf16 / f16 are for inference)",
         args.device.precision
     );
@@ -222,9 +243,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let start = match (&args.init, args.resume) {
         (_, true) => Start::Resume,
         (Some(path), false) => Start::Init(path.clone()),
-        (None, false) if args.model == ModelPreset::Lite => {
-            Start::PretrainedBackbone(find_lite0_weights(args.backbone_weights.as_deref())?)
-        }
+        (None, false) if args.model == ModelPreset::Lite => Start::PretrainedBackbone(
+            find_lite0_weights(args.backbone_weights.as_deref())
+                .map_err(|e| anyhow::anyhow!("{e}, or pass --backbone-weights PATH"))?,
+        ),
         (None, false) => {
             anyhow::ensure!(
                 args.backbone_weights.is_none(),
@@ -318,7 +340,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
     );
     bar.finish_and_clear();
-    let summary = summary?;
+    let summary = summary.map_err(flag_advice)?;
     if let Some((loaded, initialised, unused)) = summary.init_report {
         let source = if args.init.is_some() {
             "--init"

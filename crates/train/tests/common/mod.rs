@@ -1,5 +1,5 @@
 //! A small hand-drawn COCO+pose dataset for the training tests: bars of known direction on a plain
-//! background, written in the layout of DESIGN.md.
+//! background, written in the layout of docs/design.md.
 
 // Each test binary compiles this module; not every one uses every helper.
 #![allow(dead_code)]
@@ -7,8 +7,8 @@
 use std::path::Path;
 
 use detr_pose_model::config::DetrPoseConfig;
-use detr_pose_model::criterion::CriterionConfig;
-use detr_pose_model::matcher::Preset;
+use detr_pose_model::loss::criterion::CriterionConfig;
+use detr_pose_model::loss::matcher::Preset;
 use detr_pose_train::data::TargetFilter;
 use detr_pose_train::optim::OptimizerSettings;
 use detr_pose_train::trainer::TrainConfig;

@@ -1,0 +1,70 @@
+//! [`AppError`]: what can go wrong between an image and a pick list. Each variant names the file or
+//! the setting and the problem; the command line adds which flag to change.
+
+use std::path::PathBuf;
+
+use detr_pose_dataset::error::DatasetError;
+use detr_pose_model::device::DeviceError;
+use detr_pose_model::error::ModelError;
+use detr_pose_pose3d::Pose3dError;
+
+/// An error of the application layer.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum AppError {
+    /// The checkpoint could not be read or does not fit the network.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// An image could not be read or prepared.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// A depth image or camera file is unusable.
+    #[error(transparent)]
+    Pose3d(#[from] Pose3dError),
+    /// The compute device could not be built.
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    /// The device does not compute in the asked float type.
+    #[error("precision {precision} on device {device}: {reason}")]
+    Precision {
+        /// The float type asked for.
+        precision: &'static str,
+        /// The device, as spelt.
+        device: String,
+        /// The backend's message.
+        reason: String,
+    },
+    /// A setting is outside its range.
+    #[error("{setting} {value}: {expected}")]
+    Setting {
+        /// Which setting.
+        setting: &'static str,
+        /// The value given.
+        value: String,
+        /// What it must be.
+        expected: &'static str,
+    },
+    /// Stage 2 needs a direction and the model predicts none.
+    #[error("{weights}: the model has no rotation head, so stage 2 has no direction to lift")]
+    NoRotationHead {
+        /// How the weights are named.
+        weights: String,
+    },
+    /// An output file could not be written.
+    #[error("{}: {reason}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        reason: String,
+    },
+}
+
+impl From<detr_pose_fsio::WriteError> for AppError {
+    fn from(e: detr_pose_fsio::WriteError) -> Self {
+        AppError::Write {
+            path: e.path,
+            reason: e.source.to_string(),
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! [`Predictor`]: one model, loaded once, turned into pick lists. Every command that runs a model
+//! (`predict`, `pose3d`, `eval`, `demo`) and the HTTP service go through it, so an image is resized,
+//! normalised, mirrored, run and post-processed in one place.
+//!
+//! ```no_run
+//! use detr_pose_app::{Predictor, PredictorConfig};
+//! let predictor = Predictor::new(PredictorConfig::default())?; // the shipped `lite` model on flex
+//! let image = detr_pose_dataset::image::load_rgb(std::path::Path::new("bin.png"))?;
+//! for detection in predictor.detect(&image)? {
+//!     println!("{} at {:?} pointing {:?}", detection.category_id, detection.center_px(), detection.rotation);
+//! }
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+use burn::prelude::Device;
+use detr_pose_dataset::Detection;
+use detr_pose_dataset::classes::{builtin_categories, class_name, is_flip_symmetric};
+use detr_pose_dataset::coco::Category;
+use detr_pose_dataset::coco::Dataset;
+use detr_pose_dataset::image::{ResizeConfig, RgbImage, load_rgb, prepare_rgb};
+use detr_pose_eval::{RawOutputs, detections_from_raw};
+use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::device::DeviceChoice;
+use detr_pose_model::infer::flip_tta::{TestTimeAugmentation, forward_image};
+use detr_pose_model::infer::postprocess::{
+    PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess,
+};
+use detr_pose_model::io::import::LoadReport;
+use detr_pose_model::nn::detr::DetrPose;
+use detr_pose_pose3d::{Camera, DepthImage, ObjectPose, Pose3dConfig, estimate_pose};
+
+use crate::device::{Precision, open_device};
+use crate::error::AppError;
+use crate::schema::{PICK_LIST_SCHEMA, PickEntry, PickList};
+use crate::weights::Weights;
+
+/// Everything a [`Predictor`] is built from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PredictorConfig {
+    /// The checkpoint, or the shipped `lite` model.
+    pub weights: Weights,
+    /// Device name: `flex`, `tch`, `tch-cuda[:N]`, `cuda[:N]` or `wgpu`.
+    pub device: String,
+    /// The float type the model computes in.
+    pub precision: Precision,
+    /// Score threshold and duplicate rule of the pick list.
+    pub postprocess: PostProcessConfig,
+    /// Test-time mirrors.
+    pub tta: TestTimeAugmentation,
+    /// Stage 2's settings, for [`Predictor::lift`].
+    pub pose3d: Pose3dConfig,
+}
+
+impl Default for PredictorConfig {
+    /// The shipped model on `flex` in f32, score above 0.7, duplicates above IoU 0.7 dropped, no
+    /// test-time mirrors, stage 2's defaults.
+    fn default() -> Self {
+        Self {
+            weights: Weights::Shipped,
+            device: "flex".into(),
+            precision: Precision::F32,
+            postprocess: PostProcessConfig {
+                duplicate_iou: Some(PICK_DUPLICATE_IOU),
+                ..PostProcessConfig::default()
+            },
+            tta: TestTimeAugmentation::None,
+            pose3d: Pose3dConfig::default(),
+        }
+    }
+}
+
+impl PredictorConfig {
+    /// Checks the ranges: score threshold in [0, 1], duplicate IoU in (0, 1].
+    pub fn validate(&self) -> Result<(), AppError> {
+        let threshold = self.postprocess.score_threshold;
+        if !(0.0..=1.0).contains(&threshold) {
+            return Err(AppError::Setting {
+                setting: "score threshold",
+                value: threshold.to_string(),
+                expected: "must be in [0, 1]",
+            });
+        }
+        if let Some(iou) = self.postprocess.duplicate_iou
+            && !(iou > 0.0 && iou <= 1.0)
+        {
+            return Err(AppError::Setting {
+                setting: "duplicate IoU",
+                value: iou.to_string(),
+                expected: "must be in (0, 1]",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One detection and its 6DoF pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PosedDetection {
+    /// The 2-D detection it was lifted from.
+    pub detection: Detection,
+    /// Stage 2's result: a status, and the pose when it succeeded.
+    pub pose: ObjectPose,
+    /// Wall time of the estimate, milliseconds.
+    pub ms: f64,
+}
+
+/// A loaded model with its device and settings; [`Predictor::detect`] turns an image into a pick
+/// list, [`Predictor::lift`] turns a pick list and a depth image into 6DoF poses.
+pub struct Predictor {
+    model: DetrPose,
+    model_config: DetrPoseConfig,
+    device: Device,
+    device_choice: DeviceChoice,
+    config: PredictorConfig,
+    categories: Vec<Category>,
+    load_report: LoadReport,
+}
+
+impl Predictor {
+    /// Checks `config`, opens its device and loads its weights for inference.
+    pub fn new(config: PredictorConfig) -> Result<Self, AppError> {
+        config.validate()?;
+        let (device, device_choice) = open_device(&config.device, config.precision)?;
+        Self::on_device(config, device, device_choice)
+    }
+
+    /// [`Predictor::new`] on a device already opened (and checked) by [`open_device`].
+    pub fn on_device(
+        config: PredictorConfig,
+        device: Device,
+        device_choice: DeviceChoice,
+    ) -> Result<Self, AppError> {
+        config.validate()?;
+        let (model, model_config, load_report) = config.weights.load_for_inference(&device)?;
+        // The model's own class table when its checkpoint records one, else the generator's.
+        let categories = if model_config.categories.is_empty() {
+            builtin_categories()
+        } else {
+            model_config.categories.clone()
+        };
+        Ok(Self {
+            model,
+            model_config,
+            device,
+            device_choice,
+            config,
+            categories,
+            load_report,
+        })
+    }
+
+    /// The settings it was built with.
+    pub fn config(&self) -> &PredictorConfig {
+        &self.config
+    }
+
+    /// The network's configuration, from its checkpoint.
+    pub fn model_config(&self) -> &DetrPoseConfig {
+        &self.model_config
+    }
+
+    /// The classes it names (the checkpoint's table, else [`builtin_categories`]).
+    pub fn categories(&self) -> &[Category] {
+        &self.categories
+    }
+
+    /// The name of category `id`.
+    pub fn class_name(&self, id: u64) -> String {
+        class_name(&self.categories, id)
+    }
+
+    /// What the load found in the checkpoint.
+    pub fn load_report(&self) -> &LoadReport {
+        &self.load_report
+    }
+
+    /// The device it runs on.
+    pub fn device(&self) -> (&Device, DeviceChoice) {
+        (&self.device, self.device_choice)
+    }
+
+    /// The model's resize rule (short side, long-side cap).
+    pub fn resize(&self) -> ResizeConfig {
+        self.model_config.resize()
+    }
+
+    /// The network's raw predictions for every query of `image` (boxes normalised by the unpadded
+    /// input), after the test-time mirrors are merged.
+    pub fn raw(&self, image: &RgbImage) -> Result<RawPredictions, AppError> {
+        let input = prepare_rgb(image, Some(&self.resize()))?;
+        let flip_symmetric = |class: usize| is_flip_symmetric(&self.categories, class as u64);
+        Ok(forward_image(
+            &self.model,
+            &input,
+            self.config.tta,
+            &flip_symmetric,
+            &self.device,
+        )?)
+    }
+
+    /// The pick list of `image`: detections above the score threshold, duplicates dropped, in pixels
+    /// of `image`, unit directions, sorted by predicted visibility (the order to pick in).
+    pub fn detect(&self, image: &RgbImage) -> Result<Vec<Detection>, AppError> {
+        let raw = self.raw(image)?;
+        let size = [image.height() as usize, image.width() as usize];
+        Ok(postprocess(&raw, size, &self.config.postprocess))
+    }
+
+    /// Every query of `image` as a detection of image `image_id` (what `eval` scores: the class
+    /// distribution in `probs`, the raw direction, the most probable of `category_ids` as the
+    /// class), in pixels of `image`.
+    pub fn every_query(
+        &self,
+        image: &RgbImage,
+        image_id: u64,
+        category_ids: &[u64],
+    ) -> Result<Vec<Detection>, AppError> {
+        let raw = self.raw(image)?;
+        let outputs = RawOutputs {
+            logits: &raw.logits,
+            boxes: &raw.boxes,
+            rotation: raw.rotation.as_deref(),
+            visibility: raw.visibility.as_deref(),
+        };
+        // Boxes are normalised by the unpadded input, which keeps the image's aspect: scale by its
+        // size.
+        Ok(detections_from_raw(
+            image_id,
+            image.width(),
+            image.height(),
+            &outputs,
+            category_ids,
+        ))
+    }
+
+    /// Stage 2: each detection's 6DoF pose from `depth` seen by `camera` (one status per detection;
+    /// a detection without a direction fails as `degenerate_direction`).
+    pub fn lift(
+        &self,
+        detections: &[Detection],
+        depth: &DepthImage,
+        camera: &Camera,
+    ) -> Vec<PosedDetection> {
+        lift(detections, depth, camera, &self.config.pose3d)
+    }
+
+    /// The pick list file of `detections` found in an image `width` x `height` named `image`.
+    pub fn pick_list(
+        &self,
+        image: String,
+        [width, height]: [usize; 2],
+        detections: &[Detection],
+    ) -> PickList {
+        let post = &self.config.postprocess;
+        PickList {
+            schema: PICK_LIST_SCHEMA.to_string(),
+            image,
+            width,
+            height,
+            model: self.config.weights.display_name(),
+            score_threshold: f64::from(post.score_threshold),
+            duplicate_iou: post.duplicate_iou.map(f64::from),
+            tta: self.config.tta.name().to_string(),
+            detections: detections
+                .iter()
+                .map(|d| PickEntry::new(d, self.class_name(d.category_id)))
+                .collect(),
+        }
+    }
+
+    /// Every query of every image of `dataset` ([`Predictor::every_query`]), images in file order;
+    /// `progress(done, total)` after each image.
+    pub fn every_query_of_dataset(
+        &self,
+        dataset: &Dataset,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<Vec<Detection>, AppError> {
+        let category_ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
+        let total = dataset.images().len();
+        let mut detections = Vec::new();
+        for (done, info) in dataset.images().iter().enumerate() {
+            let rgb = load_rgb(&dataset.image_path(info))?;
+            detections.extend(self.every_query(&rgb, info.id, &category_ids)?);
+            progress(done + 1, total);
+        }
+        Ok(detections)
+    }
+
+    /// Refuses stage 2 for a model without a rotation head.
+    pub fn require_rotation(&self) -> Result<(), AppError> {
+        if self.model_config.with_rotation {
+            Ok(())
+        } else {
+            Err(AppError::NoRotationHead {
+                weights: self.config.weights.display_name(),
+            })
+        }
+    }
+}
+
+/// Stage 2 without a model: each detection's 6DoF pose, timed.
+pub fn lift(
+    detections: &[Detection],
+    depth: &DepthImage,
+    camera: &Camera,
+    config: &Pose3dConfig,
+) -> Vec<PosedDetection> {
+    detections
+        .iter()
+        .map(|detection| {
+            let start = std::time::Instant::now();
+            let pose = estimate_pose(detection, depth, camera, config);
+            PosedDetection {
+                detection: detection.clone(),
+                pose,
+                ms: start.elapsed().as_secs_f64() * 1000.0,
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,230 @@
+//! Flag groups shared by several subcommands, each mapped onto the library's settings in one place:
+//! the compute device and precision, the test-time mirrors, the pick-list thresholds and stage 2's
+//! fit. Library errors name the problem; here they get the flag to change.
+
+use anyhow::{Context, bail};
+use burn::prelude::Device;
+use detr_pose_app::device::{device_name, open_device};
+use detr_pose_app::{Precision, PredictorConfig, Weights};
+use detr_pose_model::device::{DEVICE_ENV, DeviceChoice};
+use detr_pose_model::infer::flip_tta::TestTimeAugmentation;
+use detr_pose_model::infer::postprocess::{PICK_DUPLICATE_IOU, PostProcessConfig};
+use detr_pose_pose3d::{Pose3dConfig, RobustFit, SampleRadius};
+
+/// `--device flex|tch|tch-cuda[:N]|cuda[:N]|wgpu` and `--precision`, flattened into a command's
+/// arguments.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DeviceArg {
+    /// Compute device: flex (pure Rust CPU), tch, tch-cuda or tch-cuda:N, cuda or cuda:N, or wgpu
+    /// (the last three need the binary's cargo features). Default: $DETR_POSE_DEVICE, else flex.
+    #[arg(long, value_name = "DEVICE")]
+    pub device: Option<String>,
+    /// Float type the model computes in: f32, or bf16 / f16 (half the memory traffic; on a GPU the
+    /// fast path). Outputs are f32 either way. Measured effect: docs/backends.md, "Mixed precision".
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: PrecisionArg,
+}
+
+/// `--precision`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PrecisionArg {
+    /// 32-bit floats (the reference).
+    F32,
+    /// bfloat16: f32's range, 8 bits of mantissa.
+    Bf16,
+    /// IEEE half: 11 bits of mantissa, range to 65504.
+    F16,
+}
+
+impl From<PrecisionArg> for Precision {
+    fn from(arg: PrecisionArg) -> Self {
+        match arg {
+            PrecisionArg::F32 => Precision::F32,
+            PrecisionArg::Bf16 => Precision::Bf16,
+            PrecisionArg::F16 => Precision::F16,
+        }
+    }
+}
+
+impl DeviceArg {
+    /// The device name in effect: the flag, else the environment variable, else `flex`.
+    pub fn name(&self) -> String {
+        device_name(self.device.as_deref()).0
+    }
+
+    /// `--device` or, when it came from the environment, `--device (from $DETR_POSE_DEVICE)`.
+    fn flag(&self) -> String {
+        if device_name(self.device.as_deref()).1 {
+            format!("--device (from {DEVICE_ENV})")
+        } else {
+            "--device".to_string()
+        }
+    }
+
+    /// Opens the device at its precision and runs one small operation on it, so a missing feature
+    /// or a missing driver ends the command before any file is read.
+    pub fn resolve(&self) -> anyhow::Result<(Device, DeviceChoice)> {
+        open_device(&self.name(), self.precision.into()).with_context(|| self.flag())
+    }
+}
+
+/// `--tta`: the test-time augmentation of inference (`predict`, `eval` and `pose3d` when they run a
+/// model, `demo`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TtaArg {
+    /// The image alone, as DETR.
+    #[default]
+    None,
+    /// The image and its left-right mirror, predictions grouped and averaged: twice the network's
+    /// work; measured effect in docs/training.md, "Test-time mirrors".
+    Flip,
+    /// The image, its left-right and top-bottom mirrors and both (turned 180 degrees): four times
+    /// the network's work (4-5.5x the time on 2 CPU cores), the most accurate.
+    Flip4,
+}
+
+impl TtaArg {
+    /// The flag's value as typed (`none`, `flip`, `flip4`).
+    pub fn name(self) -> &'static str {
+        TestTimeAugmentation::from(self).name()
+    }
+}
+
+impl From<TtaArg> for TestTimeAugmentation {
+    fn from(arg: TtaArg) -> Self {
+        match arg {
+            TtaArg::None => Self::None,
+            TtaArg::Flip => Self::Flip,
+            TtaArg::Flip4 => Self::Flip4,
+        }
+    }
+}
+
+/// `--duplicate-iou` as [`PostProcessConfig::duplicate_iou`]: 1 (no IoU is above it) turns it off;
+/// outside (0, 1] it is an error.
+pub fn duplicate_iou(iou: f32) -> anyhow::Result<Option<f32>> {
+    if !(iou > 0.0 && iou <= 1.0) {
+        bail!("--duplicate-iou {iou}: must be in (0, 1] (1 keeps every detection)");
+    }
+    Ok((iou < 1.0).then_some(iou))
+}
+
+/// `--threshold` and `--duplicate-iou` as the pick list's post-processing, checked.
+pub fn pick_list(threshold: f32, iou: f32) -> anyhow::Result<PostProcessConfig> {
+    if !(0.0..=1.0).contains(&threshold) {
+        bail!("--threshold {threshold}: must be in [0, 1]");
+    }
+    Ok(PostProcessConfig {
+        score_threshold: threshold,
+        duplicate_iou: duplicate_iou(iou)?,
+    })
+}
+
+/// The default `--duplicate-iou`.
+pub const DEFAULT_DUPLICATE_IOU: f32 = PICK_DUPLICATE_IOU;
+
+/// The predictor a model-running command builds: `--weights` (else the shipped model), the device
+/// flags, the pick-list settings, `--tta`, and stage 2's settings.
+pub fn predictor_config(
+    weights: Weights,
+    device: &DeviceArg,
+    postprocess: PostProcessConfig,
+    tta: TtaArg,
+    pose3d: Pose3dConfig,
+) -> PredictorConfig {
+    PredictorConfig {
+        weights,
+        device: device.name(),
+        precision: device.precision.into(),
+        postprocess,
+        tta: tta.into(),
+        pose3d,
+    }
+}
+
+/// Robust plane-fit methods selectable on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RobustArg {
+    /// RANSAC (64 hypotheses, --inlier-mm band) then least squares on the inliers.
+    Ransac,
+    /// Least squares, then trimmed refits (2.5 robust sigmas, at least 1 mm).
+    Trimmed,
+    /// Plain least squares over every point.
+    None,
+}
+
+/// The stage-2 estimator's flags, shared by `pose3d` and `pose3d-eval`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FitArgs {
+    /// Sampling radius around the box centre on the object, millimetres.
+    #[arg(
+        long,
+        value_name = "MM",
+        default_value_t = 15.0,
+        conflicts_with = "radius_px"
+    )]
+    pub radius_mm: f64,
+    /// Sampling radius around the box centre in pixels (instead of --radius-mm).
+    #[arg(long, value_name = "PX")]
+    pub radius_px: Option<f64>,
+    /// Robust plane fit against pixels of neighbours and the bin.
+    #[arg(long, value_enum, default_value_t = RobustArg::Ransac)]
+    pub robust: RobustArg,
+    /// RANSAC inlier band, millimetres.
+    #[arg(long, value_name = "MM", default_value_t = 5.0)]
+    pub inlier_mm: f64,
+}
+
+impl FitArgs {
+    /// Maps the flags onto the estimator's config (defaults elsewhere: [`Pose3dConfig::default`]).
+    pub fn config(&self) -> anyhow::Result<Pose3dConfig> {
+        let radius = match self.radius_px {
+            Some(px) => SampleRadius::Pixels(px),
+            None => SampleRadius::Millimetres(self.radius_mm),
+        };
+        let value = match radius {
+            SampleRadius::Pixels(v) | SampleRadius::Millimetres(v) => v,
+        };
+        if !(value.is_finite() && value > 0.0) {
+            bail!("--radius-mm / --radius-px {value}: must be a positive number");
+        }
+        if !(self.inlier_mm.is_finite() && self.inlier_mm > 0.0) {
+            bail!("--inlier-mm {}: must be a positive number", self.inlier_mm);
+        }
+        let robust = match self.robust {
+            RobustArg::Ransac => RobustFit::Ransac {
+                iterations: 64,
+                inlier_threshold: self.inlier_mm,
+                seed: 0,
+            },
+            RobustArg::Trimmed => RobustFit::Trimmed {
+                iterations: 5,
+                k_sigma: 2.5,
+                min_threshold: 1.0,
+            },
+            RobustArg::None => RobustFit::None,
+        };
+        Ok(Pose3dConfig {
+            radius,
+            robust,
+            ..Pose3dConfig::default()
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+
+    use super::TtaArg;
+
+    /// `TtaArg::name` spells each value as the parser reads it.
+    #[test]
+    fn tta_names_are_the_flag_values() {
+        for tta in TtaArg::value_variants() {
+            let value = tta.to_possible_value().expect("no skipped variants");
+            assert_eq!(tta.name(), value.get_name());
+            assert_eq!(TtaArg::from_str(tta.name(), false), Ok(*tta));
+        }
+    }
+}

@@ -1,0 +1,41 @@
+//! Long library jobs run with a progress bar on stderr, shared by the commands that start them.
+
+use anyhow::Context;
+use detr_pose_synth::generate::{GenerateConfig, GenerateReport, generate};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Runs a generate job with a progress bar in a pool of `threads` (None = all cores).
+pub fn generate_with_progress(
+    config: &GenerateConfig,
+    out: &std::path::Path,
+    threads: Option<usize>,
+) -> anyhow::Result<GenerateReport> {
+    config.validate()?;
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(t) = threads {
+        pool = pool.num_threads(t);
+    }
+    let pool = pool.build().context("could not start the worker threads")?;
+    let bar = ProgressBar::new(config.images);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message("generate");
+    let report = pool.install(|| generate(config, out, |done, _| bar.set_position(done)));
+    bar.finish_and_clear();
+    Ok(report?)
+}
+
+/// A progress bar over `total` items with `label` in front.
+pub fn bar(label: &str, total: usize) -> ProgressBar {
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{label} {{bar:30}} {{pos}}/{{len}} images {{elapsed}} eta {{eta}}"
+        ))
+        .expect("valid progress template"),
+    );
+    bar
+}

@@ -1,0 +1,135 @@
+//! [`Detection`]: one detected object, the type every stage passes on. The network's post-processing
+//! makes it, a prediction file stores it, evaluation scores it and stage 2 lifts it to 6DoF.
+//!
+//! In a prediction file a detection is one entry of the COCO results format with extra keys:
+//!
+//! ```json
+//! {"image_id": 1, "category_id": 2, "bbox": [x, y, w, h], "score": 0.97,
+//!  "rotation": [dx, dy], "visibility": 0.81, "probs": [p0, p1, p2, p3, p_no_object], "query": 17}
+//! ```
+//!
+//! so pycocotools and hotcoco read such a file as it is. Units: pixels of the original image, x right,
+//! y down; `bbox` counts whole pixels (COCO), so its centre in continuous pixel coordinates is
+//! `(x + w/2, y + h/2)`.
+
+use serde::{Deserialize, Serialize};
+
+/// One detection: a query of the model, an output of a baseline, or a ground-truth object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    /// The image it belongs to (0 for an image outside a dataset).
+    #[serde(default)]
+    pub image_id: u64,
+    /// Category id (= the model's class index).
+    pub category_id: u64,
+    /// `[x, y, w, h]`: top-left corner and size, pixels of the original image.
+    pub bbox: [f64; 4],
+    /// Confidence in [0, 1] (for a DETR query the probability of `category_id`).
+    pub score: f64,
+    /// Long-axis vector `[dx, dy]` (image axes); `None` from a model without a rotation head. The
+    /// network's raw vector in a prediction file (any non-zero length; only its direction is
+    /// scored), unit length in a pick list.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation: Option<[f64; 2]>,
+    /// Predicted visible fraction in [0, 1], when the method estimates it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visibility: Option<f64>,
+    /// Full class distribution `[num_classes + 1]` indexed by category id, last = no object, when
+    /// available.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probs: Option<Vec<f64>>,
+    /// The model query (0-based) it came from, when it came from a model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub query: Option<usize>,
+}
+
+impl Detection {
+    /// The box centre `(cx, cy)` in pixels.
+    pub fn center_px(&self) -> [f64; 2] {
+        [
+            self.bbox[0] + self.bbox[2] / 2.0,
+            self.bbox[1] + self.bbox[3] / 2.0,
+        ]
+    }
+
+    /// The box as `[x0, y0, x1, y1]` pixels.
+    pub fn bbox_xyxy(&self) -> [f64; 4] {
+        let [x, y, w, h] = self.bbox;
+        [x, y, x + w, y + h]
+    }
+
+    /// The long-axis vector, `[0, 0]` (no direction) when there is none.
+    pub fn direction(&self) -> [f64; 2] {
+        self.rotation.unwrap_or([0.0, 0.0])
+    }
+
+    /// `atan2(dy, dx)` in degrees, (-180, 180]: 0 = pointing right, 90 = pointing down (y down).
+    pub fn angle_deg(&self) -> Option<f64> {
+        self.rotation.map(|[dx, dy]| dy.atan2(dx).to_degrees())
+    }
+
+    /// The class distribution `[num_classes + 1]`: `probs`, or one built from `score` and `category_id`
+    /// (`1 - score` for no object, 0 for the other classes).
+    pub fn class_probs(&self, num_classes: usize) -> Vec<f64> {
+        if let Some(probs) = &self.probs {
+            return probs.clone();
+        }
+        let mut probs = vec![0.0; num_classes + 1];
+        if let Some(p) = probs.get_mut(self.category_id as usize) {
+            *p = self.score;
+        }
+        probs[num_classes] = 1.0 - self.score;
+        probs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn detection() -> Detection {
+        Detection {
+            image_id: 4,
+            category_id: 2,
+            bbox: [10.0, 20.0, 30.0, 40.0],
+            score: 0.8,
+            rotation: Some([0.0, 1.0]),
+            visibility: None,
+            probs: None,
+            query: None,
+        }
+    }
+
+    #[test]
+    fn box_forms_and_angle() {
+        let d = detection();
+        assert_eq!(d.center_px(), [25.0, 40.0]);
+        assert_eq!(d.bbox_xyxy(), [10.0, 20.0, 40.0, 60.0]);
+        assert!((d.angle_deg().expect("rotation") - 90.0).abs() < 1e-12);
+        let none = Detection {
+            rotation: None,
+            ..detection()
+        };
+        assert_eq!((none.angle_deg(), none.direction()), (None, [0.0, 0.0]));
+    }
+
+    #[test]
+    fn class_probs_from_the_score() {
+        let probs = detection().class_probs(3);
+        assert_eq!(probs, vec![0.0, 0.0, 0.8, 1.0 - 0.8]);
+    }
+
+    #[test]
+    fn reads_coco_results_with_and_without_the_extras() {
+        let d: Detection = serde_json::from_str(
+            r#"{"image_id": 1, "category_id": 2, "bbox": [1, 2, 3, 4], "score": 0.5}"#,
+        )
+        .expect("parses");
+        assert_eq!((d.rotation, d.visibility, d.query), (None, None, None));
+        let text = serde_json::to_string(&detection()).expect("serialises");
+        assert_eq!(
+            text,
+            r#"{"image_id":4,"category_id":2,"bbox":[10.0,20.0,30.0,40.0],"score":0.8,"rotation":[0.0,1.0]}"#
+        );
+    }
+}

@@ -1,0 +1,184 @@
+//! The project's checkpoint: one safetensors file holding every parameter of [`DetrPose`] (frozen
+//! batch-norm statistics included) under its burn module path, f32 (or, for shipping, f16:
+//! [`Storage::F16`]) in burn's layout, with the
+//! [`DetrPoseConfig`] as JSON in the metadata (`format` = [`FORMAT`], `config` = the JSON). It loads back
+//! bit-exact. Written atomically (temporary file + rename).
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::Path;
+
+use burn::store::ModuleSnapshot;
+use burn::tensor::DType;
+use safetensors::tensor::TensorView;
+
+use crate::config::DetrPoseConfig;
+use crate::error::ModelError;
+use crate::io::import::Source;
+use crate::io::import::huggingface::parse_safetensors;
+use crate::nn::detr::DetrPose;
+
+/// The metadata `format` value marking our checkpoints.
+pub const FORMAT: &str = "detr-pose-checkpoint-v1";
+/// Metadata key of the format marker.
+const FORMAT_KEY: &str = "format";
+/// Metadata key of the config JSON.
+const CONFIG_KEY: &str = "config";
+
+/// How the parameters are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Storage {
+    /// f32, loads back bit-exact (training checkpoints).
+    #[default]
+    F32,
+    /// f16 (round to nearest): half the size, for a shipped model; loads back as f32.
+    F16,
+}
+
+/// Writes `model` and `config` to `path` in f32 (tmp file + rename, so a crash leaves no partial
+/// file). A model whose batch norms are folded is refused ([`ModelError::Folded`]).
+pub fn save_checkpoint(
+    model: &DetrPose,
+    config: &DetrPoseConfig,
+    path: &Path,
+) -> Result<(), ModelError> {
+    save_checkpoint_as(model, config, path, Storage::F32)
+}
+
+/// [`save_checkpoint`] with the parameters stored as `storage`.
+pub fn save_checkpoint_as(
+    model: &DetrPose,
+    config: &DetrPoseConfig,
+    path: &Path,
+    storage: Storage,
+) -> Result<(), ModelError> {
+    if model.is_folded() {
+        return Err(ModelError::Folded {
+            path: path.to_path_buf(),
+        });
+    }
+    let mut stored: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for tensor in model.collect(None, None, true) {
+        if tensor.dtype != DType::F32 {
+            return Err(ModelError::DType {
+                path: path.to_path_buf(),
+                key: tensor.name.clone(),
+                dtype: format!("{:?}", tensor.dtype),
+            });
+        }
+        let shape = tensor.shape.as_slice().to_vec();
+        let name = tensor.name.clone();
+        let bytes = tensor.to_bytes().map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("reading parameter `{name}`: {e}"),
+        })?;
+        let bytes = match storage {
+            Storage::F32 => bytes.to_vec(),
+            Storage::F16 => bytes
+                .chunks_exact(4)
+                .flat_map(|c| {
+                    let value = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                    burn::tensor::f16::from_f32(value).to_bits().to_le_bytes()
+                })
+                .collect(),
+        };
+        stored.push((name, shape, bytes));
+    }
+    let dtype = match storage {
+        Storage::F32 => safetensors::Dtype::F32,
+        Storage::F16 => safetensors::Dtype::F16,
+    };
+    let views = stored
+        .iter()
+        .map(|(name, shape, bytes)| {
+            TensorView::new(dtype, shape.clone(), bytes).map(|view| (name.clone(), view))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("building the safetensors view: {e}"),
+        })?;
+    let json = serde_json::to_string(config).map_err(|source| ModelError::Config {
+        path: path.to_path_buf(),
+        error: source,
+    })?;
+    let metadata = HashMap::from([
+        (FORMAT_KEY.to_string(), FORMAT.to_string()),
+        (CONFIG_KEY.to_string(), json),
+    ]);
+    let bytes =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Architecture {
+            path: path.to_path_buf(),
+            reason: format!("serialising: {e}"),
+        })?;
+    detr_pose_fsio::write_atomic(path, &bytes).map_err(|e| ModelError::Io {
+        path: e.path,
+        error: e.source,
+    })
+}
+
+/// Whether `path` is a safetensors file with our `format` marker (reads the header only).
+pub fn is_own_checkpoint(path: &Path) -> Result<bool, ModelError> {
+    let io = |source| ModelError::Io {
+        path: path.to_path_buf(),
+        error: source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io)?;
+    let len = u64::from_le_bytes(len);
+    let file_len = file.metadata().map_err(io)?.len();
+    if len > 100_000_000 || len + 8 > file_len {
+        return Err(ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!(
+                "safetensors header of {len} bytes does not fit a {file_len}-byte file"
+            ),
+        });
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    let Ok(json) = serde_json::from_slice::<serde_json::Value>(&header) else {
+        return Ok(false);
+    };
+    let format = json
+        .get("__metadata__")
+        .and_then(|m| m.get(FORMAT_KEY))
+        .and_then(|f| f.as_str());
+    Ok(format == Some(FORMAT))
+}
+
+/// Reads our checkpoint: its tensors (burn paths and layouts) and its config.
+pub fn read_checkpoint(path: &Path) -> Result<(Source, DetrPoseConfig), ModelError> {
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+        path: path.to_path_buf(),
+        error: source,
+    })?;
+    read_checkpoint_bytes(&bytes, path)
+}
+
+/// [`read_checkpoint`] of a file's bytes (an embedded model); `path` names it in errors.
+pub fn read_checkpoint_bytes(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(Source, DetrPoseConfig), ModelError> {
+    let (source, metadata) = parse_safetensors(bytes, path)?;
+    if metadata.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
+        return Err(ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("safetensors without the `{FORMAT}` marker"),
+        });
+    }
+    let json = metadata
+        .get(CONFIG_KEY)
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "no config in the metadata".to_string(),
+        })?;
+    let config: DetrPoseConfig =
+        serde_json::from_str(json).map_err(|source| ModelError::Config {
+            path: path.to_path_buf(),
+            error: source,
+        })?;
+    Ok((source, config))
+}

@@ -1,0 +1,1435 @@
+//! The training loss: DETR's `SetCriterion` (facebookresearch/detr `models/detr.py`) with the paper's
+//! rotation and visibility terms, differentiable in burn.
+//!
+//! Per decoder layer (the final one and, with `aux`, every earlier one, each matched separately by
+//! the Hungarian matcher and weighted alike):
+//!
+//! ```text
+//! ce   = sum_i w_i nll_i / sum_i w_i        over all queries; w_i = eos_coef for no-object targets
+//! bbox = sum_matched |b - b*|_1 / N         N = target boxes in the batch, clamped >= 1
+//! giou = sum_matched (1 - GIoU(b, b*)) / N
+//! rot  = sum_matched H(r - r*) / N          H = Huber(delta 1) summed over (dx, dy); flip classes:
+//!                                           min(H(r - r*), H(r + r*))
+//! vis  = sum_matched H(v - v*) / N
+//! total = sum_layers w_ce ce + w_bbox bbox + w_giou giou + w_rot rot + w_vis vis
+//! ```
+//!
+//! Differences from DETR: the loss terms are named struct fields rather than string keys; the
+//! cardinality and class-error logging terms are left out (they carry no gradient); the rotation and
+//! visibility terms are new. The rotation loss compares the raw (not normalised) predicted vector
+//! with the unit target, so the head also learns unit length and the loss stays defined at 0.
+
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+use serde::{Deserialize, Serialize};
+
+use crate::box_ops::{cxcywh_to_xyxy_tensor, generalized_iou_elementwise};
+use crate::loss::matcher::{
+    BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch,
+};
+use crate::loss::rotation::angle_error_rad;
+use crate::nn::detr::{DetrPoseOutput, LayerOutput};
+
+/// Per image, the `(query, target)` pairs of one layer's matching, sorted by query.
+pub type Matches = Vec<Vec<(usize, usize)>>;
+
+/// Loss weights and the no-object weight. Defaults are DETR's for CE, box L1 and GIoU (1, 5, 2;
+/// eos_coef 0.1; auxiliary losses on).
+///
+/// The paper gives no weights for the two new terms; the defaults are `w_rot = 5`, `w_vis = 1`:
+/// - rotation: the Huber loss of the 2-vector behaves like the box L1 loss far from the target (an
+///   L1 pull of slope 1 per component) and decays to 0.5 |dr|^2 near it, so giving it the box L1
+///   weight (5) makes a wrong direction pull as hard as a wrong box, while small angle errors
+///   (10 deg ~ |dr| 0.17 -> 0.015) do not swamp the detection terms. The paper's best matcher
+///   scenario weights rotation 5 as well.
+/// - visibility: a sigmoid output in [0, 1], so its Huber loss is always quadratic (at most 0.5);
+///   it ranks objects for grasping rather than locating them, and weight 1 (CE's) keeps it from
+///   competing with the box and direction terms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CriterionConfig {
+    /// Object classes (the no-object index is `num_classes`; logits have `num_classes + 1`).
+    pub num_classes: usize,
+    /// Relative class weight of the no-object class in CE (DETR's `eos_coef`, 0.1).
+    pub eos_coef: f32,
+    /// Weight of the classification loss (1).
+    pub w_ce: f32,
+    /// Weight of the L1 box loss (5).
+    pub w_bbox: f32,
+    /// Weight of the GIoU box loss (2).
+    pub w_giou: f32,
+    /// Weight of the Huber rotation loss (5; see the struct doc).
+    pub w_rot: f32,
+    /// Weight of the Huber visibility loss (1; see the struct doc).
+    pub w_vis: f32,
+    /// Add the same losses for every earlier decoder layer (DETR's `aux_loss`, on).
+    pub aux: bool,
+}
+
+impl Default for CriterionConfig {
+    fn default() -> Self {
+        Self {
+            num_classes: 4,
+            eos_coef: 0.1,
+            w_ce: 1.0,
+            w_bbox: 5.0,
+            w_giou: 2.0,
+            w_rot: 5.0,
+            w_vis: 1.0,
+            aux: true,
+        }
+    }
+}
+
+/// Why the loss could not be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CriterionError {
+    /// Different numbers of prediction and target images.
+    #[error("{predictions} prediction images but {targets} target images")]
+    BatchSize {
+        /// Images in the predictions.
+        predictions: usize,
+        /// Images in the targets.
+        targets: usize,
+    },
+    /// The logits do not have `num_classes + 1` scores.
+    #[error("logits have {found} class scores, the criterion expects num_classes + 1 = {expected}")]
+    Classes {
+        /// `num_classes + 1`.
+        expected: usize,
+        /// Scores found.
+        found: usize,
+    },
+    /// A target field of one image has the wrong length (or a label is out of range).
+    #[error("targets of image {image}: `{what}` has {found} values, expected {expected}")]
+    Targets {
+        /// Image index in the batch.
+        image: usize,
+        /// Field name.
+        what: &'static str,
+        /// Expected values.
+        expected: usize,
+        /// Values found.
+        found: usize,
+    },
+    /// A given match names a query or target that does not exist.
+    #[error(
+        "match of image {image}: pair (query {query}, target {target}) outside {queries} queries x {targets} targets"
+    )]
+    Pair {
+        /// Image index in the batch.
+        image: usize,
+        /// Query of the pair.
+        query: usize,
+        /// Target of the pair.
+        target: usize,
+        /// Queries per image.
+        queries: usize,
+        /// Targets of the image.
+        targets: usize,
+    },
+    /// Matching failed (a NaN prediction, usually).
+    #[error("matching: {0}")]
+    Match(#[from] MatchError),
+}
+
+/// One image's ground truth; `n` objects.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ImageTargets {
+    /// `[n]` class indices = category ids (1..=num_classes - 1 in our data; never the no-object).
+    pub labels: Vec<usize>,
+    /// `[n, 4]` boxes (cx, cy, w, h), normalised to [0, 1] by the unpadded image size.
+    pub boxes: Vec<f32>,
+    /// `[n, 2]` unit long-axis vectors, image axes (x right, y down).
+    pub rotation: Vec<f32>,
+    /// `[n]` visible fraction in [0, 1].
+    pub visibility: Vec<f32>,
+    /// `[n]` true for classes with flip symmetry (v ~ -v).
+    pub flip: Vec<bool>,
+    /// `[n]` whether the direction is defined (projected axis long enough): an undefined one gets no
+    /// rotation loss and no rotation matching cost. Empty: every direction is defined.
+    pub rotation_defined: Vec<bool>,
+}
+
+impl ImageTargets {
+    /// Number of objects.
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    /// True when the image has no objects.
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+
+    /// Borrowed view for the matcher.
+    pub fn as_match_targets(&self) -> MatchTargets<'_> {
+        MatchTargets {
+            labels: &self.labels,
+            boxes: &self.boxes,
+            rotation: &self.rotation,
+            visibility: &self.visibility,
+            flip: &self.flip,
+            rotation_defined: &self.rotation_defined,
+        }
+    }
+
+    fn check(&self, image: usize, num_classes: usize) -> Result<(), CriterionError> {
+        let n = self.len();
+        let lengths = [
+            ("boxes", self.boxes.len(), n * 4),
+            ("rotation", self.rotation.len(), n * 2),
+            ("visibility", self.visibility.len(), n),
+            ("flip", self.flip.len(), n),
+        ];
+        for (what, found, expected) in lengths {
+            if found != expected {
+                return Err(CriterionError::Targets {
+                    image,
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        let defined = self.rotation_defined.len();
+        if defined != 0 && defined != n {
+            return Err(CriterionError::Targets {
+                image,
+                what: "rotation_defined",
+                expected: n,
+                found: defined,
+            });
+        }
+        if let Some(&label) = self.labels.iter().find(|&&l| l >= num_classes) {
+            return Err(CriterionError::Targets {
+                image,
+                what: "labels (a label >= num_classes)",
+                expected: num_classes,
+                found: label,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One decoder layer's unweighted loss terms, each a `[1]` tensor in the autodiff graph.
+#[derive(Debug, Clone)]
+pub struct LayerLosses {
+    /// Weighted-mean cross-entropy over all queries.
+    pub ce: Tensor<1>,
+    /// L1 box loss per target box.
+    pub bbox: Tensor<1>,
+    /// 1 - GIoU per target box.
+    pub giou: Tensor<1>,
+    /// Huber rotation loss per target box; `None` without a rotation head.
+    pub rotation: Option<Tensor<1>>,
+    /// Huber visibility loss per target box; `None` without a visibility head.
+    pub visibility: Option<Tensor<1>>,
+}
+
+/// [`LayerLosses`] read back as numbers, for logs.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LossValues {
+    /// Cross-entropy.
+    pub ce: f32,
+    /// L1 box loss.
+    pub bbox: f32,
+    /// GIoU loss.
+    pub giou: f32,
+    /// Rotation loss (0 without the head).
+    pub rotation: f32,
+    /// Visibility loss (0 without the head).
+    pub visibility: f32,
+}
+
+impl LossValues {
+    /// Term by term sum (the parts of a batch from [`Criterion::forward_part`] add up to the whole).
+    pub fn add(&self, other: &LossValues) -> LossValues {
+        LossValues {
+            ce: self.ce + other.ce,
+            bbox: self.bbox + other.bbox,
+            giou: self.giou + other.giou,
+            rotation: self.rotation + other.rotation,
+            visibility: self.visibility + other.visibility,
+        }
+    }
+
+    /// The terms with their names (`ce`, `bbox`, `giou`, `rotation`, `visibility`), for logs.
+    pub fn terms(&self) -> [(&'static str, f32); 5] {
+        [
+            ("ce", self.ce),
+            ("bbox", self.bbox),
+            ("giou", self.giou),
+            ("rotation", self.rotation),
+            ("visibility", self.visibility),
+        ]
+    }
+
+    /// The name and value of the first NaN or infinite term, if any (to stop training with an
+    /// error that names the term).
+    pub fn first_non_finite(&self) -> Option<(&'static str, f32)> {
+        self.terms().into_iter().find(|(_, v)| !v.is_finite())
+    }
+}
+
+fn scalar(t: &Tensor<1>) -> f32 {
+    t.clone()
+        .detach()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("data converted to f32 reads as f32")[0]
+}
+
+impl LayerLosses {
+    /// w_ce ce + w_bbox bbox + w_giou giou (+ w_rot rot + w_vis vis), `[1]`.
+    pub fn weighted(&self, config: &CriterionConfig) -> Tensor<1> {
+        let mut total = self.ce.clone() * config.w_ce
+            + self.bbox.clone() * config.w_bbox
+            + self.giou.clone() * config.w_giou;
+        if let Some(r) = &self.rotation {
+            total = total + r.clone() * config.w_rot;
+        }
+        if let Some(v) = &self.visibility {
+            total = total + v.clone() * config.w_vis;
+        }
+        total
+    }
+
+    /// The terms as numbers (reads the tensors back; for logging).
+    pub fn values(&self) -> LossValues {
+        LossValues {
+            ce: scalar(&self.ce),
+            bbox: scalar(&self.bbox),
+            giou: scalar(&self.giou),
+            rotation: self.rotation.as_ref().map_or(0.0, scalar),
+            visibility: self.visibility.as_ref().map_or(0.0, scalar),
+        }
+    }
+}
+
+/// The criterion's result.
+#[derive(Debug, Clone)]
+pub struct CriterionOutput {
+    /// Sum over layers of the weighted terms, `[1]`: call `backward()` on this.
+    pub total: Tensor<1>,
+    /// The final decoder layer's terms.
+    pub final_layer: LayerLosses,
+    /// The earlier layers' terms, first to last-but-one, then the encoder proposals' when the model
+    /// has query selection (empty when `aux` is off).
+    pub aux: Vec<LayerLosses>,
+    /// The final layer's matches, per image: `(query, target)` sorted by query.
+    pub matches: Matches,
+    /// N: target boxes in the batch, clamped >= 1 (the box, rotation and visibility divisor).
+    pub num_boxes: f32,
+    /// Final layer: % of matched queries whose top-scoring class (no-object included) is not the
+    /// target's (DETR's logged `class_error`); 0 without targets.
+    pub class_error_pct: f32,
+    /// Final layer: mean symmetry-aware angle error (radians) over matched objects, from
+    /// [`angle_error_rad`]; `None` without a rotation head or without targets. Every matched
+    /// object counts (targets carry no axis length to leave out near-vertical axes).
+    pub angle_error_rad: Option<f32>,
+}
+
+/// Detached statistics of the final layer's matches, for logs.
+struct MatchStats {
+    class_error_pct: f32,
+    angle_error_rad: Option<f32>,
+}
+
+impl MatchStats {
+    fn new(
+        pred: &BatchPredictions,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+    ) -> Self {
+        let (mut wrong, mut count, mut angle_sum) = (0usize, 0usize, 0f32);
+        for (b, (pairs, t)) in matches.iter().zip(targets).enumerate() {
+            let image = pred.image(b);
+            for &(q, j) in pairs {
+                let probs = &image.probs[q * pred.classes..(q + 1) * pred.classes];
+                let top = probs
+                    .iter()
+                    .enumerate()
+                    .fold((0, f32::NEG_INFINITY), |best, (c, &p)| {
+                        if p > best.1 { (c, p) } else { best }
+                    })
+                    .0;
+                wrong += usize::from(top != t.labels[j]);
+                count += 1;
+                if let Some(r) = image.rotation {
+                    let truth = [t.rotation[2 * j], t.rotation[2 * j + 1]];
+                    angle_sum += angle_error_rad([r[2 * q], r[2 * q + 1]], truth, t.flip[j]);
+                }
+            }
+        }
+        Self {
+            class_error_pct: if count == 0 {
+                0.0
+            } else {
+                100.0 * wrong as f32 / count as f32
+            },
+            angle_error_rad: (pred.rotation.is_some() && count > 0)
+                .then(|| angle_sum / count as f32),
+        }
+    }
+}
+
+/// The set criterion: a matcher plus loss weights.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Criterion {
+    /// Loss weights.
+    pub config: CriterionConfig,
+    /// Matching cost used for every layer.
+    pub matcher: MatcherConfig,
+}
+
+/// Borrowed predictions of one decoder layer (shapes as [`LayerOutput`]).
+#[derive(Debug, Clone, Copy)]
+pub struct LayerPredictions<'a> {
+    /// `[batch, queries, num_classes + 1]` class logits, last = no object.
+    pub logits: &'a Tensor<3>,
+    /// `[batch, queries, 4]` boxes (cx, cy, w, h) in [0, 1].
+    pub boxes: &'a Tensor<3>,
+    /// `[batch, queries, 2]` raw rotation vectors.
+    pub rotation: Option<&'a Tensor<3>>,
+    /// `[batch, queries, 1]` visibility in [0, 1].
+    pub visibility: Option<&'a Tensor<3>>,
+}
+
+impl<'a> From<&'a LayerOutput> for LayerPredictions<'a> {
+    fn from(layer: &'a LayerOutput) -> Self {
+        Self {
+            logits: &layer.logits,
+            boxes: &layer.boxes,
+            rotation: layer.rotation.as_ref(),
+            visibility: layer.visibility.as_ref(),
+        }
+    }
+}
+
+impl<'a> From<&'a DetrPoseOutput> for LayerPredictions<'a> {
+    fn from(output: &'a DetrPoseOutput) -> Self {
+        Self {
+            logits: &output.logits,
+            boxes: &output.boxes,
+            rotation: output.rotation.as_ref(),
+            visibility: output.visibility.as_ref(),
+        }
+    }
+}
+
+/// Elementwise Huber loss: 0.5 x^2 for |x| <= delta, delta (|x| - 0.5 delta) beyond (= PyTorch's
+/// `huber_loss(reduction="none")`; with delta 1 also `smooth_l1_loss`).
+pub fn huber<const D: usize>(x: Tensor<D>, delta: f32) -> Tensor<D> {
+    let a = x.abs();
+    // m = min(|x|, delta): 0.5 m^2 + delta (|x| - m) is both branches in one expression.
+    let m = a.clone().clamp_max(delta);
+    m.clone().powi_scalar(2) * 0.5 + (a - m) * delta
+}
+
+/// The targets of the matched pairs, gathered in the order of the flat query indices.
+struct Gathered {
+    /// Flat indices `b * queries + q` of the matched queries.
+    query_index: Vec<i64>,
+    boxes: Vec<f32>,
+    rotation: Vec<f32>,
+    visibility: Vec<f32>,
+    flip: Vec<bool>,
+    /// 1 where the direction is defined, 0 where it is not (no rotation loss).
+    rotation_weight: Vec<f32>,
+    /// `[batch * queries]` target class per query (no-object where unmatched).
+    classes: Vec<i64>,
+}
+
+impl Criterion {
+    /// A criterion from loss weights and a matching cost.
+    pub fn new(config: CriterionConfig, matcher: MatcherConfig) -> Self {
+        Self { config, matcher }
+    }
+
+    /// All losses of a model output against one [`ImageTargets`] per image.
+    pub fn forward(
+        &self,
+        output: &DetrPoseOutput,
+        targets: &[ImageTargets],
+    ) -> Result<CriterionOutput, CriterionError> {
+        let aux = self.aux_layers(output);
+        self.forward_layers(LayerPredictions::from(output), &aux, targets)
+    }
+
+    /// The layers scored besides the final one: every earlier decoder layer, then query selection's
+    /// kept encoder proposals (matched and scored like one more layer); none with `aux` off.
+    fn aux_layers<'a>(&self, output: &'a DetrPoseOutput) -> Vec<LayerPredictions<'a>> {
+        if !self.config.aux {
+            return Vec::new();
+        }
+        output
+            .aux
+            .iter()
+            .chain(output.encoder.as_ref())
+            .map(LayerPredictions::from)
+            .collect()
+    }
+
+    /// [`Criterion::forward`] for one part of a batch (a shard of data-parallel training):
+    /// `whole_batch` holds the target count of every image of the whole batch, this part's included.
+    /// The divisors are the whole batch's (N for the box, rotation and visibility sums, as DETR's
+    /// all-reduced `num_boxes`; the total class weight for CE), so the parts' `total`s, their terms
+    /// and their gradients add up to those of the whole batch in one call.
+    pub fn forward_part(
+        &self,
+        output: &DetrPoseOutput,
+        targets: &[ImageTargets],
+        whole_batch: &[usize],
+    ) -> Result<CriterionOutput, CriterionError> {
+        if whole_batch.len() < targets.len() {
+            return Err(CriterionError::BatchSize {
+                predictions: whole_batch.len(),
+                targets: targets.len(),
+            });
+        }
+        let aux = self.aux_layers(output);
+        self.forward_with(
+            LayerPredictions::from(output),
+            &aux,
+            targets,
+            Some(whole_batch),
+        )
+    }
+
+    /// [`Criterion::forward`] on borrowed layers: `final_layer` and `aux` (first to
+    /// last-but-one; pass none to skip auxiliary losses).
+    pub fn forward_layers(
+        &self,
+        final_layer: LayerPredictions<'_>,
+        aux: &[LayerPredictions<'_>],
+        targets: &[ImageTargets],
+    ) -> Result<CriterionOutput, CriterionError> {
+        self.forward_with(final_layer, aux, targets, None)
+    }
+
+    /// The losses with the divisors of `whole_batch` (target counts per image) when given, else of
+    /// `targets`.
+    fn forward_with(
+        &self,
+        final_layer: LayerPredictions<'_>,
+        aux: &[LayerPredictions<'_>],
+        targets: &[ImageTargets],
+        whole_batch: Option<&[usize]>,
+    ) -> Result<CriterionOutput, CriterionError> {
+        let [batch, _, _] = final_layer.logits.dims();
+        if batch != targets.len() {
+            return Err(CriterionError::BatchSize {
+                predictions: batch,
+                targets: targets.len(),
+            });
+        }
+        for (image, t) in targets.iter().enumerate() {
+            t.check(image, self.config.num_classes)?;
+        }
+        // DETR: num_boxes = targets in the batch, clamped >= 1, shared by every layer.
+        // A part of a batch divides by the whole batch's sums; a whole batch by its own (the CE
+        // weight summed over its queries, as PyTorch does).
+        let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        let num_boxes = (whole_batch.unwrap_or(&counts).iter().sum::<usize>() as f32).max(1.0);
+        let divisors = |layer: &LayerPredictions<'_>| Divisors {
+            num_boxes,
+            class_weight: whole_batch
+                .and_then(|whole| self.class_weight_sum(layer.logits.dims()[1], whole)),
+        };
+        let (final_detached, matches) = self.match_layer(final_layer, targets)?;
+        let final_losses =
+            self.layer_losses(final_layer, targets, &matches, divisors(&final_layer))?;
+        let stats = MatchStats::new(&final_detached, targets, &matches);
+        let mut total = final_losses.weighted(&self.config);
+        let mut aux_losses = Vec::with_capacity(aux.len());
+        for layer in aux {
+            let (_, layer_matches) = self.match_layer(*layer, targets)?;
+            let losses = self.layer_losses(*layer, targets, &layer_matches, divisors(layer))?;
+            total = total + losses.weighted(&self.config);
+            aux_losses.push(losses);
+        }
+        Ok(CriterionOutput {
+            total,
+            final_layer: final_losses,
+            aux: aux_losses,
+            matches,
+            num_boxes,
+            class_error_pct: stats.class_error_pct,
+            angle_error_rad: stats.angle_error_rad,
+        })
+    }
+
+    /// Hungarian matching of one layer (on detached predictions); also returns those predictions.
+    fn match_layer(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+    ) -> Result<(BatchPredictions, Matches), CriterionError> {
+        let [_, _, classes] = layer.logits.dims();
+        if classes != self.config.num_classes + 1 {
+            return Err(CriterionError::Classes {
+                expected: self.config.num_classes + 1,
+                found: classes,
+            });
+        }
+        let detached = BatchPredictions::from_tensors(
+            layer.logits.clone(),
+            layer.boxes.clone(),
+            layer.rotation.cloned(),
+            layer.visibility.cloned(),
+        );
+        let match_targets: Vec<MatchTargets> =
+            targets.iter().map(ImageTargets::as_match_targets).collect();
+        let matches = match_batch(&self.matcher, &detached.images(), &match_targets)?;
+        Ok((detached, matches))
+    }
+
+    /// One layer's terms for given matches (`(query, target)` per image), without matching: for
+    /// queries whose targets are known by construction (query denoising) or matched by the caller
+    /// (grouped matching: match each group, offset its query indices, concatenate). `num_boxes` is
+    /// the divisor N of the box, rotation and visibility sums (DETR: targets in the batch, >= 1).
+    pub fn losses_for_matches(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+        num_boxes: f32,
+    ) -> Result<LayerLosses, CriterionError> {
+        let divisors = Divisors {
+            num_boxes,
+            class_weight: None,
+        };
+        self.layer_losses(layer, targets, matches, divisors)
+    }
+
+    /// The total CE class weight of a batch with these target counts per image, when every
+    /// target is matched (queries >= targets, as the Hungarian matching then does): matched queries
+    /// weigh 1, the others `eos_coef`. `None` when an image has more targets than queries.
+    fn class_weight_sum(&self, queries: usize, target_counts: &[usize]) -> Option<f32> {
+        target_counts
+            .iter()
+            .map(|&n| {
+                (n <= queries).then(|| n as f32 + (queries - n) as f32 * self.config.eos_coef)
+            })
+            .sum()
+    }
+
+    /// [`Criterion::losses_for_matches`] with its divisors.
+    fn layer_losses(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+        divisors: Divisors,
+    ) -> Result<LayerLosses, CriterionError> {
+        let Divisors {
+            num_boxes,
+            class_weight,
+        } = divisors;
+        let [batch, queries, classes] = layer.logits.dims();
+        if classes != self.config.num_classes + 1 {
+            return Err(CriterionError::Classes {
+                expected: self.config.num_classes + 1,
+                found: classes,
+            });
+        }
+        if batch != targets.len() || batch != matches.len() {
+            return Err(CriterionError::BatchSize {
+                predictions: batch,
+                targets: targets.len().min(matches.len()),
+            });
+        }
+        for (image, (pairs, t)) in matches.iter().zip(targets).enumerate() {
+            t.check(image, self.config.num_classes)?;
+            if let Some(&(q, j)) = pairs.iter().find(|&&(q, j)| q >= queries || j >= t.len()) {
+                return Err(CriterionError::Pair {
+                    image,
+                    query: q,
+                    target: j,
+                    queries,
+                    targets: t.len(),
+                });
+            }
+        }
+        let device = layer.logits.device();
+        let gathered = gather(matches, targets, queries, self.config.num_classes);
+        let n = gathered.query_index.len();
+
+        let ce = self.classification_loss(layer.logits.clone(), &gathered.classes, class_weight);
+        let losses = if n == 0 {
+            // No targets: every matched-pair sum is empty, so 0 (DETR: 0 / max(N, 1)).
+            let zero = || Tensor::<1>::zeros([1], &device);
+            LayerLosses {
+                ce,
+                bbox: zero(),
+                giou: zero(),
+                rotation: layer.rotation.map(|_| zero()),
+                visibility: layer.visibility.map(|_| zero()),
+            }
+        } else {
+            let index = Tensor::<1, Int>::from_data(
+                TensorData::new(gathered.query_index.clone(), [n]),
+                &device,
+            );
+            let pick = |t: &Tensor<3>, width: usize| -> Tensor<2> {
+                t.clone()
+                    .reshape([batch * queries, width])
+                    .select(0, index.clone()) // [n, width]
+            };
+            let target = |values: &[f32], width: usize| -> Tensor<2> {
+                Tensor::<2>::from_data(TensorData::new(values.to_vec(), [n, width]), &device)
+            };
+            let src_boxes = pick(layer.boxes, 4);
+            let tgt_boxes = target(&gathered.boxes, 4);
+            let bbox = (src_boxes.clone() - tgt_boxes.clone()).abs().sum() / num_boxes;
+            let giou = generalized_iou_elementwise(
+                cxcywh_to_xyxy_tensor(src_boxes),
+                cxcywh_to_xyxy_tensor(tgt_boxes),
+            );
+            let giou = (giou.neg() + 1.0).sum() / num_boxes;
+            let rotation = layer.rotation.map(|r| {
+                let src = pick(r, 2);
+                let tgt = target(&gathered.rotation, 2);
+                let flip = Tensor::<2, Bool>::from_data(
+                    TensorData::new(gathered.flip.clone(), [n, 1]),
+                    &device,
+                );
+                let direct = huber(src.clone() - tgt.clone(), 1.0).sum_dim(1); // [n, 1]
+                let opposite = huber(src + tgt, 1.0).sum_dim(1); // [n, 1]
+                let per_object = direct.clone().mask_where(flip, direct.min_pair(opposite));
+                let weight = target(&gathered.rotation_weight, 1);
+                (per_object * weight).sum() / num_boxes
+            });
+            let visibility = layer.visibility.map(|v| {
+                let src = pick(v, 1);
+                let tgt = target(&gathered.visibility, 1);
+                huber(src - tgt, 1.0).sum() / num_boxes
+            });
+            LayerLosses {
+                ce,
+                bbox,
+                giou,
+                rotation,
+                visibility,
+            }
+        };
+        Ok(losses)
+    }
+
+    /// CE over all queries with class weights (1, .., 1, eos_coef):
+    /// sum_i w_{c_i} (-log softmax(x_i)_{c_i}) / sum_i w_{c_i}, as PyTorch's weighted
+    /// `F.cross_entropy` (DETR's `empty_weight`); `weight_sum` replaces the denominator (the whole
+    /// batch's when these queries are a part of it).
+    fn classification_loss(
+        &self,
+        logits: Tensor<3>,
+        target_classes: &[i64],
+        weight_sum: Option<f32>,
+    ) -> Tensor<1> {
+        let [batch, queries, classes] = logits.dims();
+        let device = logits.device();
+        let rows = batch * queries;
+        let no_object = self.config.num_classes as i64;
+        let weights: Vec<f32> = target_classes
+            .iter()
+            .map(|&c| {
+                if c == no_object {
+                    self.config.eos_coef
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let weight_sum: f32 = weight_sum.unwrap_or_else(|| weights.iter().sum());
+        let index = Tensor::<2, Int>::from_data(
+            TensorData::new(target_classes.to_vec(), [rows, 1]),
+            &device,
+        );
+        let weights = Tensor::<1>::from_data(TensorData::new(weights, [rows]), &device);
+        let log_probs = log_softmax(logits.reshape([rows, classes]), 1); // [rows, classes]
+        let nll = log_probs.gather(1, index).reshape([rows]).neg(); // [rows]
+        (nll * weights).sum() / weight_sum.max(f32::MIN_POSITIVE)
+    }
+}
+
+/// The divisors of one layer's loss sums.
+#[derive(Clone, Copy, Debug)]
+struct Divisors {
+    /// N: target boxes in the (whole) batch, clamped >= 1.
+    num_boxes: f32,
+    /// The (whole) batch's total CE class weight; `None`: this call's own.
+    class_weight: Option<f32>,
+}
+
+fn gather(
+    matches: &[Vec<(usize, usize)>],
+    targets: &[ImageTargets],
+    queries: usize,
+    num_classes: usize,
+) -> Gathered {
+    let mut g = Gathered {
+        query_index: Vec::new(),
+        boxes: Vec::new(),
+        rotation: Vec::new(),
+        visibility: Vec::new(),
+        flip: Vec::new(),
+        rotation_weight: Vec::new(),
+        classes: vec![num_classes as i64; matches.len() * queries],
+    };
+    for (b, (pairs, t)) in matches.iter().zip(targets).enumerate() {
+        for &(q, j) in pairs {
+            let flat = b * queries + q;
+            g.query_index.push(flat as i64);
+            g.classes[flat] = t.labels[j] as i64;
+            g.boxes.extend_from_slice(&t.boxes[j * 4..j * 4 + 4]);
+            g.rotation.extend_from_slice(&t.rotation[j * 2..j * 2 + 2]);
+            g.visibility.push(t.visibility[j]);
+            g.flip.push(t.flip[j]);
+            let defined = t.rotation_defined.get(j).copied().unwrap_or(true);
+            g.rotation_weight.push(if defined { 1.0 } else { 0.0 });
+        }
+    }
+    g
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loss::matcher::Preset;
+    use serde_json::Value;
+
+    fn tensor3(values: &[f32], shape: [usize; 3], device: &Device) -> Tensor<3> {
+        Tensor::<3>::from_data(TensorData::new(values.to_vec(), shape), device)
+    }
+
+    fn value(t: &Tensor<1>) -> f32 {
+        scalar(t)
+    }
+
+    fn floats(t: Tensor<3>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 data")
+    }
+
+    /// One image, `queries` queries with the given per-query values, no aux layers.
+    fn output(
+        logits: &[f32],
+        boxes: &[f32],
+        rotation: &[f32],
+        visibility: &[f32],
+        device: &Device,
+    ) -> DetrPoseOutput {
+        let q = boxes.len() / 4;
+        DetrPoseOutput {
+            logits: tensor3(logits, [1, q, logits.len() / q], device),
+            boxes: tensor3(boxes, [1, q, 4], device),
+            rotation: Some(tensor3(rotation, [1, q, 2], device)),
+            visibility: Some(tensor3(visibility, [1, q, 1], device)),
+            aux: Vec::new(),
+            encoder: None,
+        }
+    }
+
+    fn one_target(label: usize, boxes: [f32; 4], rotation: [f32; 2], vis: f32) -> ImageTargets {
+        ImageTargets {
+            labels: vec![label],
+            boxes: boxes.to_vec(),
+            rotation: rotation.to_vec(),
+            visibility: vec![vis],
+            flip: vec![label != 1],
+            rotation_defined: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn huber_at_and_around_delta() {
+        let device = Device::flex();
+        let x = Tensor::<1>::from_floats([0.0, 0.5, -0.999, 1.0, 1.001, 1.5, -2.0], &device);
+        let got: Vec<f32> = huber(x, 1.0)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32");
+        let want = [0.0, 0.125, 0.4990005, 0.5, 0.501, 1.0, 1.5];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{g} vs {w}");
+        }
+        // Another delta: 0.5 -> 0.5 * 0.5^2 = 0.125 at delta, 0.5 (2 - 0.25) = 0.875 at 2.
+        let x = Tensor::<1>::from_floats([0.5, 2.0], &device);
+        let got: Vec<f32> = huber(x, 0.5)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32");
+        assert!((got[0] - 0.125).abs() < 1e-6 && (got[1] - 0.875).abs() < 1e-6);
+    }
+
+    #[test]
+    fn can_as_minus_v_costs_nothing_and_a_bottle_does() {
+        let device = Device::flex();
+        let v = [0.6, 0.8];
+        let b = [0.5, 0.5, 0.2, 0.3];
+        let logits = [0.0, 1.0, 1.0, 1.0, 0.0];
+        let out = output(&logits, &b, &[-0.6, -0.8], &[0.5], &device);
+        for preset in Preset::ALL {
+            let criterion = Criterion::new(CriterionConfig::default(), preset.config());
+            let can = criterion
+                .forward(&out, &[one_target(2, b, v, 0.5)])
+                .expect("valid");
+            let rot = value(can.final_layer.rotation.as_ref().expect("head"));
+            assert!(rot.abs() < 1e-7, "{preset}: can as -v costs {rot}");
+            // Bottle: r - r* = (-1.2, -1.6), both beyond delta 1: (1.2 - 0.5) + (1.6 - 0.5).
+            let bottle = criterion
+                .forward(&out, &[one_target(1, b, v, 0.5)])
+                .expect("valid");
+            let rot = value(bottle.final_layer.rotation.as_ref().expect("head"));
+            assert!(
+                (rot - 1.8).abs() < 1e-6,
+                "{preset}: bottle as -v costs {rot}"
+            );
+            // Logged statistics: the angle error folds for the can, not for the bottle; the top
+            // class (a tie of 1, 2, 3 resolves to the first, 1) is right for the bottle only.
+            assert!(can.angle_error_rad.expect("head") < 1e-6);
+            let bottle_angle = bottle.angle_error_rad.expect("head");
+            assert!((bottle_angle - std::f32::consts::PI).abs() < 1e-5);
+            assert_eq!((can.class_error_pct, bottle.class_error_pct), (100.0, 0.0));
+            assert!(value(&bottle.final_layer.bbox).abs() < 1e-7);
+            assert!(value(&bottle.final_layer.giou).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn terms_by_hand_with_eos_weighting() {
+        let device = Device::flex();
+        // Query 0 sits on the target (class 1, box off by L1 0.1); query 1 is far away and so
+        // unmatched: its CE target is the no-object class 4 with weight eos_coef.
+        let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let boxes = [0.5, 0.5, 0.2, 0.2, 0.1, 0.9, 0.05, 0.05];
+        let rotation = [0.5, 0.0, 0.0, 1.0];
+        let visibility = [0.25, 0.9];
+        let out = output(&logits, &boxes, &rotation, &visibility, &device);
+        let target = one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let config = CriterionConfig::default();
+        let criterion = Criterion::new(config, Preset::S1.config());
+        let got = criterion.forward(&out, &[target]).expect("valid");
+        assert_eq!(got.matches, vec![vec![(0, 0)]]);
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        let nll0 = -(e2 / (e2 + 4.0)).ln();
+        let nll1 = -(e / (e + 4.0)).ln();
+        let ce = (nll0 + 0.1 * nll1) / 1.1;
+        let giou = 0.0225f32 / 0.0575 - 0.005 / 0.0625;
+        let terms = got.final_layer.values();
+        assert!((terms.ce - ce).abs() < 1e-6, "ce {} vs {ce}", terms.ce);
+        assert!((terms.bbox - 0.1).abs() < 1e-6);
+        assert!((terms.giou - (1.0 - giou)).abs() < 1e-6);
+        // Bottle, r - r* = (-0.5, 0): 0.5 * 0.25; visibility 0.5 * 0.5^2.
+        assert!((terms.rotation - 0.125).abs() < 1e-6);
+        assert!((terms.visibility - 0.125).abs() < 1e-6);
+        let total = ce + 5.0 * 0.1 + 2.0 * (1.0 - giou) + 5.0 * 0.125 + 0.125;
+        assert!((value(&got.total) - total).abs() < 1e-5);
+        assert_eq!(got.num_boxes, 1.0);
+        // The same object seen end-on (direction undefined): no rotation loss, the rest unchanged.
+        let mut end_on = one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75);
+        end_on.rotation_defined = vec![false];
+        let without = criterion.forward(&out, &[end_on]).expect("valid");
+        let terms_without = without.final_layer.values();
+        assert_eq!(terms_without.rotation, 0.0);
+        assert!((terms_without.bbox - terms.bbox).abs() < 1e-7);
+        assert!((value(&without.total) - (total - 5.0 * 0.125)).abs() < 1e-5);
+        // Without the no-object down-weighting CE is the plain mean.
+        let plain = Criterion::new(
+            CriterionConfig {
+                eos_coef: 1.0,
+                ..config
+            },
+            Preset::S1.config(),
+        );
+        let target = one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let got = plain.forward(&out, &[target]).expect("valid");
+        assert!((value(&got.final_layer.ce) - (nll0 + nll1) / 2.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn given_matches_by_hand() {
+        let device = Device::flex();
+        let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let boxes = [0.5, 0.5, 0.2, 0.2, 0.55, 0.45, 0.2, 0.2];
+        let out = output(
+            &logits,
+            &boxes,
+            &[0.5, 0.0, 0.0, 2.0],
+            &[0.25, 0.9],
+            &device,
+        );
+        let targets = [one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75)];
+        let criterion = Criterion::default();
+        let layer = LayerPredictions::from(&out);
+        // Query 1 imposed as the match (the matcher picks it too: its box is exact).
+        let got = criterion
+            .losses_for_matches(layer, &targets, &[vec![(1, 0)]], 1.0)
+            .expect("valid")
+            .values();
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        // Query 1 now targets class 1 (weight 1), query 0 no-object (weight 0.1).
+        let ce = (-(1.0 / (e + 4.0)).ln() + 0.1 * -(1.0 / (e2 + 4.0)).ln()) / 1.1;
+        assert!((got.ce - ce).abs() < 1e-6, "{} vs {ce}", got.ce);
+        assert!(got.bbox.abs() < 1e-7 && got.giou.abs() < 1e-6);
+        // (0, 2) - (1, 0) = (-1, 2): 0.5 + 1.5; visibility 0.5 * 0.15^2.
+        assert!((got.rotation - 2.0).abs() < 1e-6);
+        assert!((got.visibility - 0.01125).abs() < 1e-6);
+        // N divides the matched sums: N = 4 gives a quarter; CE is unaffected.
+        let quarter = criterion
+            .losses_for_matches(layer, &targets, &[vec![(1, 0)]], 4.0)
+            .expect("valid")
+            .values();
+        assert!((quarter.rotation - 0.5).abs() < 1e-6 && (quarter.ce - ce).abs() < 1e-6);
+        // forward = losses_for_matches(its own matches).
+        let full = criterion.forward(&out, &targets).expect("valid");
+        assert_eq!(full.matches, vec![vec![(1, 0)]]);
+        assert!((value(&full.final_layer.ce) - ce).abs() < 1e-6);
+        assert!(matches!(
+            criterion.losses_for_matches(layer, &targets, &[vec![(2, 0)]], 1.0),
+            Err(CriterionError::Pair { query: 2, .. })
+        ));
+        assert!(matches!(
+            criterion.losses_for_matches(layer, &targets, &[vec![(0, 1)]], 1.0),
+            Err(CriterionError::Pair { target: 1, .. })
+        ));
+    }
+
+    #[test]
+    fn empty_targets_leave_only_no_object_ce() {
+        let device = Device::flex();
+        let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let boxes = [0.5, 0.5, 0.2, 0.2, 0.1, 0.9, 0.05, 0.05];
+        let out = output(&logits, &boxes, &[0.0; 4], &[0.5, 0.5], &device);
+        let criterion = Criterion::default();
+        let got = criterion
+            .forward(&out, &[ImageTargets::default()])
+            .expect("valid");
+        assert!(got.matches[0].is_empty());
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        let ce = (-(1.0 / (e2 + 4.0)).ln() - (e / (e + 4.0)).ln()) / 2.0;
+        let terms = got.final_layer.values();
+        assert!((terms.ce - ce).abs() < 1e-6);
+        assert_eq!((terms.bbox, terms.giou, terms.rotation), (0.0, 0.0, 0.0));
+        assert!((value(&got.total) - ce).abs() < 1e-6);
+        assert_eq!((got.class_error_pct, got.angle_error_rad), (0.0, None));
+        assert_eq!(terms.first_non_finite(), None);
+        let bad = LossValues {
+            giou: f32::NAN,
+            visibility: f32::INFINITY,
+            ..terms
+        };
+        let (name, v) = bad.first_non_finite().expect("a NaN term");
+        assert_eq!(name, "giou");
+        assert!(v.is_nan());
+        assert_eq!(bad.terms()[4], ("visibility", f32::INFINITY));
+    }
+
+    #[test]
+    fn bad_targets_are_errors() {
+        let device = Device::flex();
+        let out = output(
+            &[0.0; 5],
+            &[0.5, 0.5, 0.1, 0.1],
+            &[1.0, 0.0],
+            &[0.5],
+            &device,
+        );
+        let criterion = Criterion::default();
+        let mut t = one_target(2, [0.5, 0.5, 0.1, 0.1], [1.0, 0.0], 0.5);
+        t.rotation.pop();
+        assert!(matches!(
+            criterion.forward(&out, &[t]),
+            Err(CriterionError::Targets {
+                image: 0,
+                what: "rotation",
+                ..
+            })
+        ));
+        let t = one_target(2, [0.5, 0.5, 0.1, 0.1], [1.0, 0.0], 0.5);
+        assert!(matches!(
+            criterion.forward(&out, &[t.clone(), t.clone()]),
+            Err(CriterionError::BatchSize { .. })
+        ));
+        let wrong_classes = Criterion::new(
+            CriterionConfig {
+                num_classes: 3,
+                ..CriterionConfig::default()
+            },
+            Preset::S1.config(),
+        );
+        assert!(matches!(
+            wrong_classes.forward(&out, &[one_target(2, [0.5; 4], [1.0, 0.0], 0.5)]),
+            Err(CriterionError::Classes {
+                expected: 4,
+                found: 5
+            })
+        ));
+    }
+
+    fn f32s(v: &Value) -> Vec<f32> {
+        v.as_array()
+            .expect("array")
+            .iter()
+            .map(|x| x.as_f64().expect("number") as f32)
+            .collect()
+    }
+
+    fn layer_from_json(
+        v: &Value,
+        batch: usize,
+        queries: usize,
+        classes: usize,
+        device: &Device,
+        require_grad: bool,
+    ) -> LayerOutput {
+        let make = |key: &str, width: usize| {
+            let t = tensor3(&f32s(&v[key]), [batch, queries, width], device);
+            if require_grad { t.require_grad() } else { t }
+        };
+        LayerOutput {
+            logits: make("logits", classes),
+            boxes: make("boxes", 4),
+            rotation: Some(make("rotation", 2)),
+            visibility: Some(make("visibility", 1)),
+        }
+    }
+
+    /// A model output of two decoder layers: `last` (cloned, so its tensors keep their gradients)
+    /// after `aux`.
+    fn two_layer_output(last: &LayerOutput, aux: LayerOutput) -> DetrPoseOutput {
+        DetrPoseOutput {
+            logits: last.logits.clone(),
+            boxes: last.boxes.clone(),
+            rotation: last.rotation.clone(),
+            visibility: last.visibility.clone(),
+            aux: vec![aux],
+            encoder: None,
+        }
+    }
+
+    /// tests/data/criterion_reference.json, made by scripts/make_criterion_fixture.py: the document,
+    /// the criterion settings it was made with and its targets.
+    fn reference_fixture() -> (Value, CriterionConfig, Vec<ImageTargets>) {
+        let doc: Value =
+            serde_json::from_str(include_str!("../../tests/data/criterion_reference.json"))
+                .expect("fixture is JSON");
+        let num_classes = doc["num_classes"].as_u64().expect("int") as usize;
+        let w = &doc["weights"];
+        let config = CriterionConfig {
+            num_classes,
+            eos_coef: doc["eos_coef"].as_f64().expect("number") as f32,
+            w_ce: w["w_ce"].as_f64().expect("number") as f32,
+            w_bbox: w["w_bbox"].as_f64().expect("number") as f32,
+            w_giou: w["w_giou"].as_f64().expect("number") as f32,
+            w_rot: w["w_rot"].as_f64().expect("number") as f32,
+            w_vis: w["w_vis"].as_f64().expect("number") as f32,
+            aux: true,
+        };
+        let targets: Vec<ImageTargets> = doc["targets"]
+            .as_array()
+            .expect("array")
+            .iter()
+            .map(|t| ImageTargets {
+                labels: t["labels"]
+                    .as_array()
+                    .expect("array")
+                    .iter()
+                    .map(|l| l.as_u64().expect("int") as usize)
+                    .collect(),
+                boxes: f32s(&t["boxes"]),
+                rotation: f32s(&t["rotation"]),
+                visibility: f32s(&t["visibility"]),
+                rotation_defined: Vec::new(),
+                flip: t["flip"]
+                    .as_array()
+                    .expect("array")
+                    .iter()
+                    .map(|f| f.as_bool().expect("bool"))
+                    .collect(),
+            })
+            .collect();
+        (doc, config, targets)
+    }
+
+    /// Against PyTorch: DETR's matcher and SetCriterion plus the rotation and visibility terms:
+    /// matches, every term of both layers, the total and its gradients to the final layer's inputs.
+    #[test]
+    fn equals_pytorch_reference() {
+        let (doc, config, targets) = reference_fixture();
+        let device = Device::flex().autodiff();
+        let num_classes = config.num_classes;
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let layers = doc["layers"].as_array().expect("array");
+        let cases = doc["cases"].as_array().expect("array");
+        assert_eq!(cases.len(), 4);
+        for case in cases {
+            let preset: Preset = case["preset"]
+                .as_str()
+                .expect("str")
+                .parse()
+                .expect("preset");
+            let aux = layer_from_json(&layers[0], batch, queries, num_classes + 1, &device, false);
+            let last = layer_from_json(&layers[1], batch, queries, num_classes + 1, &device, true);
+            let output = two_layer_output(&last, aux);
+            let criterion = Criterion::new(config, preset.config());
+            let got = criterion.forward(&output, &targets).expect("valid");
+            let want_layers = case["layers"].as_array().expect("array");
+            let got_layers = [&got.aux[0], &got.final_layer];
+            for (l, (g, want)) in got_layers.iter().zip(want_layers).enumerate() {
+                let v = g.values();
+                for (name, got_value) in [
+                    ("ce", v.ce),
+                    ("bbox", v.bbox),
+                    ("giou", v.giou),
+                    ("rotation", v.rotation),
+                    ("visibility", v.visibility),
+                ] {
+                    let w = want[name].as_f64().expect("number") as f32;
+                    assert!(
+                        (got_value - w).abs() < 1e-5,
+                        "{preset} layer {l} {name}: {got_value} vs {w}"
+                    );
+                }
+                if l == 1 {
+                    let want_matches: Vec<Vec<(usize, usize)>> = want["matches"]
+                        .as_array()
+                        .expect("array")
+                        .iter()
+                        .map(|img| {
+                            img.as_array()
+                                .expect("array")
+                                .iter()
+                                .map(|p| {
+                                    (
+                                        p[0].as_u64().expect("int") as usize,
+                                        p[1].as_u64().expect("int") as usize,
+                                    )
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    assert_eq!(got.matches, want_matches, "{preset} final matches");
+                }
+            }
+            let total = value(&got.total);
+            let want_total = case["total"].as_f64().expect("number") as f32;
+            assert!(
+                (total - want_total).abs() < 1e-5,
+                "{preset} total {total} vs {want_total}"
+            );
+            let grads = got.total.backward();
+            let grad_want = &case["grad_final"];
+            for (name, t) in [
+                ("logits", &last.logits),
+                ("boxes", &last.boxes),
+                ("rotation", last.rotation.as_ref().expect("head")),
+                ("visibility", last.visibility.as_ref().expect("head")),
+            ] {
+                let g = floats(t.grad(&grads).expect("gradient reaches the input"));
+                let w = f32s(&grad_want[name]);
+                assert_eq!(g.len(), w.len());
+                assert!(
+                    g.iter().any(|x| x.abs() > 1e-4),
+                    "{preset} {name} gradient is zero"
+                );
+                for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+                    assert!(
+                        (a - b).abs() < 1e-5,
+                        "{preset} d total / d {name}[{i}]: {a} vs {b}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// A batch cut into parts (data-parallel shards), each part's losses divided by the whole batch's
+    /// sums: the parts' totals and terms add up to PyTorch's for the whole batch, and each part's
+    /// gradient is the whole batch's gradient for its images.
+    #[test]
+    fn parts_of_a_batch_add_up_to_the_pytorch_whole() {
+        let (doc, config, targets) = reference_fixture();
+        let device = Device::flex().autodiff();
+        let classes = config.num_classes + 1;
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let layers = doc["layers"].as_array().expect("array");
+        let whole: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        // The fixture's images hold 2, 0 and 2 targets: parts {0} and {1, 2}.
+        assert_eq!(whole, [2, 0, 2]);
+        for case in doc["cases"].as_array().expect("array") {
+            let preset: Preset = case["preset"]
+                .as_str()
+                .expect("str")
+                .parse()
+                .expect("preset");
+            let criterion = Criterion::new(config, preset.config());
+            let grad_want = &case["grad_final"];
+            let mut total = 0.0;
+            let mut terms = [0.0f32; 5];
+            for images in [0..1, 1..batch] {
+                let slice = |layer: &LayerOutput, require_grad: bool| {
+                    let part = |t: &Tensor<3>| {
+                        let t = t.clone().slice([images.clone(), 0..queries]).detach();
+                        if require_grad { t.require_grad() } else { t }
+                    };
+                    LayerOutput {
+                        logits: part(&layer.logits),
+                        boxes: part(&layer.boxes),
+                        rotation: layer.rotation.as_ref().map(part),
+                        visibility: layer.visibility.as_ref().map(part),
+                    }
+                };
+                let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
+                let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+                let (aux, last) = (slice(&aux, false), slice(&last, true));
+                let output = two_layer_output(&last, aux);
+                let got = criterion
+                    .forward_part(&output, &targets[images.clone()], &whole)
+                    .expect("valid");
+                total += value(&got.total);
+                for (sum, (_, v)) in terms.iter_mut().zip(got.final_layer.values().terms()) {
+                    *sum += v;
+                }
+                let grads = got.total.backward();
+                for (name, t, width) in [
+                    ("logits", &last.logits, classes),
+                    ("boxes", &last.boxes, 4),
+                    ("rotation", last.rotation.as_ref().expect("head"), 2),
+                    ("visibility", last.visibility.as_ref().expect("head"), 1),
+                ] {
+                    let g = floats(t.grad(&grads).expect("gradient reaches the input"));
+                    let per_image = queries * width;
+                    let w =
+                        &f32s(&grad_want[name])[images.start * per_image..images.end * per_image];
+                    for (i, (a, b)) in g.iter().zip(w).enumerate() {
+                        assert!(
+                            (a - b).abs() < 1e-5,
+                            "{preset} {name}[{i}] of part {images:?}: {a} vs {b}"
+                        );
+                    }
+                }
+            }
+            let want_total = case["total"].as_f64().expect("number") as f32;
+            assert!(
+                (total - want_total).abs() < 1e-5,
+                "{preset} total {total} vs {want_total}"
+            );
+            let want = &case["layers"][1];
+            for ((name, want_name), got) in ["ce", "bbox", "giou", "rotation", "visibility"]
+                .iter()
+                .map(|n| (n, want[*n].as_f64().expect("number") as f32))
+                .zip(terms)
+            {
+                assert!(
+                    (got - want_name).abs() < 1e-5,
+                    "{preset} {name}: {got} vs {want_name}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_part_needs_the_whole_batch_counts() {
+        let device = Device::flex();
+        let out = output(
+            &[0.0; 10],
+            &[0.5; 8],
+            &[1.0, 0.0, 1.0, 0.0],
+            &[0.5; 2],
+            &device,
+        );
+        let target = one_target(1, [0.5, 0.5, 0.2, 0.2], [1.0, 0.0], 1.0);
+        let criterion = without_aux();
+        // One image of a batch of two, the other image with 3 targets: N is 4, not 1.
+        let part = criterion
+            .forward_part(&out, std::slice::from_ref(&target), &[1, 3])
+            .unwrap();
+        let alone = criterion
+            .forward(&out, std::slice::from_ref(&target))
+            .unwrap();
+        assert_eq!(part.num_boxes, 4.0);
+        let ratio = part.final_layer.values().bbox / alone.final_layer.values().bbox;
+        assert!((ratio - 0.25).abs() < 1e-6, "{ratio}");
+        assert!(matches!(
+            criterion.forward_part(&out, &[target], &[]),
+            Err(CriterionError::BatchSize { .. })
+        ));
+    }
+
+    /// The default criterion with the auxiliary losses off.
+    fn without_aux() -> Criterion {
+        Criterion::new(
+            CriterionConfig {
+                aux: false,
+                ..CriterionConfig::default()
+            },
+            MatcherConfig::default(),
+        )
+    }
+
+    #[test]
+    fn aux_off_uses_the_final_layer_only() {
+        let device = Device::flex();
+        let b = [0.5, 0.5, 0.2, 0.3];
+        let mut out = output(&[0.0, 1.0, 0.0, 0.0, 0.0], &b, &[0.6, 0.8], &[0.5], &device);
+        out.aux = vec![LayerOutput {
+            logits: out.logits.clone(),
+            boxes: out.boxes.clone() * 0.9,
+            rotation: out.rotation.clone(),
+            visibility: out.visibility.clone(),
+        }];
+        let t = [one_target(1, b, [0.6, 0.8], 0.5)];
+        let with_aux = Criterion::default().forward(&out, &t).expect("valid");
+        let without = without_aux().forward(&out, &t).expect("valid");
+        assert_eq!(with_aux.aux.len(), 1);
+        assert!(without.aux.is_empty());
+        let cfg = CriterionConfig::default();
+        let final_only = value(&without.final_layer.weighted(&cfg));
+        assert!((value(&without.total) - final_only).abs() < 1e-6);
+        let aux_part = value(&with_aux.aux[0].weighted(&cfg));
+        assert!(aux_part > value(&with_aux.final_layer.weighted(&cfg)));
+        assert!((value(&with_aux.total) - final_only - aux_part).abs() < 1e-5);
+    }
+
+    #[test]
+    fn encoder_proposals_are_scored_after_the_decoder_layers() {
+        let device = Device::flex();
+        let b = [0.5, 0.5, 0.2, 0.3];
+        let mut out = output(&[0.0, 1.0, 0.0, 0.0, 0.0], &b, &[0.6, 0.8], &[0.5], &device);
+        let layer = |scale: f32, rot: &Option<Tensor<3>>| LayerOutput {
+            logits: out.logits.clone(),
+            boxes: out.boxes.clone() * scale,
+            rotation: rot.clone(),
+            visibility: out.visibility.clone(),
+        };
+        let aux = layer(0.9, &out.rotation);
+        // The proposals point the other way: a larger rotation term than the decoder layer's.
+        let encoder = layer(0.7, &out.rotation.clone().map(|r| r.neg()));
+        out.aux = vec![aux];
+        out.encoder = Some(encoder);
+        let t = [one_target(1, b, [0.6, 0.8], 0.5)];
+        let got = Criterion::default().forward(&out, &t).expect("valid");
+        assert_eq!(got.aux.len(), 2, "one decoder layer, then the proposals");
+        let cfg = CriterionConfig::default();
+        let parts: f32 = [&got.final_layer, &got.aux[0], &got.aux[1]]
+            .iter()
+            .map(|l| value(&l.weighted(&cfg)))
+            .sum();
+        assert!((value(&got.total) - parts).abs() < 1e-5);
+        let rotation = |l: &LayerLosses| value(l.rotation.as_ref().expect("rotation term"));
+        assert!(rotation(&got.aux[1]) > rotation(&got.aux[0]) + 0.1);
+        // Off with the auxiliary losses, as the decoder layers.
+        let without = without_aux().forward(&out, &t).expect("valid");
+        assert!(without.aux.is_empty());
+    }
+}

@@ -1,0 +1,725 @@
+//! The DETR-POSE-2D network: DETR (facebookresearch/detr `models/detr.py`, `DETR`) plus a rotation head
+//! and a visibility head on the decoder output, every decoder layer producing predictions (the last
+//! is the output, the earlier ones the auxiliary-loss outputs).
+//!
+//! Names follow DETR's (`backbone`, `input_proj`, `query_embed`, `transformer`, `class_embed`,
+//! `bbox_embed`) so import reads line for line; the new heads are `rotation_head`, `visibility_head`.
+//! The padding mask is brought to the feature map by nearest interpolation, exactly as PyTorch's
+//! `F.interpolate(mask.float(), size).bool()` picks rows and columns.
+
+use burn::module::{ModuleMapper, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{DType, FloatDType};
+
+use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE};
+use crate::nn::backbone::Backbone;
+use crate::nn::heads::{MlpHead, MlpHeadConfig};
+use crate::nn::position_encoding::sine_position_encoding;
+use crate::nn::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
+use crate::nn::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
+use crate::nn::transformer::{Transformer, TransformerConfig};
+
+/// One decoder layer's predictions.
+#[derive(Clone, Debug)]
+pub struct LayerOutput {
+    /// Class logits `[batch, queries, num_classes + 1]`; the last index = no object.
+    pub logits: Tensor<3>,
+    /// Boxes `[batch, queries, 4]`: (cx, cy, w, h) in [0, 1] of the unpadded image (sigmoid).
+    pub boxes: Tensor<3>,
+    /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes (x right,
+    /// y down); `None` without the rotation head.
+    pub rotation: Option<Tensor<3>>,
+    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid); `None` without the visibility head.
+    pub visibility: Option<Tensor<3>>,
+}
+
+impl LayerOutput {
+    /// Every tensor cast to f32 (unchanged when it already is).
+    fn into_f32(self) -> Self {
+        let f32 = |t: Tensor<3>| {
+            if t.dtype() == DType::F32 {
+                t
+            } else {
+                t.cast(FloatDType::F32)
+            }
+        };
+        Self {
+            logits: f32(self.logits),
+            boxes: f32(self.boxes),
+            rotation: self.rotation.map(f32),
+            visibility: self.visibility.map(f32),
+        }
+    }
+}
+
+/// The network's output: the last decoder layer's predictions and the earlier layers' (`aux`).
+#[derive(Clone, Debug)]
+pub struct DetrPoseOutput {
+    /// Class logits `[batch, queries, num_classes + 1]`; the last index = no object.
+    pub logits: Tensor<3>,
+    /// Boxes `[batch, queries, 4]`: (cx, cy, w, h) in [0, 1] of the unpadded image (sigmoid).
+    pub boxes: Tensor<3>,
+    /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes.
+    pub rotation: Option<Tensor<3>>,
+    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid).
+    pub visibility: Option<Tensor<3>>,
+    /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses).
+    pub aux: Vec<LayerOutput>,
+    /// With query selection, the kept encoder proposals (trained with the same matched losses as a
+    /// decoder layer); `None` otherwise.
+    pub encoder: Option<LayerOutput>,
+}
+
+/// DETR-POSE-2D.
+#[derive(Module, Debug)]
+pub struct DetrPose {
+    /// ResNet or EfficientNet-Lite body (stride 32).
+    pub backbone: Backbone,
+    /// 1x1 convolution `backbone channels -> d_model`, with bias.
+    pub input_proj: Conv2d,
+    /// With token stride 16: 1x1 convolution `stride-16 channels -> d_model`, with bias (the
+    /// stride-32 map, projected by `input_proj`, is added to it at that resolution).
+    pub input_proj_stride16: Option<Conv2d>,
+    /// Learnt query positions `[queries, d_model]` (`query_embed.weight`); with query selection, the
+    /// queries' learnt initial content instead (positions come from the proposals).
+    pub query_embed: Embedding,
+    /// Two-stage query selection (`lite`); `None` in DETR's layout.
+    pub query_selection: Option<QuerySelection>,
+    /// Encoder + decoder.
+    pub transformer: Transformer,
+    /// Class head `d_model -> num_classes + 1`.
+    pub class_embed: Linear,
+    /// Box MLP `d_model -> 4` (3 layers), sigmoid applied in `forward`.
+    pub bbox_embed: MlpHead,
+    /// Rotation MLP `d_model -> 2` (3 layers), no activation; `None` without the rotation head or
+    /// when `rotation_roi` replaces it.
+    pub rotation_head: Option<MlpHead>,
+    /// The rotation head on the object's pixels (config `rotation_roi_grid` > 0; `lite`).
+    pub rotation_roi: Option<RoiRotationHead>,
+    /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
+    pub visibility_head: Option<MlpHead>,
+}
+
+impl DetrPoseConfig {
+    /// The transformer part of this config.
+    pub fn transformer(&self) -> TransformerConfig {
+        TransformerConfig {
+            d_model: self.d_model,
+            heads: self.heads,
+            encoder_layers: self.encoder_layers,
+            decoder_layers: self.decoder_layers,
+            ffn: self.ffn,
+            dropout: self.dropout,
+        }
+    }
+
+    /// Builds the network with burn's default initialisation (seed the device first for
+    /// reproducible weights). Panics on an invalid config (see [`DetrPoseConfig::validate`]).
+    pub fn init(&self, device: &Device) -> DetrPose {
+        if let Err(reason) = self.validate() {
+            panic!("invalid DetrPoseConfig: {reason}");
+        }
+        let backbone = match &self.backbone {
+            BackboneConfig::ResNet(resnet) => Backbone::ResNet(resnet.init(device)),
+            BackboneConfig::EfficientNetLite(net) => Backbone::EfficientNetLite(net.init(device)),
+        };
+        let d = self.d_model;
+        let input_proj_stride16 = match (&self.backbone, self.token_stride) {
+            (BackboneConfig::EfficientNetLite(net), 16) => {
+                let channels = net.channels_at_stride16().expect("validated");
+                Some(Conv2dConfig::new([channels, d], [1, 1]).init(device))
+            }
+            _ => None,
+        };
+        let mut bbox_embed = MlpHeadConfig::three_layers(d, 4).init(device);
+        if self.query_selection {
+            // Refinement: a fresh decoder layer keeps its reference box.
+            zero_last_layer(&mut bbox_embed);
+        }
+        DetrPose {
+            backbone,
+            input_proj: Conv2dConfig::new([self.backbone.out_channels(), d], [1, 1]).init(device),
+            input_proj_stride16,
+            query_embed: EmbeddingConfig::new(self.queries, d).init(device),
+            query_selection: self.query_selection.then(|| {
+                QuerySelectionConfig {
+                    d_model: d,
+                    num_classes: self.num_classes,
+                }
+                .init(device)
+            }),
+            transformer: self.transformer().init(device),
+            class_embed: LinearConfig::new(d, self.num_classes + 1).init(device),
+            bbox_embed,
+            rotation_head: (self.with_rotation && self.rotation_roi_grid == 0)
+                .then(|| MlpHeadConfig::three_layers(d, 2).init(device)),
+            rotation_roi: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.rotation_roi_grid > 0 => Some(
+                    RoiRotationConfig {
+                        channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                        d_model: d,
+                        grid: self.rotation_roi_grid,
+                        d_hidden: 2 * d,
+                    }
+                    .init(device),
+                ),
+                _ => None,
+            },
+            visibility_head: self
+                .with_visibility
+                .then(|| MlpHeadConfig::three_layers(d, 1).init(device)),
+        }
+    }
+}
+
+/// Nearest-neighbour resize of a padding mask, as PyTorch's `F.interpolate(mode="nearest")` picks
+/// source indices: `min(floor(i * (in / out)), in - 1)` with the scale in f32.
+///
+/// `[batch, H, W]` -> `[batch, h, w]`, true = padding.
+pub fn downsample_mask(mask: Tensor<3, Bool>, h: usize, w: usize) -> Tensor<3, Bool> {
+    let [_, in_h, in_w] = mask.dims();
+    let device = mask.device();
+    let indices = |input: usize, output: usize| -> Tensor<1, Int> {
+        let scale = input as f32 / output as f32;
+        let idx: Vec<i64> = (0..output)
+            .map(|i| {
+                if input == output {
+                    i as i64
+                } else {
+                    ((i as f32 * scale).floor() as i64).min(input as i64 - 1)
+                }
+            })
+            .collect();
+        Tensor::from_data(TensorData::new(idx, [output]), &device)
+    };
+    mask.int()
+        .select(1, indices(in_h, h))
+        .select(2, indices(in_w, w))
+        .equal_elem(1)
+}
+
+impl DetrPose {
+    /// Runs the network.
+    ///
+    /// # Shapes
+    /// - `images`: `[batch, 3, H, W]`, ImageNet-normalised, images top-left in the padded canvas.
+    /// - `padding_mask`: `[batch, H, W]`, true = padding.
+    /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR), in f32
+    ///   whatever the device's float type (a device configured for bf16 / f16 computes in it).
+    pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
+        let [batch, channels, height, width] = images.dims();
+        assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
+        assert_eq!(
+            padding_mask.dims(),
+            [batch, height, width],
+            "mask must be [batch, H, W]"
+        );
+        // [batch, d, h, w], [batch, h, w], and the stride-8 map for the rotation head on pixels
+        let (src, mask, roi) = self.token_map(images, padding_mask);
+        let roi = roi.as_ref();
+        let [_, d_model, h, w] = src.dims();
+        let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
+        let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
+        let padding = mask.clone().reshape([batch, h * w]);
+        let (mut layers, encoder) = match &self.query_selection {
+            None => {
+                let hidden = self.transformer.forward(
+                    tokens(src),
+                    tokens(pos),
+                    padding,
+                    self.query_embed.weight.val(),
+                );
+                let layers: Vec<LayerOutput> = hidden
+                    .into_iter()
+                    .map(|x| self.heads(x, roi).into_f32())
+                    .collect();
+                (layers, None)
+            }
+            Some(selection) => {
+                let (layers, encoder) =
+                    self.decode_selected(selection, tokens(src), tokens(pos), &mask, padding, roi);
+                (layers, Some(encoder))
+            }
+        };
+        let last = layers.pop().expect("at least one decoder layer");
+        DetrPoseOutput {
+            logits: last.logits,
+            boxes: last.boxes,
+            rotation: last.rotation,
+            visibility: last.visibility,
+            aux: layers,
+            encoder,
+        }
+    }
+
+    /// The backbone's map projected to `d_model`, with the padding mask brought to its size, and
+    /// (with the rotation head on pixels) the stride-8 map it samples.
+    ///
+    /// # Shapes
+    /// `[batch, 3, H, W]`, `[batch, H, W]` -> `[batch, d_model, h, w]`, `[batch, h, w]` with
+    /// `h = ceil(H / s)` for the token stride s (32: the backbone's last map; 16: the stride-16 map
+    /// projected by `input_proj_stride16` plus the stride-32 map projected by `input_proj` and
+    /// repeated 2x2 (nearest), cropped to the stride-16 size).
+    fn token_map(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+    ) -> (Tensor<4>, Tensor<3, Bool>, Option<RoiMap>) {
+        let fine_stride = self.input_proj_stride16.as_ref().map(|_| 16);
+        let roi_stride = self.rotation_roi.as_ref().map(|_| ROI_STRIDE);
+        let (fine, coarse, roi) = match (fine_stride, roi_stride) {
+            (None, None) => (None, self.backbone.forward(images), None),
+            _ => {
+                let strides: Vec<usize> = [fine_stride, roi_stride].into_iter().flatten().collect();
+                let (mut maps, last) = self.backbone.forward_strides(images, &strides);
+                let roi = roi_stride.map(|_| maps.pop().flatten().expect("validated: stride 8"));
+                let fine = fine_stride.map(|_| maps.remove(0).expect("validated: stride 16"));
+                (fine, last, roi)
+            }
+        };
+        let roi = roi.map(|map| RoiMap::new(map, &padding_mask, ROI_STRIDE));
+        let coarse = self.input_proj.forward(coarse);
+        let (src, h, w) = match (fine, &self.input_proj_stride16) {
+            (Some(fine), Some(proj16)) => {
+                let [batch, _, h, w] = fine.dims();
+                let [_, d, hc, wc] = coarse.dims();
+                let up = coarse
+                    .reshape([batch, d, hc, 1, wc, 1])
+                    .expand([batch, d, hc, 2, wc, 2])
+                    .reshape([batch, d, 2 * hc, 2 * wc])
+                    .slice([0..batch, 0..d, 0..h, 0..w]);
+                (proj16.forward(fine) + up, h, w)
+            }
+            _ => {
+                let [_, _, h, w] = coarse.dims();
+                (coarse, h, w)
+            }
+        };
+        (src, downsample_mask(padding_mask, h, w), roi)
+    }
+
+    /// Query selection's encoder and refining decoder ([`crate::nn::query_selection`]): every decoder
+    /// layer's outputs, first to last, and the kept encoder proposals' outputs.
+    fn decode_selected(
+        &self,
+        selection: &QuerySelection,
+        src: Tensor<3>,
+        pos: Tensor<3>,
+        mask: &Tensor<3, Bool>,
+        padding: Tensor<2, Bool>,
+        roi: Option<&RoiMap>,
+    ) -> (Vec<LayerOutput>, LayerOutput) {
+        let [batch, _, d_model] = src.dims();
+        let memory = self.transformer.encode(src, pos.clone(), padding.clone());
+        let queries = self.query_embed.weight.dims()[0];
+        let proposals = selection.propose(memory.clone(), mask, queries);
+        let kept = proposals.box_logits.dims()[1];
+        let encoder = self
+            .layer_output(
+                proposals.logits,
+                proposals.box_logits.clone(),
+                proposals.features,
+                roi,
+            )
+            .into_f32();
+        let mut reference = proposals.box_logits.detach(); // [batch, kept, 4], logit space
+        let mut tgt = self
+            .query_embed
+            .weight
+            .val()
+            .slice([0..kept, 0..d_model])
+            .unsqueeze_dim::<3>(0)
+            .expand([batch, kept, d_model]);
+        let mut layers = Vec::with_capacity(self.transformer.decoder.layers.len());
+        for layer in &self.transformer.decoder.layers {
+            let query_pos = selection.query_position(reference.clone());
+            tgt = layer.forward(tgt, query_pos, memory.clone(), pos.clone(), padding.clone());
+            let hidden = self.transformer.decoder.norm.forward(tgt.clone());
+            let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
+            reference = box_logits.clone().detach();
+            let logits = self.class_embed.forward(hidden.clone());
+            layers.push(
+                self.layer_output(logits, box_logits, hidden, roi)
+                    .into_f32(),
+            );
+        }
+        (layers, encoder)
+    }
+
+    /// One layer's outputs from its class logits, its boxes in logit space and the features the
+    /// rotation and visibility heads read, `hidden` `[batch, queries, d]` (and, for the rotation
+    /// head on pixels, the map it samples in each box).
+    fn layer_output(
+        &self,
+        logits: Tensor<3>,
+        box_logits: Tensor<3>,
+        hidden: Tensor<3>,
+        roi: Option<&RoiMap>,
+    ) -> LayerOutput {
+        let boxes = sigmoid(box_logits);
+        let rotation = match (&self.rotation_head, &self.rotation_roi, roi) {
+            (Some(head), _, _) => Some(head.forward(hidden.clone())),
+            (None, Some(head), Some(map)) => Some(head.forward(map, &boxes, hidden.clone())),
+            (None, Some(_), None) => unreachable!("token_map samples the map for rotation_roi"),
+            (None, None, _) => None,
+        };
+        LayerOutput {
+            logits,
+            boxes,
+            rotation,
+            visibility: self
+                .visibility_head
+                .as_ref()
+                .map(|head| sigmoid(head.forward(hidden))),
+        }
+    }
+
+    /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
+    /// `sigmoid(bbox_embed(hidden))`).
+    fn heads(&self, hidden: Tensor<3>, roi: Option<&RoiMap>) -> LayerOutput {
+        let logits = self.class_embed.forward(hidden.clone());
+        let box_logits = self.bbox_embed.forward(hidden.clone());
+        self.layer_output(logits, box_logits, hidden, roi)
+    }
+
+    /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
+    /// loaded weights arrive in f32).
+    pub fn cast_parameters(self, dtype: FloatDType) -> Self {
+        struct Cast(FloatDType);
+        impl ModuleMapper for Cast {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let dtype = self.0;
+                param.map(|t| {
+                    if t.dtype() == dtype.into() {
+                        t
+                    } else {
+                        t.cast(dtype)
+                    }
+                })
+            }
+        }
+        self.map(&mut Cast(dtype))
+    }
+
+    /// Inference form: the backbone's frozen batch norms folded into its convolutions (same outputs
+    /// to float rounding, fewer operations). A folded model cannot be saved as a checkpoint.
+    pub fn fold_batch_norm(mut self) -> Self {
+        self.backbone = self.backbone.fold_batch_norm();
+        self
+    }
+
+    /// Whether [`DetrPose::fold_batch_norm`] was applied.
+    pub fn is_folded(&self) -> bool {
+        self.backbone.is_folded()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn nearest_mask_matches_pytorch_indices() {
+        let device = Device::flex();
+        // 1 x 5 x 7 mask with padding from column 5 and row 4; to 2 x 3: rows floor(i * 2.5) = 0, 2;
+        // columns floor(j * 7/3) = 0, 2, 4 -> no padding visible in rows/cols picked.
+        let mut rows = vec![];
+        for y in 0..5 {
+            let row: Vec<bool> = (0..7).map(|x| x >= 5 || y >= 4).collect();
+            rows.push(row);
+        }
+        let flat: Vec<bool> = rows.concat();
+        let mask = Tensor::<3, Bool>::from_data(TensorData::new(flat, [1, 5, 7]), &device);
+        let small: Vec<bool> = downsample_mask(mask.clone(), 2, 3)
+            .into_data()
+            .try_to_vec()
+            .expect("bool");
+        assert_eq!(small, vec![false; 6]);
+        // To 5 x 4: columns floor(j * 1.75) = 0, 1, 3, 5 -> the last column is padding.
+        let small: Vec<bool> = downsample_mask(mask, 5, 4)
+            .into_data()
+            .try_to_vec()
+            .expect("bool");
+        let want: Vec<bool> = (0..5)
+            .flat_map(|y| (0..4).map(move |x| x == 3 || y == 4))
+            .collect();
+        assert_eq!(small, want);
+    }
+
+    #[test]
+    fn trains_on_autodiff_device_with_frozen_batch_norm() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(12);
+        let model = DetrPoseConfig::tiny().init(&device);
+        let images = Tensor::<4>::random([1, 3, 64, 64], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 64 * 64], [1, 64, 64]),
+            &device,
+        );
+        let a = model.forward(images.clone(), mask.clone());
+        let b = model.forward(images, mask);
+        // Dropout is active on the autodiff device: two passes differ.
+        let diff: f32 = (a.logits.clone() - b.logits).abs().max().into_scalar();
+        assert!(diff > 0.0, "no dropout while training");
+        let rotation = a.rotation.expect("rotation head");
+        let loss = a.logits.sum() + a.boxes.sum() + rotation.sum() + a.aux[0].boxes.clone().sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let has = |id| grads.get::<2>(id).is_some();
+        assert!(
+            has(model.class_embed.weight.id),
+            "class head gets a gradient"
+        );
+        let resnet = model.backbone.as_resnet().expect("tiny has a ResNet");
+        assert!(
+            grads.get::<4>(resnet.conv1.weight.id).is_some(),
+            "backbone conv trains"
+        );
+        let bn = resnet.bn1.as_ref().expect("unfolded");
+        assert!(
+            grads.get::<1>(bn.weight.id).is_none(),
+            "frozen batch norm gets no gradient"
+        );
+        assert!(grads.get::<1>(bn.running_var.id).is_none());
+    }
+
+    /// A small EfficientNet-Lite (stride 32 in four stride-2 blocks) with query selection at token
+    /// stride 16.
+    fn small_selecting_config() -> DetrPoseConfig {
+        use crate::config::{EfficientNetLiteConfig, MbConvConfig};
+        let block = |channels_in, channels_out, stride| MbConvConfig {
+            channels_in,
+            channels_out,
+            expand_ratio: 2,
+            kernel: 3,
+            stride,
+        };
+        DetrPoseConfig {
+            backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
+                stem_width: 8,
+                blocks: vec![
+                    block(8, 8, 2),
+                    block(8, 12, 2),
+                    block(12, 16, 2),
+                    block(16, 16, 1),
+                    block(16, 24, 2),
+                ],
+                head_width: None,
+                classes: None,
+            }),
+            d_model: 32,
+            heads: 4,
+            token_stride: 16,
+            query_selection: true,
+            queries: 10,
+            ..DetrPoseConfig::tiny()
+        }
+    }
+
+    #[test]
+    fn query_selection_refines_the_kept_proposals() {
+        let device = Device::flex();
+        device.seed(21);
+        let config = small_selecting_config();
+        config.validate().expect("valid");
+        let model = config.init(&device);
+        assert!(model.input_proj_stride16.is_some());
+        // 70 x 100 -> stride 16: 5 x 7 = 35 tokens; the second image is padded to 50 x 60.
+        let images = Tensor::<4>::random([2, 3, 70, 100], Distribution::Normal(0.0, 1.0), &device);
+        let mask: Vec<bool> = (0..2 * 70 * 100)
+            .map(|i| {
+                let (b, y, x) = (i / 7000, (i / 100) % 70, i % 100);
+                b == 1 && (y >= 50 || x >= 60)
+            })
+            .collect();
+        let mask = Tensor::<3, Bool>::from_data(TensorData::new(mask, [2, 70, 100]), &device);
+        let out = model.forward(images, mask);
+        let encoder = out.encoder.as_ref().expect("encoder proposals");
+        assert_eq!(encoder.boxes.dims(), [2, 10, 4]);
+        assert_eq!(out.boxes.dims(), [2, 10, 4]);
+        assert_eq!(out.aux.len(), config.decoder_layers - 1);
+        assert!(encoder.rotation.is_some() && encoder.visibility.is_some());
+        // Fresh model: the box heads' last layers are zero, so every decoder layer returns the
+        // proposal it started from, and every proposal is an anchor of side ANCHOR_SIDE.
+        let read = |t: &Tensor<3>| -> Vec<f32> { t.clone().into_data().try_to_vec().expect("f32") };
+        let proposals = read(&encoder.boxes);
+        for layer in out.aux.iter().map(|l| &l.boxes).chain([&out.boxes]) {
+            let got = read(layer);
+            let diff = got
+                .iter()
+                .zip(&proposals)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                diff < 1e-6,
+                "a fresh decoder layer moved its reference by {diff}"
+            );
+        }
+        for b in proposals.chunks(4) {
+            assert!(
+                (b[2] - crate::nn::query_selection::ANCHOR_SIDE).abs() < 1e-5,
+                "{b:?}"
+            );
+            assert!((0.0..1.0).contains(&b[0]) && (0.0..1.0).contains(&b[1]));
+        }
+        // The padded image has 4 x 5 real tokens of 5 x 7 (nearest mask), so its 10 kept anchors
+        // are real ones: centres (x + 0.5) / 5 and (y + 0.5) / 4 stay below 1 (a padded cell's
+        // would be clamped to the edge).
+        for b in proposals[40..].chunks(4) {
+            assert!(
+                b[0] <= 0.9 + 1e-5 && b[1] <= 0.875 + 1e-5,
+                "a padded token was kept: {b:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn query_selection_heads_get_gradients() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(22);
+        let model = small_selecting_config().init(&device);
+        let images = Tensor::<4>::random([1, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        let encoder = out.encoder.expect("encoder proposals");
+        let loss = out.boxes.sum() + out.logits.sum() + encoder.boxes.sum() + encoder.logits.sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let selection = model.query_selection.as_ref().expect("selection");
+        let has2 = |id| grads.get::<2>(id).is_some();
+        assert!(has2(selection.enc_class_embed.weight.id));
+        assert!(has2(selection.enc_bbox_embed.layers[2].weight.id));
+        assert!(has2(selection.ref_point_head.layers[0].weight.id));
+        assert!(
+            has2(model.query_embed.weight.id),
+            "learnt query content trains"
+        );
+        let proj16 = model.input_proj_stride16.as_ref().expect("stride 16");
+        assert!(grads.get::<4>(proj16.weight.id).is_some());
+        assert!(grads.get::<4>(model.input_proj.weight.id).is_some());
+    }
+
+    #[test]
+    fn rotation_on_pixels_replaces_the_mlp_and_trains_the_backbone() {
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(23);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..small_selecting_config()
+        };
+        config.validate().expect("valid");
+        let model = config.init(&device);
+        assert!(model.rotation_head.is_none());
+        let head = model.rotation_roi.as_ref().expect("rotation on pixels");
+        // The small backbone's stride-8 map has 12 channels: 3 x 3 samples of 12.
+        assert_eq!(head.roi_proj.weight.dims(), [9 * 12, 64]);
+        let images = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 64 * 96], [2, 64, 96]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        let rotation = out.rotation.expect("rotation");
+        assert_eq!(rotation.dims(), [2, 10, 2]);
+        let encoder = out.encoder.expect("encoder proposals");
+        let loss = rotation.sum() + encoder.rotation.expect("encoder rotation").sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        assert!(grads.get::<2>(head.roi_proj.weight.id).is_some());
+        assert!(grads.get::<2>(head.query_proj.weight.id).is_some());
+        let Backbone::EfficientNetLite(net) = &model.backbone else {
+            panic!("EfficientNet-Lite")
+        };
+        assert!(
+            grads.get::<4>(net.conv_stem.weight.id).is_some(),
+            "the sampled map trains the backbone"
+        );
+        // Without the rotation head the config is refused.
+        let refused = DetrPoseConfig {
+            with_rotation: false,
+            ..config.clone()
+        };
+        assert!(refused.validate().is_err());
+        let resnet = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..DetrPoseConfig::tiny()
+        };
+        assert!(resnet.validate().unwrap_err().contains("EfficientNet-Lite"));
+    }
+
+    #[test]
+    fn loading_an_mlp_checkpoint_with_rotation_on_pixels_keeps_all_but_the_rotation_head() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(24);
+        let config = small_selecting_config();
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("mlp.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            rotation_roi_grid: Some(3),
+            ..LoadRequest::default()
+        };
+        let (loaded, loaded_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert_eq!(loaded_config.rotation_roi_grid, 3);
+        assert!(loaded.rotation_head.is_none() && loaded.rotation_roi.is_some());
+        assert!(!report.initialised.is_empty());
+        assert!(
+            report
+                .initialised
+                .iter()
+                .all(|p| p.starts_with("rotation_roi.")),
+            "only the new head is fresh: {:?}",
+            report.initialised
+        );
+        assert!(
+            !report.unused.is_empty()
+                && report
+                    .unused
+                    .iter()
+                    .all(|k| k.starts_with("rotation_head.")),
+            "only the old head is left: {:?}",
+            report.unused
+        );
+        let read = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec().expect("f32") };
+        assert_eq!(
+            read(loaded.class_embed.weight.val()),
+            read(model.class_embed.weight.val())
+        );
+        // As the file: the MLP stays.
+        let (kept, kept_config, _) =
+            load_model(&path, &LoadRequest::default(), &device).expect("loads");
+        assert_eq!(kept_config.rotation_roi_grid, 0);
+        assert!(kept.rotation_head.is_some() && kept.rotation_roi.is_none());
+    }
+
+    #[test]
+    fn tiny_forward_shapes_and_ranges() {
+        let device = Device::flex();
+        device.seed(11);
+        let config = DetrPoseConfig::tiny();
+        let model = config.init(&device);
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
+            &device,
+        );
+        let out = model.forward(images, mask);
+        assert_eq!(out.logits.dims(), [2, 20, 5]);
+        assert_eq!(out.boxes.dims(), [2, 20, 4]);
+        assert_eq!(out.rotation.as_ref().map(|t| t.dims()), Some([2, 20, 2]));
+        assert_eq!(out.visibility.as_ref().map(|t| t.dims()), Some([2, 20, 1]));
+        assert_eq!(out.aux.len(), config.decoder_layers - 1);
+        let boxes: Vec<f32> = out.boxes.into_data().try_to_vec().expect("f32");
+        assert!(boxes.iter().all(|b| (0.0..=1.0).contains(b)));
+    }
+}

@@ -1,0 +1,13 @@
+//! The network: backbones, position encoding, transformer, query selection, heads and the model
+//! that joins them ([`detr::DetrPose`]).
+
+pub mod backbone;
+pub mod detr;
+pub mod dropout;
+pub mod efficientnet;
+pub mod heads;
+pub mod position_encoding;
+pub mod query_selection;
+pub mod resnet;
+pub mod roi_rotation;
+pub mod transformer;

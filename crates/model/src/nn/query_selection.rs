@@ -1,0 +1,353 @@
+//! Two-stage query selection with box refinement, the `lite` model's way to converge on a CPU budget.
+//!
+//! DETR's decoder starts from learnt query positions that know nothing about the image, and
+//! learning where to look is what takes it hundreds of epochs. Here the encoder tokens do the
+//! looking (the idea of Deformable DETR's two-stage variant and DINO's query selection, written for
+//! DETR's dense attention):
+//!
+//! 1. every encoder token `t`, on a cell of the token grid, has an anchor box `a_t` centred on that
+//!    cell with side [`ANCHOR_SIDE`] of the unpadded image; from `m_t = LayerNorm(Linear(memory_t))`
+//!    it proposes class logits `enc_class_embed(m_t)` and a box
+//!    `sigmoid(enc_bbox_embed(m_t) + logit(a_t))`;
+//! 2. the `queries` tokens with the highest object probability (the largest softmax probability of
+//!    a real class) are kept; their proposals get the same matched losses as a decoder layer, so the
+//!    proposals learn to be boxes;
+//! 3. decoder layer `l` starts from a reference box `r_l` (logit space; `r_0` = the kept proposals,
+//!    detached), takes `ref_point_head(sine(sigmoid(r_l)))` as its query position, and predicts
+//!    `box_l = sigmoid(bbox_embed(h_l) + r_l)`; `r_{l+1}` is that box's logit, detached. The
+//!    content of the queries starts as the learnt `query_embed`, as DINO's mixed query selection.
+//!
+//! The last layers of `enc_bbox_embed` and of the decoder's `bbox_embed` start at zero, so at
+//! initialisation every proposal is its anchor and every decoder layer keeps its reference box.
+
+use burn::module::Param;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::softmax;
+
+use crate::input::unpadded_sizes;
+use crate::nn::heads::{MlpHead, MlpHeadConfig};
+use crate::nn::position_encoding::{SCALE, TEMPERATURE};
+
+/// Side of every anchor box as a fraction of the unpadded image (both width and height): about the
+/// size of a can or a bottle seen from above in a 640x480 bin image (median box 75 px, 0.12).
+pub const ANCHOR_SIDE: f32 = 0.1;
+
+/// Probabilities are clamped to `[EPS, 1 - EPS]` before the logit.
+const EPS: f32 = 1e-4;
+
+/// Sizes of a [`QuerySelection`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct QuerySelectionConfig {
+    /// Transformer width.
+    pub d_model: usize,
+    /// Real classes (the class head has one more, no object).
+    pub num_classes: usize,
+}
+
+impl QuerySelectionConfig {
+    /// Builds the proposal heads (box delta head's last layer at zero: proposals start as anchors).
+    pub fn init(&self, device: &Device) -> QuerySelection {
+        let d = self.d_model;
+        let mut enc_bbox_embed = MlpHeadConfig::three_layers(d, 4).init(device);
+        zero_last_layer(&mut enc_bbox_embed);
+        QuerySelection {
+            enc_output: LinearConfig::new(d, d).init(device),
+            enc_output_norm: LayerNormConfig::new(d).with_epsilon(1e-5).init(device),
+            enc_class_embed: LinearConfig::new(d, self.num_classes + 1).init(device),
+            enc_bbox_embed,
+            ref_point_head: MlpHeadConfig {
+                d_input: d,
+                d_hidden: d,
+                d_output: d,
+                num_layers: 2,
+            }
+            .init(device),
+        }
+    }
+}
+
+/// Sets an MLP head's last Linear (weight and bias) to zero.
+pub fn zero_last_layer(head: &mut MlpHead) {
+    // New parameters (fresh ids, trainable): mapping the old ones would drop their autodiff
+    // tracking.
+    if let Some(last) = head.layers.last_mut() {
+        last.weight = Param::from_tensor(last.weight.val().zeros_like());
+        last.bias = last
+            .bias
+            .as_ref()
+            .map(|b| Param::from_tensor(b.val().zeros_like()));
+    }
+}
+
+/// The proposal heads and the reference-box position head.
+#[derive(Module, Debug)]
+pub struct QuerySelection {
+    /// `memory -> d_model` before the proposal heads.
+    pub enc_output: Linear,
+    /// LayerNorm after `enc_output`.
+    pub enc_output_norm: LayerNorm,
+    /// Per-token class head `d_model -> num_classes + 1`.
+    pub enc_class_embed: Linear,
+    /// Per-token box MLP `d_model -> 4` (3 layers): a delta on the anchor's logit.
+    pub enc_bbox_embed: MlpHead,
+    /// Query position from a reference box: `sine(box) [d_model] -> d_model -> d_model` (2 layers).
+    pub ref_point_head: MlpHead,
+}
+
+/// The kept proposals of a batch.
+#[derive(Clone, Debug)]
+pub struct Proposals {
+    /// Class logits `[batch, kept, num_classes + 1]`.
+    pub logits: Tensor<3>,
+    /// Boxes in logit space `[batch, kept, 4]`; `sigmoid` gives (cx, cy, w, h) in [0, 1] of the
+    /// unpadded image.
+    pub box_logits: Tensor<3>,
+    /// The kept tokens' `m_t` `[batch, kept, d_model]` (input of the rotation and visibility heads).
+    pub features: Tensor<3>,
+}
+
+impl QuerySelection {
+    /// Scores every token and keeps the best `queries` of each image (fewer when the map has fewer
+    /// tokens); padded tokens come last whatever their score, ties go to the lower token index.
+    ///
+    /// # Shapes
+    /// - `memory`: `[batch, h * w, d_model]` (row-major tokens); `mask`: `[batch, h, w]`, true =
+    ///   padding (bottom and right, as the image batch pads).
+    /// - returns [`Proposals`] with `kept = min(queries, h * w)`.
+    pub fn propose(&self, memory: Tensor<3>, mask: &Tensor<3, Bool>, queries: usize) -> Proposals {
+        let [batch, tokens, _] = memory.dims();
+        let [_, h, w] = mask.dims();
+        assert_eq!(tokens, h * w, "memory and mask disagree on the token count");
+        let device = memory.device();
+        let features = self
+            .enc_output_norm
+            .forward(self.enc_output.forward(memory));
+        let logits = self.enc_class_embed.forward(features.clone()); // [batch, tokens, C + 1]
+        let classes = logits.dims()[2];
+        let object_prob = softmax(logits.clone().detach(), 2)
+            .slice([0..batch, 0..tokens, 0..classes - 1])
+            .max_dim(2); // [batch, tokens, 1]
+        let object_prob = read_f32(object_prob);
+        let padded: Vec<bool> = mask
+            .clone()
+            .into_data()
+            .try_into_vec()
+            .expect("a bool mask reads as bool");
+        let kept = queries.min(tokens);
+        let index = select_tokens(&object_prob, &padded, batch, tokens, kept);
+        let anchors = Tensor::<3>::from_data(
+            TensorData::new(anchor_logits(&padded, h, w, &index), [batch, kept, 4]),
+            &device,
+        );
+        let index = Tensor::<1, Int>::from_data(TensorData::new(index, [batch * kept]), &device);
+        let gather = |x: Tensor<3>| {
+            let [_, _, c] = x.dims();
+            x.reshape([batch * tokens, c])
+                .select(0, index.clone())
+                .reshape([batch, kept, c])
+        };
+        let features = gather(features);
+        let box_logits = self.enc_bbox_embed.forward(features.clone()) + anchors;
+        Proposals {
+            logits: gather(logits),
+            box_logits,
+            features,
+        }
+    }
+
+    /// The decoder's query position for reference boxes given in logit space `[batch, q, 4]`.
+    pub fn query_position(&self, reference_logits: Tensor<3>) -> Tensor<3> {
+        let d_model = self.enc_output.weight.dims()[0];
+        let boxes = burn::tensor::activation::sigmoid(reference_logits);
+        self.ref_point_head
+            .forward(sine_box_embedding(boxes, d_model))
+    }
+}
+
+/// A float tensor's values as f32, whatever the device's float type.
+fn read_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("data converted to f32 reads as f32")
+}
+
+/// Flat indices `b * tokens + t` of the `kept` best tokens of each image: real tokens before padded
+/// ones, then by falling probability, then by rising index (deterministic).
+pub fn select_tokens(
+    object_prob: &[f32],
+    padded: &[bool],
+    batch: usize,
+    tokens: usize,
+    kept: usize,
+) -> Vec<i64> {
+    let mut index = Vec::with_capacity(batch * kept);
+    for b in 0..batch {
+        let range = b * tokens..(b + 1) * tokens;
+        let (prob, pad) = (&object_prob[range.clone()], &padded[range]);
+        let mut order: Vec<usize> = (0..tokens).collect();
+        order.sort_by(|&i, &j| {
+            pad[i]
+                .cmp(&pad[j])
+                .then(prob[j].total_cmp(&prob[i]))
+                .then(i.cmp(&j))
+        });
+        index.extend(order[..kept].iter().map(|&t| (b * tokens + t) as i64));
+    }
+    index
+}
+
+/// The anchor boxes of the tokens at flat indices `index` (`b * h * w + t`), in logit space, 4 values
+/// each: centre `((x + 0.5) / valid_w, (y + 0.5) / valid_h)` of the token's cell, where the valid
+/// extents are counted from the padding mask `[batch, h, w]` (so boxes are fractions of the unpadded
+/// image, as the targets), and side [`ANCHOR_SIDE`]. Padded cells (centres beyond 1) are clamped to
+/// the image edge.
+pub fn anchor_logits(padded: &[bool], h: usize, w: usize, index: &[i64]) -> Vec<f32> {
+    let logit = |p: f32| {
+        let p = p.clamp(EPS, 1.0 - EPS);
+        (p / (1.0 - p)).ln()
+    };
+    let side = logit(ANCHOR_SIDE);
+    let tokens = h * w;
+    let valid = unpadded_sizes(padded, h, w);
+    let mut values = Vec::with_capacity(index.len() * 4);
+    for &flat in index {
+        let (b, t) = (flat as usize / tokens, flat as usize % tokens);
+        let (valid_w, valid_h) = valid[b];
+        let cx = ((t % w) as f32 + 0.5) / valid_w as f32;
+        let cy = ((t / w) as f32 + 0.5) / valid_h as f32;
+        values.extend([logit(cx), logit(cy), side, side]);
+    }
+    values
+}
+
+/// Sine encoding of boxes in [0, 1] `[batch, q, 4]` -> `[batch, q, d_model]`: each coordinate
+/// (cx, cy, w, h in that order) gets `d_model / 4` channels, channel `2k` = `sin(2 pi v / T^(2k /
+/// (d_model / 4)))` and `2k + 1` the cosine, T = 10000 (DETR's position encoding, applied to a box).
+pub fn sine_box_embedding(boxes: Tensor<3>, d_model: usize) -> Tensor<3> {
+    let [batch, queries, coords] = boxes.dims();
+    assert_eq!(coords, 4, "boxes must be [batch, q, 4]");
+    assert!(
+        d_model.is_multiple_of(8),
+        "d_model {d_model} must be a multiple of 8"
+    );
+    let device = boxes.device();
+    let features = d_model / 4;
+    let dim_t: Vec<f32> = (0..features)
+        .map(|i| TEMPERATURE.powf((2 * (i / 2)) as f32 / features as f32))
+        .collect();
+    let even: Vec<f32> = (0..features).map(|i| ((i + 1) % 2) as f32).collect();
+    let dim_t = Tensor::<1>::from_floats(dim_t.as_slice(), &device).reshape([1, 1, 1, features]);
+    let even = Tensor::<1>::from_floats(even.as_slice(), &device).reshape([1, 1, 1, features]);
+    let odd = even.clone().neg() + 1.0;
+    let phase = boxes.unsqueeze_dim::<4>(3) * SCALE / dim_t; // [batch, q, 4, features]
+    (phase.clone().sin() * even + phase.cos() * odd).reshape([batch, queries, d_model])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn selection_prefers_real_tokens_then_probability_then_index() {
+        // One image, 5 tokens; token 4 is padding with the highest probability.
+        let prob = [0.2, 0.9, 0.2, 0.5, 0.99];
+        let padded = [false, false, false, false, true];
+        assert_eq!(select_tokens(&prob, &padded, 1, 5, 3), vec![1, 3, 0]);
+        // Two images: indices are offset by the image's first token.
+        let prob2 = [0.1, 0.2, 0.3, 0.3, 0.2, 0.1];
+        assert_eq!(
+            select_tokens(&prob2, &[false; 6], 2, 3, 2),
+            vec![2, 1, 3, 4]
+        );
+        // More queries than real tokens: the padded ones fill up.
+        assert_eq!(select_tokens(&prob, &padded, 1, 5, 5), vec![1, 3, 0, 2, 4]);
+    }
+
+    #[test]
+    fn anchors_centre_on_cells_of_the_unpadded_image() {
+        // 1 image, 2 x 3 tokens, last column padded: valid width 2, height 2.
+        let padded = [false, false, true, false, false, true];
+        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
+        let anchors = anchor_logits(&padded, 2, 3, &[0, 1, 2, 3, 4, 5]);
+        let token =
+            |t: usize| -> Vec<f32> { anchors[4 * t..4 * t + 4].iter().map(|&v| sig(v)).collect() };
+        let close = |a: f32, b: f32| (a - b).abs() < 1e-5;
+        let t4 = token(4); // row 1, column 1
+        assert!(close(t4[0], 0.75) && close(t4[1], 0.75), "{t4:?}");
+        assert!(close(t4[2], ANCHOR_SIDE) && close(t4[3], ANCHOR_SIDE));
+        let t0 = token(0);
+        assert!(close(t0[0], 0.25) && close(t0[1], 0.25), "{t0:?}");
+        // The padded column's centre (1.25) is clamped inside (0, 1).
+        assert!(token(2)[0] < 1.0 && token(2)[0] > 0.99);
+    }
+
+    #[test]
+    fn sine_box_embedding_layout() {
+        let device = Device::flex();
+        let boxes = Tensor::<3>::from_data(
+            TensorData::new(vec![0.25f32, 0.5, 0.1, 0.2], [1, 1, 4]),
+            &device,
+        );
+        let e = read_f32(sine_box_embedding(boxes, 16)); // 4 channels per coordinate
+        let close = |a: f32, b: f32| (a - b).abs() < 1e-5;
+        let two_pi = 2.0 * std::f32::consts::PI;
+        // cx = 0.25: channel 0 = sin(2 pi 0.25) = 1, channel 1 = cos = 0.
+        assert!(close(e[0], 1.0) && close(e[1], 0.0), "{:?}", &e[..4]);
+        // channel 2: frequency T^(2/4) = 100.
+        assert!(close(e[2], (two_pi * 0.25 / 100.0).sin()));
+        // cy = 0.5 starts at channel 4: sin(pi) = 0, cos(pi) = -1.
+        assert!(close(e[4], 0.0) && close(e[5], -1.0));
+        // h = 0.2 at channel 12.
+        assert!(close(e[12], (two_pi * 0.2).sin()));
+    }
+
+    #[test]
+    fn fresh_proposals_are_the_anchors_of_the_best_tokens() {
+        let device = Device::flex();
+        device.seed(5);
+        let selection = QuerySelectionConfig {
+            d_model: 16,
+            num_classes: 2,
+        }
+        .init(&device);
+        let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
+        let mask =
+            Tensor::<3, Bool>::from_data(TensorData::new(vec![false; 12], [2, 2, 3]), &device);
+        let p = selection.propose(memory.clone(), &mask, 4);
+        assert_eq!(p.logits.dims(), [2, 4, 3]);
+        assert_eq!(p.box_logits.dims(), [2, 4, 4]);
+        assert_eq!(p.features.dims(), [2, 4, 16]);
+        // The zero-initialised delta head: each proposal is exactly its token's anchor, and the
+        // kept logits are the best tokens' logits.
+        let feats = selection
+            .enc_output_norm
+            .forward(selection.enc_output.forward(memory));
+        let all_logits = read_f32(selection.enc_class_embed.forward(feats));
+        let kept_logits = read_f32(p.logits);
+        let every_token: Vec<i64> = (0..12).collect();
+        let anchors = anchor_logits(&[false; 12], 2, 3, &every_token);
+        let boxes = read_f32(p.box_logits);
+        for b in 0..2 {
+            // Recompute the kept token of each slot by matching its logits.
+            for k in 0..4 {
+                let slot = &kept_logits[(b * 4 + k) * 3..(b * 4 + k + 1) * 3];
+                let t = (0..6)
+                    .find(|&t| &all_logits[(b * 6 + t) * 3..(b * 6 + t + 1) * 3] == slot)
+                    .expect("kept logits come from a token");
+                assert_eq!(
+                    &boxes[(b * 4 + k) * 4..(b * 4 + k + 1) * 4],
+                    &anchors[(b * 6 + t) * 4..(b * 6 + t + 1) * 4]
+                );
+            }
+        }
+        assert_eq!(
+            selection
+                .query_position(Tensor::zeros([2, 4, 4], &device))
+                .dims(),
+            [2, 4, 16]
+        );
+    }
+}

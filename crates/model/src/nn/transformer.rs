@@ -1,0 +1,351 @@
+//! DETR's post-norm transformer (facebookresearch/detr `models/transformer.py`, `normalize_before=False`).
+//!
+//! As DETR, and unlike the stock transformer: positional encodings are added to queries and keys only
+//! (never to values), at every layer; the decoder gets learnt query positions the same way and starts
+//! from zeros; the decoder returns every layer's output through the shared final LayerNorm (the
+//! auxiliary-loss outputs). There is no encoder final norm (post-norm). Dropout (DETR 0.1) on attention
+//! weights, after each residual branch and inside the feed-forward acts only on an autodiff device
+//! ([`crate::nn::dropout`]), so inference pays nothing for it. Attention is burn's `MultiHeadAttention`
+//! layer run by [`attend`], so that its weights' dropout draws its masks the same way.
+//! Tensors are batch-first `[batch, tokens, d]`.
+
+use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::{quiet_softmax, relu, softmax};
+
+use crate::nn::dropout::dropout;
+
+/// Sizes of the transformer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransformerConfig {
+    /// Width (DETR 256).
+    pub d_model: usize,
+    /// Heads (DETR 8).
+    pub heads: usize,
+    /// Encoder layers (DETR 6).
+    pub encoder_layers: usize,
+    /// Decoder layers (DETR 6).
+    pub decoder_layers: usize,
+    /// Feed-forward width (DETR 2048).
+    pub ffn: usize,
+    /// Dropout while training (DETR 0.1).
+    pub dropout: f64,
+}
+
+fn attention(config: &TransformerConfig, device: &Device) -> MultiHeadAttention {
+    // burn masks with a large negative score rather than -inf; exp(-1e9) is 0 in f32 either way.
+    MultiHeadAttentionConfig::new(config.d_model, config.heads)
+        .with_dropout(config.dropout)
+        .with_min_float(-1.0e9)
+        .init(device)
+}
+
+fn layer_norm(d_model: usize, device: &Device) -> LayerNorm {
+    // PyTorch's default epsilon, as DETR uses.
+    LayerNormConfig::new(d_model)
+        .with_epsilon(1e-5)
+        .init(device)
+}
+
+/// Feed-forward branch: linear2(dropout(relu(linear1(x)))).
+fn feed_forward(linear1: &Linear, layer: &Dropout, linear2: &Linear, x: Tensor<3>) -> Tensor<3> {
+    linear2.forward(dropout(layer, relu(linear1.forward(x))))
+}
+
+/// Multi-head scaled dot-product attention with `mha`'s projections: per head
+/// softmax(q k^T / sqrt(d_k)) v, padded keys set to `min_float` before the softmax, the weights'
+/// dropout from [`dropout`]. The same operations, in the same order, as burn's
+/// `MultiHeadAttention::forward`, which draws its dropout masks only from the device.
+///
+/// # Shapes
+/// - `query`: `[batch, queries, d_model]`; `key`, `value`: `[batch, keys, d_model]`.
+/// - `padding`: `[batch, keys]`, true = padding.
+/// - returns `[batch, queries, d_model]`.
+pub fn attend(
+    mha: &MultiHeadAttention,
+    query: Tensor<3>,
+    key: Tensor<3>,
+    value: Tensor<3>,
+    padding: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [batch, queries, d_model] = query.dims();
+    let [_, keys, _] = key.dims();
+    // [batch, len, d_model] -> [batch, heads, len, d_k]
+    let split_heads = |x: Tensor<3>, projection: &Linear, len: usize| -> Tensor<4> {
+        projection
+            .forward(x)
+            .reshape([batch, len, mha.n_heads, mha.d_k])
+            .swap_dims(1, 2)
+    };
+    let q = split_heads(query, &mha.query, queries);
+    let k = split_heads(key, &mha.key, keys);
+    let v = split_heads(value, &mha.value, keys);
+    let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
+    if let Some(padding) = padding {
+        scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
+    }
+    let weights = if mha.quiet_softmax {
+        quiet_softmax(scores, 3)
+    } else {
+        softmax(scores, 3)
+    };
+    let context = dropout(&mha.dropout, weights)
+        .matmul(v)
+        .swap_dims(1, 2)
+        .reshape([batch, queries, d_model]);
+    mha.output.forward(context)
+}
+
+/// One encoder layer (DETR's `TransformerEncoderLayer.forward_post`).
+#[derive(Module, Debug)]
+pub struct EncoderLayer {
+    /// Self-attention.
+    pub self_attn: MultiHeadAttention,
+    /// Feed-forward in.
+    pub linear1: Linear,
+    /// Feed-forward out.
+    pub linear2: Linear,
+    /// Norm after attention.
+    pub norm1: LayerNorm,
+    /// Norm after the feed-forward.
+    pub norm2: LayerNorm,
+    dropout: Dropout,
+}
+
+impl EncoderLayer {
+    fn new(config: &TransformerConfig, device: &Device) -> Self {
+        Self {
+            self_attn: attention(config, device),
+            linear1: LinearConfig::new(config.d_model, config.ffn).init(device),
+            linear2: LinearConfig::new(config.ffn, config.d_model).init(device),
+            norm1: layer_norm(config.d_model, device),
+            norm2: layer_norm(config.d_model, device),
+            dropout: DropoutConfig::new(config.dropout).init(),
+        }
+    }
+
+    /// # Shapes
+    /// - `src`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding.
+    /// - returns `[batch, tokens, d_model]`.
+    pub fn forward(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
+        let q = src.clone() + pos;
+        let attended = attend(&self.self_attn, q.clone(), q, src.clone(), Some(padding));
+        let src = self.norm1.forward(src + dropout(&self.dropout, attended));
+        let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, src.clone());
+        self.norm2.forward(src + dropout(&self.dropout, branch))
+    }
+}
+
+/// One decoder layer (DETR's `TransformerDecoderLayer.forward_post`).
+#[derive(Module, Debug)]
+pub struct DecoderLayer {
+    /// Self-attention among the queries.
+    pub self_attn: MultiHeadAttention,
+    /// Cross-attention from the queries to the encoder memory.
+    pub multihead_attn: MultiHeadAttention,
+    /// Feed-forward in.
+    pub linear1: Linear,
+    /// Feed-forward out.
+    pub linear2: Linear,
+    /// Norm after self-attention.
+    pub norm1: LayerNorm,
+    /// Norm after cross-attention.
+    pub norm2: LayerNorm,
+    /// Norm after the feed-forward.
+    pub norm3: LayerNorm,
+    dropout: Dropout,
+}
+
+impl DecoderLayer {
+    fn new(config: &TransformerConfig, device: &Device) -> Self {
+        Self {
+            self_attn: attention(config, device),
+            multihead_attn: attention(config, device),
+            linear1: LinearConfig::new(config.d_model, config.ffn).init(device),
+            linear2: LinearConfig::new(config.ffn, config.d_model).init(device),
+            norm1: layer_norm(config.d_model, device),
+            norm2: layer_norm(config.d_model, device),
+            norm3: layer_norm(config.d_model, device),
+            dropout: DropoutConfig::new(config.dropout).init(),
+        }
+    }
+
+    /// # Shapes
+    /// - `tgt`, `query_pos`: `[batch, queries, d_model]`.
+    /// - `memory`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding.
+    /// - returns `[batch, queries, d_model]`.
+    pub fn forward(
+        &self,
+        tgt: Tensor<3>,
+        query_pos: Tensor<3>,
+        memory: Tensor<3>,
+        pos: Tensor<3>,
+        padding: Tensor<2, Bool>,
+    ) -> Tensor<3> {
+        let q = tgt.clone() + query_pos.clone();
+        let attended = attend(&self.self_attn, q.clone(), q, tgt.clone(), None);
+        let tgt = self.norm1.forward(tgt + dropout(&self.dropout, attended));
+        let attended = attend(
+            &self.multihead_attn,
+            tgt.clone() + query_pos,
+            memory.clone() + pos,
+            memory,
+            Some(padding),
+        );
+        let tgt = self.norm2.forward(tgt + dropout(&self.dropout, attended));
+        let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, tgt.clone());
+        self.norm3.forward(tgt + dropout(&self.dropout, branch))
+    }
+}
+
+/// The encoder stack (no final norm: DETR's post-norm encoder has none).
+#[derive(Module, Debug)]
+pub struct Encoder {
+    /// Layers, first to last.
+    pub layers: Vec<EncoderLayer>,
+}
+
+/// The decoder stack with its shared final norm.
+#[derive(Module, Debug)]
+pub struct Decoder {
+    /// Layers, first to last.
+    pub layers: Vec<DecoderLayer>,
+    /// LayerNorm applied to every layer's output.
+    pub norm: LayerNorm,
+}
+
+/// Encoder + decoder.
+#[derive(Module, Debug)]
+pub struct Transformer {
+    /// Encoder.
+    pub encoder: Encoder,
+    /// Decoder.
+    pub decoder: Decoder,
+}
+
+impl TransformerConfig {
+    /// Builds the transformer with burn's default initialisation.
+    pub fn init(&self, device: &Device) -> Transformer {
+        Transformer {
+            encoder: Encoder {
+                layers: (0..self.encoder_layers)
+                    .map(|_| EncoderLayer::new(self, device))
+                    .collect(),
+            },
+            decoder: Decoder {
+                layers: (0..self.decoder_layers)
+                    .map(|_| DecoderLayer::new(self, device))
+                    .collect(),
+                norm: layer_norm(self.d_model, device),
+            },
+        }
+    }
+}
+
+impl Transformer {
+    /// Encodes the flattened feature map and decodes the queries.
+    ///
+    /// # Shapes
+    /// - `src`, `pos`: `[batch, tokens, d_model]` (tokens = h * w, row-major); `padding`: `[batch, tokens]`.
+    /// - `query_pos`: `[queries, d_model]` (the learnt `query_embed`).
+    /// - returns one `[batch, queries, d_model]` per decoder layer, first to last, each through the
+    ///   decoder's final norm.
+    pub fn forward(
+        &self,
+        src: Tensor<3>,
+        pos: Tensor<3>,
+        padding: Tensor<2, Bool>,
+        query_pos: Tensor<2>,
+    ) -> Vec<Tensor<3>> {
+        let [batch, _, d_model] = src.dims();
+        let [queries, _] = query_pos.dims();
+        let memory = self.encode(src, pos.clone(), padding.clone());
+        let query_pos = query_pos
+            .unsqueeze_dim::<3>(0)
+            .expand([batch, queries, d_model]);
+        let mut tgt = Tensor::<3>::zeros([batch, queries, d_model], &memory.device());
+        let mut outputs = Vec::with_capacity(self.decoder.layers.len());
+        for layer in &self.decoder.layers {
+            tgt = layer.forward(
+                tgt,
+                query_pos.clone(),
+                memory.clone(),
+                pos.clone(),
+                padding.clone(),
+            );
+            outputs.push(self.decoder.norm.forward(tgt.clone()));
+        }
+        outputs
+    }
+
+    /// The encoder alone: `[batch, tokens, d_model]` -> memory of the same shape.
+    pub fn encode(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
+        let mut x = src;
+        for layer in &self.encoder.layers {
+            x = layer.forward(x, pos.clone(), padding.clone());
+        }
+        x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn config() -> TransformerConfig {
+        TransformerConfig {
+            d_model: 16,
+            heads: 4,
+            encoder_layers: 2,
+            decoder_layers: 3,
+            ffn: 32,
+            dropout: 0.1,
+        }
+    }
+
+    #[test]
+    fn returns_every_decoder_layer_and_ignores_padded_tokens() {
+        let device = Device::flex();
+        device.seed(3);
+        let transformer = config().init(&device);
+        let src = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
+        let pos = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
+        let query = Tensor::<2>::random([5, 16], Distribution::Normal(0.0, 1.0), &device);
+        let padding = Tensor::<2, Bool>::from_data(
+            TensorData::from([[false, false, false, false, true, true]]),
+            &device,
+        );
+        let out = transformer.forward(src.clone(), pos.clone(), padding.clone(), query.clone());
+        assert_eq!(out.len(), 3);
+        assert_eq!(out[2].dims(), [1, 5, 16]);
+        // Changing the padded tokens must change nothing the real tokens / queries see.
+        let noise = Tensor::<3>::random([1, 2, 16], Distribution::Normal(0.0, 5.0), &device);
+        let changed = src.slice_assign([0..1, 4..6, 0..16], noise);
+        let again = transformer.forward(changed, pos, padding, query);
+        let diff: f32 = (again[2].clone() - out[2].clone())
+            .abs()
+            .max()
+            .into_scalar();
+        assert!(diff < 1e-5, "padded tokens leaked into the output: {diff}");
+        // Different layers give different outputs (the list is not one tensor repeated).
+        let layer_diff: f32 = (out[0].clone() - out[2].clone()).abs().max().into_scalar();
+        assert!(layer_diff > 1e-3);
+    }
+
+    #[test]
+    fn dropout_only_on_autodiff_device() {
+        let device = Device::flex();
+        device.seed(4);
+        let transformer = config().init(&device);
+        let src = Tensor::<3>::random([1, 4, 16], Distribution::Normal(0.0, 1.0), &device);
+        let pos = Tensor::<3>::zeros([1, 4, 16], &device);
+        let query = Tensor::<2>::random([3, 16], Distribution::Normal(0.0, 1.0), &device);
+        let padding = Tensor::<2, Bool>::from_data(TensorData::from([[false; 4]]), &device);
+        let a = transformer.forward(src.clone(), pos.clone(), padding.clone(), query.clone());
+        let b = transformer.forward(src, pos, padding, query);
+        let diff: f32 = (a[2].clone() - b[2].clone()).abs().max().into_scalar();
+        assert_eq!(diff, 0.0, "inference must be deterministic (no dropout)");
+    }
+}
