@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reference numbers for crates/model/src/criterion.rs: DETR's HungarianMatcher and SetCriterion
+"""Reference numbers for crates/model/src/loss/criterion.rs: DETR's HungarianMatcher and SetCriterion
 (facebookresearch/detr models/matcher.py, models/detr.py, util/box_ops.py), re-stated here in
 PyTorch with the paper's rotation and visibility terms, on a small fixed random case.
 

@@ -2,7 +2,7 @@
 """Reference fixtures for the Rust DETR port (crates/model/tests/reference.rs).
 
 Builds random-weight Hugging Face `DetrForObjectDetection` models, writes their weights in the three
-checkpoint kinds DESIGN.md names, and the reference outputs of a fixed two-image batch (the second image
+checkpoint kinds docs/design.md names, and the reference outputs of a fixed two-image batch (the second image
 padded, so the padding mask is exercised).
 
 Pinned versions (scripts/requirements-ref.txt): torch==2.9.0, transformers==4.57.6, timm==1.0.22,

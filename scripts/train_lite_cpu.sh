@@ -13,7 +13,7 @@
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
 #         lr 10x lower in the second. Part (a) alone learns boxes but not directions: with a rotation
 #         cost in the matcher, each object is paired with whichever query already points its way,
-#         so the rotation head need not read the image (README, "The lite model");
+#         so the rotation head need not read the image (docs/training.md, "The lite model");
 #      c. EPOCHS_ROI (4) epochs from (b)'s last checkpoint with matcher s1 and the rotation head on
 #         the object's pixels (lite's default, 7x7 samples of the stride-8 map in each box; fresh
 #         here, every other weight from (b)), the lr 10x lower in the last. (b)'s MLP head never
