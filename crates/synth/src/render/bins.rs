@@ -15,7 +15,7 @@
 //!   primitive's bound is the least depth below the light of its box. A shadow ray towards the
 //!   light tests the primitives of its cell that reach above its origin, stopping at the first hit.
 //!
-//! Every cast is the same closed-form cast of [`super::Primitive`] as in the BVH walk of
+//! Every cast is the same closed-form cast of [`super::geometry::Primitive`] as in the BVH walk of
 //! [`SceneGeometry`], so the first hit is the BVH's (up to exact ties between primitives, and rays
 //! grazing an edge, which the BVH's own box test may drop). The projected rectangles and the bounds
 //! carry margins far above the rounding of their computation; a primitive whose box reaches the
@@ -287,7 +287,7 @@ impl CameraBins {
 
     /// First hit with `0 < t < max_t` of the camera ray through continuous image point `(u, v)`
     /// from the camera centre along world `dir`, whose camera-frame z is 1 (so `t` is the depth,
-    /// as [`super::CameraRays::dir`] builds it): [`SceneGeometry::cast`] of that ray.
+    /// as [`super::camera::CameraRays::dir`] builds it): [`SceneGeometry::cast`] of that ray.
     pub(super) fn cast(
         &self,
         geometry: &SceneGeometry,
@@ -475,7 +475,8 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-    use crate::render::{CameraRays, MAX_DEPTH_M, SHADOW_BIAS};
+    use crate::render::camera::{CameraRays, MAX_DEPTH_M};
+    use crate::render::shading::SHADOW_BIAS;
     use crate::sample::{SceneConfig, sample_scene};
     use crate::scene::{ObjectClass, Scene};
 
