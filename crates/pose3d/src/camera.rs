@@ -2,7 +2,7 @@
 //! the two maps stage 2 needs, pixel -> viewing ray and (pixel, depth) -> 3-D point.
 //!
 //! Frames and units: the OpenCV camera frame (x right, y down, z forward), millimetres for points built
-//! from depth. Pixel convention, the generator's (crates/synth render.rs): OpenCV pixel coordinates,
+//! from depth. Pixel convention, the generator's (crates/synth render/mod.rs): OpenCV pixel coordinates,
 //! pixel `(i, j)` (column, row) centred on `(u, v) = (i, j)`, a camera-frame point `(X, Y, Z)` projecting
 //! to `u = fx X / Z + cx`, `v = fy Y / Z + cy`. COCO boxes count whole pixels (`[x, y, w, h]` spans
 //! columns `x..x+w-1`, so `u` from `x - 0.5` to `x + w - 0.5`): [`box_centre_px`] converts.
