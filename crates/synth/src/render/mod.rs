@@ -1,14 +1,14 @@
 //! Ray-cast renderer (parry3d): RGB with shading and shadows, depth and instance ids from the same rays.
 //!
 //! The scene's parts (object parts from [`crate::shapes::parts`], the bin's cuboids and a table
-//! under the bin) go into one parry [`Bvh`], which [`SceneGeometry::cast`] and
-//! [`SceneGeometry::occluded`] walk best-first. [`render`] takes exact 2-D bins instead (module
-//! `bins`): its camera rays look up the primitives of their screen tile, nearest first, and its
-//! shadow rays those of their cell in a light buffer per light; the hits are the BVH's (up to
-//! exact ties). Parts are intersected in closed form where the part is a cuboid, cylinder, cone,
-//! ball or convex polyhedron (the bottle shoulder), which is several times faster than parry's
-//! generic GJK ray cast for support-map shapes; any other shape falls back to parry's own
-//! `RayCast`.
+//! under the bin) go into one parry [`Bvh`](parry3d::partitioning::Bvh), which
+//! [`SceneGeometry::cast`] and [`SceneGeometry::occluded`] walk best-first. [`render`] takes exact
+//! 2-D bins instead (module `bins`): its camera rays look up the primitives of their screen tile,
+//! nearest first, and its shadow rays those of their cell in a light buffer per light; the hits are
+//! the BVH's (up to exact ties). Parts are intersected in closed form where the part is a cuboid,
+//! cylinder, cone, ball or convex polyhedron (the bottle shoulder), which is several times faster
+//! than parry's generic GJK ray cast for support-map shapes; any other shape falls back to parry's
+//! own `RayCast`.
 //!
 //! Per pixel the ray through the pixel centre gives the instance id and the depth; the colour is
 //! ambient + for each light (hard shadow by a shadow ray) Lambert diffuse + Blinn-Phong specular,
