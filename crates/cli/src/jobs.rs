@@ -1,6 +1,7 @@
 //! Long library jobs run with a progress bar on stderr, shared by the commands that start them.
 
 use anyhow::Context;
+use detr_pose_synth::error::SynthError;
 use detr_pose_synth::generate::{GenerateConfig, GenerateReport, generate};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -10,7 +11,7 @@ pub fn generate_with_progress(
     out: &std::path::Path,
     threads: Option<usize>,
 ) -> anyhow::Result<GenerateReport> {
-    config.validate()?;
+    config.validate().map_err(flag_advice)?;
     let mut pool = rayon::ThreadPoolBuilder::new();
     if let Some(t) = threads {
         pool = pool.num_threads(t);
@@ -26,6 +27,23 @@ pub fn generate_with_progress(
     let report = pool.install(|| generate(config, out, |done, _| bar.set_position(done)));
     bar.finish_and_clear();
     Ok(report?)
+}
+
+/// Names the flag behind a setting the generator refused (its errors name settings, not flags).
+fn flag_advice(error: SynthError) -> anyhow::Error {
+    let SynthError::InvalidConfig { what, problem } = &error else {
+        return error.into();
+    };
+    let flag = match *what {
+        "image width" => "--width",
+        "image height" => "--height",
+        "classes" => "--classes",
+        "object counts" => "--objects",
+        "image count" => "--images",
+        "start index" => "--start-index",
+        _ => return error.into(),
+    };
+    anyhow::anyhow!("invalid {flag}: {problem}")
 }
 
 /// A progress bar over `total` items with `label` in front.

@@ -10,7 +10,7 @@ pub enum SynthError {
     /// A configuration value is out of range (`--objects 0`, width 0, an unknown class, ...).
     #[error("invalid {what}: {problem}")]
     InvalidConfig {
-        /// The flag or setting, as the user wrote it (`--objects`).
+        /// The setting (`object counts`); the command line maps it to its flag.
         what: &'static str,
         /// What is wrong with it.
         problem: String,

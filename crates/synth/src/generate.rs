@@ -84,7 +84,7 @@ impl GenerateConfig {
         self.scene.validate()?;
         if self.images == 0 {
             return Err(SynthError::InvalidConfig {
-                what: "--images",
+                what: "image count",
                 problem: "0 images; expected at least 1".into(),
             });
         }
@@ -94,7 +94,7 @@ impl GenerateConfig {
             .is_none_or(|end| end > 1_000_000_000)
         {
             return Err(SynthError::InvalidConfig {
-                what: "--start-index",
+                what: "start index",
                 problem: format!(
                     "{} + {} images is past the last index 999999999",
                     self.start_index, self.images

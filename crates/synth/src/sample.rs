@@ -65,16 +65,16 @@ impl SceneConfig {
     pub fn validate(&self) -> Result<(), SynthError> {
         let invalid =
             |what: &'static str, problem: String| Err(SynthError::InvalidConfig { what, problem });
-        for (what, size) in [("--width", self.width), ("--height", self.height)] {
+        for (what, size) in [("image width", self.width), ("image height", self.height)] {
             if size == 0 || size > 16384 {
                 return invalid(what, format!("{size} pixels; expected 1 to 16384"));
             }
         }
         if self.classes.is_empty() {
-            return invalid("--classes", "no class given".into());
+            return invalid("classes", "no class given".into());
         }
         if self.object_counts.is_empty() {
-            return invalid("--objects", "no object count given".into());
+            return invalid("object counts", "no object count given".into());
         }
         if let Some(&bad) = self
             .object_counts
@@ -82,7 +82,7 @@ impl SceneConfig {
             .find(|&&n| n == 0 || n > MAX_OBJECTS)
         {
             return invalid(
-                "--objects",
+                "object counts",
                 format!("{bad} objects; each count must be 1 to {MAX_OBJECTS}"),
             );
         }
@@ -452,7 +452,7 @@ mod tests {
     }
 
     #[test]
-    fn validate_rejects_bad_configs_naming_the_flag() {
+    fn validate_rejects_bad_configs_naming_the_setting() {
         assert!(SceneConfig::default().validate().is_ok());
         let cases: Vec<(SceneConfig, &str)> = vec![
             (
@@ -460,42 +460,42 @@ mod tests {
                     width: 0,
                     ..Default::default()
                 },
-                "--width",
+                "image width",
             ),
             (
                 SceneConfig {
                     height: 0,
                     ..Default::default()
                 },
-                "--height",
+                "image height",
             ),
             (
                 SceneConfig {
                     classes: vec![],
                     ..Default::default()
                 },
-                "--classes",
+                "classes",
             ),
             (
                 SceneConfig {
                     object_counts: vec![],
                     ..Default::default()
                 },
-                "--objects",
+                "object counts",
             ),
             (
                 SceneConfig {
                     object_counts: vec![5, 0],
                     ..Default::default()
                 },
-                "--objects",
+                "object counts",
             ),
             (
                 SceneConfig {
                     object_counts: vec![201],
                     ..Default::default()
                 },
-                "--objects",
+                "object counts",
             ),
         ];
         for (config, flag) in cases {

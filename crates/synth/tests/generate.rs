@@ -242,7 +242,8 @@ fn bad_settings_write_nothing() {
     let mut config = small_config(1, 0, 2);
     config.scene.object_counts = vec![0];
     let err = generate(&config, &out, |_, _| {}).expect_err("--objects 0");
-    assert!(err.to_string().contains("--objects"), "{err}");
+    // The library names the setting; the binary names the flag (crates/cli/tests/generate.rs).
+    assert!(err.to_string().contains("invalid object counts"), "{err}");
     config = small_config(1, 0, 0);
     assert!(generate(&config, &out, |_, _| {}).is_err());
     config = small_config(1, 0, 2);
