@@ -100,6 +100,14 @@ impl From<TtaArg> for TestTimeAugmentation {
     }
 }
 
+/// `invalid FLAG: problem` when `flags` (setting, flag) names the flag of the library's `setting`.
+pub fn with_flag(setting: &str, problem: &str, flags: &[(&str, &str)]) -> Option<anyhow::Error> {
+    flags
+        .iter()
+        .find(|(name, _)| *name == setting)
+        .map(|(_, flag)| anyhow::anyhow!("invalid {flag}: {problem}"))
+}
+
 /// `--duplicate-iou` as [`PostProcessConfig::duplicate_iou`]: 1 (no IoU is above it) turns it off;
 /// outside (0, 1] it is an error.
 pub fn duplicate_iou(iou: f32) -> anyhow::Result<Option<f32>> {

@@ -5,6 +5,8 @@ use detr_pose_synth::error::SynthError;
 use detr_pose_synth::generate::{GenerateConfig, GenerateReport, generate};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::args::with_flag;
+
 /// Runs a generate job with a progress bar in a pool of `threads` (None = all cores).
 pub fn generate_with_progress(
     config: &GenerateConfig,
@@ -29,21 +31,24 @@ pub fn generate_with_progress(
     Ok(report?)
 }
 
-/// Names the flag behind a setting the generator refused (its errors name settings, not flags).
+/// The flag of each setting the generator may refuse (its errors name settings, not flags).
+const GENERATE_FLAGS: &[(&str, &str)] = &[
+    ("image width", "--width"),
+    ("image height", "--height"),
+    ("classes", "--classes"),
+    ("object counts", "--objects"),
+    ("image count", "--images"),
+    ("start index", "--start-index"),
+];
+
+/// A refused setting as `invalid FLAG: problem`; other errors as they are.
 fn flag_advice(error: SynthError) -> anyhow::Error {
-    let SynthError::InvalidConfig { what, problem } = &error else {
-        return error.into();
-    };
-    let flag = match *what {
-        "image width" => "--width",
-        "image height" => "--height",
-        "classes" => "--classes",
-        "object counts" => "--objects",
-        "image count" => "--images",
-        "start index" => "--start-index",
-        _ => return error.into(),
-    };
-    anyhow::anyhow!("invalid {flag}: {problem}")
+    match &error {
+        SynthError::InvalidConfig { what, problem } => {
+            with_flag(what, problem, GENERATE_FLAGS).unwrap_or_else(|| error.into())
+        }
+        _ => error.into(),
+    }
 }
 
 /// A progress bar over `total` items with `label` in front.

@@ -605,8 +605,10 @@ pub struct StepGradients {
 }
 
 /// Forward and backward of one batch on `replicas` threads (see the module doc) on the autodiff
-/// `device`; `seed` is the step's dropout seed: with one replica the device generator is reseeded
-/// with it, with more each replica's own generator is seeded from it and the replica's index.
+/// `device`; `seed` is the step's dropout seed: each replica's mask generator is seeded from it and
+/// the replica's index (one replica included: its masks come from ChaCha8 in bulk rather than from
+/// the device generator element by element, which took 13 % of a `lite` step), and the device
+/// generator is reseeded with it for anything else that draws.
 pub fn forward_backward(
     model: &DetrPose,
     criterion: &Criterion,
@@ -617,14 +619,16 @@ pub fn forward_backward(
 ) -> Result<StepGradients, CriterionError> {
     if replicas <= 1 {
         device.seed(seed);
-        return replica_step(
-            model,
-            criterion,
-            &batch.images,
-            &batch.targets,
-            None,
-            device,
-        );
+        return with_mask_seed(step_seed(seed, 0), || {
+            replica_step(
+                model,
+                criterion,
+                &batch.images,
+                &batch.targets,
+                None,
+                device,
+            )
+        });
     }
     let whole: Vec<usize> = batch.targets.iter().map(ImageTargets::len).collect();
     let parts = consecutive_parts(batch.targets.len(), replicas);

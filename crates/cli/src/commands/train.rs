@@ -18,7 +18,7 @@ use detr_pose_train::optim::OptimizerSettings;
 use detr_pose_train::trainer::{RunPaths, Start, TrainConfig, TrainEvent, files, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::args::{DeviceArg, PrecisionArg};
+use crate::args::{DeviceArg, PrecisionArg, with_flag};
 
 /// Model presets of `--model`.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -211,24 +211,27 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     })
 }
 
-/// Names the flag behind a setting the library refused (its errors name settings, not flags).
+/// The flag of each setting the trainer may refuse (its errors name settings, not flags).
+const TRAIN_FLAGS: &[(&str, &str)] = &[
+    ("epochs", "--epochs"),
+    ("batch size", "--batch-size"),
+    ("replicas", "--replicas"),
+    ("learning rate", "--lr"),
+    ("backbone learning rate", "--lr-backbone"),
+    ("learning-rate drop epoch", "--lr-drop"),
+    ("training set", "--train"),
+    ("backbone weights", "--backbone-weights"),
+    ("run folder", "--out (--resume resumes it)"),
+];
+
+/// A refused setting as `invalid FLAG: problem`; other errors as they are.
 fn flag_advice(error: TrainError) -> anyhow::Error {
-    let TrainError::InvalidConfig { what, problem } = &error else {
-        return error.into();
-    };
-    let flag = match *what {
-        "epochs" => "--epochs",
-        "batch size" => "--batch-size",
-        "replicas" => "--replicas",
-        "learning rate" => "--lr",
-        "backbone learning rate" => "--lr-backbone",
-        "learning-rate drop epoch" => "--lr-drop",
-        "training set" => "--train",
-        "backbone weights" => "--backbone-weights",
-        "run folder" => return anyhow::anyhow!("invalid --out: {problem} (--resume resumes it)"),
-        _ => return error.into(),
-    };
-    anyhow::anyhow!("invalid {flag}: {problem}")
+    match &error {
+        TrainError::InvalidConfig { what, problem } => {
+            with_flag(what, problem, TRAIN_FLAGS).unwrap_or_else(|| error.into())
+        }
+        _ => error.into(),
+    }
 }
 
 /// Runs `detr-pose train`.

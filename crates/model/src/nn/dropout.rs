@@ -47,19 +47,29 @@ pub fn dropout<const D: usize>(layer: &Dropout, input: Tensor<D>) -> Tensor<D> {
     let Some(mask) = MASKS.with(|m| {
         m.borrow_mut()
             .as_mut()
-            .map(|rng| bernoulli(rng, shape.num_elements(), keep))
+            .map(|rng| scaled_bernoulli(rng, shape.num_elements(), keep))
     }) else {
         return layer.forward(input);
     };
+    // One multiplication by `mask / (1 - p)`: the same values, bit for bit, as `input * mask` then
+    // `* (1 / (1 - p))` (x * 1 = x), with one autodiff node fewer.
     let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &input.device());
-    input * mask * (1.0 / keep)
+    input * mask
 }
 
-/// `count` draws of Bernoulli(`keep`) as 0.0 / 1.0, from 32-bit uniforms (`u < keep * 2^32`).
-fn bernoulli(rng: &mut ChaCha8Rng, count: usize, keep: f64) -> Vec<f32> {
+/// `count` draws of Bernoulli(`keep`) from 32-bit uniforms (`u < keep * 2^32`), as 0 for a dropped
+/// element and `1 / keep` for a kept one (the inverted-dropout scale).
+fn scaled_bernoulli(rng: &mut ChaCha8Rng, count: usize, keep: f64) -> Vec<f32> {
     let threshold = (keep * 4_294_967_296.0).min(u32::MAX as f64) as u32;
+    let scale = (1.0 / keep) as f32;
     (0..count)
-        .map(|_| f32::from(u8::from(rng.next_u32() < threshold)))
+        .map(|_| {
+            if rng.next_u32() < threshold {
+                scale
+            } else {
+                0.0
+            }
+        })
         .collect()
 }
 
