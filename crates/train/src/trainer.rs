@@ -775,7 +775,7 @@ fn resume(
         return Err(TrainError::RunFile {
             path: run.join(files::CONFIG),
             problem: format!(
-                "the run was started with --seed {} --batch-size {} --replicas {}; resume with the same settings",
+                "the run was started with seed {}, batch size {} and replicas {}; resume with the same settings",
                 saved.seed, saved.batch_size, saved.replicas
             ),
         });

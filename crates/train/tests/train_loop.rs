@@ -315,7 +315,8 @@ fn two_replica_runs_are_deterministic_and_resume_exactly() {
     other.replicas = 1;
     let err = train(&other, &resumed, Start::Resume, &device, &never, |_| {})
         .expect_err("another replica count");
-    assert!(err.to_string().contains("--replicas 2"), "{err}");
+    // The library names the settings; their flags are the cli's (--seed, --batch-size, --replicas).
+    assert!(err.to_string().contains("replicas 2"), "{err}");
     train(&config(2), &resumed, Start::Resume, &device, &never, |_| {}).expect("resumes");
     assert!(
         same_weights(
