@@ -23,7 +23,7 @@ use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::device::DeviceChoice;
 use detr_pose_model::infer::flip_tta::{TestTimeAugmentation, forward_image};
 use detr_pose_model::infer::postprocess::{
-    PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess,
+    PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess, widen,
 };
 use detr_pose_model::io::import::LoadReport;
 use detr_pose_model::nn::detr::DetrPose;
@@ -258,8 +258,8 @@ impl Predictor {
             width,
             height,
             model: self.config.weights.display_name(),
-            score_threshold: f64::from(post.score_threshold),
-            duplicate_iou: post.duplicate_iou.map(f64::from),
+            score_threshold: widen(post.score_threshold),
+            duplicate_iou: post.duplicate_iou.map(widen),
             tta: self.config.tta.name().to_string(),
             detections: detections
                 .iter()

@@ -13,6 +13,7 @@
 use std::path::Path;
 
 use detr_pose_dataset::Detection;
+use detr_pose_model::infer::postprocess::widen;
 use detr_pose_pose3d::{Camera, ObjectPose};
 use serde::{Deserialize, Serialize};
 
@@ -57,7 +58,8 @@ impl PickEntry {
             category_id: detection.category_id,
             score: detection.score,
             bbox_xywh_px: detection.bbox,
-            bbox_xyxy_px: detection.bbox_xyxy(),
+            // x + w in f64 carries the sum's rounding noise; the corners are f32 values at heart.
+            bbox_xyxy_px: detection.bbox_xyxy().map(|v| widen(v as f32)),
             rotation: detection.rotation,
             angle_deg: detection.angle_deg(),
             visibility: detection.visibility,

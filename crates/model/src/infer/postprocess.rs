@@ -129,6 +129,19 @@ fn softmax(row: &[f32]) -> Vec<f32> {
     exps.iter().map(|e| e / total).collect()
 }
 
+/// `value` as the f64 nearest the shortest decimal that reads back as the same f32: a pick list
+/// then shows `0.97312` rather than `0.9731200337409973`, the f32's other digits being noise. The
+/// difference from `f64::from(value)` is below half an f32 ulp.
+pub fn widen(value: f32) -> f64 {
+    if !value.is_finite() {
+        return f64::from(value);
+    }
+    value
+        .to_string()
+        .parse()
+        .unwrap_or_else(|_| f64::from(value))
+}
+
 /// `v / max(|v|, eps)`, as PyTorch's `F.normalize`.
 pub fn normalize_vector(v: [f32; 2]) -> [f32; 2] {
     let norm = (v[0] * v[0] + v[1] * v[1]).sqrt().max(NORMALIZE_EPS);
@@ -175,10 +188,10 @@ pub fn postprocess(
         detections.push(Detection {
             image_id: 0,
             category_id: category_id as u64,
-            score: f64::from(score),
-            bbox: [x0, y0, x1 - x0, y1 - y0].map(f64::from),
-            rotation: rotation.map(|v| v.map(f64::from)),
-            visibility: raw.visibility.as_ref().map(|v| f64::from(v[query])),
+            score: widen(score),
+            bbox: [x0, y0, x1 - x0, y1 - y0].map(widen),
+            rotation: rotation.map(|v| v.map(widen)),
+            visibility: raw.visibility.as_ref().map(|v| widen(v[query])),
             probs: None,
             query: Some(query),
         });
@@ -285,7 +298,7 @@ mod tests {
         assert_eq!(bottle.category_id, 1);
         let expected = 5f32.exp() / (5f32.exp() + 4.0);
         assert!((bottle.score - f64::from(expected)).abs() < 1e-6);
-        assert_eq!(bottle.rotation, Some([0.6f32, 0.8].map(f64::from)));
+        assert_eq!(bottle.rotation, Some([0.6, 0.8]));
         let angle = bottle.angle_deg().unwrap();
         assert!((angle - 53.130_104).abs() < 1e-3, "{angle}");
         let can = detections.iter().find(|d| d.query == Some(2)).unwrap();
@@ -362,6 +375,20 @@ mod tests {
         assert_eq!(threshold(0.93), vec![0]);
         assert_eq!(threshold(0.99), Vec::<usize>::new());
         assert_eq!(threshold(0.0), vec![1, 2, 0]);
+    }
+
+    #[test]
+    fn widened_values_keep_their_f32_and_read_short() {
+        for v in [0.7f32, 0.973_12, 386.741, 1e-7, -2.5, 0.0] {
+            let wide = widen(v);
+            assert_eq!(wide as f32, v, "{v}");
+            assert!(
+                (wide - f64::from(v)).abs() <= f64::from(v.abs()) * 6e-8,
+                "{v}"
+            );
+        }
+        assert_eq!(widen(0.7).to_string(), "0.7");
+        assert!(widen(f32::NAN).is_nan());
     }
 
     #[test]
