@@ -121,7 +121,7 @@ impl Predictor {
     pub fn new(config: PredictorConfig) -> Result<Self, AppError> {
         config.validate()?;
         let (device, device_choice) = open_device(&config.device, config.precision)?;
-        Self::on_device(config, device, device_choice)
+        Self::load(config, device, device_choice)
     }
 
     /// [`Predictor::new`] on a device already opened (and checked) by [`open_device`].
@@ -131,6 +131,15 @@ impl Predictor {
         device_choice: DeviceChoice,
     ) -> Result<Self, AppError> {
         config.validate()?;
+        Self::load(config, device, device_choice)
+    }
+
+    /// Loads the weights of a checked `config` onto an opened device.
+    fn load(
+        config: PredictorConfig,
+        device: Device,
+        device_choice: DeviceChoice,
+    ) -> Result<Self, AppError> {
         let (model, model_config, load_report) = config.weights.load_for_inference(&device)?;
         // The model's own class table when its checkpoint records one, else the generator's.
         let categories = if model_config.categories.is_empty() {

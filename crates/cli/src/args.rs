@@ -5,7 +5,8 @@
 use anyhow::{Context, bail};
 use burn::prelude::Device;
 use detr_pose_app::device::{device_name, open_device};
-use detr_pose_app::{Precision, PredictorConfig, Weights};
+use detr_pose_app::weights::describe_load;
+use detr_pose_app::{Precision, Predictor, PredictorConfig, Weights};
 use detr_pose_model::device::{DEVICE_ENV, DeviceChoice};
 use detr_pose_model::infer::flip_tta::TestTimeAugmentation;
 use detr_pose_model::infer::postprocess::{PICK_DUPLICATE_IOU, PostProcessConfig};
@@ -106,6 +107,16 @@ pub fn with_flag(setting: &str, problem: &str, flags: &[(&str, &str)]) -> Option
         .iter()
         .find(|(name, _)| *name == setting)
         .map(|(_, flag)| anyhow::anyhow!("invalid {flag}: {problem}"))
+}
+
+/// `predictor`, after printing what its load found to stderr (kind, tensors loaded, initialised,
+/// unused): every model-running command says which weights it runs.
+pub fn announced(predictor: Predictor) -> Predictor {
+    eprintln!(
+        "{}",
+        describe_load(&predictor.config().weights, predictor.load_report())
+    );
+    predictor
 }
 
 /// `--duplicate-iou` as [`PostProcessConfig::duplicate_iou`]: 1 (no IoU is above it) turns it off;

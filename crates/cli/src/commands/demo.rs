@@ -15,7 +15,6 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use detr_pose_app::draw;
 use detr_pose_app::files::write_pick_list;
-use detr_pose_app::weights::describe_load;
 use detr_pose_app::{Detection, Predictor, PredictorConfig, Weights};
 use detr_pose_dataset::coco::{Dataset, load_dataset};
 use detr_pose_dataset::image::load_rgb;
@@ -30,7 +29,7 @@ use detr_pose_synth::rle;
 use detr_pose_synth::sample::SceneConfig;
 use image::RgbImage;
 
-use crate::args::TtaArg;
+use crate::args::{TtaArg, announced};
 use crate::jobs::generate_with_progress;
 
 /// Flags of `detr-pose demo`.
@@ -268,11 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             tta: args.tta.into(),
             ..PredictorConfig::default()
         };
-        let predictor = Predictor::new(config)?;
-        eprintln!(
-            "{}",
-            describe_load(&predictor.config().weights, predictor.load_report())
-        );
+        let predictor = announced(Predictor::new(config)?);
         // The pick lists and overlays, as `predict` writes them.
         let predict_dir = out.join("predict");
         std::fs::create_dir_all(&predict_dir)

@@ -6,7 +6,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use detr_pose_app::weights::describe_load;
 use detr_pose_app::{Detection, Predictor, Weights};
 use detr_pose_dataset::coco::{Dataset, load_dataset};
 use detr_pose_eval::{EvalSettings, Metrics, evaluate_to_report, read_predictions};
@@ -14,7 +13,7 @@ use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_model::loss::matcher::Preset;
 use detr_pose_pose3d::Pose3dConfig;
 
-use crate::args::{DeviceArg, TtaArg, predictor_config};
+use crate::args::{DeviceArg, TtaArg, announced, predictor_config};
 use crate::jobs;
 
 /// Arguments of `detr-pose eval`.
@@ -71,11 +70,7 @@ fn run_model(
         tta,
         Pose3dConfig::default(),
     );
-    let predictor = Predictor::on_device(config, opened, choice)?;
-    eprintln!(
-        "{}",
-        describe_load(&predictor.config().weights, predictor.load_report())
-    );
+    let predictor = announced(Predictor::on_device(config, opened, choice)?);
     let bar = jobs::bar("eval", dataset.images().len());
     let detections =
         predictor.every_query_of_dataset(dataset, |done, _| bar.set_position(done as u64))?;

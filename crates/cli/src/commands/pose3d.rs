@@ -7,14 +7,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use detr_pose_app::schema::{PoseList, detections_of_image, pick_list_detections, read_pick_list};
-use detr_pose_app::weights::describe_load;
 use detr_pose_app::{Detection, PosedDetection, Predictor, Weights, lift};
 use detr_pose_dataset::classes::{builtin_categories, class_name};
 use detr_pose_dataset::image::load_rgb;
 use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_pose3d::{Camera, DepthImage, PoseStatus};
 
-use crate::args::{DEFAULT_DUPLICATE_IOU, DeviceArg, FitArgs, TtaArg, pick_list, predictor_config};
+use crate::args::{
+    DEFAULT_DUPLICATE_IOU, DeviceArg, FitArgs, TtaArg, announced, pick_list, predictor_config,
+};
 
 /// Arguments of `detr-pose pose3d`.
 #[derive(clap::Args, Debug)]
@@ -109,11 +110,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.tta,
                 fit,
             );
-            let predictor = Predictor::on_device(config, device, choice)?;
-            eprintln!(
-                "{}",
-                describe_load(&predictor.config().weights, predictor.load_report())
-            );
+            let predictor = announced(Predictor::on_device(config, device, choice)?);
             predictor.require_rotation()?;
             let rgb = load_rgb(&args.image)?;
             let detections = predictor.detect(&rgb)?;

@@ -8,13 +8,14 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use detr_pose_app::files::write_pick_list;
-use detr_pose_app::weights::describe_load;
 use detr_pose_app::{Predictor, Weights};
 use detr_pose_dataset::image::load_rgb;
 use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_pose3d::Pose3dConfig;
 
-use crate::args::{DEFAULT_DUPLICATE_IOU, DeviceArg, TtaArg, pick_list, predictor_config};
+use crate::args::{
+    DEFAULT_DUPLICATE_IOU, DeviceArg, TtaArg, announced, pick_list, predictor_config,
+};
 
 /// Arguments of `detr-pose predict`.
 #[derive(clap::Args, Debug)]
@@ -89,11 +90,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.tta,
         Pose3dConfig::default(),
     );
-    let predictor = Predictor::on_device(config, device, choice)?;
-    eprintln!(
-        "{}",
-        describe_load(&predictor.config().weights, predictor.load_report())
-    );
+    let predictor = announced(Predictor::on_device(config, device, choice)?);
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     let mut all = Vec::new();
     for ((path, rgb), stem) in args.images.iter().zip(&images).zip(&stems) {
