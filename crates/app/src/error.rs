@@ -50,6 +50,19 @@ pub enum AppError {
         /// How the weights are named.
         weights: String,
     },
+    /// The image is too thin: at the network's size one side is below [`crate::predictor::MIN_NETWORK_SIDE`].
+    #[error(
+        "an image of {width}x{height} is {}x{} at the network's size: each side must be at least {} pixels",
+        network[1], network[0], crate::predictor::MIN_NETWORK_SIDE
+    )]
+    ImageShape {
+        /// Its width, pixels.
+        width: u32,
+        /// Its height, pixels.
+        height: u32,
+        /// `[height, width]` at the network's size.
+        network: [usize; 2],
+    },
     /// An output file could not be written.
     #[error("{}: {reason}", path.display())]
     Write {

@@ -17,13 +17,13 @@ use detr_pose_dataset::Detection;
 use detr_pose_dataset::classes::{builtin_categories, class_name, is_flip_symmetric};
 use detr_pose_dataset::coco::Category;
 use detr_pose_dataset::coco::Dataset;
-use detr_pose_dataset::image::{ResizeConfig, RgbImage, load_rgb, prepare_rgb};
+use detr_pose_dataset::image::{ResizeConfig, RgbImage, load_rgb, prepare_rgb, resized_size};
 use detr_pose_eval::{RawOutputs, detections_from_raw};
 use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::device::DeviceChoice;
-use detr_pose_model::infer::flip_tta::{TestTimeAugmentation, forward_image};
+use detr_pose_model::infer::flip_tta::{TestTimeAugmentation, forward_images};
 use detr_pose_model::infer::postprocess::{
-    PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess, widen,
+    PICK_DUPLICATE_IOU, PostProcessConfig, RawPredictions, postprocess,
 };
 use detr_pose_model::io::import::LoadReport;
 use detr_pose_model::nn::detr::DetrPose;
@@ -31,8 +31,30 @@ use detr_pose_pose3d::{Camera, DepthImage, ObjectPose, Pose3dConfig, estimate_po
 
 use crate::device::{Precision, open_device};
 use crate::error::AppError;
-use crate::schema::{PICK_LIST_SCHEMA, PickEntry, PickList};
+use crate::schema::PickList;
 use crate::weights::Weights;
+
+/// Smallest side, pixels at the network's size, of an image a model takes: one token of the
+/// backbone's stride-32 map.
+pub const MIN_NETWORK_SIDE: usize = 32;
+
+/// The size `[height, width]` an image of `width` x `height` has at the network's size under
+/// `resize`; an error when a side falls below [`MIN_NETWORK_SIDE`] (a 65535 x 1 strip).
+pub fn network_size(
+    width: u32,
+    height: u32,
+    resize: &ResizeConfig,
+) -> Result<[usize; 2], AppError> {
+    let network = resized_size(width as usize, height as usize, resize);
+    if network.iter().any(|&side| side < MIN_NETWORK_SIDE) {
+        return Err(AppError::ImageShape {
+            width,
+            height,
+            network,
+        });
+    }
+    Ok(network)
+}
 
 /// Everything a [`Predictor`] is built from.
 #[derive(Clone, Debug, PartialEq)]
@@ -193,15 +215,41 @@ impl Predictor {
         self.model_config.resize()
     }
 
+    /// The size `[height, width]` the network sees an image of `width` x `height` at (the model's
+    /// resize rule), or why it cannot take it. Images of one network size batch without padding.
+    pub fn network_size(&self, width: u32, height: u32) -> Result<[usize; 2], AppError> {
+        network_size(width, height, &self.resize())
+    }
+
     /// The network's raw predictions for every query of `image` (boxes normalised by the unpadded
     /// input), after the test-time mirrors are merged.
     pub fn raw(&self, image: &RgbImage) -> Result<RawPredictions, AppError> {
-        let input = prepare_rgb(image, Some(&self.resize()))?;
+        let mut raws = self.raw_batch(&[image], self.config.tta)?;
+        Ok(raws.pop().expect("one image in, one prediction out"))
+    }
+
+    /// [`Predictor::raw`] for several images in one network batch, under `tta` (which may differ
+    /// from the configured one). Images of one [`Predictor::network_size`] get what each gets
+    /// alone, up to the float rounding of a larger batch; images of different sizes are padded, which
+    /// changes the features near their bottom and right edges.
+    pub fn raw_batch(
+        &self,
+        images: &[&RgbImage],
+        tta: TestTimeAugmentation,
+    ) -> Result<Vec<RawPredictions>, AppError> {
+        let resize = self.resize();
+        let inputs = images
+            .iter()
+            .map(|image| {
+                network_size(image.width(), image.height(), &resize)?;
+                Ok(prepare_rgb(image, Some(&resize))?)
+            })
+            .collect::<Result<Vec<_>, AppError>>()?;
         let flip_symmetric = |class: usize| is_flip_symmetric(&self.categories, class as u64);
-        Ok(forward_image(
+        Ok(forward_images(
             &self.model,
-            &input,
-            self.config.tta,
+            &inputs,
+            tta,
             &flip_symmetric,
             &self.device,
         )?)
@@ -260,21 +308,15 @@ impl Predictor {
         [width, height]: [usize; 2],
         detections: &[Detection],
     ) -> PickList {
-        let post = &self.config.postprocess;
-        PickList {
-            schema: PICK_LIST_SCHEMA.to_string(),
+        PickList::new(
             image,
-            width,
-            height,
-            model: self.config.weights.display_name(),
-            score_threshold: widen(post.score_threshold),
-            duplicate_iou: post.duplicate_iou.map(widen),
-            tta: self.config.tta.name().to_string(),
-            detections: detections
-                .iter()
-                .map(|d| PickEntry::new(d, self.class_name(d.category_id)))
-                .collect(),
-        }
+            [width, height],
+            self.config.weights.display_name(),
+            &self.config.postprocess,
+            self.config.tta,
+            detections,
+            |id| self.class_name(id),
+        )
     }
 
     /// Every query of every image of `dataset` ([`Predictor::every_query`]), images in file order;

@@ -13,7 +13,8 @@
 use std::path::Path;
 
 use detr_pose_dataset::Detection;
-use detr_pose_model::infer::postprocess::widen;
+use detr_pose_model::infer::flip_tta::TestTimeAugmentation;
+use detr_pose_model::infer::postprocess::{PostProcessConfig, widen};
 use detr_pose_pose3d::{Camera, ObjectPose};
 use serde::{Deserialize, Serialize};
 
@@ -106,6 +107,35 @@ pub struct PickList {
     pub tta: String,
     /// In pick order: predicted visibility, highest first.
     pub detections: Vec<PickEntry>,
+}
+
+impl PickList {
+    /// The pick list of `detections` (in pick order) found in an image `width` x `height` named
+    /// `image` by the weights named `model` under `postprocess` and `tta`; `name` names each class.
+    pub fn new(
+        image: String,
+        [width, height]: [usize; 2],
+        model: String,
+        postprocess: &PostProcessConfig,
+        tta: TestTimeAugmentation,
+        detections: &[Detection],
+        name: impl Fn(u64) -> String,
+    ) -> Self {
+        Self {
+            schema: PICK_LIST_SCHEMA.to_string(),
+            image,
+            width,
+            height,
+            model,
+            score_threshold: widen(postprocess.score_threshold),
+            duplicate_iou: postprocess.duplicate_iou.map(widen),
+            tta: tta.name().to_string(),
+            detections: detections
+                .iter()
+                .map(|d| PickEntry::new(d, name(d.category_id)))
+                .collect(),
+        }
+    }
 }
 
 /// One detection and its 6DoF pose, as a pose list holds it.

@@ -11,6 +11,7 @@ use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::error::ModelError;
 use detr_pose_model::io::import::{LoadReport, LoadRequest, load_model, load_own_bytes};
 use detr_pose_model::nn::detr::DetrPose;
+use sha2::{Digest, Sha256};
 
 /// Where the embedded model lives in the repository (and how errors and reports name it).
 pub const SHIPPED_PATH: &str = "models/lite/detr-pose-lite.safetensors";
@@ -50,6 +51,27 @@ impl Weights {
             Self::File(path) => path.clone(),
             Self::Shipped => PathBuf::from(SHIPPED_PATH),
         }
+    }
+
+    /// The SHA-256 of the checkpoint's bytes, lower-case hex: the file, a folder's
+    /// `model.safetensors`, or the embedded model. What a service reports as its model id.
+    pub fn sha256(&self) -> Result<String, ModelError> {
+        let digest = match self {
+            Self::Shipped => Sha256::digest(SHIPPED),
+            Self::File(path) => {
+                let file = if path.is_dir() {
+                    path.join("model.safetensors")
+                } else {
+                    path.clone()
+                };
+                let bytes = std::fs::read(&file).map_err(|error| ModelError::Io {
+                    path: file.clone(),
+                    error,
+                })?;
+                Sha256::digest(&bytes)
+            }
+        };
+        Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
     }
 
     /// Loads the weights onto `device` as they are (batch norms unfolded, f32): for training and

@@ -93,19 +93,7 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage, DatasetError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let decoded = ::image::load_from_memory(&bytes).map_err(|err| DatasetError::Decode {
-        path: path.to_path_buf(),
-        problem: err.to_string(),
-    })?;
-    let rgb = decoded.to_rgb8();
-    if rgb.width() == 0 || rgb.height() == 0 {
-        return Err(DatasetError::EmptyImage {
-            path: path.to_path_buf(),
-            width: rgb.width() as usize,
-            height: rgb.height() as usize,
-        });
-    }
-    Ok(rgb)
+    decode_rgb(&bytes, path)
 }
 
 /// The `(height, width)` DETR resizes a `width` x `height` image to: short side `short_side`, unless the
@@ -275,10 +263,54 @@ pub fn prepare_rgb(
     Ok(match resize {
         Some(config) => {
             config.validate()?;
-            normalize_imagenet(&resize_keep_aspect(rgb, config))
+            let (width, height) = (rgb.width() as usize, rgb.height() as usize);
+            let [to_height, to_width] = resized_size(width, height, config);
+            if to_height == 0 || to_width == 0 {
+                return Err(DatasetError::InvalidConfig {
+                    what: "image size",
+                    problem: format!(
+                        "{width}x{height} resizes to {to_width}x{to_height}: too thin for the network"
+                    ),
+                });
+            }
+            normalize_imagenet(&resize_bilinear(rgb, to_width, to_height))
         }
         None => normalize_imagenet(rgb),
     })
+}
+
+/// Whether JPEG `bytes` close their last scan with an end-of-image marker (`FF D9` after the last
+/// start-of-scan `FF DA`; neither pair occurs inside entropy-coded data, where `FF` is stuffed). A
+/// JPEG cut short decodes without an error, its missing rows grey: this tells the two apart.
+pub fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let last = |marker: u8| bytes.windows(2).rposition(|w| w == [0xFF, marker]);
+    matches!((last(0xDA), last(0xD9)), (Some(scan), Some(end)) if end > scan)
+}
+
+/// Decodes PNG or JPEG `bytes` as [`load_rgb`] does; `path` only names them in errors. A JPEG
+/// without its end-of-image marker (cut short) is an error.
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage, DatasetError> {
+    let decode_error = |problem: String| DatasetError::Decode {
+        path: path.to_path_buf(),
+        problem,
+    };
+    if ::image::guess_format(bytes).ok() == Some(::image::ImageFormat::Jpeg)
+        && !jpeg_is_complete(bytes)
+    {
+        return Err(decode_error(
+            "truncated JPEG: no end-of-image marker after the last scan".into(),
+        ));
+    }
+    let decoded = ::image::load_from_memory(bytes).map_err(|err| decode_error(err.to_string()))?;
+    let rgb = decoded.to_rgb8();
+    if rgb.width() == 0 || rgb.height() == 0 {
+        return Err(DatasetError::EmptyImage {
+            path: path.to_path_buf(),
+            width: rgb.width() as usize,
+            height: rgb.height() as usize,
+        });
+    }
+    Ok(rgb)
 }
 
 #[cfg(test)]
@@ -455,5 +487,39 @@ mod tests {
         assert_eq!(prepared.image.pixels.len(), 3 * 24 * 32);
         let unresized = prepare_image(&path, None).unwrap();
         assert_eq!((unresized.image.height, unresized.image.width), (48, 64));
+    }
+
+    #[test]
+    fn a_jpeg_cut_short_is_an_error_naming_the_file() {
+        let image = RgbImage::from_fn(40, 30, |x, y| ::image::Rgb([x as u8 * 6, y as u8 * 8, 90]));
+        let mut jpeg = Vec::new();
+        image
+            .write_to(
+                &mut std::io::Cursor::new(&mut jpeg),
+                ::image::ImageFormat::Jpeg,
+            )
+            .unwrap();
+        assert!(jpeg_is_complete(&jpeg));
+        let path = Path::new("cut.jpg");
+        assert!(decode_rgb(&jpeg, path).is_ok());
+        for cut in [jpeg.len() - 2, jpeg.len() / 2, 200] {
+            assert!(!jpeg_is_complete(&jpeg[..cut]), "cut at {cut}");
+            let error = decode_rgb(&jpeg[..cut], path).unwrap_err().to_string();
+            assert!(
+                error.contains("cut.jpg") && error.contains("truncated JPEG"),
+                "{error}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_image_too_thin_for_the_resize_is_an_error_not_a_panic() {
+        let strip = RgbImage::new(4000, 1);
+        let config = ResizeConfig {
+            short_side: 320,
+            max_long_side: Some(427),
+        };
+        let error = prepare_rgb(&strip, Some(&config)).unwrap_err().to_string();
+        assert!(error.contains("4000x1"), "{error}");
     }
 }

@@ -54,14 +54,24 @@ impl DepthImage {
             path: path.to_path_buf(),
             source,
         })?;
-        let decoded = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-            .map_err(|source| Pose3dError::DepthDecode {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        DepthImage::decode_png(&bytes, depth_scale, path)
+    }
+
+    /// [`DepthImage::load_png`] of a PNG already in memory; `source` only names it in errors.
+    pub fn decode_png(
+        bytes: &[u8],
+        depth_scale: f64,
+        source: &Path,
+    ) -> Result<DepthImage, Pose3dError> {
+        let decoded = image::load_from_memory_with_format(bytes, image::ImageFormat::Png).map_err(
+            |error| Pose3dError::DepthDecode {
+                path: source.to_path_buf(),
+                source: error,
+            },
+        )?;
         let image::DynamicImage::ImageLuma16(buffer) = decoded else {
             return Err(Pose3dError::DepthFormat {
-                path: path.to_path_buf(),
+                path: source.to_path_buf(),
                 found: format!("{:?}", decoded.color()),
             });
         };

@@ -317,9 +317,8 @@ fn copy_query(out: &mut RawPredictions, i: usize, from: &RawPredictions, j: usiz
     }
 }
 
-/// Runs `model` on one prepared image under `tta` and returns its raw predictions (for
-/// [`crate::infer::postprocess::postprocess`]); the views go through the network as one batch and are
-/// merged by [`merge_views`].
+/// The merged predictions of one image under `tta` (every view in one batch); see
+/// [`forward_images`].
 pub fn forward_image(
     model: &DetrPose,
     image: &NormalizedImage,
@@ -327,21 +326,50 @@ pub fn forward_image(
     flip_symmetric: &dyn Fn(usize) -> bool,
     device: &Device,
 ) -> Result<RawPredictions, DatasetError> {
+    let mut raws = forward_images(
+        model,
+        std::slice::from_ref(image),
+        tta,
+        flip_symmetric,
+        device,
+    )?;
+    Ok(raws.pop().expect("one image in, one prediction out"))
+}
+
+/// The merged predictions of each of `images` under `tta`: every view of every image goes through
+/// the network as one batch (image-major, the plain view first), then each image's views are mapped
+/// back and merged. Images of different sizes are padded to the largest (DETR's padded batch); the
+/// padding changes the backbone's features near an image's bottom and right edges, so a caller that
+/// needs each image's predictions exactly as alone batches images of one size.
+pub fn forward_images(
+    model: &DetrPose,
+    images: &[NormalizedImage],
+    tta: TestTimeAugmentation,
+    flip_symmetric: &dyn Fn(usize) -> bool,
+    device: &Device,
+) -> Result<Vec<RawPredictions>, DatasetError> {
     let mirrors = tta.views();
-    let views: Vec<NormalizedImage> = mirrors.iter().map(|&m| mirror_image(image, m)).collect();
-    // Every view has the image's size, so the batch holds no padding.
-    let batch = ImageBatch::from_images(&views)?;
-    let (images, mask) = batch_tensors(&batch, device);
-    let raws = RawPredictions::from_output(&model.forward(images, mask));
-    if raws.len() == 1 {
-        return Ok(raws.into_iter().next().expect("one view"));
-    }
-    let back: Vec<RawPredictions> = raws
+    let views: Vec<NormalizedImage> = images
         .iter()
-        .zip(&mirrors)
-        .map(|(r, &m)| mirror_back(r, m))
+        .flat_map(|image| mirrors.iter().map(move |&m| mirror_image(image, m)))
         .collect();
-    Ok(merge_views(&back, flip_symmetric))
+    let batch = ImageBatch::from_images(&views)?;
+    let (pixels, mask) = batch_tensors(&batch, device);
+    let raws = RawPredictions::from_output(&model.forward(pixels, mask));
+    if mirrors.len() == 1 {
+        return Ok(raws);
+    }
+    Ok(raws
+        .chunks_exact(mirrors.len())
+        .map(|image_views| {
+            let back: Vec<RawPredictions> = image_views
+                .iter()
+                .zip(&mirrors)
+                .map(|(r, &m)| mirror_back(r, m))
+                .collect();
+            merge_views(&back, flip_symmetric)
+        })
+        .collect())
 }
 
 #[cfg(test)]
