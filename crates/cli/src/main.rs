@@ -42,6 +42,8 @@ enum Command {
     /// Score stage 2 against ground-truth poses (ground-truth or predicted boxes and directions).
     #[command(name = "pose3d-eval")]
     Pose3dEval(commands::pose3d_eval::Args),
+    /// Serve pick lists and 6DoF poses over HTTP: batching, a bounded queue, metrics.
+    Serve(commands::serve::Args),
 }
 
 fn main() {
@@ -58,6 +60,7 @@ fn main() {
         Command::Predict(args) => commands::predict::run(args),
         Command::Pose3d(args) => commands::pose3d::run(args),
         Command::Pose3dEval(args) => commands::pose3d_eval::run(args),
+        Command::Serve(args) => commands::serve::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use std::process::Command;
 
 /// The subcommands, as typed (the baseline's method included).
-const COMMANDS: [&str; 11] = [
+const COMMANDS: [&str; 12] = [
     "generate",
     "merge",
     "demo",
@@ -18,6 +18,7 @@ const COMMANDS: [&str; 11] = [
     "predict",
     "pose3d",
     "pose3d-eval",
+    "serve",
 ];
 
 /// The `--long` flags a help text lists (`--help` and `--version` aside).

@@ -10,4 +10,5 @@ pub mod merge;
 pub mod pose3d;
 pub mod pose3d_eval;
 pub mod predict;
+pub mod serve;
 pub mod train;
