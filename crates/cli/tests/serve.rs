@@ -90,9 +90,17 @@ struct Server {
 
 impl Server {
     /// Starts `serve --bind 127.0.0.1:0 EXTRA...` and waits (at most 3 minutes) until it is ready.
+    /// Unless EXTRA sets one, the deadline is 10 minutes: the tests share two cores, and only the
+    /// deadline's own test is about time.
     fn start(extra: &[&str]) -> Server {
+        let deadline: &[&str] = if extra.contains(&"--timeout-ms") {
+            &[]
+        } else {
+            &["--timeout-ms", "600000"]
+        };
         let mut child = Command::new(BIN)
             .args(["serve", "--bind", "127.0.0.1:0"])
+            .args(deadline)
             .args(extra)
             .env_remove("DETR_POSE_DEVICE")
             .stdout(Stdio::null())
@@ -262,6 +270,7 @@ fn assert_close(a: &Value, b: &Value, tolerance: f64, skip: &[&str], at: &str) {
 
 /// The keys the service adds to a file's list, and the names that differ by how the image came.
 const SERVICE_ONLY: &[&str] = &[
+    "model_sha256",
     "timings_ms",
     "min_visibility",
     "max_detections",
@@ -393,6 +402,7 @@ fn detect_and_pose_answer_what_predict_and_pose3d_write() {
         model["sha256"].as_str().unwrap(),
         expected.split_whitespace().next().unwrap()
     );
+    assert_eq!(answer["model_sha256"], model["sha256"]);
     assert_eq!(model["classes"][0]["name"], "bottle");
     assert_eq!(model["rotation_head"], true);
     // The description of the routes lists every one the service has.
@@ -546,6 +556,50 @@ fn a_full_queue_answers_503_with_retry_after_and_the_service_goes_on() {
     }
     // Still serving.
     json(post_png(&client(), &server, "/v1/detect", image));
+}
+
+#[test]
+fn past_its_deadline_a_request_gets_504_and_its_job_is_not_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = generate(dir.path());
+    let image = std::fs::read(&files[0].0).unwrap();
+    // 100 ms: less than one image takes in the network on these cores, even alone.
+    let server = Arc::new(Server::start(&["--timeout-ms", "100", "--max-batch", "1"]));
+    let threads: Vec<_> = (0..4)
+        .map(|_| {
+            let (server, bytes) = (server.clone(), image.clone());
+            std::thread::spawn(move || {
+                let response = post_png(&client(), &server, "/v1/detect", bytes);
+                let status = response.status().as_u16();
+                let body: Value = serde_json::from_str(&response.text().unwrap()).unwrap();
+                (status, body)
+            })
+        })
+        .collect();
+    let outcomes: Vec<_> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+    for (status, body) in &outcomes {
+        assert_eq!(*status, 504, "{body}");
+        assert_eq!(body["error"], "timeout");
+    }
+    // The jobs whose deadline passed while they waited were dropped unrun: fewer batches than
+    // requests (at most the first, already in the network, ran).
+    std::thread::sleep(Duration::from_millis(500));
+    let metrics = client()
+        .get(server.url("/metrics"))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    let (batches, _) = batch_counts(&metrics);
+    // The warm-up is not a batch; each request that ran is one.
+    assert!(
+        batches < 4.0,
+        "{batches} batches ran for 4 expired requests: {metrics}"
+    );
+    assert!(
+        metrics.contains(r#"route="/v1/detect",status="504"} 4"#),
+        "{metrics}"
+    );
 }
 
 /// CRC-32 (PNG's, polynomial 0xEDB88320).

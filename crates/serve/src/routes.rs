@@ -198,6 +198,8 @@ pub struct Served<T> {
     /// At most this many detections were kept.
     #[serde(default)]
     pub max_detections: Option<usize>,
+    /// SHA-256 of the weights that made it (as `/v1/model` says).
+    pub model_sha256: String,
     /// Where the time went.
     pub timings_ms: Timings,
 }
@@ -449,6 +451,7 @@ async fn detect(
 
 fn served<T>(
     list: T,
+    model: &ModelInfo,
     settings: &Settings,
     inference: &Inference,
     decode: f64,
@@ -459,6 +462,7 @@ fn served<T>(
         list,
         min_visibility: settings.min_visibility.map(widen),
         max_detections: settings.max_detections,
+        model_sha256: model.sha256.clone(),
         timings_ms: Timings {
             decode,
             queue: inference.queue_seconds * 1000.0,
