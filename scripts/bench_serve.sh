@@ -52,23 +52,28 @@ def metric(text, name):
     m = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.M)
     return float(m.group(1)) if m else 0.0
 print(f"CPU: {cpu}; 2 threads; max batch {max_batch}; predict per image {predict_ms:.0f} ms (same run)")
-print("| concurrency | requests/s | p50 ms | p95 ms | p99 ms | errors | mean batch | p50 / predict |")
-print("|---|---|---|---|---|---|---|---|")
-previous = {"count": 0.0, "sum": 0.0}
+print("| concurrency | requests/s | p50 ms | p95 ms | p99 ms | non-200 | cut at the end | mean batch | service inference ms | p50 / predict |")
+print("|---|---|---|---|---|---|---|---|---|---|")
+previous = {"count": 0.0, "sum": 0.0, "seconds": 0.0}
 base = None
 for c in (1, 4, 16):
     o = json.load(open(f"{work}/oha-{c}.json"))
     summary, pct = o["summary"], o["latencyPercentiles"]
     codes = o.get("statusCodeDistribution", {})
-    errors = sum(v for k, v in codes.items() if k != "200") + sum(o.get("errorDistribution", {}).values())
+    non_200 = sum(v for k, v in codes.items() if k != "200")
+    # oha aborts the requests still in flight when the duration ends: not the service's errors.
+    cut = sum(o.get("errorDistribution", {}).values())
     text = open(f"{work}/metrics-{c}.txt").read()
     count, total = metric(text, "detr_pose_batch_size_count"), metric(text, "detr_pose_batch_size_sum")
-    batch = (total - previous["sum"]) / max(count - previous["count"], 1)
-    previous = {"count": count, "sum": total}
+    seconds = metric(text, "detr_pose_inference_seconds_sum")
+    batches = max(count - previous["count"], 1)
+    batch = (total - previous["sum"]) / batches
+    inference_ms = (seconds - previous["seconds"]) * 1000 / batches
+    previous = {"count": count, "sum": total, "seconds": seconds}
     rps = summary["requestsPerSec"]
     base = base or rps
     p50 = pct["p50"] * 1000
     print(f"| {c} | {rps:.2f} ({rps / base:.2f}x) | {p50:.0f} | {pct['p95'] * 1000:.0f} | {pct['p99'] * 1000:.0f} "
-          f"| {errors} | {batch:.2f} | {p50 / predict_ms:.3f} |")
+          f"| {non_200} | {cut} | {batch:.2f} | {inference_ms:.0f} | {p50 / predict_ms:.3f} |")
 print(f"peak resident memory of the service: {peak_kib / 1024:.0f} MiB")
 PY

@@ -445,7 +445,7 @@ async fn detect(
         |id| class_name(&model.classes, id),
     );
     Ok(Json(served(
-        list, &settings, &inference, decode, None, arrived,
+        list, model, &settings, &inference, decode, None, arrived,
     )))
 }
 
@@ -544,6 +544,7 @@ async fn pose(
     );
     Ok(Json(served(
         list,
+        model,
         &settings,
         &inference,
         decode,
