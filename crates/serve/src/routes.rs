@@ -416,17 +416,50 @@ async fn image_body(request: Request) -> Result<(Bytes, String), ApiError> {
     }
 }
 
+/// A `/v1/` request past the checks both routes make: its body read, its query parsed, the model
+/// ready.
+struct Accepted<'a> {
+    arrived: Instant,
+    deadline: Instant,
+    request: Request,
+    model: &'a ModelInfo,
+    settings: Settings,
+}
+
+/// The checks `/v1/detect` and `/v1/pose` share, in the order that lets every refusal reach the
+/// client: body first ([`buffered`]), then query, readiness and settings.
+async fn accept<'a>(
+    state: &'a AppState,
+    query: Result<Query<DetectQuery>, QueryRejection>,
+    request: Request,
+) -> Result<Accepted<'a>, ApiError> {
+    let arrived = Instant::now();
+    let deadline = arrived + state.config.timeout;
+    let request = buffered(request, state, deadline).await?;
+    let Query(query) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
+    let model = ready(state)?;
+    let settings = query.settings(model)?;
+    Ok(Accepted {
+        arrived,
+        deadline,
+        request,
+        model,
+        settings,
+    })
+}
+
 async fn detect(
     State(state): State<Shared>,
     query: Result<Query<DetectQuery>, QueryRejection>,
     request: Request,
 ) -> Result<Json<Served<PickList>>, ApiError> {
-    let arrived = Instant::now();
-    let deadline = arrived + state.config.timeout;
-    let request = buffered(request, &state, deadline).await?;
-    let Query(query) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
-    let model = ready(&state)?;
-    let settings = query.settings(model)?;
+    let Accepted {
+        arrived,
+        deadline,
+        request,
+        model,
+        settings,
+    } = accept(&state, query, request).await?;
     let (bytes, name) = image_body(request).await?;
     let decode_start = Instant::now();
     let max_pixels = state.config.max_pixels;
@@ -479,12 +512,13 @@ async fn pose(
     query: Result<Query<DetectQuery>, QueryRejection>,
     request: Request,
 ) -> Result<Json<Served<PoseList>>, ApiError> {
-    let arrived = Instant::now();
-    let deadline = arrived + state.config.timeout;
-    let request = buffered(request, &state, deadline).await?;
-    let Query(query) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
-    let model = ready(&state)?;
-    let settings = query.settings(model)?;
+    let Accepted {
+        arrived,
+        deadline,
+        request,
+        model,
+        settings,
+    } = accept(&state, query, request).await?;
     if !model.rotation_head {
         return Err(ApiError::unprocessable(
             "no_rotation_head",
