@@ -46,10 +46,10 @@ fn tiny_overfits_eight_generated_images() {
         run: dir.path().join("run"),
     };
     // Measured with these settings: the loss plateaus near 15 for ~60 epochs while the matching
-    // settles, then falls; after 400 epochs the validation loss is 3.95 (from 19.23, a 79 % fall)
-    // and the angle error 4.3 deg over 36 matched objects (65 s on 2 cores); 500 epochs reach only
-    // 3.80, so the loss has levelled off (the images changed at rounding level with the renderer's
-    // rotation matrices; before, 400 epochs gave 20.7 -> 3.0).
+    // settles, then falls; after 400 epochs the validation loss is 2.89 (from 19.23, an 85 % fall)
+    // and the angle error 3.0 deg over 36 matched objects (162-185 s on 2 cores). Before the
+    // patched convolution weight gradient (vendor/README.md; another summation order) the same
+    // run gave 3.95 (79 %) and 4.3 deg; 500 epochs then reached only 3.80, so the loss levels off.
     let mut config = small_config(400);
     config.model.image_short_side = 96;
     config.model.image_long_side = 128;
@@ -100,7 +100,8 @@ fn tiny_overfits_eight_generated_images() {
     );
     let (found_deg, found) = found_angle_deg(&paths.run, &paths.train, &config);
     println!("found at IoU 0.5: {found} objects, angle error {found_deg:.2} deg");
-    // Measured: 22 of the 36 objects found, 9.5 deg off (the matcher's pairs: 4.3 deg).
+    // Measured: 28 of the 36 objects found, 2.6 deg off (before the patched weight gradient: 22,
+    // 9.5 deg).
     assert!(found >= 15, "found {found} objects at IoU 0.5");
     assert!(
         found_deg < 15.0,
