@@ -55,6 +55,22 @@ pub enum ModelError {
         /// The dtype found.
         dtype: String,
     },
+    /// A tensor holds NaN or infinite values (a diverged run, or a damaged file): refused at load,
+    /// since such a network answers "nothing found" or nonsense without any other sign.
+    #[error(
+        "{path}: tensor `{key}` holds {count} non-finite value(s) (NaN or infinity), the first at \
+         flat index {first}: the weights are damaged or come from a diverged training run"
+    )]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+        /// The key in the file.
+        key: String,
+        /// How many of its values are not finite.
+        count: usize,
+        /// Flat (row-major) index of the first.
+        first: usize,
+    },
     /// The architecture could not be inferred from the file, or the config is invalid.
     #[error("{path}: {reason}")]
     Architecture {

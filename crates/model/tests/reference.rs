@@ -360,6 +360,47 @@ fn wrong_shapes_name_the_tensor_and_both_shapes() {
     }
 }
 
+#[test]
+fn non_finite_weights_are_refused_naming_the_tensor() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let (path, _) = tiny_checkpoint(tmp.path());
+    let key = "transformer.decoder.layers.1.linear2.bias";
+    for (name, value) in [
+        ("nan", f32::NAN),
+        ("inf", f32::INFINITY),
+        ("neg-inf", f32::NEG_INFINITY),
+    ] {
+        let damaged = tmp.path().join(format!("{name}.safetensors"));
+        rewrite(&path, &damaged, |tensors, _| {
+            let (_, _, bytes) = tensors
+                .iter_mut()
+                .find(|(k, _, _)| k == key)
+                .expect("tensor");
+            // Values 3 and 5 of the tensor (f32, little-endian).
+            for index in [3usize, 5] {
+                bytes[4 * index..4 * index + 4].copy_from_slice(&value.to_le_bytes());
+            }
+        });
+        let err = load_model(&damaged, &LoadRequest::default(), &test_device()).unwrap_err();
+        let message = err.to_string();
+        match err {
+            ModelError::NonFinite {
+                key: found,
+                count,
+                first,
+                ..
+            } => assert_eq!((found.as_str(), count, first), (key, 2, 3), "{message}"),
+            other => panic!("{name}: expected a non-finite error, got {other}"),
+        }
+        assert!(
+            message.contains(&format!("{name}.safetensors")),
+            "{message}"
+        );
+    }
+    // The undamaged file still loads.
+    load_model(&path, &LoadRequest::default(), &test_device()).expect("loads");
+}
+
 /// DETR-R50 size (ResNet-50, d 256, 6+6 layers, 100 queries, 92 logits) with random weights; needs
 /// `.venv-ref/bin/python scripts/make_reference_fixtures.py --full` first. Prints the differences.
 #[test]

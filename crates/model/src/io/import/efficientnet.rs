@@ -81,6 +81,7 @@ pub fn load_efficientnet(
     path: &Path,
 ) -> Result<LoadReport, ModelError> {
     let source = pytorch::read_pth(path)?;
+    source.check_finite()?;
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
     let mut tensors = Vec::new();

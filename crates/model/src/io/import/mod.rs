@@ -96,6 +96,27 @@ pub struct Source {
 }
 
 impl Source {
+    /// Refuses a file with a NaN or infinite value in any tensor, naming the first such tensor (in
+    /// key order) and how many of its values are affected.
+    pub fn check_finite(&self) -> Result<(), ModelError> {
+        for (key, tensor) in &self.tensors {
+            let mut bad = tensor
+                .data
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| !v.is_finite());
+            if let Some((first, _)) = bad.next() {
+                return Err(ModelError::NonFinite {
+                    path: self.path.clone(),
+                    key: key.clone(),
+                    count: 1 + bad.count(),
+                    first,
+                });
+            }
+        }
+        Ok(())
+    }
+
     fn shape(&self, key: &str, target: &str) -> Result<&[usize], ModelError> {
         self.tensors
             .get(key)
@@ -282,6 +303,7 @@ fn build(
         file_classes,
         heads_in_file,
     } = file;
+    source.check_finite()?;
     if let Some(classes) = request.num_classes {
         config.num_classes = classes;
     }
