@@ -107,11 +107,38 @@ impl TrainConfig {
                 &format!("must be between 1 and the batch size ({})", self.batch_size),
             );
         }
-        if self.optimizer.lr.is_nan() || self.optimizer.lr <= 0.0 {
-            return invalid("learning rate", "must be positive");
+        // Settings that are numbers must be finite: NaN or infinity would only surface steps later
+        // as a NaN matching cost naming no cause.
+        let o = &self.optimizer;
+        let c = &self.criterion;
+        let numbers: [(&'static str, f64, bool); 10] = [
+            ("learning rate", o.lr, true),
+            ("backbone learning rate", o.lr_backbone, false),
+            ("weight decay", f64::from(o.weight_decay), false),
+            ("gradient clipping norm", f64::from(o.clip_max_norm), false),
+            ("learning-rate drop factor", o.gamma, true),
+            ("no-object weight", f64::from(c.eos_coef), false),
+            ("class loss weight", f64::from(c.w_ce), false),
+            ("box loss weight", f64::from(c.w_bbox), false),
+            ("GIoU loss weight", f64::from(c.w_giou), false),
+            ("rotation loss weight", f64::from(c.w_rot), false),
+        ];
+        for (what, value, positive) in numbers {
+            if !value.is_finite() {
+                return invalid(what, &format!("must be a finite number, not {value}"));
+            }
+            if positive && value <= 0.0 {
+                return invalid(what, &format!("must be positive, not {value}"));
+            }
+            if value < 0.0 {
+                return invalid(what, &format!("must not be negative, not {value}"));
+            }
         }
-        if self.optimizer.lr_backbone < 0.0 {
-            return invalid("backbone learning rate", "must not be negative");
+        if !c.w_vis.is_finite() || c.w_vis < 0.0 {
+            return invalid(
+                "visibility loss weight",
+                &format!("must be a finite number >= 0, not {}", c.w_vis),
+            );
         }
         if self.optimizer.lr_drop == 0 {
             return invalid("learning-rate drop epoch", "must be at least 1");
@@ -911,6 +938,53 @@ mod tests {
         let err = check_finite(3, f32::INFINITY, &LossValues::default()).expect_err("inf");
         assert_eq!(err.to_string(), "step 3: loss term `total` is inf");
         assert!(check_finite(1, 0.5, &LossValues::default()).is_ok());
+    }
+
+    #[test]
+    fn non_finite_and_negative_settings_are_refused_by_name() {
+        let base = TrainConfig {
+            model: DetrPoseConfig::tiny(),
+            criterion: CriterionConfig {
+                num_classes: DetrPoseConfig::tiny().num_classes,
+                ..CriterionConfig::default()
+            },
+            matcher: detr_pose_model::loss::matcher::Preset::S5.config(),
+            optimizer: OptimizerSettings::default(),
+            targets: TargetFilter::default(),
+            augment: None,
+            epochs: 1,
+            batch_size: 2,
+            seed: 0,
+            workers: 1,
+            replicas: 1,
+        };
+        assert!(base.validate().is_ok());
+        let refused = |edit: &dyn Fn(&mut TrainConfig)| {
+            let mut config = base.clone();
+            edit(&mut config);
+            config.validate().expect_err("refused").to_string()
+        };
+        let message = refused(&|c| c.optimizer.lr = f64::INFINITY);
+        assert!(
+            message.contains("learning rate") && message.contains("finite"),
+            "{message}"
+        );
+        let message = refused(&|c| c.optimizer.weight_decay = f32::NAN);
+        assert!(
+            message.contains("weight decay") && message.contains("NaN"),
+            "{message}"
+        );
+        let message = refused(&|c| c.optimizer.lr = 0.0);
+        assert!(message.contains("positive"), "{message}");
+        let message = refused(&|c| c.optimizer.clip_max_norm = -1.0);
+        assert!(
+            message.contains("clipping") && message.contains("negative"),
+            "{message}"
+        );
+        let message = refused(&|c| c.criterion.w_rot = f32::NEG_INFINITY);
+        assert!(message.contains("rotation loss weight"), "{message}");
+        let message = refused(&|c| c.criterion.w_vis = f32::NAN);
+        assert!(message.contains("visibility loss weight"), "{message}");
     }
 
     #[test]
