@@ -111,7 +111,7 @@ impl TrainConfig {
         // as a NaN matching cost naming no cause.
         let o = &self.optimizer;
         let c = &self.criterion;
-        let numbers: [(&'static str, f64, bool); 10] = [
+        let numbers: [(&'static str, f64, bool); 11] = [
             ("learning rate", o.lr, true),
             ("backbone learning rate", o.lr_backbone, false),
             ("weight decay", f64::from(o.weight_decay), false),
@@ -122,6 +122,7 @@ impl TrainConfig {
             ("box loss weight", f64::from(c.w_bbox), false),
             ("GIoU loss weight", f64::from(c.w_giou), false),
             ("rotation loss weight", f64::from(c.w_rot), false),
+            ("visibility loss weight", f64::from(c.w_vis), false),
         ];
         for (what, value, positive) in numbers {
             if !value.is_finite() {
@@ -133,12 +134,6 @@ impl TrainConfig {
             if value < 0.0 {
                 return invalid(what, &format!("must not be negative, not {value}"));
             }
-        }
-        if !c.w_vis.is_finite() || c.w_vis < 0.0 {
-            return invalid(
-                "visibility loss weight",
-                &format!("must be a finite number >= 0, not {}", c.w_vis),
-            );
         }
         if self.optimizer.lr_drop == 0 {
             return invalid("learning-rate drop epoch", "must be at least 1");
