@@ -206,12 +206,61 @@ pub struct DetrPoseConfig {
     /// field read as 0.
     #[serde(default)]
     pub rotation_roi_grid: usize,
+    /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
+    /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
+    /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
+    /// carries the label embedding the noised queries start from. See
+    /// [`crate::nn::denoising`]. Checkpoints written before this field read as off.
+    #[serde(default, skip_serializing_if = "DenoisingConfig::is_off")]
+    pub denoising: DenoisingConfig,
     /// The classes the model was trained on (its training set's `categories`: id, name, direction
     /// symmetry), so a checkpoint names what it detects. Empty for checkpoints written before this
     /// field and for foreign ones; readers then fall back to the generator's table
     /// (`detr_pose_dataset::classes::BUILTIN_CLASSES`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub categories: Vec<detr_pose_dataset::coco::Category>,
+}
+
+/// Contrastive query denoising ([`crate::nn::denoising`]), DINO's settings by default.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DenoisingConfig {
+    /// Denoising queries per image (DINO's `dn_number`, 100): each group holds a positive and a
+    /// negative query per object of the batch's fullest image, and there are as many groups as
+    /// fit (at least one). 0 = off.
+    pub queries: usize,
+    /// Share of the noised labels drawn afresh (DINO's `dn_label_noise_ratio` 0.5: half of
+    /// them, i.e. a quarter of all, replaced by a uniformly drawn class).
+    pub label_noise: f32,
+    /// Box noise `lambda` (DINO's `dn_box_noise_scale` 0.4): each corner moves by up to `lambda`
+    /// times the half width or height; positives by a fraction in [0, 1) of that, negatives by one
+    /// in [1, 2).
+    pub box_noise: f32,
+}
+
+impl Default for DenoisingConfig {
+    fn default() -> Self {
+        Self {
+            queries: 0,
+            label_noise: 0.5,
+            box_noise: 0.4,
+        }
+    }
+}
+
+impl DenoisingConfig {
+    /// DINO's settings with `queries` denoising queries per image.
+    pub fn with_queries(queries: usize) -> Self {
+        Self {
+            queries,
+            ..Self::default()
+        }
+    }
+
+    /// Whether denoising is off (no queries).
+    pub fn is_off(&self) -> bool {
+        self.queries == 0
+    }
 }
 
 /// Output stride of the map the rotation head on the object's pixels samples.
@@ -251,6 +300,7 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
     }
@@ -280,6 +330,7 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
     }
@@ -307,6 +358,7 @@ impl DetrPoseConfig {
             token_stride: 16,
             query_selection: true,
             rotation_roi_grid: 7,
+            denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
     }
@@ -390,6 +442,24 @@ impl DetrPoseConfig {
                     "rotation_roi_grid {} needs the rotation head and an EfficientNet-Lite backbone \
                      with a stride-{ROI_STRIDE} map",
                     self.rotation_roi_grid
+                ));
+            }
+        }
+        if !self.denoising.is_off() {
+            let dn = &self.denoising;
+            if !self.query_selection {
+                return Err("query denoising needs query selection (the lite layout)".to_string());
+            }
+            if !(0.0..=1.0).contains(&dn.label_noise) {
+                return Err(format!(
+                    "denoising label noise {} is outside [0, 1]",
+                    dn.label_noise
+                ));
+            }
+            if !(dn.box_noise.is_finite() && dn.box_noise >= 0.0) {
+                return Err(format!(
+                    "denoising box noise {} must be a finite number >= 0",
+                    dn.box_noise
                 ));
             }
         }

@@ -56,7 +56,7 @@ fn attend_is_burns_multi_head_attention_draw_for_draw() {
         let p = Tensor::<2, Bool>::from_data(padding.clone(), device);
         device.seed(11);
         let out = if ours {
-            attend(mha, q, m.clone(), m, Some(p))
+            attend(mha, q, m.clone(), m, Some(p), None)
         } else {
             mha.forward(MhaInput::new(q, m.clone(), m).mask_pad(p))
                 .context
@@ -77,7 +77,7 @@ fn attend_is_burns_multi_head_attention_draw_for_draw() {
     let q = Tensor::<3>::from_data(query.clone(), &plain);
     let p = Tensor::<2, Bool>::from_data(padding.clone(), &plain);
     assert_eq!(
-        floats(attend(&inference, q, m.clone(), m, Some(p))),
+        floats(attend(&inference, q, m.clone(), m, Some(p), None)),
         inferred
     );
 }

@@ -3,13 +3,14 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising]`
 //!
-//! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`.
+//! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
+//! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`).
 
 use std::time::Instant;
 
-use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
 use detr_pose_model::device::{DEVICE_ENV, parse_device};
 use detr_pose_model::loss::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::loss::matcher::Preset;
@@ -23,7 +24,7 @@ fn main() {
     let preset = args.get(1).map_or("tiny", String::as_str);
     let number =
         |i: usize, default: usize| args.get(i).and_then(|v| v.parse().ok()).unwrap_or(default);
-    let config = match preset {
+    let mut config = match preset {
         "r50" => DetrPoseConfig::r50(),
         "lite" => DetrPoseConfig::lite(),
         _ => DetrPoseConfig::tiny(),
@@ -35,6 +36,8 @@ fn main() {
     );
     let steps = number(5, 6);
     let replicas = number(6, 1);
+    let denoising = DenoisingConfig::with_queries(number(7, 0));
+    config.denoising = denoising;
     let device_name = std::env::var(DEVICE_ENV).unwrap_or_else(|_| "flex".to_string());
     let device = parse_device(&device_name)
         .expect("DETR_POSE_DEVICE names a compiled-in device")
@@ -59,8 +62,9 @@ fn main() {
         indices: (0..batch).collect(),
     };
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s)",
-        rayon_threads()
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries",
+        rayon_threads(),
+        denoising.queries
     );
     let mut times = Vec::new();
     for i in 0..steps {
@@ -69,8 +73,16 @@ fn main() {
             mut grads,
             total: loss,
             ..
-        } = forward_backward(&model, &criterion, &batch_data, &device, replicas, i as u64)
-            .expect("loss");
+        } = forward_backward(
+            &model,
+            &criterion,
+            &batch_data,
+            &device,
+            &denoising,
+            replicas,
+            i as u64,
+        )
+        .expect("loss");
         clip_global_norm(&model, &mut grads, settings.clip_max_norm);
         model = step(
             &mut optimizer,

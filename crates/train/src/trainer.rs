@@ -32,7 +32,7 @@ use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_dataset::batch::ImageBatch;
 use detr_pose_dataset::coco::load_dataset;
-use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::io::checkpoint::save_checkpoint;
 use detr_pose_model::io::import::efficientnet::load_efficientnet;
@@ -42,6 +42,7 @@ use detr_pose_model::loss::criterion::{
 };
 use detr_pose_model::loss::matcher::MatcherConfig;
 use detr_pose_model::loss::rotation::angle_error_rad;
+use detr_pose_model::nn::denoising::{DenoisingPlan, groups_for};
 use detr_pose_model::nn::detr::DetrPose;
 use detr_pose_model::nn::dropout::with_mask_seed;
 use serde::{Deserialize, Serialize};
@@ -206,13 +207,19 @@ pub struct EpochAccumulator {
     pub rotation: f64,
     /// See `ce`.
     pub visibility: f64,
+    /// Sum of the denoising queries' weighted loss (all layers; part of `total`; 0 without
+    /// denoising).
+    #[serde(default)]
+    pub denoising: f64,
     /// Seconds spent in training steps.
     pub seconds: f64,
 }
 
 impl EpochAccumulator {
-    fn add(&mut self, total: f32, terms: &LossValues, images: usize, seconds: f64) {
+    fn add(&mut self, step: &StepGradients, images: usize, seconds: f64) {
+        let (total, terms) = (step.total, &step.terms);
         self.steps += 1;
+        self.denoising += f64::from(step.denoising);
         self.images += images;
         self.total += f64::from(total);
         self.ce += f64::from(terms.ce);
@@ -245,6 +252,10 @@ pub struct EpochStats {
     pub loss_rotation: f64,
     /// Mean final-layer visibility loss.
     pub loss_visibility: f64,
+    /// Mean weighted loss of the denoising queries (all decoder layers; part of `loss`; 0 without
+    /// denoising).
+    #[serde(default)]
+    pub loss_denoising: f64,
     /// Learning rate of the transformer and heads in this epoch.
     pub lr: f64,
     /// Learning rate of the backbone in this epoch.
@@ -450,6 +461,9 @@ pub fn train(
                         // MLP; a preset without one keeps what the file has.
                         rotation_roi_grid: (config.model.rotation_roi_grid > 0)
                             .then_some(config.model.rotation_roi_grid),
+                        // Denoising is a training setting: the run's, whatever the file was
+                        // trained with.
+                        denoising: Some(config.model.denoising),
                         seed: config.seed,
                     };
                     let (model, loaded, report) = load_model(path, &request, &autodiff)?;
@@ -520,26 +534,30 @@ pub fn train(
             let batch = batch?;
             let started = Instant::now();
             let seed = step_seed(config.seed, state.global_step);
-            let StepGradients {
-                mut grads,
-                total,
-                terms,
-            } = forward_backward(&model, &criterion, &batch, &autodiff, config.replicas, seed)
-                .map_err(|e| TrainError::Loss {
-                    step: state.global_step + 1,
-                    problem: e.to_string(),
-                })?;
-            check_finite(state.global_step + 1, total, &terms)?;
-            clip_global_norm(&model, &mut grads, config.optimizer.clip_max_norm);
-            model = step(&mut optimizer, model, grads, lr, lr_backbone);
-            state.global_step += 1;
-            state.batches_done += 1;
+            let mut gradients = forward_backward(
+                &model,
+                &criterion,
+                &batch,
+                &autodiff,
+                &config.model.denoising,
+                config.replicas,
+                seed,
+            )
+            .map_err(|e| TrainError::Loss {
+                step: state.global_step + 1,
+                problem: e.to_string(),
+            })?;
+            let total = gradients.total;
+            check_finite(state.global_step + 1, total, &gradients.terms)?;
+            clip_global_norm(&model, &mut gradients.grads, config.optimizer.clip_max_norm);
             state.partial.add(
-                total,
-                &terms,
+                &gradients,
                 batch.indices.len(),
                 started.elapsed().as_secs_f64(),
             );
+            model = step(&mut optimizer, model, gradients.grads, lr, lr_backbone);
+            state.global_step += 1;
+            state.batches_done += 1;
             on_event(TrainEvent::Step {
                 epoch: epoch + 1,
                 step: state.batches_done,
@@ -574,6 +592,7 @@ pub fn train(
             loss_giou: acc.mean(acc.giou),
             loss_rotation: acc.mean(acc.rotation),
             loss_visibility: acc.mean(acc.visibility),
+            loss_denoising: acc.mean(acc.denoising),
             lr,
             lr_backbone,
             images_per_s: acc.images as f64 / acc.seconds.max(1e-9),
@@ -622,23 +641,37 @@ pub struct StepGradients {
     pub grads: GroupedGradients,
     /// The total loss.
     pub total: f32,
-    /// The final decoder layer's terms.
+    /// The final decoder layer's terms (of the selected queries).
     pub terms: LossValues,
+    /// The denoising queries' weighted loss over all layers (part of `total`; 0 without).
+    pub denoising: f32,
 }
 
 /// Forward and backward of one batch on `replicas` threads (see the module doc) on the autodiff
 /// `device`; `seed` is the step's dropout seed: each replica's mask generator is seeded from it and
 /// the replica's index (one replica included: its masks come from ChaCha8 in bulk rather than from
 /// the device generator element by element, which took 13 % of a `lite` step), and the device
-/// generator is reseeded with it for anything else that draws.
+/// generator is reseeded with it for anything else that draws. With `denoising` on, each replica
+/// also rebuilds noised copies of its images' objects ([`DenoisingPlan`]: the group layout from
+/// the whole batch, each image's noise from `seed` and its place in the batch, so any replica count
+/// trains on the same queries).
 pub fn forward_backward(
     model: &DetrPose,
     criterion: &Criterion,
     batch: &TrainBatch,
     device: &Device,
+    denoising: &DenoisingConfig,
     replicas: usize,
     seed: u64,
 ) -> Result<StepGradients, CriterionError> {
+    let whole: Vec<usize> = batch.targets.iter().map(ImageTargets::len).collect();
+    let most = whole.iter().copied().max().unwrap_or(0);
+    let dn = (!denoising.is_off()).then(|| DenoisingLayout {
+        config: *denoising,
+        groups: groups_for(denoising.queries, most),
+        per_group: most,
+    });
+    let dn = dn.as_ref();
     if replicas <= 1 {
         device.seed(seed);
         return with_mask_seed(step_seed(seed, 0), || {
@@ -649,10 +682,10 @@ pub fn forward_backward(
                 &batch.targets,
                 None,
                 device,
+                dn.map(|layout| (layout, seed, 0)),
             )
         });
     }
-    let whole: Vec<usize> = batch.targets.iter().map(ImageTargets::len).collect();
     let parts = consecutive_parts(batch.targets.len(), replicas);
     let results: Vec<Result<StepGradients, CriterionError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = parts
@@ -665,9 +698,18 @@ pub fn forward_backward(
                     &batch.targets[images.clone()],
                 );
                 let whole = &whole;
+                let first_image = images.start;
                 scope.spawn(move || {
                     with_mask_seed(step_seed(seed, replica), || {
-                        replica_step(&model, criterion, &pixels, targets, Some(whole), device)
+                        replica_step(
+                            &model,
+                            criterion,
+                            &pixels,
+                            targets,
+                            Some(whole),
+                            device,
+                            dn.map(|layout| (layout, seed, first_image)),
+                        )
                     })
                 })
             })
@@ -689,14 +731,24 @@ pub fn forward_backward(
                 grads: acc.grads.add(part.grads, model),
                 total: acc.total + part.total,
                 terms: acc.terms.add(&part.terms),
+                denoising: acc.denoising + part.denoising,
             },
         });
     }
     Ok(sum.expect("at least one part"))
 }
 
+/// The denoising queries' layout of one step, shared by its replicas.
+struct DenoisingLayout {
+    config: DenoisingConfig,
+    groups: usize,
+    /// The whole batch's largest object count.
+    per_group: usize,
+}
+
 /// One replica's forward and backward over `images` (all of the batch, or the part `whole`'s counts
-/// say it is of).
+/// say it is of), with the denoising queries of `dn` (layout, noise seed, the part's first image in
+/// the whole batch) when given.
 fn replica_step(
     model: &DetrPose,
     criterion: &Criterion,
@@ -704,20 +756,46 @@ fn replica_step(
     targets: &[ImageTargets],
     whole: Option<&[usize]>,
     device: &Device,
+    dn: Option<(&DenoisingLayout, u64, usize)>,
 ) -> Result<StepGradients, CriterionError> {
     let (pixels, mask) = batch_tensors(images, device);
-    let output = model.forward(pixels, mask);
+    let plan = dn.and_then(|(layout, seed, first_image)| {
+        DenoisingPlan::new(
+            &layout.config,
+            criterion.config.num_classes,
+            targets,
+            layout.groups,
+            layout.per_group,
+            seed,
+            first_image,
+        )
+    });
+    let (output, rebuilt) = match &plan {
+        Some(plan) => {
+            let (output, rebuilt) = model.forward_denoising(pixels, mask, plan);
+            (output, Some(rebuilt))
+        }
+        None => (model.forward(pixels, mask), None),
+    };
     let losses = match whole {
         None => criterion.forward(&output, targets)?,
         Some(whole) => criterion.forward_part(&output, targets, whole)?,
     };
-    let total: f32 = losses.total.clone().into_scalar();
+    let mut total = losses.total;
+    let mut denoising = 0.0;
+    if let (Some(plan), Some(rebuilt)) = (&plan, rebuilt) {
+        let dn_losses = criterion.denoising(&rebuilt, targets, plan, whole)?;
+        denoising = dn_losses.total.clone().into_scalar();
+        total = total + dn_losses.total;
+    }
     let terms = losses.final_layer.values();
-    let grads = GroupedGradients::split(losses.total.backward(), model);
+    let total_value: f32 = total.clone().into_scalar();
+    let grads = GroupedGradients::split(total.backward(), model);
     Ok(StepGradients {
         grads,
-        total,
+        total: total_value,
         terms,
+        denoising,
     })
 }
 

@@ -8,6 +8,7 @@ use std::sync::atomic::AtomicBool;
 
 use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
+use detr_pose_model::config::DenoisingConfig;
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::loss::criterion::Criterion;
 use detr_pose_train::data::{EpochPlan, Loader, TrainSet};
@@ -220,58 +221,81 @@ fn flat_gradients(
 }
 
 /// Data parallelism: the batch cut into 2 or 3 parts on as many threads gives the whole batch's loss
-/// and gradient (no dropout, so the masks cannot differ), to float rounding.
+/// and gradient (no dropout, so the masks cannot differ), to float rounding; with query denoising
+/// too (each image's noise follows it into its part, and the parts' denoising divisors are the
+/// whole batch's).
 #[test]
 fn replicas_sum_to_the_whole_batch_gradient() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("temporary folder");
     write_bar_dataset(&dir.path().join("train"), 5, 64, 48, 3);
-    let mut config = small_config(1);
-    config.model.dropout = 0.0;
-    let device = Device::flex().autodiff();
-    device.seed(5);
-    let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
-    let batch = first_batch(
-        &dir.path().join("train"),
-        &config,
-        5,
-        AugmentConfig::for_short_side(48, 64),
-        true,
-    );
-    let counts: Vec<usize> = batch.targets.iter().map(|t| t.len()).collect();
-    assert!(
-        counts
-            .iter()
-            .collect::<std::collections::HashSet<_>>()
-            .len()
-            > 1,
-        "{counts:?}"
-    );
-    let criterion = Criterion::new(config.criterion, config.matcher);
-    let whole = forward_backward(&model, &criterion, &batch, &device, 1, 7).expect("loss");
-    let want = flat_gradients(&model, &whole.grads);
-    assert!(want.iter().filter(|g| !g.is_empty()).count() > 10);
-    for replicas in [2, 3] {
-        let parts =
-            forward_backward(&model, &criterion, &batch, &device, replicas, 7).expect("loss");
-        assert!(
-            (parts.total - whole.total).abs() < 1e-5 * whole.total.abs(),
-            "{replicas} replicas: loss {} vs {}",
-            parts.total,
-            whole.total
+    for denoising in [
+        DenoisingConfig::default(),
+        DenoisingConfig::with_queries(12),
+    ] {
+        let mut config = small_config(1);
+        config.model.dropout = 0.0;
+        config.model.query_selection = !denoising.is_off();
+        config.model.denoising = denoising;
+        let device = Device::flex().autodiff();
+        device.seed(5);
+        let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
+        let batch = first_batch(
+            &dir.path().join("train"),
+            &config,
+            5,
+            AugmentConfig::for_short_side(48, 64),
+            true,
         );
-        assert!((parts.terms.bbox - whole.terms.bbox).abs() < 1e-5 * whole.terms.bbox);
-        let got = flat_gradients(&model, &parts.grads);
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert_eq!(g.len(), w.len(), "parameter {i}");
-            let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
-            let worst = g.iter().zip(w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-            // Parameters whose gradient is 0 in exact arithmetic (an attention key's bias: the
-            // softmax ignores a shift) hold rounding noise alone: an absolute floor for those.
+        let counts: Vec<usize> = batch.targets.iter().map(|t| t.len()).collect();
+        assert!(
+            counts
+                .iter()
+                .collect::<std::collections::HashSet<_>>()
+                .len()
+                > 1,
+            "{counts:?}"
+        );
+        let criterion = Criterion::new(config.criterion, config.matcher);
+        let whole =
+            forward_backward(&model, &criterion, &batch, &device, &denoising, 1, 7).expect("loss");
+        assert_eq!(
+            whole.denoising > 0.0,
+            !denoising.is_off(),
+            "{}",
+            whole.denoising
+        );
+        let want = flat_gradients(&model, &whole.grads);
+        assert!(want.iter().filter(|g| !g.is_empty()).count() > 10);
+        for replicas in [2, 3] {
+            let parts =
+                forward_backward(&model, &criterion, &batch, &device, &denoising, replicas, 7)
+                    .expect("loss");
             assert!(
-                worst <= 1e-4 * scale + 1e-8,
-                "{replicas} replicas, parameter {i}: off by {worst} (largest {scale})"
+                (parts.total - whole.total).abs() < 1e-5 * whole.total.abs(),
+                "{replicas} replicas, {denoising:?}: loss {} vs {}",
+                parts.total,
+                whole.total
             );
+            assert!(
+                (parts.denoising - whole.denoising).abs() <= 1e-5 * whole.denoising.abs(),
+                "{replicas} replicas: denoising loss {} vs {}",
+                parts.denoising,
+                whole.denoising
+            );
+            assert!((parts.terms.bbox - whole.terms.bbox).abs() < 1e-5 * whole.terms.bbox);
+            let got = flat_gradients(&model, &parts.grads);
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.len(), w.len(), "parameter {i}");
+                let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+                let worst = g.iter().zip(w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                // Parameters whose gradient is 0 in exact arithmetic (an attention key's bias: the
+                // softmax ignores a shift) hold rounding noise alone: an absolute floor for those.
+                assert!(
+                    worst <= 1e-4 * scale + 1e-8,
+                    "{replicas} replicas, {denoising:?}, parameter {i}: off by {worst} (largest {scale})"
+                );
+            }
         }
     }
 }

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use detr_pose_dataset::augment::AugmentConfig;
-use detr_pose_model::config::DetrPoseConfig;
+use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
 use detr_pose_model::io::import::efficientnet::find_lite0_weights;
 use detr_pose_model::loss::criterion::CriterionConfig;
 use detr_pose_model::loss::matcher::Preset;
@@ -63,6 +63,18 @@ pub struct Args {
     /// the decoder output). With --init, a value other than the file's gives a fresh rotation head.
     #[arg(long, value_name = "N")]
     pub rotation_roi_grid: Option<usize>,
+    /// Contrastive query denoising (DINO's CDN; `lite` layouts only): this many noised copies of
+    /// the ground truth per image join the decoder in training and must be rebuilt (DINO: 100;
+    /// 0 = off). Inference is unchanged.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub denoising: usize,
+    /// With --denoising: share of the copies' labels redrawn at random (halved, as DINO's ratio).
+    #[arg(long, value_name = "R", default_value_t = 0.5)]
+    pub dn_label_noise: f32,
+    /// With --denoising: box noise lambda (corners move by up to lambda half-sides in positives,
+    /// 1 to 2 times that in negatives).
+    #[arg(long, value_name = "L", default_value_t = 0.4)]
+    pub dn_box_noise: f32,
     /// Matcher scenario of the paper (s1..s5); the --cost-* flags override its weights.
     #[arg(long, default_value = "s5")]
     pub matcher: String,
@@ -150,6 +162,16 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--rotation-roi-grid {grid}: {reason}"))?;
+    }
+    model.denoising = DenoisingConfig {
+        queries: args.denoising,
+        label_noise: args.dn_label_noise,
+        box_noise: args.dn_box_noise,
+    };
+    if args.denoising > 0 {
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--denoising {}: {reason}", args.denoising))?;
     }
     let preset: Preset = args
         .matcher

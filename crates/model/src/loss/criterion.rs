@@ -28,6 +28,7 @@ use crate::loss::matcher::{
     BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch,
 };
 use crate::loss::rotation::angle_error_rad;
+use crate::nn::denoising::DenoisingPlan;
 use crate::nn::detr::{DetrPoseOutput, LayerOutput};
 
 /// Per image, the `(query, target)` pairs of one layer's matching, sorted by query.
@@ -309,6 +310,15 @@ impl LayerLosses {
     }
 }
 
+/// The denoising slots' losses ([`Criterion::denoising`]).
+#[derive(Debug, Clone)]
+pub struct DenoisingLosses {
+    /// Sum over decoder layers of the weighted terms, `[1]` (add it to the criterion's total).
+    pub total: Tensor<1>,
+    /// The last decoder layer's terms.
+    pub final_layer: LayerLosses,
+}
+
 /// The criterion's result.
 #[derive(Debug, Clone)]
 pub struct CriterionOutput {
@@ -541,13 +551,14 @@ impl Criterion {
         };
         let (final_detached, matches) = self.match_layer(final_layer, targets)?;
         let final_losses =
-            self.layer_losses(final_layer, targets, &matches, divisors(&final_layer))?;
+            self.layer_losses(final_layer, targets, &matches, divisors(&final_layer), None)?;
         let stats = MatchStats::new(&final_detached, targets, &matches);
         let mut total = final_losses.weighted(&self.config);
         let mut aux_losses = Vec::with_capacity(aux.len());
         for layer in aux {
             let (_, layer_matches) = self.match_layer(*layer, targets)?;
-            let losses = self.layer_losses(*layer, targets, &layer_matches, divisors(layer))?;
+            let losses =
+                self.layer_losses(*layer, targets, &layer_matches, divisors(layer), None)?;
             total = total + losses.weighted(&self.config);
             aux_losses.push(losses);
         }
@@ -602,7 +613,48 @@ impl Criterion {
             num_boxes,
             class_weight: None,
         };
-        self.layer_losses(layer, targets, matches, divisors)
+        self.layer_losses(layer, targets, matches, divisors, None)
+    }
+
+    /// The losses of the denoising slots of `plan` ([`crate::nn::denoising`]), every decoder
+    /// layer's `layers` (first to last) scored alike on the plan's known pairs: positives against
+    /// their object, negatives as no object, padding slots left out. The divisors are DINO's: N
+    /// times the groups for the box, rotation and visibility sums (each group weighs as much as the
+    /// selected queries), and the whole batch's CE class weight (`whole_batch`: target counts per
+    /// image of the whole batch when `targets` is a part of it, else `targets`' own).
+    pub fn denoising(
+        &self,
+        layers: &[LayerOutput],
+        targets: &[ImageTargets],
+        plan: &DenoisingPlan,
+        whole_batch: Option<&[usize]>,
+    ) -> Result<DenoisingLosses, CriterionError> {
+        let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        let objects = whole_batch.unwrap_or(&counts).iter().sum::<usize>() as f32;
+        let groups = plan.groups as f32;
+        let divisors = Divisors {
+            num_boxes: (objects * groups).max(1.0),
+            // Every object has one positive (weight 1) and one negative (eos_coef) per group.
+            class_weight: Some(objects * groups * (1.0 + self.config.eos_coef)),
+        };
+        let mut per_layer = Vec::with_capacity(layers.len());
+        for layer in layers {
+            let losses = self.layer_losses(
+                LayerPredictions::from(layer),
+                targets,
+                &plan.matches,
+                divisors,
+                Some(&plan.padding),
+            )?;
+            per_layer.push(losses);
+        }
+        let total = per_layer
+            .iter()
+            .map(|l| l.weighted(&self.config))
+            .reduce(|a, b| a + b)
+            .expect("at least one decoder layer");
+        let final_layer = per_layer.pop().expect("at least one decoder layer");
+        Ok(DenoisingLosses { total, final_layer })
     }
 
     /// The total CE class weight of a batch with these target counts per image, when every
@@ -617,13 +669,15 @@ impl Criterion {
             .sum()
     }
 
-    /// [`Criterion::losses_for_matches`] with its divisors.
+    /// [`Criterion::losses_for_matches`] with its divisors; `left_out` (`[batch * queries]`, true =
+    /// no loss at all, CE included) marks queries that stand for nothing (denoising padding).
     fn layer_losses(
         &self,
         layer: LayerPredictions<'_>,
         targets: &[ImageTargets],
         matches: &[Vec<(usize, usize)>],
         divisors: Divisors,
+        left_out: Option<&[bool]>,
     ) -> Result<LayerLosses, CriterionError> {
         let Divisors {
             num_boxes,
@@ -658,7 +712,15 @@ impl Criterion {
         let gathered = gather(matches, targets, queries, self.config.num_classes);
         let n = gathered.query_index.len();
 
-        let ce = self.classification_loss(layer.logits.clone(), &gathered.classes, class_weight);
+        if let Some(left_out) = left_out {
+            assert_eq!(left_out.len(), batch * queries, "one flag per query");
+        }
+        let ce = self.classification_loss(
+            layer.logits.clone(),
+            &gathered.classes,
+            class_weight,
+            left_out,
+        );
         let losses = if n == 0 {
             // No targets: every matched-pair sum is empty, so 0 (DETR: 0 / max(N, 1)).
             let zero = || Tensor::<1>::zeros([1], &device);
@@ -728,6 +790,7 @@ impl Criterion {
         logits: Tensor<3>,
         target_classes: &[i64],
         weight_sum: Option<f32>,
+        left_out: Option<&[bool]>,
     ) -> Tensor<1> {
         let [batch, queries, classes] = logits.dims();
         let device = logits.device();
@@ -735,8 +798,11 @@ impl Criterion {
         let no_object = self.config.num_classes as i64;
         let weights: Vec<f32> = target_classes
             .iter()
-            .map(|&c| {
-                if c == no_object {
+            .enumerate()
+            .map(|(i, &c)| {
+                if left_out.is_some_and(|out| out[i]) {
+                    0.0
+                } else if c == no_object {
                     self.config.eos_coef
                 } else {
                     1.0
@@ -844,6 +910,87 @@ mod tests {
             flip: vec![label != 1],
             rotation_defined: Vec::new(),
         }
+    }
+
+    #[test]
+    fn denoising_losses_use_the_known_pairs_and_leave_padding_out() {
+        use crate::config::DenoisingConfig;
+        let device = Device::flex();
+        let two = ImageTargets {
+            labels: vec![1, 2],
+            boxes: vec![0.3, 0.3, 0.2, 0.1, 0.7, 0.6, 0.1, 0.3],
+            rotation: vec![1.0, 0.0, 0.0, 1.0],
+            visibility: vec![0.9, 0.5],
+            flip: vec![false, true],
+            rotation_defined: Vec::new(),
+        };
+        let targets = vec![two, one_target(2, [0.5, 0.4, 0.3, 0.2], [0.6, 0.8], 1.0)];
+        let config = DenoisingConfig::with_queries(8);
+        let plan = DenoisingPlan::new(&config, 4, &targets, 2, 2, 5, 0).expect("plan");
+        let slots = plan.slots();
+        // Predictions: every slot's box is its noised input box, fixed logits.
+        let logits: Vec<f32> = (0..2 * slots * 5)
+            .map(|i| ((i * 7) % 5) as f32 * 0.3)
+            .collect();
+        let layer = |logits: &[f32]| LayerOutput {
+            logits: tensor3(logits, [2, slots, 5], &device),
+            boxes: tensor3(&plan.boxes, [2, slots, 4], &device),
+            rotation: Some(tensor3(
+                &[0.5, 0.5].repeat(2 * slots),
+                [2, slots, 2],
+                &device,
+            )),
+            visibility: Some(tensor3(&vec![0.7; 2 * slots], [2, slots, 1], &device)),
+        };
+        let criterion = Criterion::new(CriterionConfig::default(), Preset::S1.config());
+        let losses = criterion
+            .denoising(&[layer(&logits)], &targets, &plan, None)
+            .expect("losses");
+        // N = 3 objects x 2 groups.
+        let mut l1 = 0.0;
+        for (b, pairs) in plan.matches.iter().enumerate() {
+            for &(slot, j) in pairs {
+                let flat = b * slots + slot;
+                for c in 0..4 {
+                    l1 += (plan.boxes[4 * flat + c] - targets[b].boxes[4 * j + c]).abs();
+                }
+            }
+        }
+        assert!((value(&losses.final_layer.bbox) - l1 / 6.0).abs() < 1e-5);
+        // CE by hand: positives (weight 1) their label, negatives (0.1) no object, padding left out.
+        let mut nll_sum = 0.0;
+        for b in 0..2 {
+            for slot in 0..slots {
+                let flat = b * slots + slot;
+                if plan.padding[flat] {
+                    continue;
+                }
+                let row = &logits[5 * flat..5 * flat + 5];
+                let lse = row.iter().map(|v| v.exp()).sum::<f32>().ln();
+                let positive = plan.matches[b].iter().find(|&&(s, _)| s == slot);
+                let (class, weight) = match positive {
+                    Some(&(_, j)) => (targets[b].labels[j], 1.0),
+                    None => (4, 0.1),
+                };
+                nll_sum += weight * (lse - row[class]);
+            }
+        }
+        let want = nll_sum / (6.0 * 1.1);
+        assert!((value(&losses.final_layer.ce) - want).abs() < 1e-5);
+        // The padding slots' predictions change nothing.
+        let mut changed = logits.clone();
+        for (flat, _) in plan.padding.iter().enumerate().filter(|(_, p)| **p) {
+            changed[5 * flat] += 3.0;
+        }
+        let again = criterion
+            .denoising(&[layer(&changed)], &targets, &plan, None)
+            .expect("losses");
+        assert_eq!(value(&again.total), value(&losses.total));
+        // Two layers: each weighs alike in the total.
+        let twice = criterion
+            .denoising(&[layer(&logits), layer(&logits)], &targets, &plan, None)
+            .expect("losses");
+        assert!((value(&twice.total) - 2.0 * value(&losses.total)).abs() < 1e-4);
     }
 
     #[test]

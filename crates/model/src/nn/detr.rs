@@ -16,6 +16,7 @@ use burn::tensor::{DType, FloatDType};
 
 use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE};
 use crate::nn::backbone::Backbone;
+use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 use crate::nn::position_encoding::sine_position_encoding;
 use crate::nn::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
@@ -37,6 +38,35 @@ pub struct LayerOutput {
 }
 
 impl LayerOutput {
+    /// The first `at` queries and the rest, `[batch, at, ..]` and `[batch, queries - at, ..]`.
+    fn split_queries(self, at: usize) -> (Self, Self) {
+        let split = |t: Tensor<3>| {
+            let [batch, queries, width] = t.dims();
+            (
+                t.clone().slice([0..batch, 0..at, 0..width]),
+                t.slice([0..batch, at..queries, 0..width]),
+            )
+        };
+        let (logits, logits_rest) = split(self.logits);
+        let (boxes, boxes_rest) = split(self.boxes);
+        let (rotation, rotation_rest) = self.rotation.map(split).unzip();
+        let (visibility, visibility_rest) = self.visibility.map(split).unzip();
+        (
+            Self {
+                logits,
+                boxes,
+                rotation,
+                visibility,
+            },
+            Self {
+                logits: logits_rest,
+                boxes: boxes_rest,
+                rotation: rotation_rest,
+                visibility: visibility_rest,
+            },
+        )
+    }
+
     /// Every tensor cast to f32 (unchanged when it already is).
     fn into_f32(self) -> Self {
         let f32 = |t: Tensor<3>| {
@@ -73,6 +103,22 @@ pub struct DetrPoseOutput {
     pub encoder: Option<LayerOutput>,
 }
 
+/// What the refining decoder returns.
+struct Decoded {
+    /// Every decoder layer's predictions for the selected queries, first to last.
+    selected: Vec<LayerOutput>,
+    /// The kept encoder proposals' predictions.
+    encoder: LayerOutput,
+    /// With a denoising plan, every layer's predictions for its slots, first to last.
+    denoising: Option<Vec<LayerOutput>>,
+}
+
+/// `logit(p)` with `p` clamped to `[1e-4, 1 - 1e-4]` (the reference boxes' space).
+fn inverse_sigmoid(p: Tensor<3>) -> Tensor<3> {
+    let p = p.clamp(1e-4, 1.0 - 1e-4);
+    (p.clone() / (p.neg() + 1.0)).log()
+}
+
 /// DETR-POSE-2D.
 #[derive(Module, Debug)]
 pub struct DetrPose {
@@ -101,6 +147,9 @@ pub struct DetrPose {
     pub rotation_roi: Option<RoiRotationHead>,
     /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
     pub visibility_head: Option<MlpHead>,
+    /// With query denoising (config `denoising`): the content each denoising query starts from,
+    /// one row per class index `[num_classes + 1, d_model]`. Training only.
+    pub denoising_labels: Option<Embedding>,
 }
 
 impl DetrPoseConfig {
@@ -171,6 +220,8 @@ impl DetrPoseConfig {
             visibility_head: self
                 .with_visibility
                 .then(|| MlpHeadConfig::three_layers(d, 1).init(device)),
+            denoising_labels: (!self.denoising.is_off())
+                .then(|| EmbeddingConfig::new(self.num_classes + 1, d).init(device)),
         }
     }
 }
@@ -210,6 +261,33 @@ impl DetrPose {
     /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR), in f32
     ///   whatever the device's float type (a device configured for bf16 / f16 computes in it).
     pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
+        self.forward_with(images, padding_mask, None).0
+    }
+
+    /// [`DetrPose::forward`] with the denoising queries of `plan` beside the selected ones
+    /// (training; [`crate::nn::denoising`]): also returns every decoder layer's predictions for the
+    /// plan's slots, first to last, each `[batch, slots, ..]`. The selected queries' outputs are
+    /// those of [`DetrPose::forward`] (to rounding: the attention mask keeps the slots out of them).
+    ///
+    /// # Panics
+    /// Without query selection or the denoising label embedding (config `denoising` off), or when
+    /// the plan's batch is not the images'.
+    pub fn forward_denoising(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+        plan: &DenoisingPlan,
+    ) -> (DetrPoseOutput, Vec<LayerOutput>) {
+        let (output, denoising) = self.forward_with(images, padding_mask, Some(plan));
+        (output, denoising.expect("a plan gives denoising outputs"))
+    }
+
+    fn forward_with(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+        plan: Option<&DenoisingPlan>,
+    ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
         let [batch, channels, height, width] = images.dims();
         assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
         assert_eq!(
@@ -224,8 +302,9 @@ impl DetrPose {
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
         let padding = mask.clone().reshape([batch, h * w]);
-        let (mut layers, encoder) = match &self.query_selection {
+        let (mut layers, encoder, denoising) = match &self.query_selection {
             None => {
+                assert!(plan.is_none(), "query denoising needs query selection");
                 let hidden = self.transformer.forward(
                     tokens(src),
                     tokens(pos),
@@ -236,23 +315,31 @@ impl DetrPose {
                     .into_iter()
                     .map(|x| self.heads(x, roi).into_f32())
                     .collect();
-                (layers, None)
+                (layers, None, None)
             }
             Some(selection) => {
-                let (layers, encoder) =
-                    self.decode_selected(selection, tokens(src), tokens(pos), &mask, padding, roi);
-                (layers, Some(encoder))
+                let decoded = self.decode_selected(
+                    selection,
+                    tokens(src),
+                    tokens(pos),
+                    &mask,
+                    padding,
+                    roi,
+                    plan,
+                );
+                (decoded.selected, Some(decoded.encoder), decoded.denoising)
             }
         };
         let last = layers.pop().expect("at least one decoder layer");
-        DetrPoseOutput {
+        let output = DetrPoseOutput {
             logits: last.logits,
             boxes: last.boxes,
             rotation: last.rotation,
             visibility: last.visibility,
             aux: layers,
             encoder,
-        }
+        };
+        (output, denoising)
     }
 
     /// The backbone's map projected to `d_model`, with the padding mask brought to its size, and
@@ -301,8 +388,9 @@ impl DetrPose {
         (src, downsample_mask(padding_mask, h, w), roi)
     }
 
-    /// Query selection's encoder and refining decoder ([`crate::nn::query_selection`]): every decoder
-    /// layer's outputs, first to last, and the kept encoder proposals' outputs.
+    /// Query selection's encoder and refining decoder ([`crate::nn::query_selection`]), with the
+    /// denoising slots of `plan` beside the selected queries when given.
+    #[allow(clippy::too_many_arguments)]
     fn decode_selected(
         &self,
         selection: &QuerySelection,
@@ -311,8 +399,10 @@ impl DetrPose {
         mask: &Tensor<3, Bool>,
         padding: Tensor<2, Bool>,
         roi: Option<&RoiMap>,
-    ) -> (Vec<LayerOutput>, LayerOutput) {
+        plan: Option<&DenoisingPlan>,
+    ) -> Decoded {
         let [batch, _, d_model] = src.dims();
+        let device = src.device();
         let memory = self.transformer.encode(src, pos.clone(), padding.clone());
         let queries = self.query_embed.weight.dims()[0];
         let proposals = selection.propose(memory.clone(), mask, queries);
@@ -333,20 +423,63 @@ impl DetrPose {
             .slice([0..kept, 0..d_model])
             .unsqueeze_dim::<3>(0)
             .expand([batch, kept, d_model]);
-        let mut layers = Vec::with_capacity(self.transformer.decoder.layers.len());
+        let mut self_blocked = None;
+        if let Some(plan) = plan {
+            assert_eq!(plan.batch, batch, "the denoising plan is for another batch");
+            let labels = self
+                .denoising_labels
+                .as_ref()
+                .expect("query denoising needs the config's `denoising` (label embedding)");
+            let slots = plan.slots();
+            let ids = Tensor::<2, Int>::from_data(
+                TensorData::new(plan.labels.clone(), [batch, slots]),
+                &device,
+            );
+            let boxes = Tensor::<3>::from_data(
+                TensorData::new(plan.boxes.clone(), [batch, slots, 4]),
+                &device,
+            );
+            tgt = Tensor::cat(vec![tgt, labels.forward(ids)], 1);
+            reference = Tensor::cat(vec![reference, inverse_sigmoid(boxes)], 1);
+            let side = kept + slots;
+            self_blocked = Some(Tensor::<4, Bool>::from_data(
+                TensorData::new(plan.attention_mask(kept), [batch, 1, side, side]),
+                &device,
+            ));
+        }
+        let mut selected = Vec::with_capacity(self.transformer.decoder.layers.len());
+        let mut denoising = plan.map(|_| Vec::with_capacity(selected.capacity()));
         for layer in &self.transformer.decoder.layers {
             let query_pos = selection.query_position(reference.clone());
-            tgt = layer.forward(tgt, query_pos, memory.clone(), pos.clone(), padding.clone());
+            tgt = layer.forward(
+                tgt,
+                query_pos,
+                memory.clone(),
+                pos.clone(),
+                padding.clone(),
+                self_blocked.clone(),
+            );
             let hidden = self.transformer.decoder.norm.forward(tgt.clone());
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
             let logits = self.class_embed.forward(hidden.clone());
-            layers.push(
-                self.layer_output(logits, box_logits, hidden, roi)
-                    .into_f32(),
-            );
+            let output = self
+                .layer_output(logits, box_logits, hidden, roi)
+                .into_f32();
+            match denoising.as_mut() {
+                None => selected.push(output),
+                Some(rebuilt) => {
+                    let (first, rest) = output.split_queries(kept);
+                    selected.push(first);
+                    rebuilt.push(rest);
+                }
+            }
         }
-        (layers, encoder)
+        Decoded {
+            selected,
+            encoder,
+            denoising,
+        }
     }
 
     /// One layer's outputs from its class logits, its boxes in logit space and the features the
@@ -604,6 +737,141 @@ mod tests {
         let proj16 = model.input_proj_stride16.as_ref().expect("stride 16");
         assert!(grads.get::<4>(proj16.weight.id).is_some());
         assert!(grads.get::<4>(model.input_proj.weight.id).is_some());
+    }
+
+    /// Two images' targets for denoising tests: 2 objects and 1.
+    fn denoising_targets() -> Vec<crate::loss::criterion::ImageTargets> {
+        let image = |boxes: &[[f32; 4]], labels: &[usize]| crate::loss::criterion::ImageTargets {
+            labels: labels.to_vec(),
+            boxes: boxes.concat(),
+            rotation: [0.0, 1.0].repeat(boxes.len()),
+            visibility: vec![0.8; boxes.len()],
+            flip: vec![false; boxes.len()],
+            rotation_defined: Vec::new(),
+        };
+        vec![
+            image(&[[0.3, 0.3, 0.2, 0.1], [0.7, 0.6, 0.1, 0.3]], &[1, 2]),
+            image(&[[0.5, 0.4, 0.3, 0.2]], &[2]),
+        ]
+    }
+
+    #[test]
+    fn denoising_queries_leave_the_selected_queries_as_they_were() {
+        use crate::config::DenoisingConfig;
+        use crate::nn::denoising::DenoisingPlan;
+        let device = Device::flex();
+        device.seed(25);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            denoising: DenoisingConfig::with_queries(8),
+            ..small_selecting_config()
+        };
+        config.validate().expect("valid");
+        let model = config.init(&device);
+        let images = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 64 * 96], [2, 64, 96]),
+            &device,
+        );
+        let targets = denoising_targets();
+        let plan = DenoisingPlan::new(&config.denoising, 4, &targets, 2, 2, 9, 0).expect("plan");
+        let plain = model.forward(images.clone(), mask.clone());
+        let (with, rebuilt) = model.forward_denoising(images.clone(), mask.clone(), &plan);
+        let read = |t: &Tensor<3>| -> Vec<f32> { t.clone().into_data().try_to_vec().expect("f32") };
+        let worst = |a: &Tensor<3>, b: &Tensor<3>| {
+            read(a)
+                .iter()
+                .zip(read(b))
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max)
+        };
+        let layers = |o: &DetrPoseOutput| -> Vec<LayerOutput> {
+            let mut all = o.aux.clone();
+            all.push(LayerOutput {
+                logits: o.logits.clone(),
+                boxes: o.boxes.clone(),
+                rotation: o.rotation.clone(),
+                visibility: o.visibility.clone(),
+            });
+            all
+        };
+        for (a, b) in layers(&plain).iter().zip(layers(&with).iter()) {
+            for (x, y) in [
+                (&a.logits, &b.logits),
+                (&a.boxes, &b.boxes),
+                (
+                    a.rotation.as_ref().expect("rot"),
+                    b.rotation.as_ref().expect("rot"),
+                ),
+                (
+                    a.visibility.as_ref().expect("vis"),
+                    b.visibility.as_ref().expect("vis"),
+                ),
+            ] {
+                let off = worst(x, y);
+                assert!(off < 1e-5, "a selected query's output moved by {off}");
+            }
+        }
+        assert_eq!(rebuilt.len(), config.decoder_layers);
+        assert_eq!(rebuilt[0].boxes.dims(), [2, plan.slots(), 4]);
+        assert_eq!(
+            rebuilt[0].rotation.as_ref().map(|r| r.dims()),
+            Some([2, plan.slots(), 2])
+        );
+        // The slots are kept apart by group: moving group 1's boxes leaves group 0's outputs (slots
+        // 0..4) alone and moves group 1's (slots 4..8).
+        let mut moved = plan.clone();
+        for b in 0..2 {
+            for slot in 4..8 {
+                let flat = b * plan.slots() + slot;
+                moved.boxes[4 * flat] = (moved.boxes[4 * flat] + 0.3).min(0.95);
+            }
+        }
+        let (_, again) = model.forward_denoising(images, mask, &moved);
+        let last = |o: &[LayerOutput], slots: std::ops::Range<usize>| {
+            o.last()
+                .expect("layers")
+                .boxes
+                .clone()
+                .slice([0..2, slots, 0..4])
+        };
+        assert!(worst(&last(&rebuilt, 0..4), &last(&again, 0..4)) < 1e-5);
+        assert!(worst(&last(&rebuilt, 4..8), &last(&again, 4..8)) > 1e-3);
+    }
+
+    #[test]
+    fn denoising_loss_trains_the_label_embedding_and_the_decoder() {
+        use crate::config::DenoisingConfig;
+        use crate::loss::criterion::{Criterion, CriterionConfig};
+        use crate::loss::matcher::Preset;
+        use crate::nn::denoising::DenoisingPlan;
+        use burn::optim::GradientsParams;
+        let device = Device::flex().autodiff();
+        device.seed(26);
+        let config = DetrPoseConfig {
+            denoising: DenoisingConfig::with_queries(8),
+            ..small_selecting_config()
+        };
+        let model = config.init(&device);
+        let images = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 64 * 96], [2, 64, 96]),
+            &device,
+        );
+        let targets = denoising_targets();
+        let plan = DenoisingPlan::new(&config.denoising, 4, &targets, 2, 2, 9, 0).expect("plan");
+        let (_, rebuilt) = model.forward_denoising(images, mask, &plan);
+        let criterion = Criterion::new(CriterionConfig::default(), Preset::S1.config());
+        let losses = criterion
+            .denoising(&rebuilt, &targets, &plan, None)
+            .expect("losses");
+        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        let labels = model.denoising_labels.as_ref().expect("label embedding");
+        assert!(grads.get::<2>(labels.weight.id).is_some());
+        assert!(grads.get::<2>(model.class_embed.weight.id).is_some());
+        // The selected queries' learnt content is not in the denoising loss's graph... except
+        // through self-attention, which lets a slot see the selected queries: it gets a gradient.
+        assert!(grads.get::<2>(model.query_embed.weight.id).is_some());
     }
 
     #[test]

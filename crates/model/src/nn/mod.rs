@@ -2,6 +2,7 @@
 //! that joins them ([`detr::DetrPose`]).
 
 pub mod backbone;
+pub mod denoising;
 pub mod detr;
 pub mod dropout;
 pub mod efficientnet;

@@ -61,6 +61,8 @@ fn feed_forward(linear1: &Linear, layer: &Dropout, linear2: &Linear, x: Tensor<3
 /// # Shapes
 /// - `query`: `[batch, queries, d_model]`; `key`, `value`: `[batch, keys, d_model]`.
 /// - `padding`: `[batch, keys]`, true = padding.
+/// - `blocked`: `[batch, 1, queries, keys]`, true = this query may not attend to this key (query
+///   denoising's mask; [`crate::nn::denoising`]), set to `min_float` like padding.
 /// - returns `[batch, queries, d_model]`.
 pub fn attend(
     mha: &MultiHeadAttention,
@@ -68,6 +70,7 @@ pub fn attend(
     key: Tensor<3>,
     value: Tensor<3>,
     padding: Option<Tensor<2, Bool>>,
+    blocked: Option<Tensor<4, Bool>>,
 ) -> Tensor<3> {
     let [batch, queries, d_model] = query.dims();
     let [_, keys, _] = key.dims();
@@ -84,6 +87,9 @@ pub fn attend(
     let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
     if let Some(padding) = padding {
         scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
+    }
+    if let Some(blocked) = blocked {
+        scores = scores.mask_fill(blocked, mha.min_float);
     }
     let weights = if mha.quiet_softmax {
         quiet_softmax(scores, 3)
@@ -130,7 +136,14 @@ impl EncoderLayer {
     /// - returns `[batch, tokens, d_model]`.
     pub fn forward(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
         let q = src.clone() + pos;
-        let attended = attend(&self.self_attn, q.clone(), q, src.clone(), Some(padding));
+        let attended = attend(
+            &self.self_attn,
+            q.clone(),
+            q,
+            src.clone(),
+            Some(padding),
+            None,
+        );
         let src = self.norm1.forward(src + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, src.clone());
         self.norm2.forward(src + dropout(&self.dropout, branch))
@@ -174,6 +187,8 @@ impl DecoderLayer {
     /// # Shapes
     /// - `tgt`, `query_pos`: `[batch, queries, d_model]`.
     /// - `memory`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding.
+    /// - `self_blocked`: `[batch, 1, queries, queries]`, true = the row's query may not attend to the
+    ///   column's in self-attention (query denoising); `None`: every query sees every other.
     /// - returns `[batch, queries, d_model]`.
     pub fn forward(
         &self,
@@ -182,9 +197,17 @@ impl DecoderLayer {
         memory: Tensor<3>,
         pos: Tensor<3>,
         padding: Tensor<2, Bool>,
+        self_blocked: Option<Tensor<4, Bool>>,
     ) -> Tensor<3> {
         let q = tgt.clone() + query_pos.clone();
-        let attended = attend(&self.self_attn, q.clone(), q, tgt.clone(), None);
+        let attended = attend(
+            &self.self_attn,
+            q.clone(),
+            q,
+            tgt.clone(),
+            None,
+            self_blocked,
+        );
         let tgt = self.norm1.forward(tgt + dropout(&self.dropout, attended));
         let attended = attend(
             &self.multihead_attn,
@@ -192,6 +215,7 @@ impl DecoderLayer {
             memory.clone() + pos,
             memory,
             Some(padding),
+            None,
         );
         let tgt = self.norm2.forward(tgt + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, tgt.clone());
@@ -273,6 +297,7 @@ impl Transformer {
                 memory.clone(),
                 pos.clone(),
                 padding.clone(),
+                None,
             );
             outputs.push(self.decoder.norm.forward(tgt.clone()));
         }

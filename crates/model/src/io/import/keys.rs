@@ -62,7 +62,10 @@ pub fn source_ref(naming: Naming, path: &str, rank: usize) -> Option<SourceRef> 
             layout: Layout::Same,
         });
     }
-    if path.starts_with("rotation_head.") || path.starts_with("visibility_head.") {
+    if path.starts_with("rotation_head.")
+        || path.starts_with("visibility_head.")
+        || path.starts_with("denoising_labels.")
+    {
         return None;
     }
     // Every rank-2 parameter but the query embedding is a Linear weight.

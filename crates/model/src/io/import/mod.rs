@@ -60,6 +60,9 @@ pub struct LoadRequest {
     /// the file's gives a fresh rotation head); applied to EfficientNet-Lite models only, `None`:
     /// as the file.
     pub rotation_roi_grid: Option<usize>,
+    /// Query denoising for training (`DetrPoseConfig::denoising`; with it on, a file without the
+    /// denoising label embedding gets a fresh one); `None`: as the file.
+    pub denoising: Option<crate::config::DenoisingConfig>,
     /// Seed of the freshly initialised parts.
     pub seed: u64,
 }
@@ -317,6 +320,9 @@ fn build(
     {
         config.rotation_roi_grid = grid;
     }
+    if let Some(denoising) = request.denoising {
+        config.denoising = denoising;
+    }
     config
         .validate()
         .map_err(|reason| ModelError::Architecture {
@@ -439,10 +445,13 @@ fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     out
 }
 
-fn is_pose_head(path: &str) -> bool {
+/// Parts a file may lack, initialised afresh: the pose heads and the denoising label embedding
+/// (a file trained without denoising).
+fn may_start_fresh(path: &str) -> bool {
     path.starts_with("rotation_head.")
         || path.starts_with("rotation_roi.")
         || path.starts_with("visibility_head.")
+        || path.starts_with("denoising_labels.")
 }
 
 /// Fills `model` from `source` by the key table; returns the report (kind unset).
@@ -465,7 +474,7 @@ pub fn apply_source(
         let found = source_ref(naming, &path, shape.len())
             .and_then(|r| source.tensors.get(&r.key).map(|t| (r, t)));
         let Some((reference, stored)) = found else {
-            if is_pose_head(&path) {
+            if may_start_fresh(&path) {
                 report.initialised.push(path);
                 continue;
             }
