@@ -6,11 +6,13 @@
 //! (detections.json, metrics.json, report.md, Fig. 5/6 as PNG and SVG). The pieces:
 //! [`paper`] (Hungarian-matched pairs: angle, centre, class and visibility errors, Fig. 5/6 data),
 //! [`coco_ap`](mod@coco_ap) (hotcoco), [`greedy`] (COCO-style greedy matching, orientation AP, pick),
+//! [`breakdown`] (recall and angle by visibility and object count, duplicates, spoiled pick lists),
 //! [`plot`] (figures with an embedded font), [`baseline`] (direction by PCA of image edges), and
 //! [`stage2`] (the 6DoF poses of stage 2 scored against the generator's ground truth).
 #![warn(missing_docs)]
 
 pub mod baseline;
+pub mod breakdown;
 pub mod coco_ap;
 pub mod error;
 pub mod greedy;

@@ -10,6 +10,7 @@ use detr_pose_dataset::coco::Dataset;
 use detr_pose_model::loss::matcher::Preset;
 use serde::{Deserialize, Serialize};
 
+use crate::breakdown::{Breakdown, BreakdownSettings, Bucket, breakdown};
 use crate::coco_ap::{CocoMetrics, coco_ap};
 use crate::error::EvalError;
 use crate::greedy::{Localised, Pick, PickSettings, greedy_match, localised, orientation_ap, pick};
@@ -71,6 +72,10 @@ pub struct Metrics {
     /// Angle error of the objects found at IoU 0.5 (absent from reports written before it).
     #[serde(default)]
     pub localised: Localised,
+    /// Recall and angle by visibility and object count, duplicates, spoiled pick lists (absent
+    /// from reports written before it).
+    #[serde(default)]
+    pub breakdown: Breakdown,
     /// Table 1's angle means again with every predicted vector scaled to unit length before matching;
     /// present only when the matcher has a rotation cost (s2-s5) and some vector's length is not 1 (a
     /// model's raw rotation output). The angles themselves do not depend on the length, but the
@@ -86,6 +91,11 @@ pub struct Metrics {
     /// Detections scored.
     pub n_detections: usize,
 }
+
+/// The duplicate share counts detections with at least this score: `predict`'s default threshold.
+pub const DUPLICATE_SCORE_MIN: f64 = 0.7;
+/// Boxes overlapping more than this are duplicates: `predict`'s default `--duplicate-iou`.
+pub const DUPLICATE_IOU: f64 = 0.7;
 
 /// How far from 1 a predicted vector's length may be and still count as a unit vector.
 const UNIT_TOLERANCE: f64 = 1e-3;
@@ -168,6 +178,17 @@ pub fn evaluate(
         orientation_ap: orientation,
         pick: pick(dataset, detections, &claims, &pick_settings),
         localised: localised(dataset, detections, &claims, settings.axis_px_min),
+        breakdown: breakdown(
+            dataset,
+            detections,
+            &claims,
+            &BreakdownSettings {
+                score_min: DUPLICATE_SCORE_MIN,
+                pick_score_min: settings.pick_score_min,
+                duplicate_iou: DUPLICATE_IOU,
+                axis_px_min: settings.axis_px_min,
+            },
+        ),
         angle_error_deg_unit_vectors,
         settings: *settings,
         n_images: dataset.images().len(),
@@ -473,9 +494,77 @@ fn markdown(all: &[&Metrics]) -> String {
             p.top3.n_picked
         );
     }
+    breakdown_markdown(&mut md, all);
     let _ = writeln!(md, "\n## Figures\n");
     let _ = writeln!(md, "![Fig. 5](fig5.png)\n\n![Fig. 6](fig6.png)");
     md
+}
+
+/// report.md's sections on [`Breakdown`]: recall and angle by visibility and by object count,
+/// duplicates and spoiled pick lists.
+fn breakdown_markdown(md: &mut String, all: &[&Metrics]) {
+    let pct = |v: Option<f64>| cell(v.map(|r| 100.0 * r), 1);
+    let table = |md: &mut String,
+                 title: &str,
+                 what: &str,
+                 rows: &dyn Fn(&Metrics) -> Vec<Bucket>| {
+        let _ = writeln!(md, "\n## {title}\n");
+        let _ = writeln!(
+            md,
+            "| model | {what} | objects | found (%) | their angle (deg) | directed reversed (%) |"
+        );
+        let _ = writeln!(md, "|---|---|---|---|---|---|");
+        for m in all {
+            for b in rows(m) {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    m.label,
+                    b.label,
+                    b.objects,
+                    pct(b.recall),
+                    cell(b.angle_error_deg, 2),
+                    pct(b.reversed)
+                );
+            }
+        }
+    };
+    table(md, "Found objects by true visibility", "visibility", &|m| {
+        m.breakdown.by_visibility.clone()
+    });
+    table(
+        md,
+        "Found objects by objects in the image",
+        "objects in image",
+        &|m| m.breakdown.by_object_count.clone(),
+    );
+    let _ = writeln!(md, "\n## Duplicates and pick lists\n");
+    let _ = writeln!(
+        md,
+        "Duplicates: detections with score >= {DUPLICATE_SCORE_MIN} whose box overlaps a higher-scored \
+         one's above IoU {DUPLICATE_IOU}, before any suppression. A pick list is spoiled when its first \
+         1 (or 3) entries by predicted visibility hold a ghost (claims no object at IoU 0.5) or a \
+         duplicate.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| model | recall, visibility >= 0.5 (%) | duplicates (%) | spoiled top-1 (%) | spoiled top-3 (%) |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for m in all {
+        let b = &m.breakdown;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} ({} of {}) | {} | {} |",
+            m.label,
+            pct(b.recall_visible_half),
+            pct(b.duplicates.share),
+            b.duplicates.duplicates,
+            b.duplicates.detections,
+            pct(b.pick_lists.top1),
+            pct(b.pick_lists.top3)
+        );
+    }
 }
 
 #[cfg(test)]

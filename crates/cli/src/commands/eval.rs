@@ -187,5 +187,16 @@ fn print_summary(m: &Metrics, out: &Path) {
             show(axis)
         );
     }
+    let b = &m.breakdown;
+    let pct = |v: Option<f64>| show(v.map(|r| 100.0 * r));
+    println!(
+        "recall at visibility >= 0.5: {} %; duplicates {} % of {} confident detections; pick lists \
+         spoiled by a ghost or duplicate: top-1 {} %, top-3 {} %",
+        pct(b.recall_visible_half),
+        pct(b.duplicates.share),
+        b.duplicates.detections,
+        pct(b.pick_lists.top1),
+        pct(b.pick_lists.top3)
+    );
     println!("report: {}", out.join("report.md").display());
 }
