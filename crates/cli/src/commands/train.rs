@@ -260,6 +260,9 @@ fn flag_advice(error: TrainError) -> anyhow::Error {
     }
 }
 
+/// Steps between progress lines when stderr is not a terminal.
+const LOG_EVERY_STEPS: usize = 25;
+
 /// Runs `detr-pose train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_from_args(&args)?;
@@ -285,16 +288,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A second Ctrl-C while the checkpoint is written ends the process at once.
-        ctrlc::set_handler(move || {
-            if stop.swap(true, Ordering::SeqCst) {
-                std::process::exit(130);
-            }
-        })
-        .context("installing the Ctrl-C handler")?;
-    }
+    let signals = StopSignals::install(&stop)?;
     let paths = RunPaths {
         train: args.train.clone(),
         val: args.val.clone(),
@@ -334,16 +328,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             TrainEvent::Step {
                 epoch,
                 step,
+                steps,
                 running_loss,
                 running_rotation,
                 images_per_s,
                 ..
             } => {
+                let message = format!(
+                    "loss {running_loss:.4}  rotation {running_rotation:.4}  {images_per_s:.2} img/s"
+                );
+                // Without a terminal (a log file, CI) the bar is hidden: a line every
+                // LOG_EVERY_STEPS steps instead.
+                if bar.is_hidden() && (step % LOG_EVERY_STEPS == 0 || step == steps) {
+                    eprintln!(
+                        "epoch {epoch}/{} step {step}/{steps}  {message}",
+                        config.epochs
+                    );
+                }
                 bar.set_prefix(format!("{epoch}/{}", config.epochs));
                 bar.set_position(step as u64);
-                bar.set_message(format!(
-                    "loss {running_loss:.4}  rotation {running_rotation:.4}  {images_per_s:.2} img/s"
-                ));
+                bar.set_message(message);
             }
             TrainEvent::Validating { epoch } => {
                 bar.set_message(format!("validating epoch {epoch}"))
@@ -391,5 +395,56 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         summary.epochs_done,
         args.out.display()
     );
+    if summary.stopped {
+        // A stopped run is not a finished one: a pipeline must not go on as if it were.
+        let (name, code) = signals.received();
+        eprintln!("stopped by {name}; the checkpoint is written: continue with --resume");
+        std::process::exit(code);
+    }
     Ok(())
 }
+
+/// SIGINT (Ctrl-C) and SIGTERM (systemd, docker, `timeout`, Slurm): the first sets the loop's stop
+/// flag, so that it writes a checkpoint after the current step and ends (the process then exits
+/// 130 or 143, the shells' convention for death by that signal); a second signal while it does so
+/// ends the process at once with the same code.
+struct StopSignals {
+    interrupt: Arc<AtomicBool>,
+    terminate: Arc<AtomicBool>,
+}
+
+impl StopSignals {
+    fn install(stop: &Arc<AtomicBool>) -> anyhow::Result<Self> {
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        use signal_hook::flag;
+        let signals = Self {
+            interrupt: Arc::new(AtomicBool::new(false)),
+            terminate: Arc::new(AtomicBool::new(false)),
+        };
+        for (signal, code, seen) in [
+            (SIGINT, EXIT_SIGINT, &signals.interrupt),
+            (SIGTERM, EXIT_SIGTERM, &signals.terminate),
+        ] {
+            // Registered first, so it sees the flag as the previous signal left it.
+            flag::register_conditional_shutdown(signal, code, stop.clone())
+                .and_then(|_| flag::register(signal, stop.clone()))
+                .and_then(|_| flag::register(signal, seen.clone()))
+                .context("installing the SIGINT / SIGTERM handlers")?;
+        }
+        Ok(signals)
+    }
+
+    /// The signal that stopped the run, and the exit code for it (SIGTERM's when both came).
+    fn received(&self) -> (&'static str, i32) {
+        if self.terminate.load(Ordering::SeqCst) {
+            ("SIGTERM", EXIT_SIGTERM)
+        } else {
+            ("SIGINT", EXIT_SIGINT)
+        }
+    }
+}
+
+/// Exit code after SIGINT (128 + 2).
+const EXIT_SIGINT: i32 = 130;
+/// Exit code after SIGTERM (128 + 15).
+const EXIT_SIGTERM: i32 = 143;

@@ -1,0 +1,130 @@
+//! `detr-pose train` stopped by a signal, as the real binary: SIGTERM (systemd, docker, `timeout`)
+//! and SIGINT (Ctrl-C) mid-run write a checkpoint and exit 143 / 130, never 0, and the run resumes
+//! to the end.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+
+fn detr_pose(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("the binary runs")
+}
+
+fn assert_success(output: &Output) {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// 8 training and 4 validation images of 160x120.
+fn datasets(dir: &Path) {
+    for (name, images, seed) in [("train", "8", "1"), ("val", "4", "2")] {
+        assert_success(&detr_pose(
+            &[
+                "generate",
+                "--out",
+                name,
+                "--images",
+                images,
+                "--objects",
+                "3",
+                "--width",
+                "160",
+                "--height",
+                "120",
+                "--seed",
+                seed,
+                "--threads",
+                "2",
+            ],
+            dir,
+        ));
+    }
+}
+
+const TRAIN: [&str; 13] = [
+    "train",
+    "--train",
+    "train",
+    "--val",
+    "val",
+    "--model",
+    "tiny",
+    "--batch-size",
+    "2",
+    "--workers",
+    "1",
+    "--short-side",
+    "64",
+];
+
+/// Starts a long run in `out`, sends `signal` once its first epoch has ended (its progress line on
+/// stderr), and returns the exit code and stderr.
+fn stopped_by(dir: &Path, out: &str, signal: &str) -> (Option<i32>, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args(TRAIN)
+        .args(["--out", out, "--epochs", "200"])
+        .current_dir(dir)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("the binary runs");
+    let mut stderr = BufReader::new(child.stderr.take().expect("piped"));
+    let mut seen = String::new();
+    let mut line = String::new();
+    while stderr.read_line(&mut line).expect("stderr reads") > 0 {
+        seen.push_str(&line);
+        if line.starts_with("epoch   1") {
+            break;
+        }
+        line.clear();
+    }
+    assert!(seen.contains("epoch   1"), "no epoch ended: {seen}");
+    let killed = Command::new("kill")
+        .args([signal, &child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(killed.success());
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stderr, &mut rest).expect("stderr reads");
+    seen.push_str(&rest);
+    let status = child.wait().expect("the run ends");
+    (status.code(), seen)
+}
+
+#[test]
+fn sigterm_and_sigint_checkpoint_exit_non_zero_and_resume() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    datasets(dir.path());
+    for (signal, code, name) in [("-TERM", 143, "SIGTERM"), ("-INT", 130, "SIGINT")] {
+        let out = format!("run{code}");
+        let (status, stderr) = stopped_by(dir.path(), &out, signal);
+        assert_eq!(status, Some(code), "{signal}: {stderr}");
+        assert!(
+            stderr.contains(&format!("stopped by {name}")) && stderr.contains("--resume"),
+            "{stderr}"
+        );
+        let run = dir.path().join(&out);
+        let state: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(run.join("state.json")).expect("a checkpoint was written"),
+        )
+        .expect("state.json");
+        let done = state["epochs_done"].as_u64().expect("epochs_done");
+        assert!(done >= 1, "{state}");
+        assert!(run.join("last.safetensors").exists());
+        // The run resumes to the end of a shorter schedule: the epochs it still lacks.
+        let epochs = (done + 1).to_string();
+        let mut args = TRAIN.to_vec();
+        args.extend(["--out", &out, "--resume", "--epochs", &epochs]);
+        let resumed = detr_pose(&args, dir.path());
+        assert_success(&resumed);
+        let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics");
+        assert_eq!(metrics.lines().count() as u64, done + 1, "{metrics}");
+    }
+}
