@@ -30,10 +30,12 @@
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
 #      shipped parts (a)-(d) were trained with one replica, (e)-(g) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (g)'s last.safetensors (after the lr drop) on the validation set (Table 1 s5, the angle
-#      of the objects found at IoU 0.5, Fig. 5/6, COCO AP, orientation AP) beside the PCA baseline
-#      on the same images, then again with `--tta flip4` (the image and its three mirrors averaged,
-#      4-5x the inference time) beside both.
+#   4. score (g)'s last.safetensors (after the lr drop) on a test split (200 images, seed 3) and on
+#      off-mix bins (42 images of 8/25/40 objects, seed 4), sets never used for training or for
+#      choosing a checkpoint (Table 1 s5, the angle of the objects found at IoU 0.5, Fig. 5/6, COCO
+#      AP, orientation AP, the breakdown by visibility and object count) beside the PCA baseline on
+#      the same images, then the test split again with `--tta flip4` (the image and its three
+#      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3,
 # EPOCHS_ROI4, EPOCHS_LOW, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
@@ -108,11 +110,21 @@ pixel_part model-roi4 model-roi3 "$epochs_roi4" 47
 stamp "training lite: $epochs_low more epochs at the low rate"
 pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6
 
-stamp "evaluating"
-"$bin" baseline pca --data "$run/val" --out "$run/pca.json"
-"$bin" eval --predictions "$run/pca.json" --data "$run/val" --out "$run/report-pca" --label pca
-"$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/val" --out "$run/report-lite" \
-    --label lite --compare "$run/report-pca"
-"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/val" \
-    --out "$run/report-lite-flip4" --label "lite, flip4" --compare "$run/report-lite" "$run/report-pca"
-stamp "done: $run/report-lite and $run/report-lite-flip4 (Table 1, Fig. 5/6, COCO AP), $run/model*/loss_curve.png"
+# Reported figures come from sets never used for training or for choosing a checkpoint: the test
+# split (seed 3, the training mix) and off-mix bins (seed 4, 8/25/40 objects). The validation set
+# (seed 2) only watches the training.
+"$bin" generate --out "$run/test" --images "$val_images" --seed 3 --threads "$threads"
+"$bin" generate --out "$run/offmix" --images 42 --objects 8,25,40 --seed 4 --threads "$threads"
+stamp "evaluating on the test split and the off-mix bins"
+for set in test offmix; do
+    "$bin" baseline pca --data "$run/$set" --out "$run/pca-$set.json"
+    "$bin" eval --predictions "$run/pca-$set.json" --data "$run/$set" --out "$run/report-pca-$set" \
+        --label pca
+    "$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/$set" \
+        --out "$run/report-lite-$set" --label lite --compare "$run/report-pca-$set"
+done
+"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/test" \
+    --out "$run/report-lite-flip4-test" --label "lite, flip4" \
+    --compare "$run/report-lite-test" "$run/report-pca-test"
+stamp "done: $run/report-lite-{test,offmix} and $run/report-lite-flip4-test (Table 1, Fig. 5/6, COCO AP, \
+breakdown), $run/model*/loss_curve.png"
