@@ -47,13 +47,24 @@ struct Differences {
 }
 
 impl Differences {
+    /// The largest of the bounded differences; NaN when any is NaN (`f32::max` would drop it and
+    /// let a broken export pass).
     fn largest(&self) -> f32 {
-        self.probabilities.max(self.boxes).max(self.visibility)
+        let all = [self.probabilities, self.boxes, self.visibility];
+        if all.iter().any(|d| d.is_nan()) {
+            return f32::NAN;
+        }
+        all.into_iter().fold(0.0, f32::max)
     }
 }
 
+/// The largest absolute difference, NaN when any difference is NaN.
 fn max_abs<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
-    (a - b).abs().max().into_scalar()
+    let diff = (a - b).abs();
+    if diff.clone().is_nan().any().into_scalar() {
+        return f32::NAN;
+    }
+    diff.max().into_scalar()
 }
 
 fn compare(a: &DetrPoseOutput, b: &DetrPoseOutput) -> Differences {
@@ -92,6 +103,12 @@ fn run_on(model: &DetrPose, batch: &ImageBatch, device: &Device) -> DetrPoseOutp
 
 /// Runs `detr-pose export`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(bound) = args.max_diff {
+        anyhow::ensure!(
+            bound.is_finite() && bound >= 0.0,
+            "--max-diff {bound}: must be a finite number >= 0"
+        );
+    }
     let device = Device::flex();
     let rgb = args.image.as_ref().map(|p| load_rgb(p)).transpose()?;
     let (model, config, _) = load_model(&args.weights, &LoadRequest::default(), &device)?;
@@ -119,8 +136,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "largest |difference| exported vs source: class probabilities {:.2e}, boxes {:.2e}, visibility {:.2e}, rotation {:.3} deg",
         diff.probabilities, diff.boxes, diff.visibility, diff.rotation_deg
     );
+    // Written so that a NaN difference fails the bound too.
     if let Some(bound) = args.max_diff
-        && diff.largest() > bound
+        && !(diff.largest() <= bound)
     {
         let _ = std::fs::remove_file(&args.out);
         bail!(
