@@ -1,6 +1,6 @@
-//! `detr-pose train` stopped by a signal, as the real binary: SIGTERM (systemd, docker, `timeout`)
-//! and SIGINT (Ctrl-C) mid-run write a checkpoint and exit 143 / 130, never 0, and the run resumes
-//! to the end.
+//! `detr-pose train`'s run folder under stress, as the real binary: SIGTERM (systemd, docker,
+//! `timeout`) and SIGINT (Ctrl-C) mid-run write a checkpoint and exit 143 / 130, never 0, and the
+//! run resumes to the end; a second writer in a folder in use is refused with the holder's pid.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -67,6 +67,16 @@ const TRAIN: [&str; 13] = [
 /// Starts a long run in `out`, sends `signal` once its first epoch has ended (its progress line on
 /// stderr), and returns the exit code and stderr.
 fn stopped_by(dir: &Path, out: &str, signal: &str) -> (Option<i32>, String) {
+    stopped_by_after(dir, out, signal, |_| {})
+}
+
+/// [`stopped_by`], running `meanwhile(pid)` after the first epoch, before the signal.
+fn stopped_by_after(
+    dir: &Path,
+    out: &str,
+    signal: &str,
+    meanwhile: impl FnOnce(u32),
+) -> (Option<i32>, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_detr-pose"))
         .args(TRAIN)
         .args(["--out", out, "--epochs", "200"])
@@ -86,6 +96,7 @@ fn stopped_by(dir: &Path, out: &str, signal: &str) -> (Option<i32>, String) {
         line.clear();
     }
     assert!(seen.contains("epoch   1"), "no epoch ended: {seen}");
+    meanwhile(child.id());
     let killed = Command::new("kill")
         .args([signal, &child.id().to_string()])
         .status()
@@ -127,4 +138,30 @@ fn sigterm_and_sigint_checkpoint_exit_non_zero_and_resume() {
         let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics");
         assert_eq!(metrics.lines().count() as u64, done + 1, "{metrics}");
     }
+}
+
+#[test]
+fn a_second_writer_is_refused_while_a_run_trains() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    datasets(dir.path());
+    let (status, stderr) = stopped_by_after(dir.path(), "run", "-TERM", |pid| {
+        for extra in [vec!["--resume"], vec!["--seed", "7"]] {
+            let mut args = TRAIN.to_vec();
+            args.extend(["--out", "run", "--epochs", "3"]);
+            args.extend(extra.iter().copied());
+            let second = detr_pose(&args, dir.path());
+            assert!(!second.status.success(), "a second writer ran");
+            let message = String::from_utf8_lossy(&second.stderr);
+            assert!(
+                message.contains("in use by another training")
+                    && message.contains(&pid.to_string()),
+                "{message}"
+            );
+        }
+    });
+    assert_eq!(status, Some(143), "{stderr}");
+    // Once the first has stopped, the folder is free: the run resumes.
+    let mut args = TRAIN.to_vec();
+    args.extend(["--out", "run", "--resume", "--epochs", "2"]);
+    assert_success(&detr_pose(&args, dir.path()));
 }

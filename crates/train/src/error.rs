@@ -54,6 +54,16 @@ pub enum TrainError {
         /// What is wrong.
         problem: String,
     },
+    /// Another process trains in the run folder.
+    #[error(
+        "{path} is in use by another training (process {holder}); wait for it or choose another folder"
+    )]
+    RunLocked {
+        /// The run folder.
+        path: PathBuf,
+        /// The holder's process id, as it wrote it in the lock file.
+        holder: String,
+    },
     /// A background loading thread stopped without a result.
     #[error("data loader thread stopped unexpectedly")]
     LoaderStopped,

@@ -49,6 +49,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::{EpochPlan, Loader, TargetFilter, TrainBatch, TrainSet};
 use crate::error::TrainError;
+use crate::lock::RunLock;
 use crate::optim::{
     GroupedGradients, OptimizerSettings, assign_parameter_ids, clip_global_norm, freeze_untrained,
     parameter_ids, step,
@@ -432,13 +433,21 @@ pub fn train(
     }
     let autodiff = device.clone().autodiff();
     let run = &paths.run;
+    // One writer per run folder, for the whole call (a resume of a missing folder fails below).
+    if !matches!(start, Start::Resume) {
+        fs::create_dir_all(run).map_err(io_error(run))?;
+    }
+    let _lock = if run.is_dir() {
+        Some(RunLock::acquire(run)?)
+    } else {
+        None
+    };
     let (mut model, mut optimizer, mut state, init_report) = match start {
         Start::Resume => {
             let (model, optimizer, state) = resume(&mut config, run, &autodiff)?;
             (model, optimizer, state, None)
         }
         Start::Scratch | Start::Init(_) | Start::PretrainedBackbone(_) => {
-            fs::create_dir_all(run).map_err(io_error(run))?;
             if run.join(files::STATE).exists() {
                 return Err(TrainError::InvalidConfig {
                     what: "run folder",
