@@ -513,7 +513,10 @@ fn init_from_an_official_detr_pth_fine_tunes_and_resumes() {
     let summary = train(
         &small_config(1),
         &run,
-        Start::Init(pth),
+        Start::Init {
+            path: pth,
+            queries: None,
+        },
         &Device::flex(),
         &never,
         |_| {},

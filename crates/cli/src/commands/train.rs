@@ -63,6 +63,11 @@ pub struct Args {
     /// the decoder output). With --init, a value other than the file's gives a fresh rotation head.
     #[arg(long, value_name = "N")]
     pub rotation_roi_grid: Option<usize>,
+    /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
+    /// the file's resizes its learnt query content (rows in rank order, repeated or cut); without,
+    /// the file's count stands.
+    #[arg(long, value_name = "N", conflicts_with = "resume")]
+    pub queries: Option<usize>,
     /// Contrastive query denoising (DINO's CDN; `lite` layouts only): this many noised copies of
     /// the ground truth per image join the decoder in training and must be rebuilt (DINO: 100;
     /// 0 = off). Inference is unchanged.
@@ -156,6 +161,10 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         let ratio = model.image_long_side as f64 / model.image_short_side as f64;
         model.image_short_side = short;
         model.image_long_side = (short as f64 * ratio).round() as usize;
+    }
+    if let Some(queries) = args.queries {
+        anyhow::ensure!(queries > 0, "--queries must be at least 1");
+        model.queries = queries;
     }
     if let Some(grid) = args.rotation_roi_grid {
         model.rotation_roi_grid = grid;
@@ -274,7 +283,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (device, _) = args.device.resolve()?;
     let start = match (&args.init, args.resume) {
         (_, true) => Start::Resume,
-        (Some(path), false) => Start::Init(path.clone()),
+        (Some(path), false) => Start::Init {
+            path: path.clone(),
+            queries: args.queries,
+        },
         (None, false) if args.model == ModelPreset::Lite => Start::PretrainedBackbone(
             find_lite0_weights(args.backbone_weights.as_deref())
                 .map_err(|e| anyhow::anyhow!("{e}, or pass --backbone-weights PATH"))?,

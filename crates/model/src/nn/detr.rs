@@ -971,6 +971,70 @@ mod tests {
     }
 
     #[test]
+    fn loading_with_more_queries_repeats_the_query_content_and_keeps_the_rest() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(31);
+        let config = small_selecting_config();
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("q.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let read = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec().expect("f32") };
+        let rows = |m: &DetrPose| read(m.query_embed.weight.val());
+        let (n, d) = (config.queries, config.d_model);
+        for wanted in [2 * n + 1, n - 1] {
+            let request = LoadRequest {
+                queries: Some(wanted),
+                ..LoadRequest::default()
+            };
+            let (grown, grown_config, report) =
+                load_model(&path, &request, &device).expect("loads");
+            assert_eq!(grown_config.queries, wanted);
+            assert_eq!(report.resized, vec!["query_embed.weight".to_string()]);
+            assert!(report.initialised.is_empty() && report.unused.is_empty());
+            let (file, got) = (rows(&model), rows(&grown));
+            assert_eq!(got.len(), wanted * d);
+            for q in 0..wanted {
+                assert_eq!(got[q * d..(q + 1) * d], file[(q % n) * d..(q % n + 1) * d]);
+            }
+            assert_eq!(
+                read(grown.class_embed.weight.val()),
+                read(model.class_embed.weight.val())
+            );
+            // The grown model runs and scores `wanted` queries (a 160x160 image has 100 tokens).
+            let images = Tensor::<4>::zeros([1, 3, 160, 160], &device);
+            let mask = Tensor::<3, Bool>::from_data(
+                TensorData::new(vec![false; 160 * 160], [1, 160, 160]),
+                &device,
+            );
+            let out = grown.forward(images, mask);
+            assert_eq!(out.logits.dims()[1], wanted);
+        }
+        // Without a request the file's count stands, and a plain load never resizes.
+        let (_, kept, report) = load_model(&path, &LoadRequest::default(), &device).expect("loads");
+        assert_eq!(kept.queries, n);
+        assert!(report.resized.is_empty());
+        // DETR's learnt positions are not resized: the request is refused, naming the file.
+        let detr = DetrPoseConfig::tiny();
+        let plain = dir.path().join("detr.safetensors");
+        save_checkpoint(&detr.init(&device), &detr, &plain).expect("saved");
+        let request = LoadRequest {
+            queries: Some(detr.queries + 5),
+            ..LoadRequest::default()
+        };
+        let message = load_model(&plain, &request, &device)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(
+            message.contains("detr.safetensors") && message.contains("query selection"),
+            "{message}"
+        );
+    }
+
+    #[test]
     fn tiny_forward_shapes_and_ranges() {
         let device = Device::flex();
         device.seed(11);

@@ -63,6 +63,9 @@ pub struct LoadRequest {
     /// Query denoising for training (`DetrPoseConfig::denoising`; with it on, a file without the
     /// denoising label embedding gets a fresh one); `None`: as the file.
     pub denoising: Option<crate::config::DenoisingConfig>,
+    /// Object queries (`DetrPoseConfig::queries`); a count other than the file's resizes the learnt
+    /// query content `query_embed` (see [`resize_rows`]); `None`: as the file.
+    pub queries: Option<usize>,
     /// Seed of the freshly initialised parts.
     pub seed: u64,
 }
@@ -78,6 +81,9 @@ pub struct LoadReport {
     pub initialised: Vec<String>,
     /// Keys of the file that no parameter used.
     pub unused: Vec<String>,
+    /// Parameters filled from the file with another row count (`query_embed.weight` when the request
+    /// changes the query count); also listed in `loaded`.
+    pub resized: Vec<String>,
 }
 
 /// A tensor read from a file, as f32, in the file's layout.
@@ -323,6 +329,20 @@ fn build(
     if let Some(denoising) = request.denoising {
         config.denoising = denoising;
     }
+    if let Some(queries) = request.queries.filter(|&q| q != config.queries) {
+        if !config.query_selection {
+            return Err(ModelError::Architecture {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{} queries asked of a model with {}: changing the count needs query selection \
+                     (there the learnt rows are contents in rank order; DETR's are positions, and \
+                     repeating them would give duplicate queries)",
+                    queries, config.queries
+                ),
+            });
+        }
+        config.queries = queries;
+    }
     config
         .validate()
         .map_err(|reason| ModelError::Architecture {
@@ -332,7 +352,8 @@ fn build(
     device.seed(request.seed);
     let mut model = config.init(device);
     let fresh_class_head = config.num_classes != file_classes;
-    let mut report = apply_source(&mut model, &source, naming, fresh_class_head)?;
+    let resize_queries = request.queries.is_some() && config.query_selection;
+    let mut report = apply_source(&mut model, &source, naming, fresh_class_head, resize_queries)?;
     report.kind = Some(kind);
     Ok((model, config, report))
 }
@@ -445,6 +466,20 @@ fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     out
 }
 
+/// The learnt query content, the one parameter whose row count is the query count.
+const QUERY_CONTENT: &str = "query_embed.weight";
+
+/// `rows` rows of width `width` from a row-major `[n, width]` matrix: its rows in order, repeated
+/// from the first as often as needed, or its first `rows` rows. With query selection the rows are
+/// the content of the queries in rank order (best proposal first), so a grown model starts with
+/// every extra query a copy of one the file trained, and cutting keeps the best-ranked ones.
+pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
+    let n = data.len() / width;
+    (0..rows)
+        .flat_map(|r| data[(r % n) * width..(r % n + 1) * width].iter().copied())
+        .collect()
+}
+
 /// Parts a file may lack, initialised afresh: the pose heads and the denoising label embedding
 /// (a file trained without denoising).
 fn may_start_fresh(path: &str) -> bool {
@@ -454,12 +489,15 @@ fn may_start_fresh(path: &str) -> bool {
         || path.starts_with("denoising_labels.")
 }
 
-/// Fills `model` from `source` by the key table; returns the report (kind unset).
+/// Fills `model` from `source` by the key table; returns the report (kind unset). With
+/// `resize_queries`, a `query_embed.weight` of the right width but another row count is resized by
+/// [`resize_rows`] instead of refused.
 pub fn apply_source(
     model: &mut DetrPose,
     source: &Source,
     naming: Naming,
     fresh_class_head: bool,
+    resize_queries: bool,
 ) -> Result<LoadReport, ModelError> {
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
@@ -485,6 +523,25 @@ pub fn apply_source(
             });
         };
         let expected = stored_shape(&shape, reference.layout);
+        let resizable = resize_queries
+            && path == QUERY_CONTENT
+            && stored.shape.len() == 2
+            && stored.shape[0] > 0
+            && stored.shape[1] == shape[1];
+        if resizable && stored.shape != expected {
+            let values = resize_rows(&stored.data, stored.shape[1], shape[0]);
+            tensors.push(PackTensor::new(
+                path.clone(),
+                DType::F32,
+                shape,
+                None,
+                Bytes::from_elems(values),
+            ));
+            used.insert(reference.key);
+            report.resized.push(path.clone());
+            report.loaded.push(path);
+            continue;
+        }
         if stored.shape != expected {
             return Err(ModelError::Shape {
                 path: source.path.clone(),
