@@ -353,7 +353,13 @@ fn build(
     let mut model = config.init(device);
     let fresh_class_head = config.num_classes != file_classes;
     let resize_queries = request.queries.is_some() && config.query_selection;
-    let mut report = apply_source(&mut model, &source, naming, fresh_class_head, resize_queries)?;
+    let mut report = apply_source(
+        &mut model,
+        &source,
+        naming,
+        fresh_class_head,
+        resize_queries,
+    )?;
     report.kind = Some(kind);
     Ok((model, config, report))
 }
