@@ -13,14 +13,18 @@
 # recipe's training set), validation 100 images seed 2 (the trainer's per-epoch check only),
 # test 200 images seed 3 (the paper's 5/10/20/30/50 mix; reported), off-mix 42 images seed 4 with
 # 8/25/40 objects (reported beside it). Seeds 3 and 4 are never used for training or for choosing a
-# checkpoint. Rerun the same command to resume a stopped arm.
+# checkpoint. Rerun the same command to resume a stopped arm. BIN=PATH runs that detr-pose binary
+# instead of building target/release/detr-pose (arms that must not pick up later source changes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 arm="${1:?usage: ablate_lite.sh ARM [TRAIN FLAGS...]}"
 shift
 threads="${THREADS:-2}"
-cargo build --release -p detr-pose
-bin=target/release/detr-pose
+bin="${BIN:-}"
+if [[ -z "$bin" ]]; then
+    cargo build --release -p detr-pose
+    bin=target/release/detr-pose
+fi
 data=runs/dn-ablation
 sets=runs/eval-sets
 "$bin" generate --out "$data/train1k" --images 1000 --seed 1 --threads "$threads"

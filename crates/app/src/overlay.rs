@@ -93,6 +93,7 @@ mod tests {
             score: 0.9,
             rotation: Some(rotation),
             visibility: Some(visibility),
+            polarity: None,
             probs: None,
             query: Some(0),
         }

@@ -46,6 +46,10 @@ pub struct PickEntry {
     pub angle_deg: Option<f64>,
     /// Predicted visible fraction in [0, 1]; `None` without a visibility head.
     pub visibility: Option<f64>,
+    /// Confidence in [0, 1] that `rotation` points base -> neck rather than the other way (0.5:
+    /// either), from a model with the polarity head; meaningful for classes with a direction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polarity: Option<f64>,
     /// The model query it came from.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub query: Option<usize>,
@@ -64,6 +68,7 @@ impl PickEntry {
             rotation: detection.rotation,
             angle_deg: detection.angle_deg(),
             visibility: detection.visibility,
+            polarity: detection.polarity,
             query: detection.query,
         }
     }
@@ -77,6 +82,7 @@ impl PickEntry {
             score: self.score,
             rotation: self.rotation,
             visibility: self.visibility,
+            polarity: self.polarity,
             probs: None,
             query: self.query,
         }

@@ -5,7 +5,8 @@
 //!
 //! ```json
 //! {"image_id": 1, "category_id": 2, "bbox": [x, y, w, h], "score": 0.97,
-//!  "rotation": [dx, dy], "visibility": 0.81, "probs": [p0, p1, p2, p3, p_no_object], "query": 17}
+//!  "rotation": [dx, dy], "visibility": 0.81, "polarity": 0.93, "probs": [p0, p1, p2, p3, p_no_object],
+//!  "query": 17}
 //! ```
 //!
 //! so pycocotools and hotcoco read such a file as it is. Units: pixels of the original image, x right,
@@ -34,6 +35,11 @@ pub struct Detection {
     /// Predicted visible fraction in [0, 1], when the method estimates it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub visibility: Option<f64>,
+    /// Confidence that `rotation` points from the object's base to its head (a bottle's neck), in
+    /// [0, 1] (0.5: either way), from a model with the polarity head; meaningful for classes with a
+    /// direction only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polarity: Option<f64>,
     /// Full class distribution `[num_classes + 1]` indexed by category id, last = no object, when
     /// available.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -95,6 +101,7 @@ mod tests {
             score: 0.8,
             rotation: Some([0.0, 1.0]),
             visibility: None,
+            polarity: None,
             probs: None,
             query: None,
         }

@@ -128,6 +128,7 @@ pub fn pca_baseline(
                     score: 1.0,
                     rotation: Some(pca_direction(&gray, object.bbox, settings)),
                     visibility: None,
+                    polarity: None,
                     probs: None,
                     query: None,
                 });

@@ -362,6 +362,7 @@ pub(crate) mod tests {
             score: 1.0,
             rotation: Some(a.rotation),
             visibility: Some(a.visibility),
+            polarity: None,
             probs: Some(probs),
             query: None,
         }

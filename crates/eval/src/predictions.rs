@@ -52,6 +52,8 @@ struct Record {
     #[serde(default)]
     visibility: Option<f64>,
     #[serde(default)]
+    polarity: Option<f64>,
+    #[serde(default)]
     probs: Option<Vec<f64>>,
     #[serde(default)]
     query: Option<usize>,
@@ -66,6 +68,7 @@ impl From<Record> for Detection {
             score: r.score,
             rotation: Some(r.rotation),
             visibility: r.visibility,
+            polarity: r.polarity,
             probs: r.probs,
             query: r.query,
         }
@@ -219,6 +222,7 @@ pub fn detections_from_raw(
                     [f64::from(r[q * 2]), f64::from(r[q * 2 + 1])]
                 })),
                 visibility: raw.visibility.map(|v| f64::from(v[q])),
+                polarity: None,
                 probs: Some(probs),
                 query: Some(q),
             }
@@ -242,6 +246,7 @@ mod tests {
                 score: 0.5,
                 rotation: Some([0.0, 1.0]),
                 visibility: Some(0.25),
+                polarity: None,
                 probs: Some(vec![0.0, 0.1, 0.5, 0.1, 0.3]),
                 query: None,
             },
@@ -252,6 +257,7 @@ mod tests {
                 score: 0.9,
                 rotation: Some([1.0, 0.0]),
                 visibility: None,
+                polarity: None,
                 probs: None,
                 query: None,
             },
@@ -272,6 +278,7 @@ mod tests {
             score: 0.8,
             rotation: Some([1.0, 0.0]),
             visibility: None,
+            polarity: None,
             probs: None,
             query: None,
         };

@@ -268,6 +268,7 @@ fn truth_detection(annotation: &Annotation) -> Detection {
         score: 1.0,
         rotation: Some(annotation.rotation),
         visibility: Some(annotation.visibility),
+        polarity: None,
         probs: None,
         query: None,
     }

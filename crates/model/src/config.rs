@@ -206,6 +206,13 @@ pub struct DetrPoseConfig {
     /// field read as 0.
     #[serde(default)]
     pub rotation_roi_grid: usize,
+    /// Heading as axis + polarity (needs the rotation head on pixels): the rotation head learns the
+    /// long axis only, and a polarity head reads the stride-8 map at both ends of the predicted axis
+    /// to decide which end is the head; the output heading is the axis with that sign. See
+    /// [`crate::nn::polarity`]. Off (the rotation head regresses the heading alone) for checkpoints
+    /// written before this field.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub polarity_head: bool,
     /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
     /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
     /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
@@ -300,6 +307,7 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
@@ -330,6 +338,7 @@ impl DetrPoseConfig {
             token_stride: 32,
             query_selection: false,
             rotation_roi_grid: 0,
+            polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
@@ -358,6 +367,7 @@ impl DetrPoseConfig {
             token_stride: 16,
             query_selection: true,
             rotation_roi_grid: 7,
+            polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
         }
@@ -444,6 +454,12 @@ impl DetrPoseConfig {
                     self.rotation_roi_grid
                 ));
             }
+        }
+        if self.polarity_head && self.rotation_roi_grid == 0 {
+            return Err(
+                "the polarity head needs the rotation head on pixels (rotation_roi_grid > 0)"
+                    .to_string(),
+            );
         }
         if !self.denoising.is_off() {
             let dn = &self.denoising;

@@ -662,6 +662,7 @@ mod tests {
             score: 0.9,
             rotation: Some(direction),
             visibility: None,
+            polarity: None,
             probs: None,
             query: None,
         }

@@ -381,6 +381,7 @@ impl SyntheticScene {
                 score: 1.0,
                 rotation: Some([direction.x, direction.y]),
                 visibility: Some(visible as f64 / alone as f64),
+                polarity: None,
                 probs: None,
                 query: None,
             },

@@ -113,7 +113,7 @@ impl TrainConfig {
         // as a NaN matching cost naming no cause.
         let o = &self.optimizer;
         let c = &self.criterion;
-        let numbers: [(&'static str, f64, bool); 11] = [
+        let numbers: [(&'static str, f64, bool); 12] = [
             ("learning rate", o.lr, true),
             ("backbone learning rate", o.lr_backbone, false),
             ("weight decay", f64::from(o.weight_decay), false),
@@ -125,6 +125,7 @@ impl TrainConfig {
             ("GIoU loss weight", f64::from(c.w_giou), false),
             ("rotation loss weight", f64::from(c.w_rot), false),
             ("visibility loss weight", f64::from(c.w_vis), false),
+            ("polarity loss weight", f64::from(c.w_pol), false),
         ];
         for (what, value, positive) in numbers {
             if !value.is_finite() {
@@ -480,6 +481,9 @@ pub fn train(
                         // Denoising is a training setting: the run's, whatever the file was
                         // trained with.
                         denoising: Some(config.model.denoising),
+                        // Asked for: a file without the head gets a fresh one; not asked for:
+                        // as the file (a trained head is kept).
+                        polarity_head: config.model.polarity_head.then_some(true),
                         queries: *queries,
                         seed: config.seed,
                     };

@@ -63,6 +63,15 @@ pub struct Args {
     /// the decoder output). With --init, a value other than the file's gives a fresh rotation head.
     #[arg(long, value_name = "N")]
     pub rotation_roi_grid: Option<usize>,
+    /// Heading as axis + polarity (`lite` layouts, with the rotation head on pixels): the rotation
+    /// head learns the long axis only and a polarity head, reading the two ends of that axis,
+    /// decides which end is the head (crates/model/src/nn/polarity.rs). With --init, a file without
+    /// the head gets a fresh one.
+    #[arg(long)]
+    pub polarity_head: bool,
+    /// Weight of the polarity loss (default 2), with --polarity-head.
+    #[arg(long, value_name = "W")]
+    pub loss_pol: Option<f32>,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
     /// the file's resizes its learnt query content (rows in rank order, repeated or cut); without,
     /// the file's count stands.
@@ -162,6 +171,12 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model.image_short_side = short;
         model.image_long_side = (short as f64 * ratio).round() as usize;
     }
+    if args.polarity_head {
+        model.polarity_head = true;
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--polarity-head: {reason}"))?;
+    }
     if let Some(queries) = args.queries {
         anyhow::ensure!(queries > 0, "--queries must be at least 1");
         model.queries = queries;
@@ -216,6 +231,9 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     }
     if let Some(w) = args.loss_vis {
         criterion.w_vis = w;
+    }
+    if let Some(w) = args.loss_pol {
+        criterion.w_pol = w;
     }
     let augment = (!args.no_augment).then(|| {
         AugmentConfig::for_short_side(model.image_short_side as u32, model.image_long_side as u32)

@@ -285,6 +285,21 @@ pub fn merge_views(
             for c in 0..2 {
                 r[2 * i + c] = (vectors.iter().map(|u| f64::from(u[c])).sum::<f64>() / n) as f32;
             }
+            if let Some(polarity) = out.polarity.as_mut() {
+                // Each view's confidence logit counts for the merged heading when its own heading
+                // agrees with it, against it when opposed.
+                let merged = [r[2 * i], r[2 * i + 1]];
+                let sum: f64 = groups[i]
+                    .iter()
+                    .map(|&(v, j)| {
+                        let p = views[v].polarity.as_ref().expect("every view has the head");
+                        let rot = views[v].rotation.as_ref().expect("every view has the head");
+                        let agree = rot[2 * j] * merged[0] + rot[2 * j + 1] * merged[1];
+                        f64::from(if agree < 0.0 { -p[j] } else { p[j] })
+                    })
+                    .sum();
+                polarity[i] = (sum / n) as f32;
+            }
         }
         if let Some(vis) = out.visibility.as_mut() {
             let sum: f64 = groups[i]
@@ -314,6 +329,9 @@ fn copy_query(out: &mut RawPredictions, i: usize, from: &RawPredictions, j: usiz
     }
     if let (Some(v), Some(f)) = (out.visibility.as_mut(), from.visibility.as_ref()) {
         v[i] = f[j];
+    }
+    if let (Some(p), Some(f)) = (out.polarity.as_mut(), from.polarity.as_ref()) {
+        p[i] = f[j];
     }
 }
 

@@ -64,6 +64,9 @@ pub struct RawPredictions {
     pub rotation: Option<Vec<f32>>,
     /// `[Q]` visibility in [0, 1]; `None` without the head.
     pub visibility: Option<Vec<f32>>,
+    /// `[Q]` logit that `rotation` points at the object's head (the polarity head's `|l|`, >= 0, for
+    /// one view; a mean over views can be lower); `None` without the polarity head.
+    pub polarity: Option<Vec<f32>>,
 }
 
 /// Reads a `[batch, queries, k]` tensor into host memory, image by image.
@@ -87,6 +90,10 @@ impl RawPredictions {
         let boxes = per_image(&output.boxes);
         let rotation = output.rotation.as_ref().map(per_image);
         let visibility = output.visibility.as_ref().map(per_image);
+        let polarity = output
+            .polarity
+            .as_ref()
+            .map(|l| per_image(&l.clone().abs()));
         (0..batch)
             .map(|b| RawPredictions {
                 queries,
@@ -95,6 +102,7 @@ impl RawPredictions {
                 boxes: boxes[b].clone(),
                 rotation: rotation.as_ref().map(|r| r[b].clone()),
                 visibility: visibility.as_ref().map(|v| v[b].clone()),
+                polarity: polarity.as_ref().map(|p| p[b].clone()),
             })
             .collect()
     }
@@ -117,6 +125,9 @@ impl RawPredictions {
         }
         if let Some(visibility) = &self.visibility {
             assert_eq!(visibility.len(), q, "visibility [Q]");
+        }
+        if let Some(polarity) = &self.polarity {
+            assert_eq!(polarity.len(), q, "polarity [Q]");
         }
     }
 }
@@ -192,6 +203,10 @@ pub fn postprocess(
             bbox: [x0, y0, x1 - x0, y1 - y0].map(widen),
             rotation: rotation.map(|v| v.map(widen)),
             visibility: raw.visibility.as_ref().map(|v| widen(v[query])),
+            polarity: raw
+                .polarity
+                .as_ref()
+                .map(|p| widen(1.0 / (1.0 + (-p[query]).exp()))),
             probs: None,
             query: Some(query),
         });
@@ -270,6 +285,7 @@ mod tests {
                 0.25, 0.75, 0.5, 0.5, //
             ],
             rotation: Some(vec![3.0, 4.0, 1.0, 0.0, 0.0, -2.0]),
+            polarity: None,
             visibility: Some(vec![0.4, 0.99, 0.9]),
         }
     }
@@ -413,6 +429,7 @@ mod tests {
             logits,
             boxes,
             rotation: None,
+            polarity: None,
             visibility: Some(Tensor::<3>::from_data(
                 TensorData::new(vec![0.1f32, 0.2, 0.3, 0.4], [2, 2, 1]),
                 &device,

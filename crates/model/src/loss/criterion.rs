@@ -11,8 +11,16 @@
 //! rot  = sum_matched H(r - r*) / N          H = Huber(delta 1) summed over (dx, dy); flip classes:
 //!                                           min(H(r - r*), H(r + r*))
 //! vis  = sum_matched H(v - v*) / N
-//! total = sum_layers w_ce ce + w_bbox bbox + w_giou giou + w_rot rot + w_vis vis
+//! pol  = sum_matched,directed BCE(l, [r . r* sign(l) > 0]) / N   with the polarity head only
+//! total = sum_layers w_ce ce + w_bbox bbox + w_giou giou + w_rot rot + w_vis vis (+ w_pol pol)
 //! ```
+//!
+//! With the polarity head ([`crate::nn::polarity`]) the network's heading is its axis times the sign
+//! of the polarity logit `l`. The rotation term then takes the better of `r` and `-r` for every class
+//! (it learns the axis only), and the polarity term, a binary cross-entropy on the logit, learns the
+//! sign for classes with a direction: its target is whether the axis `r sign(l)` points the true way
+//! (as SECOND's direction classifier, which is trained on whether the box's heading lies within 180
+//! degrees of the truth).
 //!
 //! Differences from DETR: the loss terms are named struct fields rather than string keys; the
 //! cardinality and class-error logging terms are left out (they carry no gradient); the rotation and
@@ -63,6 +71,11 @@ pub struct CriterionConfig {
     pub w_rot: f32,
     /// Weight of the Huber visibility loss (1; see the struct doc).
     pub w_vis: f32,
+    /// Weight of the polarity loss (2, GIoU's), with the polarity head only. Chosen, not tuned: its
+    /// cross-entropy is 0.69 per bottle at chance (1.4 weighted), below the 7.5 that the Huber
+    /// rotation term charged a bottle pointing exactly backwards (|r - r*| = 2: 1.5, times 5), so the
+    /// sign decision pulls without swamping the box and class terms.
+    pub w_pol: f32,
     /// Add the same losses for every earlier decoder layer (DETR's `aux_loss`, on).
     pub aux: bool,
 }
@@ -77,6 +90,7 @@ impl Default for CriterionConfig {
             w_giou: 2.0,
             w_rot: 5.0,
             w_vis: 1.0,
+            w_pol: 2.0,
             aux: true,
         }
     }
@@ -227,6 +241,8 @@ pub struct LayerLosses {
     pub rotation: Option<Tensor<1>>,
     /// Huber visibility loss per target box; `None` without a visibility head.
     pub visibility: Option<Tensor<1>>,
+    /// Polarity cross-entropy per target box; `None` without a polarity head.
+    pub polarity: Option<Tensor<1>>,
 }
 
 /// [`LayerLosses`] read back as numbers, for logs.
@@ -242,6 +258,9 @@ pub struct LossValues {
     pub rotation: f32,
     /// Visibility loss (0 without the head).
     pub visibility: f32,
+    /// Polarity loss (0 without the head).
+    #[serde(default)]
+    pub polarity: f32,
 }
 
 impl LossValues {
@@ -253,17 +272,20 @@ impl LossValues {
             giou: self.giou + other.giou,
             rotation: self.rotation + other.rotation,
             visibility: self.visibility + other.visibility,
+            polarity: self.polarity + other.polarity,
         }
     }
 
-    /// The terms with their names (`ce`, `bbox`, `giou`, `rotation`, `visibility`), for logs.
-    pub fn terms(&self) -> [(&'static str, f32); 5] {
+    /// The terms with their names (`ce`, `bbox`, `giou`, `rotation`, `visibility`, `polarity`), for
+    /// logs.
+    pub fn terms(&self) -> [(&'static str, f32); 6] {
         [
             ("ce", self.ce),
             ("bbox", self.bbox),
             ("giou", self.giou),
             ("rotation", self.rotation),
             ("visibility", self.visibility),
+            ("polarity", self.polarity),
         ]
     }
 
@@ -295,6 +317,9 @@ impl LayerLosses {
         if let Some(v) = &self.visibility {
             total = total + v.clone() * config.w_vis;
         }
+        if let Some(p) = &self.polarity {
+            total = total + p.clone() * config.w_pol;
+        }
         total
     }
 
@@ -306,6 +331,7 @@ impl LayerLosses {
             giou: scalar(&self.giou),
             rotation: self.rotation.as_ref().map_or(0.0, scalar),
             visibility: self.visibility.as_ref().map_or(0.0, scalar),
+            polarity: self.polarity.as_ref().map_or(0.0, scalar),
         }
     }
 }
@@ -406,6 +432,8 @@ pub struct LayerPredictions<'a> {
     pub rotation: Option<&'a Tensor<3>>,
     /// `[batch, queries, 1]` visibility in [0, 1].
     pub visibility: Option<&'a Tensor<3>>,
+    /// `[batch, queries, 1]` polarity logits (with the polarity head).
+    pub polarity: Option<&'a Tensor<3>>,
 }
 
 impl<'a> From<&'a LayerOutput> for LayerPredictions<'a> {
@@ -415,6 +443,7 @@ impl<'a> From<&'a LayerOutput> for LayerPredictions<'a> {
             boxes: &layer.boxes,
             rotation: layer.rotation.as_ref(),
             visibility: layer.visibility.as_ref(),
+            polarity: layer.polarity.as_ref(),
         }
     }
 }
@@ -426,6 +455,7 @@ impl<'a> From<&'a DetrPoseOutput> for LayerPredictions<'a> {
             boxes: &output.boxes,
             rotation: output.rotation.as_ref(),
             visibility: output.visibility.as_ref(),
+            polarity: output.polarity.as_ref(),
         }
     }
 }
@@ -730,6 +760,7 @@ impl Criterion {
                 giou: zero(),
                 rotation: layer.rotation.map(|_| zero()),
                 visibility: layer.visibility.map(|_| zero()),
+                polarity: layer.polarity.map(|_| zero()),
             }
         } else {
             let index = Tensor::<1, Int>::from_data(
@@ -752,19 +783,40 @@ impl Criterion {
                 cxcywh_to_xyxy_tensor(tgt_boxes),
             );
             let giou = (giou.neg() + 1.0).sum() / num_boxes;
+            // With the polarity head the rotation head learns the axis only: every class flips.
+            let axis_only = layer.polarity.is_some();
             let rotation = layer.rotation.map(|r| {
                 let src = pick(r, 2);
                 let tgt = target(&gathered.rotation, 2);
-                let flip = Tensor::<2, Bool>::from_data(
-                    TensorData::new(gathered.flip.clone(), [n, 1]),
-                    &device,
-                );
+                let flips: Vec<bool> = gathered.flip.iter().map(|&f| f || axis_only).collect();
+                let flip = Tensor::<2, Bool>::from_data(TensorData::new(flips, [n, 1]), &device);
                 let direct = huber(src.clone() - tgt.clone(), 1.0).sum_dim(1); // [n, 1]
                 let opposite = huber(src + tgt, 1.0).sum_dim(1); // [n, 1]
                 let per_object = direct.clone().mask_where(flip, direct.min_pair(opposite));
                 let weight = target(&gathered.rotation_weight, 1);
                 (per_object * weight).sum() / num_boxes
             });
+            let polarity = match (layer.polarity, layer.rotation) {
+                (Some(l), Some(r)) => {
+                    let logit = pick(l, 1); // [n, 1]
+                    let heading = pick(r, 2).detach();
+                    let tgt = target(&gathered.rotation, 2);
+                    // The heading is axis * sign(l): the axis points the true way when the
+                    // heading's agreement with the truth has the logit's sign.
+                    let agrees = (heading * tgt).sum_dim(1).greater_elem(0.0);
+                    let positive = logit.clone().detach().greater_equal_elem(0.0);
+                    let y = agrees.equal(positive).float();
+                    let directed: Vec<f32> = gathered
+                        .flip
+                        .iter()
+                        .zip(&gathered.rotation_weight)
+                        .map(|(&flip, &w)| if flip { 0.0 } else { w })
+                        .collect();
+                    let weight = target(&directed, 1);
+                    Some((binary_cross_entropy_with_logits(logit, y) * weight).sum() / num_boxes)
+                }
+                _ => None,
+            };
             let visibility = layer.visibility.map(|v| {
                 let src = pick(v, 1);
                 let tgt = target(&gathered.visibility, 1);
@@ -776,6 +828,7 @@ impl Criterion {
                 giou,
                 rotation,
                 visibility,
+                polarity,
             }
         };
         Ok(losses)
@@ -819,6 +872,13 @@ impl Criterion {
         let nll = log_probs.gather(1, index).reshape([rows]).neg(); // [rows]
         (nll * weights).sum() / weight_sum.max(f32::MIN_POSITIVE)
     }
+}
+
+/// Elementwise `-(y log sigmoid(x) + (1 - y) log(1 - sigmoid(x)))`, in the stable form
+/// `max(x, 0) - x y + log(1 + exp(-|x|))` (PyTorch's `binary_cross_entropy_with_logits`).
+pub fn binary_cross_entropy_with_logits<const D: usize>(x: Tensor<D>, y: Tensor<D>) -> Tensor<D> {
+    let softplus_neg_abs = (x.clone().abs().neg().exp() + 1.0).log();
+    x.clone().clamp_min(0.0) - x * y + softplus_neg_abs
 }
 
 /// The divisors of one layer's loss sums.
@@ -895,6 +955,7 @@ mod tests {
             logits: tensor3(logits, [1, q, logits.len() / q], device),
             boxes: tensor3(boxes, [1, q, 4], device),
             rotation: Some(tensor3(rotation, [1, q, 2], device)),
+            polarity: None,
             visibility: Some(tensor3(visibility, [1, q, 1], device)),
             aux: Vec::new(),
             encoder: None,
@@ -940,6 +1001,7 @@ mod tests {
                 [2, slots, 2],
                 &device,
             )),
+            polarity: None,
             visibility: Some(tensor3(&vec![0.7; 2 * slots], [2, slots, 1], &device)),
         };
         let criterion = Criterion::new(CriterionConfig::default(), Preset::S1.config());
@@ -1045,6 +1107,81 @@ mod tests {
             assert_eq!((can.class_error_pct, bottle.class_error_pct), (100.0, 0.0));
             assert!(value(&bottle.final_layer.bbox).abs() < 1e-7);
             assert!(value(&bottle.final_layer.giou).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn with_the_polarity_head_the_axis_flips_and_the_sign_is_a_cross_entropy() {
+        let device = Device::flex();
+        let v = [0.6, 0.8];
+        let b = [0.5, 0.5, 0.2, 0.3];
+        let logits = [0.0, 1.0, 1.0, 1.0, 0.0];
+        let criterion = Criterion::new(CriterionConfig::default(), Preset::S1.config());
+        let run = |heading: [f32; 2], l: f32, label: usize| {
+            let mut out = output(&logits, &b, &heading, &[0.5], &device);
+            out.polarity = Some(tensor3(&[l], [1, 1, 1], &device));
+            let got = criterion
+                .forward(&out, &[one_target(label, b, v, 0.5)])
+                .expect("valid");
+            let rot = value(got.final_layer.rotation.as_ref().expect("head"));
+            let pol = value(got.final_layer.polarity.as_ref().expect("polarity head"));
+            (rot, pol)
+        };
+        let bce = |x: f32, y: f32| {
+            -(y * (1.0 / (1.0 + (-x).exp())).ln()
+                + (1.0 - y) * (1.0 - 1.0 / (1.0 + (-x).exp())).ln())
+        };
+        // A bottle reported the wrong way: no axis loss, and a large polarity loss whichever sign
+        // the logit has (the heading is axis * sign(l), so the logit chose the wrong end).
+        for l in [3.0f32, -3.0] {
+            let (rot, pol) = run([-0.6, -0.8], l, 1);
+            assert!(rot.abs() < 1e-7, "the axis is right: {rot}");
+            assert!((pol - bce(l.abs(), 0.0)).abs() < 1e-5, "l {l}: {pol}");
+            assert!(pol > 3.0);
+        }
+        // Reported the right way: the small loss of a confident right answer.
+        for l in [3.0f32, -3.0] {
+            let (rot, pol) = run(v, l, 1);
+            assert!(rot.abs() < 1e-7);
+            assert!((pol - bce(l.abs(), 1.0)).abs() < 1e-5, "l {l}: {pol}");
+        }
+        // Undecided (l = 0, heading as the axis): ln 2.
+        let (_, pol) = run(v, 0.0, 1);
+        assert!((pol - std::f32::consts::LN_2).abs() < 1e-6);
+        // A can has no direction: no polarity loss at all.
+        let (rot, pol) = run([-0.6, -0.8], 3.0, 2);
+        assert!(rot.abs() < 1e-7 && pol == 0.0);
+        // The weighted total carries w_pol times the term.
+        let mut out = output(&logits, &b, &[-0.6, -0.8], &[0.5], &device);
+        let without = criterion
+            .forward(&out, &[one_target(1, b, v, 0.5)])
+            .expect("valid");
+        out.polarity = Some(tensor3(&[3.0], [1, 1, 1], &device));
+        let with = criterion
+            .forward(&out, &[one_target(1, b, v, 0.5)])
+            .expect("valid");
+        let c = CriterionConfig::default();
+        let rot_without = value(without.final_layer.rotation.as_ref().expect("head"));
+        let expected = value(&without.total) - c.w_rot * rot_without + c.w_pol * bce(3.0, 0.0);
+        assert!((value(&with.total) - expected).abs() < 1e-4);
+        // The stable form against the naive one, far into both tails too.
+        for (x, y) in [
+            (0.3f32, 1.0f32),
+            (-2.0, 0.0),
+            (5.0, 1.0),
+            (-40.0, 1.0),
+            (40.0, 0.0),
+        ] {
+            let got = binary_cross_entropy_with_logits(
+                Tensor::<1>::from_floats([x], &device),
+                Tensor::<1>::from_floats([y], &device),
+            )
+            .into_scalar::<f32>();
+            let want = if x.abs() > 30.0 { x.abs() } else { bce(x, y) };
+            assert!(
+                (got - want).abs() < 1e-4 * want.max(1.0),
+                "({x}, {y}): {got} vs {want}"
+            );
         }
     }
 
@@ -1246,6 +1383,7 @@ mod tests {
             logits: make("logits", classes),
             boxes: make("boxes", 4),
             rotation: Some(make("rotation", 2)),
+            polarity: None,
             visibility: Some(make("visibility", 1)),
         }
     }
@@ -1257,6 +1395,7 @@ mod tests {
             logits: last.logits.clone(),
             boxes: last.boxes.clone(),
             rotation: last.rotation.clone(),
+            polarity: None,
             visibility: last.visibility.clone(),
             aux: vec![aux],
             encoder: None,
@@ -1279,6 +1418,8 @@ mod tests {
             w_giou: w["w_giou"].as_f64().expect("number") as f32,
             w_rot: w["w_rot"].as_f64().expect("number") as f32,
             w_vis: w["w_vis"].as_f64().expect("number") as f32,
+            // The reference has no polarity head.
+            w_pol: 0.0,
             aux: true,
         };
         let targets: Vec<ImageTargets> = doc["targets"]
@@ -1433,6 +1574,7 @@ mod tests {
                         logits: part(&layer.logits),
                         boxes: part(&layer.boxes),
                         rotation: layer.rotation.as_ref().map(part),
+                        polarity: None,
                         visibility: layer.visibility.as_ref().map(part),
                     }
                 };
@@ -1533,6 +1675,7 @@ mod tests {
             logits: out.logits.clone(),
             boxes: out.boxes.clone() * 0.9,
             rotation: out.rotation.clone(),
+            polarity: None,
             visibility: out.visibility.clone(),
         }];
         let t = [one_target(1, b, [0.6, 0.8], 0.5)];
@@ -1557,6 +1700,7 @@ mod tests {
             logits: out.logits.clone(),
             boxes: out.boxes.clone() * scale,
             rotation: rot.clone(),
+            polarity: None,
             visibility: out.visibility.clone(),
         };
         let aux = layer(0.9, &out.rotation);

@@ -18,6 +18,7 @@ use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE};
 use crate::nn::backbone::Backbone;
 use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
+use crate::nn::polarity::{PolarityConfig, PolarityHead, signed_axis};
 use crate::nn::position_encoding::sine_position_encoding;
 use crate::nn::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
 use crate::nn::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
@@ -35,6 +36,10 @@ pub struct LayerOutput {
     pub rotation: Option<Tensor<3>>,
     /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid); `None` without the visibility head.
     pub visibility: Option<Tensor<3>>,
+    /// Polarity logit `[batch, queries, 1]` with the polarity head ([`crate::nn::polarity`]): > 0
+    /// when the head is at the `+axis` end of the rotation head's axis, so `rotation` (that axis
+    /// times the logit's sign) points at the head with confidence `sigmoid(|polarity|)`.
+    pub polarity: Option<Tensor<3>>,
 }
 
 impl LayerOutput {
@@ -51,18 +56,21 @@ impl LayerOutput {
         let (boxes, boxes_rest) = split(self.boxes);
         let (rotation, rotation_rest) = self.rotation.map(split).unzip();
         let (visibility, visibility_rest) = self.visibility.map(split).unzip();
+        let (polarity, polarity_rest) = self.polarity.map(split).unzip();
         (
             Self {
                 logits,
                 boxes,
                 rotation,
                 visibility,
+                polarity,
             },
             Self {
                 logits: logits_rest,
                 boxes: boxes_rest,
                 rotation: rotation_rest,
                 visibility: visibility_rest,
+                polarity: polarity_rest,
             },
         )
     }
@@ -81,6 +89,7 @@ impl LayerOutput {
             boxes: f32(self.boxes),
             rotation: self.rotation.map(f32),
             visibility: self.visibility.map(f32),
+            polarity: self.polarity.map(f32),
         }
     }
 }
@@ -96,6 +105,8 @@ pub struct DetrPoseOutput {
     pub rotation: Option<Tensor<3>>,
     /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid).
     pub visibility: Option<Tensor<3>>,
+    /// Polarity logit `[batch, queries, 1]` with the polarity head (see [`LayerOutput::polarity`]).
+    pub polarity: Option<Tensor<3>>,
     /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses).
     pub aux: Vec<LayerOutput>,
     /// With query selection, the kept encoder proposals (trained with the same matched losses as a
@@ -145,6 +156,8 @@ pub struct DetrPose {
     pub rotation_head: Option<MlpHead>,
     /// The rotation head on the object's pixels (config `rotation_roi_grid` > 0; `lite`).
     pub rotation_roi: Option<RoiRotationHead>,
+    /// Which end of the axis is the head (config `polarity_head`; [`crate::nn::polarity`]).
+    pub polarity_head: Option<PolarityHead>,
     /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
     pub visibility_head: Option<MlpHead>,
     /// With query denoising (config `denoising`): the content each denoising query starts from,
@@ -212,6 +225,17 @@ impl DetrPoseConfig {
                         d_model: d,
                         grid: self.rotation_roi_grid,
                         d_hidden: 2 * d,
+                    }
+                    .init(device),
+                ),
+                _ => None,
+            },
+            polarity_head: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.polarity_head => Some(
+                    PolarityConfig {
+                        channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                        d_model: d,
+                        d_hidden: d,
                     }
                     .init(device),
                 ),
@@ -336,6 +360,7 @@ impl DetrPose {
             boxes: last.boxes,
             rotation: last.rotation,
             visibility: last.visibility,
+            polarity: last.polarity,
             aux: layers,
             encoder,
         };
@@ -499,10 +524,18 @@ impl DetrPose {
             (None, Some(_), None) => unreachable!("token_map samples the map for rotation_roi"),
             (None, None, _) => None,
         };
+        let (rotation, polarity) = match (rotation, &self.polarity_head, roi) {
+            (Some(axis), Some(head), Some(map)) => {
+                let logit = head.forward(map, &boxes, &axis, hidden.clone());
+                (Some(signed_axis(axis, &logit)), Some(logit))
+            }
+            (rotation, _, _) => (rotation, None),
+        };
         LayerOutput {
             logits,
             boxes,
             rotation,
+            polarity,
             visibility: self
                 .visibility_head
                 .as_ref()
@@ -792,6 +825,7 @@ mod tests {
                 boxes: o.boxes.clone(),
                 rotation: o.rotation.clone(),
                 visibility: o.visibility.clone(),
+                polarity: o.polarity.clone(),
             });
             all
         };
@@ -1032,6 +1066,82 @@ mod tests {
             message.contains("detr.safetensors") && message.contains("query selection"),
             "{message}"
         );
+    }
+
+    #[test]
+    fn a_polarity_head_added_to_a_checkpoint_only_signs_its_rotation_axis() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(41);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..small_selecting_config()
+        };
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("axis.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            polarity_head: Some(true),
+            ..LoadRequest::default()
+        };
+        let (signed, signed_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert!(signed_config.polarity_head && signed.polarity_head.is_some());
+        assert!(
+            !report.initialised.is_empty()
+                && report
+                    .initialised
+                    .iter()
+                    .all(|p| p.starts_with("polarity_head.")),
+            "only the new head is fresh: {:?}",
+            report.initialised
+        );
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
+            &device,
+        );
+        let plain = model.forward(images.clone(), mask.clone());
+        let out = signed.forward(images, mask);
+        let read = |t: &Tensor<3>| -> Vec<f32> { t.to_data().try_to_vec().expect("f32") };
+        let polarity = out.polarity.as_ref().expect("polarity logits");
+        assert_eq!(polarity.dims(), [2, config.queries, 1]);
+        assert!(
+            out.aux
+                .iter()
+                .chain(out.encoder.as_ref())
+                .all(|l| l.polarity.is_some())
+        );
+        let (axis, heading, logit) = (
+            read(plain.rotation.as_ref().expect("rotation")),
+            read(out.rotation.as_ref().expect("rotation")),
+            read(polarity),
+        );
+        let mut turned = 0;
+        for (q, l) in logit.iter().enumerate() {
+            let sign = if *l < 0.0 { -1.0 } else { 1.0 };
+            for c in 0..2 {
+                assert!((heading[2 * q + c] - sign * axis[2 * q + c]).abs() < 1e-5);
+            }
+            turned += usize::from(*l < 0.0);
+        }
+        assert!(
+            turned > 0 && turned < logit.len(),
+            "a fresh head turns some axes: {turned}"
+        );
+        // Saved and loaded again as the file: the head is kept (a plain load never drops it).
+        let again = dir.path().join("signed.safetensors");
+        save_checkpoint(&signed, &signed_config, &again).expect("saved");
+        let (_, kept, report) =
+            load_model(&again, &LoadRequest::default(), &device).expect("loads");
+        assert!(kept.polarity_head && report.initialised.is_empty());
+        // Without the rotation head on pixels the config is refused.
+        let refused = DetrPoseConfig {
+            polarity_head: true,
+            ..small_selecting_config()
+        };
+        assert!(refused.validate().unwrap_err().contains("polarity"));
     }
 
     #[test]

@@ -55,8 +55,8 @@ pub struct MlpHead {
 }
 
 impl MlpHead {
-    /// `[batch, queries, d_input]` -> `[batch, queries, d_output]`.
-    pub fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
+    /// `[.., d_input]` -> `[.., d_output]` (e.g. `[batch, queries, d_input]`).
+    pub fn forward<const D: usize>(&self, mut x: Tensor<D>) -> Tensor<D> {
         let last = self.layers.len().saturating_sub(1);
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);

@@ -7,6 +7,7 @@ pub mod detr;
 pub mod dropout;
 pub mod efficientnet;
 pub mod heads;
+pub mod polarity;
 pub mod position_encoding;
 pub mod query_selection;
 pub mod resnet;

@@ -141,13 +141,6 @@ pub fn sample_plan(boxes: &[f32], queries: usize, grid: usize, map: &RoiMap) -> 
         index: Vec::with_capacity(points * 4),
         weight: Vec::with_capacity(points * 4),
     };
-    // A coordinate in cells, clamped, as (lower cell, upper cell, fraction towards the upper).
-    let split = |cells: f32, size: usize| {
-        let c = cells.clamp(0.0, (size - 1) as f32);
-        let lo = c.floor();
-        let hi = (lo as usize + 1).min(size - 1);
-        (lo as usize, hi, c - lo)
-    };
     for b in 0..batch {
         let (valid_w, valid_h) = map.valid_px[b];
         for q in 0..queries {
@@ -155,19 +148,9 @@ pub fn sample_plan(boxes: &[f32], queries: usize, grid: usize, map: &RoiMap) -> 
             let (x0, y0) = (bx[0] - 0.5 * bx[2], bx[1] - 0.5 * bx[3]);
             for gy in 0..grid {
                 let y_px = (y0 + (gy as f32 + 0.5) / grid as f32 * bx[3]) * valid_h;
-                let (r0, r1, fy) = split(y_px / map.stride - 0.5, map.h);
                 for gx in 0..grid {
                     let x_px = (x0 + (gx as f32 + 0.5) / grid as f32 * bx[2]) * valid_w;
-                    let (c0, c1, fx) = split(x_px / map.stride - 0.5, map.w);
-                    let row = |r: usize, c: usize| ((b * map.h + r) * map.w + c) as i64;
-                    plan.index
-                        .extend([row(r0, c0), row(r0, c1), row(r1, c0), row(r1, c1)]);
-                    plan.weight.extend([
-                        (1.0 - fx) * (1.0 - fy),
-                        fx * (1.0 - fy),
-                        (1.0 - fx) * fy,
-                        fx * fy,
-                    ]);
+                    plan.push_point(map, b, x_px, y_px);
                 }
             }
         }
@@ -175,29 +158,67 @@ pub fn sample_plan(boxes: &[f32], queries: usize, grid: usize, map: &RoiMap) -> 
     plan
 }
 
+impl SamplePlan {
+    /// Appends the four bilinear taps of the point at pixel `(x_px, y_px)` of image `b`'s unpadded
+    /// input: cell `(x_px / stride - 0.5, y_px / stride - 0.5)`, clamped to the map.
+    pub fn push_point(&mut self, map: &RoiMap, b: usize, x_px: f32, y_px: f32) {
+        // A coordinate in cells, clamped, as (lower cell, upper cell, fraction towards the upper).
+        let split = |cells: f32, size: usize| {
+            let c = cells.clamp(0.0, (size - 1) as f32);
+            let lo = c.floor();
+            let hi = (lo as usize + 1).min(size - 1);
+            (lo as usize, hi, c - lo)
+        };
+        let (r0, r1, fy) = split(y_px / map.stride - 0.5, map.h);
+        let (c0, c1, fx) = split(x_px / map.stride - 0.5, map.w);
+        let row = |r: usize, c: usize| ((b * map.h + r) * map.w + c) as i64;
+        self.index
+            .extend([row(r0, c0), row(r0, c1), row(r1, c0), row(r1, c1)]);
+        self.weight.extend([
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        ]);
+    }
+
+    /// The samples of `map` at the plan's points, `[batch, queries, points * channels]` (points in
+    /// plan order, channels last) for a plan of `points` points per query.
+    pub fn gather(self, map: &RoiMap, batch: usize, queries: usize, points: usize) -> Tensor<3> {
+        let device = map.rows.device();
+        let m = self.index.len();
+        assert_eq!(m, batch * queries * points * 4, "four taps per point");
+        let index = Tensor::<1, Int>::from_data(TensorData::new(self.index, [m]), &device);
+        let weight = Tensor::<2>::from_data(TensorData::new(self.weight, [m, 1]), &device);
+        let channels = map.rows.dims()[1];
+        (map.rows.clone().select(0, index) * weight)
+            .reshape([batch * queries * points, 4, channels])
+            .sum_dim(1)
+            .reshape([batch, queries, points * channels])
+    }
+}
+
+/// A tensor's values copied to the host as f32, out of the autodiff graph (sampling positions).
+pub fn detached_host(t: &Tensor<3>) -> Vec<f32> {
+    t.clone()
+        .detach()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec()
+        .expect("data converted to f32 reads as f32")
+}
+
 impl RoiRotationHead {
     /// The bilinear samples of `map` at the lattice in each box, `[batch, queries, grid^2 *
     /// channels]` (lattice row-major, channels last).
     pub fn sample(&self, map: &RoiMap, boxes: &Tensor<3>) -> Tensor<3> {
         let [batch, queries, _] = boxes.dims();
-        let device = map.rows.device();
-        let host: Vec<f32> = boxes
-            .clone()
-            .detach()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec()
-            .expect("data converted to f32 reads as f32");
-        let plan = sample_plan(&host, queries, self.grid, map);
-        let m = plan.index.len();
-        let index = Tensor::<1, Int>::from_data(TensorData::new(plan.index, [m]), &device);
-        let weight = Tensor::<2>::from_data(TensorData::new(plan.weight, [m, 1]), &device);
-        let channels = map.rows.dims()[1];
-        let cells = self.grid * self.grid;
-        (map.rows.clone().select(0, index) * weight)
-            .reshape([batch * queries * cells, 4, channels])
-            .sum_dim(1)
-            .reshape([batch, queries, cells * channels])
+        sample_plan(&detached_host(boxes), queries, self.grid, map).gather(
+            map,
+            batch,
+            queries,
+            self.grid * self.grid,
+        )
     }
 
     /// Raw rotation vectors `[batch, queries, 2]` for boxes `[batch, queries, 4]` (cx, cy, w, h in

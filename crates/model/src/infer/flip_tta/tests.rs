@@ -38,6 +38,7 @@ fn raw(
         logits,
         boxes,
         rotation: Some(rotation),
+        polarity: None,
         visibility: Some(visibility),
     }
 }
@@ -203,6 +204,7 @@ fn merging_works_without_the_pose_heads_and_skips_non_finite_outputs() {
         logits,
         boxes,
         rotation: None,
+        polarity: None,
         visibility: None,
     };
     let plain = bare(

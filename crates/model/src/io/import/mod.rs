@@ -63,6 +63,9 @@ pub struct LoadRequest {
     /// Query denoising for training (`DetrPoseConfig::denoising`; with it on, a file without the
     /// denoising label embedding gets a fresh one); `None`: as the file.
     pub denoising: Option<crate::config::DenoisingConfig>,
+    /// The polarity head (`DetrPoseConfig::polarity_head`; fresh when the file lacks it), applied to
+    /// models with the rotation head on pixels only; `None`: as the file.
+    pub polarity_head: Option<bool>,
     /// Object queries (`DetrPoseConfig::queries`); a count other than the file's resizes the learnt
     /// query content `query_embed` (see [`resize_rows`]); `None`: as the file.
     pub queries: Option<usize>,
@@ -329,6 +332,9 @@ fn build(
     if let Some(denoising) = request.denoising {
         config.denoising = denoising;
     }
+    if let Some(polarity) = request.polarity_head {
+        config.polarity_head = polarity && config.rotation_roi_grid > 0;
+    }
     if let Some(queries) = request.queries.filter(|&q| q != config.queries) {
         if !config.query_selection {
             return Err(ModelError::Architecture {
@@ -486,12 +492,13 @@ pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Parts a file may lack, initialised afresh: the pose heads and the denoising label embedding
-/// (a file trained without denoising).
+/// Parts a file may lack, initialised afresh: the pose heads (the polarity head included) and the
+/// denoising label embedding (a file trained without denoising).
 fn may_start_fresh(path: &str) -> bool {
     path.starts_with("rotation_head.")
         || path.starts_with("rotation_roi.")
         || path.starts_with("visibility_head.")
+        || path.starts_with("polarity_head.")
         || path.starts_with("denoising_labels.")
 }
 
