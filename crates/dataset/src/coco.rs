@@ -3,7 +3,8 @@
 //!
 //! Checks made by [`load_dataset`], each failing with the file and the image or annotation id:
 //! malformed JSON (with line and column), duplicate image, annotation or category ids, an annotation whose
-//! `category_id` or `image_id` is unknown, a missing image file, a `rotation` whose
+//! `category_id` or `image_id` is unknown, a missing or unreadable image file or one whose pixel size
+//! (read from its header) is not the entry's `width` x `height`, a `rotation` whose
 //! length differs from 1 by more than [`ROTATION_NORM_TOLERANCE`], a `visibility` outside [0, 1], a `bbox`
 //! with negative size or outside the image by more than [`BBOX_TOLERANCE_PX`], and non-finite numbers.
 
@@ -309,6 +310,22 @@ fn validate(dir: &Path, path: &Path, file: &CocoFile) -> Result<(), DatasetError
                 image_file.display()
             )));
         }
+        // The header only (a few bytes per file): an image that is not one, or whose pixels are not
+        // the size the annotations are in, would otherwise be trained on or scored silently.
+        let (width, height) = ::image::image_dimensions(&image_file).map_err(|err| {
+            image_error(format!(
+                "image file {} is unreadable: {err}",
+                image_file.display()
+            ))
+        })?;
+        if (width, height) != (image.width, image.height) {
+            return Err(image_error(format!(
+                "image file {} is {width}x{height} pixels, but the annotations say {}x{}",
+                image_file.display(),
+                image.width,
+                image.height
+            )));
+        }
     }
     let mut annotation_ids = HashSet::new();
     for ann in &file.annotations {
@@ -412,12 +429,14 @@ mod tests {
         })
     }
 
-    /// Writes `value` (pretty, so errors have lines) and empty image files into a fresh folder.
+    /// Writes `value` (pretty, so errors have lines) and black 64x48 image files into a fresh folder.
     fn write(value: &Value) -> tempfile::TempDir {
         let dir = tempfile::tempdir().expect("temporary folder");
         std::fs::create_dir(dir.path().join("images")).expect("images folder");
         for name in ["000000.png", "000001.png"] {
-            std::fs::write(dir.path().join("images").join(name), b"").expect("image file");
+            crate::image::RgbImage::new(64, 48)
+                .save(dir.path().join("images").join(name))
+                .expect("image file");
         }
         let text = serde_json::to_string_pretty(value).expect("serialise");
         std::fs::write(dir.path().join("annotations.json"), text).expect("write annotations");
@@ -456,6 +475,26 @@ mod tests {
         let image = data.image(2).expect("image 2");
         assert_eq!(data.image_path(image), dir.path().join("images/000001.png"));
         assert_eq!(data.max_category_id(), 3);
+    }
+
+    #[test]
+    fn an_image_of_another_size_or_none_at_all_is_named() {
+        let mut value = valid();
+        value["images"][1]["width"] = json!(320);
+        value["images"][1]["height"] = json!(240);
+        let message = error_of(&value);
+        assert!(
+            message.contains("image 2")
+                && message.contains("000001.png is 64x48 pixels, but the annotations say 320x240"),
+            "{message}"
+        );
+        let dir = write(&valid());
+        std::fs::write(dir.path().join("images/000000.png"), b"not a png").expect("overwrite");
+        let message = load_dataset(dir.path()).expect_err("garbage").to_string();
+        assert!(
+            message.contains("image 1") && message.contains("000000.png is unreadable"),
+            "{message}"
+        );
     }
 
     #[test]

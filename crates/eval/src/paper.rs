@@ -323,7 +323,9 @@ pub(crate) mod tests {
         let dir = tempfile::tempdir().expect("temporary folder");
         std::fs::create_dir(dir.path().join("images")).expect("images folder");
         for name in ["a.png", "b.png"] {
-            std::fs::write(dir.path().join("images").join(name), b"").expect("image file");
+            image::RgbImage::new(100, 100)
+                .save(dir.path().join("images").join(name))
+                .expect("image file");
         }
         let file = json!({
             "images": [{"id": 1, "file_name": "a.png", "width": 100, "height": 100},

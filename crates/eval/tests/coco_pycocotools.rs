@@ -13,7 +13,8 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/coco_fixture")
 }
 
-/// The fixture's annotations in a fresh folder with placeholder image files (the reader checks they exist).
+/// The fixture's annotations in a fresh folder with black placeholder images of the sizes they give (the
+/// reader checks each file's size).
 fn dataset_folder() -> tempfile::TempDir {
     let dir = tempfile::tempdir().expect("temporary folder");
     let text =
@@ -23,7 +24,10 @@ fn dataset_folder() -> tempfile::TempDir {
     let value: serde_json::Value = serde_json::from_str(&text).expect("json");
     for image in value["images"].as_array().expect("images") {
         let name = image["file_name"].as_str().expect("file_name");
-        std::fs::write(dir.path().join("images").join(name), b"").expect("placeholder");
+        let size = |key: &str| image[key].as_u64().expect("size") as u32;
+        image::RgbImage::new(size("width"), size("height"))
+            .save(dir.path().join("images").join(name))
+            .expect("placeholder");
     }
     dir
 }
