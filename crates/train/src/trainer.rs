@@ -5,9 +5,13 @@
 //! - `config.json`: the full [`TrainConfig`];
 //! - `last.safetensors` (the model, our checkpoint format), `last.optim` (AdamW state, burnpack) and
 //!   `state.json` ([`RunState`]: where the run stands, with the parameter ids the optimiser state is
-//!   keyed by), written together after every epoch and on a stop request;
+//!   keyed by), written after every epoch and on a stop request as one set: into
+//!   `checkpoints/step-N/`, made current by `commit.json`, then linked at the top of the folder
+//!   ([`crate::commit`]; resume reads the committed set);
 //! - `best.safetensors`: the model with the lowest validation angle error so far;
-//! - `metrics.jsonl`: one [`EpochStats`] line per epoch.
+//! - `metrics.jsonl`: one [`EpochStats`] line per epoch (on resume, lines of epochs that never
+//!   committed and a torn last line are dropped);
+//! - `lock`: held while a process trains in the folder ([`crate::lock`]).
 //!
 //! Exact resumption: the data order and augmentation come from `(seed, epoch, image)`, dropout from the
 //! device RNG reseeded with `(seed, step)` before every step (with several replicas: from each
@@ -47,6 +51,7 @@ use detr_pose_model::nn::detr::DetrPose;
 use detr_pose_model::nn::dropout::with_mask_seed;
 use serde::{Deserialize, Serialize};
 
+use crate::commit::{COMMIT, commit_set, committed, repair_metrics};
 use crate::data::{EpochPlan, Loader, TargetFilter, TrainBatch, TrainSet};
 use crate::error::TrainError;
 use crate::lock::RunLock;
@@ -209,6 +214,9 @@ pub struct EpochAccumulator {
     pub rotation: f64,
     /// See `ce`.
     pub visibility: f64,
+    /// See `ce` (0 without the polarity head).
+    #[serde(default)]
+    pub polarity: f64,
     /// Sum of the denoising queries' weighted loss (all layers; part of `total`; 0 without
     /// denoising).
     #[serde(default)]
@@ -229,6 +237,7 @@ impl EpochAccumulator {
         self.giou += f64::from(terms.giou);
         self.rotation += f64::from(terms.rotation);
         self.visibility += f64::from(terms.visibility);
+        self.polarity += f64::from(terms.polarity);
         self.seconds += seconds;
     }
 
@@ -254,6 +263,9 @@ pub struct EpochStats {
     pub loss_rotation: f64,
     /// Mean final-layer visibility loss.
     pub loss_visibility: f64,
+    /// Mean final-layer polarity loss (0 without the polarity head).
+    #[serde(default)]
+    pub loss_polarity: f64,
     /// Mean weighted loss of the denoising queries (all decoder layers; part of `loss`; 0 without
     /// denoising).
     #[serde(default)]
@@ -456,7 +468,7 @@ pub fn train(
             (model, optimizer, state, None)
         }
         Start::Scratch | Start::Init { .. } | Start::PretrainedBackbone(_) => {
-            if run.join(files::STATE).exists() {
+            if run.join(files::STATE).exists() || run.join(COMMIT).exists() {
                 return Err(TrainError::InvalidConfig {
                     what: "run folder",
                     problem: format!(
@@ -613,6 +625,7 @@ pub fn train(
             loss_giou: acc.mean(acc.giou),
             loss_rotation: acc.mean(acc.rotation),
             loss_visibility: acc.mean(acc.visibility),
+            loss_polarity: acc.mean(acc.polarity),
             loss_denoising: acc.mean(acc.denoising),
             lr,
             lr_backbone,
@@ -857,8 +870,7 @@ fn check_finite(step: usize, total: f32, terms: &LossValues) -> Result<(), Train
     }
 }
 
-/// Writes model, optimiser and state (the state last, so a crash between leaves the previous state
-/// pointing at files that are at least as new).
+/// Writes model, optimiser and state as one committed set ([`crate::commit`]).
 fn write_run(
     run: &Path,
     config: &TrainConfig,
@@ -866,18 +878,21 @@ fn write_run(
     optimizer: &ModuleOptimizer,
     state: &mut RunState,
 ) -> Result<(), TrainError> {
-    save_checkpoint(&model.valid(), &config.model, &run.join(files::LAST))?;
-    // burn-pack writes through its own temporary file and renames it into place (and adds no
-    // extension, since `last.optim` has one), so the optimiser state is atomic as it stands.
-    let optim_path = run.join(files::OPTIMIZER);
-    optimizer
-        .save(&optim_path)
-        .map_err(|e| TrainError::RunFile {
-            path: optim_path.clone(),
-            problem: e.to_string(),
-        })?;
     state.parameter_ids = parameter_ids(model);
-    write_json(&run.join(files::STATE), state)
+    let state = &*state;
+    commit_set(run, state.global_step, state.epochs_done, |folder| {
+        save_checkpoint(&model.valid(), &config.model, &folder.join(files::LAST))?;
+        // burn-pack writes through its own temporary file and renames it into place (and adds no
+        // extension, since `last.optim` has one).
+        let optim_path = folder.join(files::OPTIMIZER);
+        optimizer
+            .save(&optim_path)
+            .map_err(|e| TrainError::RunFile {
+                path: optim_path.clone(),
+                problem: e.to_string(),
+            })?;
+        write_json(&folder.join(files::STATE), state)
+    })
 }
 
 /// Reloads a run: seed and batch size must match; the network is the run's own (from its config.json,
@@ -902,19 +917,37 @@ fn resume(
         });
     }
     config.model = saved.model;
-    let state: RunState = read_json(&run.join(files::STATE))?;
+    // The committed set, or the top-level files of a run written before commits.
+    let (commit, set) = match committed(run)? {
+        Some((commit, folder)) => (Some(commit), folder),
+        None => (None, run.to_path_buf()),
+    };
+    let state_path = set.join(files::STATE);
+    let state: RunState = read_json(&state_path)?;
+    if let Some(commit) = &commit
+        && (commit.global_step, commit.epochs_done) != (state.global_step, state.epochs_done)
+    {
+        return Err(TrainError::RunFile {
+            path: state_path,
+            problem: format!(
+                "step {} / epoch {} does not belong to the commit of step {} / epoch {}",
+                state.global_step, state.epochs_done, commit.global_step, commit.epochs_done
+            ),
+        });
+    }
+    repair_metrics(&run.join(files::METRICS), state.epochs_done)?;
     let request = LoadRequest {
         seed: config.seed,
         ..LoadRequest::default()
     };
-    let (model, _, _) = load_model(&run.join(files::LAST), &request, device)?;
+    let (model, _, _) = load_model(&set.join(files::LAST), &request, device)?;
     let model = freeze_untrained(model, config.optimizer.lr_backbone);
     let model =
         assign_parameter_ids(model, &state.parameter_ids).ok_or_else(|| TrainError::RunFile {
-            path: run.join(files::STATE),
+            path: set.join(files::STATE),
             problem: "parameter list does not match the checkpoint".to_string(),
         })?;
-    let optim_path = run.join(files::OPTIMIZER);
+    let optim_path = set.join(files::OPTIMIZER);
     let optimizer = config
         .optimizer
         .optimizer()

@@ -111,6 +111,83 @@ fn two_epochs_equal_one_epoch_then_resume() {
     }
 }
 
+/// Issue 24's torn set: a crash after the next epoch's files were written but before they were
+/// committed (here: another run's epoch-2 weights over this run's top-level file, its uncommitted step
+/// folder beside the committed one, its metrics line appended) must resume from the commit and end
+/// as an uninterrupted run does.
+#[test]
+fn a_torn_checkpoint_set_resumes_from_the_commit_exactly() {
+    use detr_pose_train::commit::{CHECKPOINTS, COMMIT};
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+    let never = AtomicBool::new(false);
+    let run = |p: &RunPaths, epochs: usize, start: Start| {
+        train(&small_config(epochs), p, start, &device, &never, |_| {}).expect("trains");
+    };
+    let straight = paths(dir.path(), "straight");
+    run(&straight, 3, Start::Scratch);
+    let torn = paths(dir.path(), "torn");
+    run(&torn, 1, Start::Scratch);
+    let ahead = paths(dir.path(), "ahead");
+    run(&ahead, 1, Start::Scratch);
+    run(&ahead, 2, Start::Resume);
+    // The tear.
+    let ahead_steps: Vec<_> = std::fs::read_dir(ahead.run.join(CHECKPOINTS))
+        .expect("step folders")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    assert_eq!(ahead_steps.len(), 1, "one committed set is kept");
+    let leftover = torn
+        .run
+        .join(CHECKPOINTS)
+        .join(ahead_steps[0].file_name().expect("name"));
+    std::fs::create_dir(&leftover).expect("folder");
+    for entry in std::fs::read_dir(&ahead_steps[0]).expect("set") {
+        let path = entry.expect("entry").path();
+        std::fs::copy(&path, leftover.join(path.file_name().expect("name"))).expect("copy");
+    }
+    std::fs::remove_file(torn.run.join(files::LAST)).expect("unlink");
+    std::fs::copy(ahead.run.join(files::LAST), torn.run.join(files::LAST)).expect("copy");
+    let second_line = std::fs::read_to_string(ahead.run.join(files::METRICS))
+        .expect("metrics")
+        .lines()
+        .nth(1)
+        .expect("epoch 2")
+        .to_string();
+    let mut metrics = std::fs::read_to_string(torn.run.join(files::METRICS)).expect("metrics");
+    metrics.push_str(&second_line);
+    metrics.push_str("\n{\"epoch\": 3, \"lo");
+    std::fs::write(torn.run.join(files::METRICS), metrics).expect("append");
+    let commit = std::fs::read_to_string(torn.run.join(COMMIT)).expect("commit");
+    assert!(commit.contains("\"epochs_done\": 1"), "{commit}");
+
+    run(&torn, 3, Start::Resume);
+    assert!(
+        same_weights(&straight.run.join(files::LAST), &torn.run.join(files::LAST)),
+        "a torn set resumed to other weights than an uninterrupted run"
+    );
+    let lines = |p: &RunPaths| -> Vec<EpochStats> {
+        std::fs::read_to_string(p.run.join(files::METRICS))
+            .expect("metrics written")
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("every metrics line parses"))
+            .collect()
+    };
+    let (a, b) = (lines(&straight), lines(&torn));
+    assert_eq!(b.iter().map(|s| s.epoch).collect::<Vec<_>>(), vec![1, 2, 3]);
+    assert_eq!(
+        a.iter().map(|s| s.loss).collect::<Vec<_>>(),
+        b.iter().map(|s| s.loss).collect::<Vec<_>>()
+    );
+    // The committed set is the published one, and the leftover folder is gone.
+    let steps: Vec<_> = std::fs::read_dir(torn.run.join(CHECKPOINTS))
+        .expect("step folders")
+        .collect();
+    assert_eq!(steps.len(), 1);
+}
+
 #[test]
 fn a_stop_request_checkpoints_mid_epoch_and_resumes_exactly() {
     let _serial = serial();
