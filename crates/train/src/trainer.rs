@@ -916,6 +916,16 @@ fn resume(
             ),
         });
     }
+    let changed = changed_settings(&saved, config);
+    if !changed.is_empty() {
+        return Err(TrainError::RunFile {
+            path: run.join(files::CONFIG),
+            problem: format!(
+                "resume with the run's settings (only --epochs and --lr-drop may change); changed: {}",
+                changed.join("; ")
+            ),
+        });
+    }
     config.model = saved.model;
     // The committed set, or the top-level files of a run written before commits.
     let (commit, set) = match committed(run)? {
@@ -957,6 +967,65 @@ fn resume(
             problem: e.to_string(),
         })?;
     Ok((model, optimizer, state))
+}
+
+/// The settings that shape training and differ between the run's `saved` config and the `given`
+/// one, as `name: run's -> given` (JSON values, field names as in config.json): the loss, the matcher,
+/// the optimiser but for the schedule's length (`epochs`, `lr_drop`, which a resume may extend), the
+/// targets, the augmentation, and the model's input size and denoising (settings the flags give
+/// alike with or without `--init`; the network's own layout comes from the run's config).
+fn changed_settings(saved: &TrainConfig, given: &TrainConfig) -> Vec<String> {
+    fn diff<T: Serialize>(name: &str, a: &T, b: &T, skip: &[&str], out: &mut Vec<String>) {
+        let (a, b) = (
+            serde_json::to_value(a).expect("settings serialise"),
+            serde_json::to_value(b).expect("settings serialise"),
+        );
+        match (a, b) {
+            (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                for (key, value) in &a {
+                    let other = b.get(key).unwrap_or(&serde_json::Value::Null);
+                    if !skip.contains(&key.as_str()) && value != other {
+                        out.push(format!("{name}.{key}: {value} -> {other}"));
+                    }
+                }
+            }
+            (a, b) if a != b => out.push(format!("{name}: {a} -> {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    diff(
+        "criterion",
+        &saved.criterion,
+        &given.criterion,
+        &[],
+        &mut out,
+    );
+    diff("matcher", &saved.matcher, &given.matcher, &[], &mut out);
+    diff(
+        "optimizer",
+        &saved.optimizer,
+        &given.optimizer,
+        &["lr_drop"],
+        &mut out,
+    );
+    diff("targets", &saved.targets, &given.targets, &[], &mut out);
+    diff("augment", &saved.augment, &given.augment, &[], &mut out);
+    let input = |c: &TrainConfig| {
+        (
+            c.model.image_short_side,
+            c.model.image_long_side,
+            c.model.denoising,
+        )
+    };
+    diff(
+        "model (input size, denoising)",
+        &input(saved),
+        &input(given),
+        &[],
+        &mut out,
+    );
+    out
 }
 
 fn append_metrics(path: &Path, stats: &EpochStats) -> Result<(), TrainError> {

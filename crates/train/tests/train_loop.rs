@@ -189,6 +189,50 @@ fn a_torn_checkpoint_set_resumes_from_the_commit_exactly() {
 }
 
 #[test]
+fn resuming_with_settings_that_shape_training_changed_is_refused_naming_them() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+    let never = AtomicBool::new(false);
+    let run = paths(dir.path(), "run");
+    train(
+        &small_config(1),
+        &run,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("trains");
+    let mut changed = small_config(2);
+    changed.optimizer.lr = 3e-4;
+    changed.criterion.w_rot = 10.0;
+    changed.model.image_short_side = 40;
+    let message = train(&changed, &run, Start::Resume, &device, &never, |_| {})
+        .err()
+        .expect("refused")
+        .to_string();
+    for part in [
+        "config.json",
+        "optimizer.lr: 0.0001 -> 0.0003",
+        "criterion.w_rot: 5.0 -> 10.0",
+        "48",
+    ] {
+        assert!(message.contains(part), "{part} not in: {message}");
+    }
+    let state = std::fs::read_to_string(run.run.join(files::STATE)).expect("state");
+    assert!(
+        state.contains("\"epochs_done\": 1"),
+        "nothing trained: {state}"
+    );
+    // The schedule's length may change: more epochs and a later drop resume.
+    let mut longer = small_config(2);
+    longer.optimizer.lr_drop = 7;
+    train(&longer, &run, Start::Resume, &device, &never, |_| {}).expect("resumes");
+}
+
+#[test]
 fn a_stop_request_checkpoints_mid_epoch_and_resumes_exactly() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("temporary folder");
