@@ -244,6 +244,56 @@ fn pose3d_json_parses_and_the_chain_matches_predictions() {
         median(&chain, "axis_error_deg"),
         median(&truth, "axis_error_deg")
     );
+
+    // pose3d-eval makes eval's checks on a prediction file: one line naming the file and the
+    // detection, a non-zero exit, no report.
+    let mut all = truth_as_predictions(&data, None);
+    for (key, value, expected) in [
+        (
+            "category_id",
+            serde_json::json!(99),
+            "unknown category_id 99",
+        ),
+        ("score", serde_json::json!(5.0), "score 5 is outside [0, 1]"),
+        (
+            "visibility",
+            serde_json::json!(-3.0),
+            "visibility -3 is outside [0, 1]",
+        ),
+        (
+            "image_id",
+            serde_json::json!(777),
+            "image_id 777 is not in the dataset",
+        ),
+        (
+            "polarity",
+            serde_json::json!(1.5),
+            "polarity 1.5 is outside [0, 1]",
+        ),
+    ] {
+        let good = all[1][key].clone();
+        all[1][key] = value;
+        std::fs::write(dir.path().join("bad.json"), all.to_string()).expect("write");
+        all[1][key] = good;
+        let out = detr_pose(
+            &[
+                "pose3d-eval",
+                "--data",
+                "data",
+                "--out",
+                "bad-report",
+                "--predictions",
+                "bad.json",
+            ],
+            dir.path(),
+        );
+        let line = stderr_line(&out);
+        assert!(
+            line.contains("bad.json") && line.contains("detection 1") && line.contains(expected),
+            "{key}: {line}"
+        );
+        assert!(!dir.path().join("bad-report").exists(), "no partial output");
+    }
 }
 
 fn stderr_line(output: &Output) -> String {

@@ -90,9 +90,29 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     detr_pose_fsio::write_atomic(path, bytes).map_err(|e| EvalError::io(&e.path, e.source))
 }
 
+/// [`validate_detections`] with the class count the detections imply: the model's (their `probs`'
+/// length less one, so a model trained on bottle, can and box scores a bottle-and-can dataset with
+/// its full distribution), else the dataset's ids. Returns that count. Every command that scores a
+/// prediction file against a dataset calls this first (`eval`, `pose3d-eval`).
+///
+/// # Errors
+/// [`EvalError::Detection`] for the first detection that breaks a rule.
+pub fn validate_against_dataset(
+    path: &Path,
+    detections: &[Detection],
+    dataset: &Dataset,
+) -> Result<usize, EvalError> {
+    let num_classes = detections
+        .iter()
+        .find_map(|d| d.probs.as_ref().map(|p| p.len().saturating_sub(1)))
+        .unwrap_or(dataset.max_category_id() as usize + 1);
+    validate_detections(path, detections, dataset, num_classes)?;
+    Ok(num_classes)
+}
+
 /// Checks detections against the dataset: known image and category, finite numbers, non-negative box
-/// size, `score` and `visibility` in [0, 1], `probs` of length `num_classes + 1`. `path` names the
-/// source in errors.
+/// size, `score`, `visibility` and `polarity` in [0, 1], `probs` of length `num_classes + 1`. `path`
+/// names the source in errors.
 ///
 /// # Errors
 /// [`EvalError::Detection`] for the first detection that breaks a rule.
@@ -136,6 +156,11 @@ pub fn validate_detections(
             && !(v.is_finite() && (0.0..=1.0).contains(&v))
         {
             return Err(fail(format!("visibility {v} is outside [0, 1]")));
+        }
+        if let Some(p) = det.polarity
+            && !(p.is_finite() && (0.0..=1.0).contains(&p))
+        {
+            return Err(fail(format!("polarity {p} is outside [0, 1]")));
         }
         if let Some(probs) = &det.probs {
             if probs.len() != num_classes + 1 {

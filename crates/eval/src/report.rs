@@ -18,7 +18,7 @@ use crate::paper::{
     PairMetrics, PairSettings, RankBy, RankPoint, match_pairs, pair_metrics, rank_curve,
 };
 use crate::plot::{Curve, Figure, write_figure};
-use crate::predictions::{Detection, validate_detections, write_atomic, write_predictions};
+use crate::predictions::{Detection, validate_against_dataset, write_atomic, write_predictions};
 
 /// The angle thresholds of orientation AP, degrees.
 pub const ORIENTATION_THRESHOLDS_DEG: [u32; 3] = [5, 10, 20];
@@ -130,13 +130,7 @@ pub fn evaluate(
             settings.axis_px_min
         )));
     }
-    // The class count is the model's: a model trained on bottle, can and box scores a bottle-and-can
-    // dataset with its full distribution. Without `probs`, the dataset's ids decide.
-    let num_classes = detections
-        .iter()
-        .find_map(|d| d.probs.as_ref().map(|p| p.len().saturating_sub(1)))
-        .unwrap_or(dataset.max_category_id() as usize + 1);
-    validate_detections(source, detections, dataset, num_classes)?;
+    let num_classes = validate_against_dataset(source, detections, dataset)?;
     let pair_settings = PairSettings {
         matcher: settings.matcher.config(),
         axis_px_min: settings.axis_px_min,

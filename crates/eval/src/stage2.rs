@@ -144,6 +144,10 @@ pub fn evaluate_stage2(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Stage2Metrics, EvalError> {
     settings.validate()?;
+    if let Some((detections, path)) = predictions {
+        // The checks eval makes on the same file (image and category known, numbers in range).
+        crate::predictions::validate_against_dataset(path, detections, dataset)?;
+    }
     let fallback_camera = dataset.root.join("camera.json");
     let mut records = Vec::new();
     let mut matching = predictions.map(|_| MatchStats {
