@@ -1058,8 +1058,10 @@ fn sigterm_lets_the_requests_in_flight_finish_and_exits_0() {
                     .send()
                 {
                     Ok(response) => Ok(response.status().as_u16()),
-                    // Sent after the listener closed: refused, which is what shutdown means.
-                    Err(error) if error.is_connect() => Err(()),
+                    // Sent after the listener closed: refused, which is what shutdown means; or
+                    // connected into the kernel's backlog just before it closed and reset there
+                    // without a response (seen under load): never let in either.
+                    Err(error) if error.is_connect() || error.is_request() => Err(()),
                     Err(error) => panic!("{error}"),
                 }
             })
