@@ -243,10 +243,12 @@ impl Dataset {
 }
 
 /// Where an image's `file_name` points: `dir/<file_name>` when that file exists (the generator's
-/// `images/000000.png`), else `dir/images/<file_name>` (plain COCO names such as `000000.png`).
+/// `images/000000.png`), else `dir/images/<file_name>` (plain COCO names such as `000000.png`); a name
+/// that already starts with `images/` is never looked up under `images/images/` (so a missing file
+/// is named as written).
 pub fn resolve_image_path(dir: &Path, file_name: &str) -> PathBuf {
     let direct = dir.join(file_name);
-    if direct.is_file() {
+    if direct.is_file() || Path::new(file_name).starts_with("images") {
         direct
     } else {
         dir.join("images").join(file_name)
@@ -475,6 +477,22 @@ mod tests {
         let image = data.image(2).expect("image 2");
         assert_eq!(data.image_path(image), dir.path().join("images/000001.png"));
         assert_eq!(data.max_category_id(), 3);
+    }
+
+    #[test]
+    fn a_missing_image_is_named_as_written() {
+        let mut value = valid();
+        value["images"][1]["file_name"] = json!("images/000009.png");
+        let message = error_of(&value);
+        assert!(
+            message.contains("image 2")
+                && message.contains("images/000009.png not found")
+                && !message.contains("images/images"),
+            "{message}"
+        );
+        value["images"][1]["file_name"] = json!("000009.png");
+        let message = error_of(&value);
+        assert!(message.contains("images/000009.png not found"), "{message}");
     }
 
     #[test]

@@ -451,6 +451,14 @@ pub fn train(
             problem: format!("{} has no images", paths.train.display()),
         });
     }
+    // Without validation images no epoch has a validation loss or angle (it read 0.0000) and no
+    // best.safetensors is ever written.
+    if val_set.is_empty() {
+        return Err(TrainError::InvalidConfig {
+            what: "validation set",
+            problem: format!("{} has no images", paths.val.display()),
+        });
+    }
     let autodiff = device.clone().autodiff();
     let run = &paths.run;
     // One writer per run folder, for the whole call (a resume of a missing folder fails below).

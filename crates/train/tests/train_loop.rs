@@ -621,6 +621,29 @@ fn a_corrupt_dataset_is_an_error_naming_the_file() {
         !dir.path().join("run").exists(),
         "no run folder for bad input"
     );
+    // An empty validation set is refused before anything trains.
+    datasets(dir.path());
+    let path = dir.path().join("val/annotations.json");
+    let mut value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+    value["images"] = serde_json::json!([]);
+    value["annotations"] = serde_json::json!([]);
+    std::fs::write(&path, value.to_string()).expect("write");
+    let err = train(
+        &small_config(1),
+        &paths(dir.path(), "run"),
+        Start::Scratch,
+        &Device::flex(),
+        &AtomicBool::new(false),
+        |_| {},
+    )
+    .expect_err("empty validation set");
+    let text = err.to_string();
+    assert!(
+        text.contains("validation set") && text.contains("no images"),
+        "{text}"
+    );
+    assert!(!dir.path().join("run").exists(), "no run folder");
 }
 
 #[test]
