@@ -267,21 +267,24 @@ mod tests {
 
     #[test]
     fn gradients_reach_the_map_and_the_query_but_not_the_box_or_axis() {
+        // Seeded: the query's gradient is the difference of the two ends' ReLU paths, exactly 0
+        // where both ends switch the same units on, as an unseeded draw of 4 queries did once.
         let device = Device::flex().autodiff();
+        device.seed(3);
         let head = head(&device);
         let mask = Tensor::<3, Bool>::from_data(
             TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
             &device,
         );
-        let features =
-            Tensor::<4>::random([1, 3, 8, 12], Distribution::Default, &device).require_grad();
+        let features = Tensor::<4>::random([1, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device)
+            .require_grad();
         let map = RoiMap::new(features.clone(), &mask, 8);
-        let boxes =
-            Tensor::<3>::random([1, 4, 4], Distribution::Uniform(0.2, 0.6), &device).require_grad();
-        let axis = Tensor::<3>::random([1, 4, 2], Distribution::Default, &device).require_grad();
-        let hidden = Tensor::<3>::random([1, 4, 4], Distribution::Default, &device).require_grad();
+        let boxes = Tensor::<3>::random([1, 16, 4], Distribution::Uniform(0.2, 0.6), &device)
+            .require_grad();
+        let axis = Tensor::<3>::random([1, 16, 2], Distribution::Default, &device).require_grad();
+        let hidden = Tensor::<3>::random([1, 16, 4], Distribution::Default, &device).require_grad();
         let logit = head.forward(&map, &boxes, &axis, hidden.clone());
-        assert_eq!(logit.dims(), [1, 4, 1]);
+        assert_eq!(logit.dims(), [1, 16, 1]);
         let grads = logit.sum().backward();
         let norm4 = features
             .grad(&grads)
