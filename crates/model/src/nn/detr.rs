@@ -1086,7 +1086,8 @@ mod tests {
             polarity_head: Some(true),
             ..LoadRequest::default()
         };
-        let (signed, signed_config, report) = load_model(&path, &request, &device).expect("loads");
+        let (mut signed, signed_config, report) =
+            load_model(&path, &request, &device).expect("loads");
         assert!(signed_config.polarity_head && signed.polarity_head.is_some());
         assert!(
             !report.initialised.is_empty()
@@ -1103,6 +1104,15 @@ mod tests {
             &device,
         );
         let plain = model.forward(images.clone(), mask.clone());
+        // A fresh head starts at logit 0 (crate::nn::polarity): the file's directions as they were.
+        let fresh = signed.forward(images.clone(), mask.clone());
+        assert_eq!(
+            fresh.rotation.as_ref().expect("rotation").to_data(),
+            plain.rotation.as_ref().expect("rotation").to_data()
+        );
+        // As training would leave it: the last layer drawn at random.
+        signed.polarity_head.as_mut().expect("head").mlp.layers[1] =
+            burn::nn::LinearConfig::new(config.d_model, 1).init(&device);
         let out = signed.forward(images, mask);
         let read = |t: &Tensor<3>| -> Vec<f32> { t.to_data().try_to_vec().expect("f32") };
         let polarity = out.polarity.as_ref().expect("polarity logits");

@@ -30,6 +30,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
+use crate::nn::query_selection::zero_last_layer;
 use crate::nn::roi_rotation::{RoiMap, SamplePlan, detached_host};
 
 /// Where each end's samples lie along the axis, as fractions of the half-extent `t` from the centre:
@@ -54,18 +55,23 @@ pub struct PolarityConfig {
 }
 
 impl PolarityConfig {
-    /// Builds the head with burn's default Linear init.
+    /// Builds the head with burn's default Linear init but for the end scorer's last layer, which
+    /// starts at zero: a fresh head's logit is 0, so the network first reports the rotation head's
+    /// own direction (what a checkpoint trained without this head learnt) and the head learns
+    /// where to turn it (the same start as query selection's box refinement).
     pub fn init(&self, device: &Device) -> PolarityHead {
+        let mut mlp = MlpHeadConfig {
+            d_input: self.d_hidden,
+            d_hidden: self.d_hidden,
+            d_output: 1,
+            num_layers: 2,
+        }
+        .init(device);
+        zero_last_layer(&mut mlp);
         PolarityHead {
             end_proj: LinearConfig::new(POINTS_PER_END * self.channels, self.d_hidden).init(device),
             query_proj: LinearConfig::new(self.d_model, self.d_hidden).init(device),
-            mlp: MlpHeadConfig {
-                d_input: self.d_hidden,
-                d_hidden: self.d_hidden,
-                d_output: 1,
-                num_layers: 2,
-            }
-            .init(device),
+            mlp,
         }
     }
 }
@@ -185,13 +191,40 @@ mod tests {
         RoiMap::new(features, &mask, 8)
     }
 
+    /// A head as trained weights would have it: the zero-initialised last layer drawn at random.
     fn head(device: &Device) -> PolarityHead {
-        PolarityConfig {
+        let mut head = PolarityConfig {
             channels: 3,
             d_model: 4,
             d_hidden: 8,
         }
-        .init(device)
+        .init(device);
+        head.mlp.layers[1] = LinearConfig::new(8, 1).init(device);
+        head
+    }
+
+    #[test]
+    fn a_fresh_head_keeps_the_axis_as_it_points() {
+        let device = Device::flex();
+        device.seed(2);
+        let fresh = PolarityConfig {
+            channels: 3,
+            d_model: 4,
+            d_hidden: 8,
+        }
+        .init(&device);
+        let map = map(&device, 1);
+        let boxes = Tensor::<3>::random([1, 6, 4], Distribution::Uniform(0.2, 0.6), &device);
+        let axis = Tensor::<3>::random([1, 6, 2], Distribution::Uniform(-1.0, 1.0), &device);
+        let hidden = Tensor::<3>::random([1, 6, 4], Distribution::Default, &device);
+        let logit = fresh.forward(&map, &boxes, &axis, hidden);
+        let values: Vec<f32> = logit.to_data().try_to_vec().expect("f32");
+        assert!(values.iter().all(|&l| l == 0.0), "{values:?}");
+        let kept: Vec<f32> = signed_axis(axis.clone(), &logit)
+            .into_data()
+            .try_to_vec()
+            .expect("f32");
+        assert_eq!(kept, axis.into_data().try_to_vec::<f32>().expect("f32"));
     }
 
     #[test]
