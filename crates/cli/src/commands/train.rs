@@ -73,8 +73,8 @@ pub struct Args {
     #[arg(long, value_name = "W")]
     pub loss_pol: Option<f32>,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
-    /// the file's resizes its learnt query content (rows in rank order, repeated or cut); without,
-    /// the file's count stands.
+    /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
+    /// without, the file's count stands.
     #[arg(long, value_name = "N", conflicts_with = "resume")]
     pub queries: Option<usize>,
     /// Contrastive query denoising (DINO's CDN; `lite` layouts only): this many noised copies of

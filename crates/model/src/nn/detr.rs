@@ -1005,7 +1005,7 @@ mod tests {
     }
 
     #[test]
-    fn loading_with_more_queries_repeats_the_query_content_and_keeps_the_rest() {
+    fn loading_with_more_queries_extends_the_query_content_and_keeps_the_rest() {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
@@ -1031,7 +1031,8 @@ mod tests {
             let (file, got) = (rows(&model), rows(&grown));
             assert_eq!(got.len(), wanted * d);
             for q in 0..wanted {
-                assert_eq!(got[q * d..(q + 1) * d], file[(q % n) * d..(q % n + 1) * d]);
+                let source = q.min(n - 1);
+                assert_eq!(got[q * d..(q + 1) * d], file[source * d..(source + 1) * d]);
             }
             assert_eq!(
                 read(grown.class_embed.weight.val()),

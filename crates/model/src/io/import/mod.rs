@@ -481,14 +481,20 @@ fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 /// The learnt query content, the one parameter whose row count is the query count.
 const QUERY_CONTENT: &str = "query_embed.weight";
 
-/// `rows` rows of width `width` from a row-major `[n, width]` matrix: its rows in order, repeated
-/// from the first as often as needed, or its first `rows` rows. With query selection the rows are
-/// the content of the queries in rank order (best proposal first), so a grown model starts with
-/// every extra query a copy of one the file trained, and cutting keeps the best-ranked ones.
+/// `rows` rows of width `width` from a row-major `[n, width]` matrix: its first `rows` rows, the last
+/// one repeated as often as needed. With query selection the rows are the content of the queries in
+/// rank order (best proposal first), so a grown model gives every extra query, which sits on a
+/// proposal ranked below all the trained ones, the content of the lowest-ranked trained query, and
+/// a cut one keeps the best-ranked rows. (Repeating the rows cyclically instead, so that query 64
+/// started as query 0, gave the extra queries the content of the most confident ones: after a
+/// 2-epoch fine-tune from 64 to 128 queries, half the test images' top pick was a ghost.)
 pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
     let n = data.len() / width;
     (0..rows)
-        .flat_map(|r| data[(r % n) * width..(r % n + 1) * width].iter().copied())
+        .flat_map(|r| {
+            let source = r.min(n - 1);
+            data[source * width..(source + 1) * width].iter().copied()
+        })
         .collect()
 }
 
