@@ -3,10 +3,12 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity]`
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
-//! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`).
+//! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
+//! sets the object query count (0: the preset's; `--queries`); `polarity` 1 adds the polarity head
+//! (`lite` only, `--polarity-head`). The levers of the lite ablation, one step each, side by side.
 
 use std::time::Instant;
 
@@ -38,6 +40,14 @@ fn main() {
     let replicas = number(6, 1);
     let denoising = DenoisingConfig::with_queries(number(7, 0));
     config.denoising = denoising;
+    let queries = number(8, 0);
+    if queries > 0 {
+        config.queries = queries;
+    }
+    config.polarity_head = number(9, 0) == 1;
+    config
+        .validate()
+        .expect("a valid model for these arguments");
     let device_name = std::env::var(DEVICE_ENV).unwrap_or_else(|_| "flex".to_string());
     let device = parse_device(&device_name)
         .expect("DETR_POSE_DEVICE names a compiled-in device")
@@ -62,9 +72,11 @@ fn main() {
         indices: (0..batch).collect(),
     };
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}",
         rayon_threads(),
-        denoising.queries
+        denoising.queries,
+        config.queries,
+        if config.polarity_head { "on" } else { "off" }
     );
     let mut times = Vec::new();
     for i in 0..steps {
