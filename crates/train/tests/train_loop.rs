@@ -42,6 +42,15 @@ fn datasets(root: &std::path::Path) {
     write_bar_dataset(&root.join("val"), 2, 64, 48, 2);
 }
 
+/// The run's metrics.jsonl, every line parsed.
+fn metrics_lines(p: &RunPaths) -> Vec<EpochStats> {
+    std::fs::read_to_string(p.run.join(files::METRICS))
+        .expect("metrics written")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("every metrics line parses"))
+        .collect()
+}
+
 #[test]
 fn two_epochs_equal_one_epoch_then_resume() {
     let _serial = serial();
@@ -91,14 +100,7 @@ fn two_epochs_equal_one_epoch_then_resume() {
     );
 
     // metrics.jsonl has one parseable line per epoch, the same in both runs.
-    let lines = |p: &RunPaths| -> Vec<EpochStats> {
-        std::fs::read_to_string(p.run.join(files::METRICS))
-            .expect("metrics written")
-            .lines()
-            .map(|l| serde_json::from_str(l).expect("metrics line parses"))
-            .collect()
-    };
-    let (la, lb) = (lines(&straight), lines(&resumed));
+    let (la, lb) = (metrics_lines(&straight), metrics_lines(&resumed));
     assert_eq!(la.len(), 2);
     assert_eq!(la[1].loss, lb[1].loss);
     assert_eq!(la[0].loss, lb[0].loss);
@@ -168,14 +170,7 @@ fn a_torn_checkpoint_set_resumes_from_the_commit_exactly() {
         same_weights(&straight.run.join(files::LAST), &torn.run.join(files::LAST)),
         "a torn set resumed to other weights than an uninterrupted run"
     );
-    let lines = |p: &RunPaths| -> Vec<EpochStats> {
-        std::fs::read_to_string(p.run.join(files::METRICS))
-            .expect("metrics written")
-            .lines()
-            .map(|l| serde_json::from_str(l).expect("every metrics line parses"))
-            .collect()
-    };
-    let (a, b) = (lines(&straight), lines(&torn));
+    let (a, b) = (metrics_lines(&straight), metrics_lines(&torn));
     assert_eq!(b.iter().map(|s| s.epoch).collect::<Vec<_>>(), vec![1, 2, 3]);
     assert_eq!(
         a.iter().map(|s| s.loss).collect::<Vec<_>>(),

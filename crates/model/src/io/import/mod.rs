@@ -547,29 +547,19 @@ pub fn apply_source(
             && stored.shape.len() == 2
             && stored.shape[0] > 0
             && stored.shape[1] == shape[1];
-        if resizable && stored.shape != expected {
-            let values = resize_rows(&stored.data, stored.shape[1], shape[0]);
-            tensors.push(PackTensor::new(
-                path.clone(),
-                DType::F32,
-                shape,
-                None,
-                Bytes::from_elems(values),
-            ));
-            used.insert(reference.key);
+        let values = if resizable && stored.shape != expected {
             report.resized.push(path.clone());
-            report.loaded.push(path);
-            continue;
-        }
-        if stored.shape != expected {
+            resize_rows(&stored.data, stored.shape[1], shape[0])
+        } else if stored.shape != expected {
             return Err(ModelError::Shape {
                 path: source.path.clone(),
                 key: reference.key,
                 expected,
                 found: stored.shape.clone(),
             });
-        }
-        let values = convert(stored, &shape, reference.layout);
+        } else {
+            convert(stored, &shape, reference.layout)
+        };
         tensors.push(PackTensor::new(
             path.clone(),
             DType::F32,
