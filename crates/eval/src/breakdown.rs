@@ -21,7 +21,7 @@ use std::collections::BTreeMap;
 use detr_pose_dataset::coco::{Dataset, Symmetry};
 use serde::{Deserialize, Serialize};
 
-use crate::greedy::iou_xywh;
+use crate::greedy::{iou_xywh, pick_order, ranked_by_image};
 use crate::paper::{angle_error_deg, mean};
 use crate::predictions::Detection;
 
@@ -202,29 +202,6 @@ fn share(part: usize, whole: usize) -> Option<f64> {
     (whole > 0).then(|| part as f64 / whole as f64)
 }
 
-/// Indices of the detections of each image that pass `keep`, ordered by `key` falling (ties by
-/// index).
-fn ranked_by_image(
-    detections: &[Detection],
-    keep: impl Fn(&Detection) -> bool,
-    key: impl Fn(&Detection) -> f64,
-) -> BTreeMap<u64, Vec<usize>> {
-    let mut by_image: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
-    for (i, d) in detections.iter().enumerate() {
-        if keep(d) {
-            by_image.entry(d.image_id).or_default().push(i);
-        }
-    }
-    for list in by_image.values_mut() {
-        list.sort_by(|&a, &b| {
-            key(&detections[b])
-                .total_cmp(&key(&detections[a]))
-                .then(a.cmp(&b))
-        });
-    }
-    by_image
-}
-
 /// Whether the detection at `rank` of `list` overlaps one ranked before it above `iou`.
 fn overlaps_earlier(detections: &[Detection], list: &[usize], rank: usize, iou: f64) -> bool {
     let this = detections[list[rank]].bbox;
@@ -256,15 +233,7 @@ fn pick_lists(
     claims: &[Option<usize>],
     settings: &BreakdownSettings,
 ) -> PickContamination {
-    let by_visibility = detections.iter().all(|d| d.visibility.is_some());
-    let key = |d: &Detection| {
-        if by_visibility {
-            d.visibility.unwrap_or(0.0)
-        } else {
-            d.score
-        }
-    };
-    let by_image = ranked_by_image(detections, |d| d.score >= settings.pick_score_min, key);
+    let (_, by_image) = pick_order(detections, settings.pick_score_min);
     let spoiled = |list: &[usize], k: usize| {
         (0..list.len().min(k)).any(|r| {
             claims[list[r]].is_none()

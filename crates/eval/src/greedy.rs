@@ -245,13 +245,36 @@ pub struct Pick {
     pub top3: PickStats,
 }
 
-/// The pick metric (see the module doc); `claims` is [`greedy_match`] without the angle condition.
-pub fn pick(
-    dataset: &Dataset,
+/// Indices of the detections of each image that pass `keep`, ordered by `key` falling (ties by
+/// index).
+pub(crate) fn ranked_by_image(
     detections: &[Detection],
-    claims: &[Option<usize>],
-    settings: &PickSettings,
-) -> Pick {
+    keep: impl Fn(&Detection) -> bool,
+    key: impl Fn(&Detection) -> f64,
+) -> BTreeMap<u64, Vec<usize>> {
+    let mut by_image: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
+    for (i, d) in detections.iter().enumerate() {
+        if keep(d) {
+            by_image.entry(d.image_id).or_default().push(i);
+        }
+    }
+    for list in by_image.values_mut() {
+        list.sort_by(|&a, &b| {
+            key(&detections[b])
+                .total_cmp(&key(&detections[a]))
+                .then(a.cmp(&b))
+        });
+    }
+    by_image
+}
+
+/// Each image's detections scored at least `score_min`, in pick order: by predicted visibility when
+/// every detection has one, else by score, highest first, ties by index. Also says which ranked them
+/// (true: visibility). The pick metric and the breakdown's spoiled pick lists both rank so.
+pub(crate) fn pick_order(
+    detections: &[Detection],
+    score_min: f64,
+) -> (bool, BTreeMap<u64, Vec<usize>>) {
     let by_visibility = detections.iter().all(|d| d.visibility.is_some());
     let key = |d: &Detection| {
         if by_visibility {
@@ -260,15 +283,18 @@ pub fn pick(
             d.score
         }
     };
-    let mut by_image: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
-    for (i, det) in detections.iter().enumerate() {
-        if det.score >= settings.score_min {
-            by_image.entry(det.image_id).or_default().push(i);
-        }
-    }
-    for indices in by_image.values_mut() {
-        indices.sort_by(|&a, &b| key(&detections[b]).total_cmp(&key(&detections[a])));
-    }
+    let order = ranked_by_image(detections, |d| d.score >= score_min, key);
+    (by_visibility, order)
+}
+
+/// The pick metric (see the module doc); `claims` is [`greedy_match`] without the angle condition.
+pub fn pick(
+    dataset: &Dataset,
+    detections: &[Detection],
+    claims: &[Option<usize>],
+    settings: &PickSettings,
+) -> Pick {
+    let (by_visibility, by_image) = pick_order(detections, settings.score_min);
     let stats = |k: usize| {
         let picked: Vec<usize> = by_image
             .values()
