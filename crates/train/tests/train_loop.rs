@@ -595,22 +595,28 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
     assert_ne!(before.3, after.3, "the class head must train");
 }
 
+/// A fresh one-epoch run in `root/run` that must fail (`why`); its error message.
+fn refused_fresh_run(root: &std::path::Path, why: &str) -> String {
+    train(
+        &small_config(1),
+        &paths(root, "run"),
+        Start::Scratch,
+        &Device::flex(),
+        &AtomicBool::new(false),
+        |_| {},
+    )
+    .err()
+    .unwrap_or_else(|| panic!("{why}: the run must be refused"))
+    .to_string()
+}
+
 #[test]
 fn a_corrupt_dataset_is_an_error_naming_the_file() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("temporary folder");
     datasets(dir.path());
     std::fs::write(dir.path().join("train/annotations.json"), "{\"images\": [").expect("write");
-    let err = train(
-        &small_config(1),
-        &paths(dir.path(), "run"),
-        Start::Scratch,
-        &Device::flex(),
-        &AtomicBool::new(false),
-        |_| {},
-    )
-    .expect_err("corrupt annotations");
-    let text = err.to_string();
+    let text = refused_fresh_run(dir.path(), "corrupt annotations");
     assert!(text.contains("annotations.json"), "{text}");
     assert!(
         !dir.path().join("run").exists(),
@@ -624,16 +630,7 @@ fn a_corrupt_dataset_is_an_error_naming_the_file() {
     value["images"] = serde_json::json!([]);
     value["annotations"] = serde_json::json!([]);
     std::fs::write(&path, value.to_string()).expect("write");
-    let err = train(
-        &small_config(1),
-        &paths(dir.path(), "run"),
-        Start::Scratch,
-        &Device::flex(),
-        &AtomicBool::new(false),
-        |_| {},
-    )
-    .expect_err("empty validation set");
-    let text = err.to_string();
+    let text = refused_fresh_run(dir.path(), "empty validation set");
     assert!(
         text.contains("validation set") && text.contains("no images"),
         "{text}"
