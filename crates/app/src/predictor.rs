@@ -256,7 +256,8 @@ impl Predictor {
     }
 
     /// The pick list of `image`: detections above the score threshold, duplicates dropped, in pixels
-    /// of `image`, unit directions, sorted by predicted visibility (the order to pick in).
+    /// of `image`, unit directions, in pick order (score times predicted visibility, highest first:
+    /// [`Detection::pick_priority`]).
     pub fn detect(&self, image: &RgbImage) -> Result<Vec<Detection>, AppError> {
         let raw = self.raw(image)?;
         let size = [image.height() as usize, image.width() as usize];

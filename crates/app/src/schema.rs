@@ -111,7 +111,7 @@ pub struct PickList {
     pub duplicate_iou: Option<f64>,
     /// The test-time augmentation the detections came from (`none`, `flip`, `flip4`).
     pub tta: String,
-    /// In pick order: predicted visibility, highest first.
+    /// In pick order: score times predicted visibility, highest first.
     pub detections: Vec<PickEntry>,
 }
 

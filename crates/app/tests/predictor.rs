@@ -55,9 +55,10 @@ fn pick_list_agrees_with_every_query_and_lifts() {
         !picks.is_empty(),
         "the shipped model finds objects in a bin of 12"
     );
-    // Pick order: visibility, highest first; every direction unit length; scores above 0.7.
+    // Pick order: score times visibility, highest first; every direction unit length; scores
+    // above 0.7.
     for pair in picks.windows(2) {
-        assert!(pair[0].visibility >= pair[1].visibility);
+        assert!(pair[0].pick_priority() >= pair[1].pick_priority());
     }
     for pick in &picks {
         let [dx, dy] = pick.rotation.expect("rotation head");

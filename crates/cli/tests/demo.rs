@@ -57,19 +57,22 @@ fn demo_writes_every_file_it_promises() {
         "{stdout}"
     );
 
-    // The shipped model ran: an overlay and a pick list per image, sorted by predicted visibility.
+    // The shipped model ran: an overlay and a pick list per image, sorted by score times predicted
+    // visibility.
     let mut found = 0;
     for i in 0..4 {
         let pick = json(&demo.join(format!("predict/{i:06}.json")));
         let detections = pick["detections"].as_array().expect("detections");
         found += detections.len();
-        let visibility: Vec<f64> = detections
+        let priority: Vec<f64> = detections
             .iter()
-            .map(|d| d["visibility"].as_f64().expect("visibility"))
+            .map(|d| {
+                d["score"].as_f64().expect("score") * d["visibility"].as_f64().expect("visibility")
+            })
             .collect();
         assert!(
-            visibility.windows(2).all(|w| w[0] >= w[1]),
-            "pick list sorted by visibility: {visibility:?}"
+            priority.windows(2).all(|w| w[0] >= w[1]),
+            "pick list sorted by score x visibility: {priority:?}"
         );
         assert_png(&demo.join(format!("predict/{i:06}.png")));
     }

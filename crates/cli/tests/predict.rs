@@ -211,12 +211,16 @@ fn predict_writes_sorted_json_and_an_overlay() {
     let detections = result["detections"].as_array().unwrap();
     // Threshold 0 and no duplicate suppression keep every query of the random model.
     assert_eq!(detections.len(), 20);
-    let mut previous_visibility = f64::INFINITY;
+    let mut previous_priority = f64::INFINITY;
     for detection in detections {
         let visibility = detection["visibility"].as_f64().unwrap();
-        assert!(visibility <= previous_visibility, "sorted by visibility");
+        let priority = visibility * detection["score"].as_f64().unwrap();
+        assert!(
+            priority <= previous_priority,
+            "sorted by score x visibility"
+        );
         assert!((0.0..=1.0).contains(&visibility));
-        previous_visibility = visibility;
+        previous_priority = priority;
         let category = detection["category_id"].as_u64().unwrap();
         assert!(category <= 3, "a class index, never no-object (4)");
         let name = detection["category"].as_str().unwrap();

@@ -74,6 +74,20 @@ impl Detection {
         self.rotation.map(|[dx, dy]| dy.atan2(dx).to_degrees())
     }
 
+    /// The pick priority, highest picked first: the score times the predicted visibility (the score
+    /// alone without one). The score is the chance that the detection is a real object, the visibility
+    /// how much of it is exposed, so the first pick is an object that is both surely there and free to
+    /// grasp: ranked by visibility alone, a confident-looking ghost or a duplicate query came first in
+    /// one image in five of the validation set (docs/training.md, "Pick order"). NaN ranks last.
+    pub fn pick_priority(&self) -> f64 {
+        let priority = self.score * self.visibility.unwrap_or(1.0);
+        if priority.is_nan() {
+            f64::NEG_INFINITY
+        } else {
+            priority
+        }
+    }
+
     /// The class distribution `[num_classes + 1]`: `probs`, or one built from `score` and `category_id`
     /// (`1 - score` for no object, 0 for the other classes).
     pub fn class_probs(&self, num_classes: usize) -> Vec<f64> {

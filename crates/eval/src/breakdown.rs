@@ -314,10 +314,10 @@ mod tests {
         first.score = 0.95;
         first.visibility = Some(0.9);
         // A near copy of the first box, lower score, most visible by prediction: a duplicate that
-        // ranks first in the pick list.
+        // ranks first in the pick list (0.9 x 0.99 against 0.95 x 0.9).
         let mut copy = first.clone();
         copy.bbox[0] += 1.0;
-        copy.score = 0.8;
+        copy.score = 0.9;
         copy.visibility = Some(0.99);
         // A ghost far from every object, under predict's threshold but a pick candidate.
         let mut ghost = perfect(&anns[1]);

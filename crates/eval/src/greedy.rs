@@ -15,8 +15,8 @@
 //! = 180 degrees it is COCO's AP50.
 //!
 //! **Pick** (what a robot would grasp): per image, of the detections with score at least
-//! [`PickSettings::score_min`], the `k` with the highest predicted visibility (highest score when the
-//! detections carry none); each is matched to an object by the greedy matching above at IoU 0.5 without the
+//! [`PickSettings::score_min`], the `k` first in pick order (score times predicted visibility, as
+//! `predict` sorts; score alone when the detections carry no visibility); each is matched to an object by the greedy matching above at IoU 0.5 without the
 //! angle condition; over the picks that matched, the mean true visibility and the mean angle error.
 
 use std::collections::BTreeMap;
@@ -234,10 +234,11 @@ pub struct PickStats {
     pub n_angle_excluded: usize,
 }
 
-/// metrics.json's `pick`: the most visible 1 and 3 predictions per image.
+/// metrics.json's `pick`: the first 1 and 3 predictions per image in pick order.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Pick {
-    /// What ranked the candidates: `visibility` (predicted) or `score` (detections without visibility).
+    /// What ranked the candidates: `score x visibility` (predicted visibility) or `score` (detections
+    /// without visibility).
     pub ranked_by: String,
     /// The top prediction of each image.
     pub top1: PickStats,
@@ -268,9 +269,11 @@ pub(crate) fn ranked_by_image(
     by_image
 }
 
-/// Each image's detections scored at least `score_min`, in pick order: by predicted visibility when
-/// every detection has one, else by score, highest first, ties by index. Also says which ranked them
-/// (true: visibility). The pick metric and the breakdown's spoiled pick lists both rank so.
+/// Each image's detections scored at least `score_min`, in pick order: by
+/// [`Detection::pick_priority`] (score times predicted visibility) when every detection has a
+/// visibility, else by score, highest first, ties by index (predict's order). Also says which ranked
+/// them (true: score times visibility). The pick metric and the breakdown's spoiled pick lists both
+/// rank so.
 pub(crate) fn pick_order(
     detections: &[Detection],
     score_min: f64,
@@ -278,7 +281,7 @@ pub(crate) fn pick_order(
     let by_visibility = detections.iter().all(|d| d.visibility.is_some());
     let key = |d: &Detection| {
         if by_visibility {
-            d.visibility.unwrap_or(0.0)
+            d.pick_priority()
         } else {
             d.score
         }
@@ -317,7 +320,12 @@ pub fn pick(
         }
     };
     Pick {
-        ranked_by: if by_visibility { "visibility" } else { "score" }.to_string(),
+        ranked_by: if by_visibility {
+            "score x visibility"
+        } else {
+            "score"
+        }
+        .to_string(),
         top1: stats(1),
         top3: stats(3),
     }
@@ -540,7 +548,7 @@ mod tests {
     }
 
     #[test]
-    fn pick_takes_the_most_visible_predictions() {
+    fn pick_takes_the_surest_most_visible_predictions() {
         let (_dir, data) = dataset_with(json!([
             ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.3),
             ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.9),
@@ -554,17 +562,24 @@ mod tests {
         dets[2].visibility = Some(0.7);
         dets[3].score = 0.4; // under score_min: never picked
         dets[3].visibility = Some(1.0);
+        // A ghost on empty floor, believed fully visible but barely real (0.55 x 1 = 0.55): by
+        // visibility alone it would be the first pick, by score times visibility it is the fourth.
+        let mut ghost = perfect(&data.file.annotations[1]);
+        ghost.bbox = [200.0, 200.0, 20.0, 20.0];
+        ghost.score = 0.55;
+        ghost.visibility = Some(1.0);
+        dets.push(ghost);
         let settings = PickSettings {
             score_min: 0.5,
             axis_px_min: 10.0,
         };
         let claims = greedy_match(&data, &dets, None, settings.axis_px_min);
         let p = pick(&data, &dets, &claims, &settings);
-        assert_eq!(p.ranked_by, "visibility");
+        assert_eq!(p.ranked_by, "score x visibility");
         assert_eq!((p.top1.n_picked, p.top1.n_matched), (1, 1));
         assert!((p.top1.true_visibility.expect("vis") - 0.3).abs() < 1e-12);
         assert!((p.top1.angle_error_deg.expect("angle") - 12.0).abs() < 1e-3);
-        assert_eq!(p.top3.n_picked, 3);
+        assert_eq!((p.top3.n_picked, p.top3.n_matched), (3, 3));
         assert!((p.top3.true_visibility.expect("vis") - 0.6).abs() < 1e-12);
         assert!((p.top3.angle_error_deg.expect("angle") - 4.0).abs() < 1e-3);
     }

@@ -6,8 +6,9 @@
 //! box (cx, cy, w, h), normalised by the unpadded network input, scaled by the original image size to
 //! (x0, y0, x1, y1) and COCO (x, y, w, h) pixels (not clipped, as DETR); rotation normalised to a unit
 //! vector (as `F.normalize`, eps 1e-12: a zero vector stays zero); visibility as predicted. What DETR
-//! does not do: a score threshold, and the detections sorted by predicted visibility, highest first
-//! (the order a robot should pick in; by score when the model has no visibility head), and, when
+//! does not do: a score threshold, and the detections sorted in pick order (score times predicted
+//! visibility, highest first: [`Detection::pick_priority`]; by score when the model has no visibility
+//! head), and, when
 //! asked, duplicates suppressed: a detection whose box overlaps a higher-scored one's by more than
 //! `duplicate_iou` is dropped, whatever the two classes (one physical object, two queries).
 
@@ -235,17 +236,20 @@ pub fn suppress_duplicates(mut detections: Vec<Detection>, iou_max: f32) -> Vec<
     kept
 }
 
-/// Sorts detections in pick order: visibility highest first (missing visibility sorts last), then
-/// score highest first, then query index. NaNs sort after every number.
+/// Sorts detections in pick order: [`Detection::pick_priority`] (score times visibility) highest
+/// first, then score highest first, then query index. NaNs sort after every number.
 pub fn sort_by_pick_order(detections: &mut [Detection]) {
-    let key = |value: Option<f64>| match value {
-        Some(v) if !v.is_nan() => v,
-        _ => f64::NEG_INFINITY,
+    let score = |d: &Detection| {
+        if d.score.is_nan() {
+            f64::NEG_INFINITY
+        } else {
+            d.score
+        }
     };
     detections.sort_by(|a, b| {
-        key(b.visibility)
-            .total_cmp(&key(a.visibility))
-            .then(key(Some(b.score)).total_cmp(&key(Some(a.score))))
+        b.pick_priority()
+            .total_cmp(&a.pick_priority())
+            .then(score(b).total_cmp(&score(a)))
             .then(a.query.cmp(&b.query))
     });
 }
@@ -324,12 +328,21 @@ mod tests {
     }
 
     #[test]
-    fn sorted_by_visibility_not_score() {
+    fn sorted_by_score_times_visibility() {
         let detections = postprocess(&raw(), [100, 200], &PostProcessConfig::default());
-        // Query 0 has the higher score (0.974 vs 0.905) but query 2 is more visible.
+        // Query 0 has the higher score (0.974 vs 0.905) but query 2 is more visible:
+        // 0.974 x 0.4 = 0.39 against 0.905 x 0.9 = 0.81.
         let order: Vec<usize> = detections.iter().filter_map(|d| d.query).collect();
         assert_eq!(order, vec![2, 0]);
         assert!(detections[0].score < detections[1].score);
+        // Nearly as visible (0.48 against 0.5) and surer (0.974 against 0.905): query 0 now comes
+        // first (0.47 against 0.45), where visibility alone would still put query 2 first.
+        let mut raw = raw();
+        raw.visibility = Some(vec![0.48, 0.99, 0.5]);
+        let detections = postprocess(&raw, [100, 200], &PostProcessConfig::default());
+        let order: Vec<usize> = detections.iter().filter_map(|d| d.query).collect();
+        assert_eq!(order, vec![0, 2]);
+        assert!(detections[0].visibility < detections[1].visibility);
     }
 
     #[test]
@@ -348,8 +361,9 @@ mod tests {
     fn duplicates_go_to_the_higher_score_whatever_their_class() {
         let mut raw = raw();
         // Query 1 becomes a can on query 0's bottle, shifted by 0.02 (IoU 0.82), scoring lower
-        // (~0.78 against ~0.97) but more visible, so without suppression it would be picked first.
-        raw.logits[5..10].copy_from_slice(&[0.0, 0.0, 3.0, 0.0, 1.0]);
+        // (~0.88 against ~0.97) but more visible, so without suppression it would be picked first
+        // (0.88 x 0.99 against query 2's 0.905 x 0.9 and query 0's 0.974 x 0.4).
+        raw.logits[5..10].copy_from_slice(&[0.0, 0.0, 4.0, 0.0, 1.5]);
         raw.boxes[4..8].copy_from_slice(&[0.52, 0.5, 0.2, 0.4]);
         let queries = |iou: Option<f32>| {
             let config = PostProcessConfig {
@@ -390,7 +404,8 @@ mod tests {
         // Scores: query 0 ~0.974, query 1 ~1.2e-4, query 2 ~0.905.
         assert_eq!(threshold(0.93), vec![0]);
         assert_eq!(threshold(0.99), Vec::<usize>::new());
-        assert_eq!(threshold(0.0), vec![1, 2, 0]);
+        // Pick order: 0.905 x 0.9, 0.974 x 0.4, then the barely-real query 1 (x 0.99).
+        assert_eq!(threshold(0.0), vec![2, 0, 1]);
     }
 
     #[test]
