@@ -72,6 +72,11 @@ pub struct Args {
     /// Weight of the polarity loss (default 2), with --polarity-head.
     #[arg(long, value_name = "W")]
     pub loss_pol: Option<f32>,
+    /// IoU-aware classification (lever 4 of docs/training.md): a matched query's class target is
+    /// its box's IoU with its object on the object's class, the rest on no object, so the score
+    /// estimates how well the box is placed (crates/model/src/loss/criterion.rs).
+    #[arg(long)]
+    pub iou_aware: bool,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
     /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
     /// without, the file's count stands.
@@ -235,6 +240,7 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     if let Some(w) = args.loss_pol {
         criterion.w_pol = w;
     }
+    criterion.iou_aware = args.iou_aware;
     let augment = (!args.no_augment).then(|| {
         AugmentConfig::for_short_side(model.image_short_side as u32, model.image_long_side as u32)
     });

@@ -6,6 +6,8 @@
 //!
 //! ```text
 //! ce   = sum_i w_i nll_i / sum_i w_i        over all queries; w_i = eos_coef for no-object targets
+//!        nll_i = -log p_i(c_i); IoU-aware: -(u_i log p_i(c_i) + (1 - u_i) log p_i(no object)) for a
+//!        matched query, u_i = IoU(b_i, b*) detached
 //! bbox = sum_matched |b - b*|_1 / N         N = target boxes in the batch, clamped >= 1
 //! giou = sum_matched (1 - GIoU(b, b*)) / N
 //! rot  = sum_matched H(r - r*) / N          H = Huber(delta 1) summed over (dx, dy); flip classes:
@@ -22,6 +24,12 @@
 //! (as SECOND's direction classifier, which is trained on whether the box's heading lies within 180
 //! degrees of the truth).
 //!
+//! With `iou_aware` the class target of a matched query is soft: the IoU of its box with its object's
+//! on the object's class, the rest on no object (the IoU target of the varifocal loss that RT-DETR,
+//! D-FINE and DEIM train their scores with, here in DETR's softmax form: a softmax column cannot be
+//! trained towards a value with a sigmoid BCE). The score then estimates how well the box is placed,
+//! which is what ranks a pick list and what query selection keeps; unmatched queries are unchanged.
+//!
 //! Differences from DETR: the loss terms are named struct fields rather than string keys; the
 //! cardinality and class-error logging terms are left out (they carry no gradient); the rotation and
 //! visibility terms are new. The rotation loss compares the raw (not normalised) predicted vector
@@ -31,7 +39,9 @@ use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use serde::{Deserialize, Serialize};
 
-use crate::box_ops::{cxcywh_to_xyxy_tensor, generalized_iou_elementwise};
+use crate::box_ops::{
+    cxcywh_to_xyxy, cxcywh_to_xyxy_tensor, generalized_iou_elementwise, iou_xyxy,
+};
 use crate::loss::matcher::{
     BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch,
 };
@@ -78,6 +88,9 @@ pub struct CriterionConfig {
     pub w_pol: f32,
     /// Add the same losses for every earlier decoder layer (DETR's `aux_loss`, on).
     pub aux: bool,
+    /// IoU-aware classification (off): a matched query's class target is its box's IoU with the
+    /// object on the object's class and the rest on no object (see the module doc).
+    pub iou_aware: bool,
 }
 
 impl Default for CriterionConfig {
@@ -92,6 +105,7 @@ impl Default for CriterionConfig {
             w_vis: 1.0,
             w_pol: 2.0,
             aux: true,
+            iou_aware: false,
         }
     }
 }
@@ -745,9 +759,11 @@ impl Criterion {
         if let Some(left_out) = left_out {
             assert_eq!(left_out.len(), batch * queries, "one flag per query");
         }
+        let quality = (self.config.iou_aware && n > 0).then(|| matched_iou(layer.boxes, &gathered));
         let ce = self.classification_loss(
             layer.logits.clone(),
-            &gathered.classes,
+            &gathered,
+            quality.as_deref(),
             class_weight,
             left_out,
         );
@@ -837,14 +853,18 @@ impl Criterion {
     /// CE over all queries with class weights (1, .., 1, eos_coef):
     /// sum_i w_{c_i} (-log softmax(x_i)_{c_i}) / sum_i w_{c_i}, as PyTorch's weighted
     /// `F.cross_entropy` (DETR's `empty_weight`); `weight_sum` replaces the denominator (the whole
-    /// batch's when these queries are a part of it).
+    /// batch's when these queries are a part of it). `quality` (one IoU per matched query, in
+    /// `gathered`'s order) makes the matched queries' targets soft: `u` on the class, `1 - u` on no
+    /// object, the same weight 1.
     fn classification_loss(
         &self,
         logits: Tensor<3>,
-        target_classes: &[i64],
+        gathered: &Gathered,
+        quality: Option<&[f32]>,
         weight_sum: Option<f32>,
         left_out: Option<&[bool]>,
     ) -> Tensor<1> {
+        let target_classes = &gathered.classes;
         let [batch, queries, classes] = logits.dims();
         let device = logits.device();
         let rows = batch * queries;
@@ -863,15 +883,60 @@ impl Criterion {
             })
             .collect();
         let weight_sum: f32 = weight_sum.unwrap_or_else(|| weights.iter().sum());
-        let index = Tensor::<2, Int>::from_data(
-            TensorData::new(target_classes.to_vec(), [rows, 1]),
-            &device,
-        );
         let weights = Tensor::<1>::from_data(TensorData::new(weights, [rows]), &device);
         let log_probs = log_softmax(logits.reshape([rows, classes]), 1); // [rows, classes]
-        let nll = log_probs.gather(1, index).reshape([rows]).neg(); // [rows]
+        let nll = match quality {
+            None => {
+                let index = Tensor::<2, Int>::from_data(
+                    TensorData::new(target_classes.to_vec(), [rows, 1]),
+                    &device,
+                );
+                log_probs.gather(1, index).reshape([rows]).neg() // [rows]
+            }
+            Some(quality) => {
+                // The target distribution, one row per query: one-hot, except the matched rows.
+                let mut target = vec![0f32; rows * classes];
+                for (row, &c) in target_classes.iter().enumerate() {
+                    target[row * classes + c as usize] = 1.0;
+                }
+                for (&flat, &u) in gathered.query_index.iter().zip(quality) {
+                    let row = flat as usize;
+                    let c = target_classes[row] as usize;
+                    target[row * classes + c] = u;
+                    target[row * classes + no_object as usize] = 1.0 - u;
+                }
+                let target =
+                    Tensor::<2>::from_data(TensorData::new(target, [rows, classes]), &device);
+                (log_probs * target).sum_dim(1).reshape([rows]).neg() // [rows]
+            }
+        };
         (nll * weights).sum() / weight_sum.max(f32::MIN_POSITIVE)
     }
+}
+
+/// The IoU of each matched query's box with its object's (detached, on the host), in `gathered`'s
+/// order: the soft class target of IoU-aware classification.
+fn matched_iou(boxes: &Tensor<3>, gathered: &Gathered) -> Vec<f32> {
+    let predicted = boxes
+        .clone()
+        .detach()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("data converted to f32 reads as f32");
+    gathered
+        .query_index
+        .iter()
+        .zip(gathered.boxes.chunks_exact(4))
+        .map(|(&flat, truth)| {
+            let p = &predicted[flat as usize * 4..flat as usize * 4 + 4];
+            iou_xyxy(
+                cxcywh_to_xyxy([p[0], p[1], p[2], p[3]]),
+                cxcywh_to_xyxy([truth[0], truth[1], truth[2], truth[3]]),
+            )
+            .clamp(0.0, 1.0)
+        })
+        .collect()
 }
 
 /// Elementwise `-(y log sigmoid(x) + (1 - y) log(1 - sigmoid(x)))`, in the stable form
@@ -1237,6 +1302,94 @@ mod tests {
         assert!((value(&got.final_layer.ce) - (nll0 + nll1) / 2.0).abs() < 1e-6);
     }
 
+    /// IoU-aware classification, by hand: the matched query's target is IoU on its class and the
+    /// rest on no object; the unmatched query's is unchanged. The loss and its gradient with respect
+    /// to the logits (softmax minus target, times the row weight over the weight sum) are computed
+    /// here in f64 from the formula, independently of the tensor code.
+    #[test]
+    fn iou_aware_class_targets_by_hand() {
+        let device = Device::flex().autodiff();
+        let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let boxes = [0.5, 0.5, 0.2, 0.2, 0.1, 0.9, 0.05, 0.05];
+        let mut out = output(
+            &logits,
+            &boxes,
+            &[0.5, 0.0, 0.0, 1.0],
+            &[0.25, 0.9],
+            &device,
+        );
+        out.logits = out.logits.require_grad();
+        let target = one_target(1, [0.55, 0.45, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let config = CriterionConfig {
+            iou_aware: true,
+            ..CriterionConfig::default()
+        };
+        let criterion = Criterion::new(config, Preset::S1.config());
+        let got = criterion
+            .forward(&out, std::slice::from_ref(&target))
+            .expect("valid");
+        assert_eq!(got.matches, vec![vec![(0, 0)]]);
+        // Boxes 0.2 x 0.2 shifted by (0.05, -0.05): IoU 0.15^2 / (0.08 - 0.15^2).
+        let u = 0.0225f64 / 0.0575;
+        let softmax = |x: &[f32]| -> Vec<f64> {
+            let e: Vec<f64> = x.iter().map(|&v| f64::from(v).exp()).collect();
+            let sum: f64 = e.iter().sum();
+            e.iter().map(|v| v / sum).collect()
+        };
+        let p0 = softmax(&logits[..5]);
+        let p1 = softmax(&logits[5..]);
+        let t0 = [0.0, u, 0.0, 0.0, 1.0 - u];
+        let t1 = [0.0, 0.0, 0.0, 0.0, 1.0];
+        let nll = |p: &[f64], t: &[f64]| -> f64 {
+            -p.iter().zip(t).map(|(p, t)| t * p.ln()).sum::<f64>()
+        };
+        let ce = (nll(&p0, &t0) + 0.1 * nll(&p1, &t1)) / 1.1;
+        let terms = got.final_layer.values();
+        assert!(
+            (f64::from(terms.ce) - ce).abs() < 1e-6,
+            "ce {} vs {ce}",
+            terms.ce
+        );
+        // The other terms are those of the hard target.
+        let hard = Criterion::new(CriterionConfig::default(), Preset::S1.config())
+            .forward(&out, std::slice::from_ref(&target))
+            .expect("valid")
+            .final_layer
+            .values();
+        assert!(
+            hard.ce < terms.ce,
+            "a soft target costs more at this output"
+        );
+        assert_eq!((hard.bbox, hard.giou), (terms.bbox, terms.giou));
+        // d ce / d logits = w_i (p_i - t_i) / sum w (the only term that reads the logits).
+        let grads = got.final_layer.ce.backward();
+        let g = floats(
+            out.logits
+                .grad(&grads)
+                .expect("gradient reaches the logits"),
+        );
+        for (row, (p, t, w)) in [(&p0, &t0, 1.0), (&p1, &t1, 0.1)].into_iter().enumerate() {
+            for c in 0..5 {
+                let want = w * (p[c] - t[c]) / 1.1;
+                let have = f64::from(g[row * 5 + c]);
+                assert!(
+                    (have - want).abs() < 1e-6,
+                    "row {row} class {c}: {have} vs {want}"
+                );
+            }
+        }
+        // A perfect box gives the hard target back.
+        let on_target = one_target(1, [0.5, 0.5, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let soft = criterion
+            .forward(&out, std::slice::from_ref(&on_target))
+            .expect("valid");
+        let hard = Criterion::new(CriterionConfig::default(), Preset::S1.config())
+            .forward(&out, &[on_target])
+            .expect("valid");
+        let (a, b) = (value(&soft.final_layer.ce), value(&hard.final_layer.ce));
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+    }
+
     #[test]
     fn given_matches_by_hand() {
         let device = Device::flex();
@@ -1418,9 +1571,10 @@ mod tests {
             w_giou: w["w_giou"].as_f64().expect("number") as f32,
             w_rot: w["w_rot"].as_f64().expect("number") as f32,
             w_vis: w["w_vis"].as_f64().expect("number") as f32,
-            // The reference has no polarity head.
+            // The reference has no polarity head and hard class targets.
             w_pol: 0.0,
             aux: true,
+            iou_aware: false,
         };
         let targets: Vec<ImageTargets> = doc["targets"]
             .as_array()
