@@ -63,6 +63,32 @@ pub enum AppError {
         /// `[height, width]` at the network's size.
         network: [usize; 2],
     },
+    /// The network computed NaN or infinite values: reported, never read as "no objects".
+    #[error(
+        "the network's output is not finite: {count} of its {total} {output} values are NaN or infinite (weights too large for the float type: try --precision f32, or retrain)"
+    )]
+    NonFiniteOutput {
+        /// Which output (`class logits`, `boxes`, `rotation`, `visibility`, `polarity`).
+        output: &'static str,
+        /// Values affected.
+        count: usize,
+        /// Values of that output.
+        total: usize,
+    },
+    /// The image is too large for the network's memory: above [`crate::predictor::MAX_NETWORK_PIXELS`]
+    /// at the network's size.
+    #[error(
+        "an image of {width}x{height} is {}x{} at the network's size, {} pixels: at most {} fit (the attention's memory grows with the square of the pixels); resize it first",
+        network[1], network[0], network[0] * network[1], crate::predictor::MAX_NETWORK_PIXELS
+    )]
+    ImageTooLarge {
+        /// Its width, pixels.
+        width: u32,
+        /// Its height, pixels.
+        height: u32,
+        /// `[height, width]` at the network's size.
+        network: [usize; 2],
+    },
     /// An output file could not be written.
     #[error("{}: {reason}", path.display())]
     Write {

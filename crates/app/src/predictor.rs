@@ -38,14 +38,28 @@ use crate::weights::Weights;
 /// backbone's stride-32 map.
 pub const MIN_NETWORK_SIDE: usize = 32;
 
+/// Most pixels an image may have at the network's size: 1536 x 1536. The encoder's self-attention
+/// holds one weight per pair of tokens and head, so its memory grows with the square of the
+/// pixels: at this bound the `lite` model's stride-16 map has 9216 tokens (2.7 GB of attention
+/// weights for its 8 heads), while an unresized 8000 x 6000 photo would ask for tens of GB.
+pub const MAX_NETWORK_PIXELS: usize = 1536 * 1536;
+
 /// The size `[height, width]` an image of `width` x `height` has at the network's size under
-/// `resize`; an error when a side falls below [`MIN_NETWORK_SIDE`] (a 65535 x 1 strip).
+/// `resize`; an error when a side falls below [`MIN_NETWORK_SIDE`] (a 65535 x 1 strip) or the
+/// pixels exceed [`MAX_NETWORK_PIXELS`] ([`check_network_shape`]).
 pub fn network_size(
     width: u32,
     height: u32,
     resize: &ResizeConfig,
 ) -> Result<[usize; 2], AppError> {
     let network = resized_size(width as usize, height as usize, resize);
+    check_network_shape(width, height, network)?;
+    Ok(network)
+}
+
+/// Refuses an image of `width` x `height` whose network-size `[height, width]` is `network` when
+/// a side is below [`MIN_NETWORK_SIDE`] or its pixels exceed [`MAX_NETWORK_PIXELS`].
+pub fn check_network_shape(width: u32, height: u32, network: [usize; 2]) -> Result<(), AppError> {
     if network.iter().any(|&side| side < MIN_NETWORK_SIDE) {
         return Err(AppError::ImageShape {
             width,
@@ -53,7 +67,14 @@ pub fn network_size(
             network,
         });
     }
-    Ok(network)
+    if network[0].saturating_mul(network[1]) > MAX_NETWORK_PIXELS {
+        return Err(AppError::ImageTooLarge {
+            width,
+            height,
+            network,
+        });
+    }
+    Ok(())
 }
 
 /// Everything a [`Predictor`] is built from.
@@ -246,13 +267,11 @@ impl Predictor {
             })
             .collect::<Result<Vec<_>, AppError>>()?;
         let flip_symmetric = |class: usize| is_flip_symmetric(&self.categories, class as u64);
-        Ok(forward_images(
-            &self.model,
-            &inputs,
-            tta,
-            &flip_symmetric,
-            &self.device,
-        )?)
+        let raws = forward_images(&self.model, &inputs, tta, &flip_symmetric, &self.device)?;
+        for raw in &raws {
+            check_finite(raw)?;
+        }
+        Ok(raws)
     }
 
     /// The pick list of `image`: detections above the score threshold, duplicates dropped, in pixels
@@ -369,4 +388,27 @@ pub fn lift(
             }
         })
         .collect()
+}
+/// Refuses outputs with a NaN or infinite value, naming the first such output: postprocessing would
+/// drop every such query (a NaN score passes no threshold) and report an empty bin.
+fn check_finite(raw: &RawPredictions) -> Result<(), AppError> {
+    let outputs = [
+        ("class logits", Some(&raw.logits)),
+        ("boxes", Some(&raw.boxes)),
+        ("rotation", raw.rotation.as_ref()),
+        ("visibility", raw.visibility.as_ref()),
+        ("polarity", raw.polarity.as_ref()),
+    ];
+    for (output, values) in outputs {
+        let Some(values) = values else { continue };
+        let count = values.iter().filter(|v| !v.is_finite()).count();
+        if count > 0 {
+            return Err(AppError::NonFiniteOutput {
+                output,
+                count,
+                total: values.len(),
+            });
+        }
+    }
+    Ok(())
 }

@@ -461,7 +461,23 @@ fn bad_inputs_end_in_one_line_naming_the_file() {
     let out_str = out.to_str().unwrap();
     let raw = dir.path().join("raw.safetensors");
     let raw_str = raw.to_str().unwrap();
+    // 12 million pixels: without the resize, more than the network's memory bound.
+    let huge = dir.path().join("huge.png");
+    image::RgbImage::new(4000, 3000).save(&huge).unwrap();
     let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![
+                "forward",
+                "--weights",
+                weights,
+                "--image",
+                huge.to_str().unwrap(),
+                "--out",
+                raw_str,
+                "--no-resize",
+            ],
+            "huge.png: an image of 4000x3000 is 4000x3000 at the network's size, 12000000 pixels: at most 2359296",
+        ),
         (
             vec![
                 "predict",
@@ -570,6 +586,46 @@ fn bad_inputs_end_in_one_line_naming_the_file() {
         assert!(!out.exists(), "{args:?} left {}", out.display());
         assert!(!raw.exists());
     }
+}
+
+/// Weights that are finite but overflow f32 in the class head: the network's logits come out
+/// infinite, and predict must say so instead of reporting an empty bin (a NaN score passes no
+/// threshold).
+#[test]
+fn overflowing_weights_are_an_error_not_an_empty_bin() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = {
+        let device = Device::flex();
+        let config = DetrPoseConfig::tiny();
+        let mut model = config.init(&device);
+        let shape = model.class_embed.weight.dims();
+        model.class_embed.weight =
+            burn::module::Param::from_tensor(Tensor::<2>::full(shape, 3.0e38, &device));
+        let path = dir.path().join("overflowing.safetensors");
+        save_checkpoint(&model, &config, &path).expect("checkpoint saves");
+        path
+    };
+    let image = fixtures().join("input.png");
+    let out = dir.path().join("out");
+    let output = detr_pose(
+        &[
+            "predict",
+            "--weights",
+            weights.to_str().unwrap(),
+            image.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        dir.path(),
+    );
+    assert!(!output.status.success(), "{output:?}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let line = stderr.trim().lines().last().unwrap_or_default();
+    assert!(line.starts_with("error: "), "{stderr}");
+    for part in ["input.png", "not finite", "class logits"] {
+        assert!(line.contains(part), "`{line}` should say {part}");
+    }
+    assert!(!out.exists(), "no partial output: {}", out.display());
 }
 
 #[test]

@@ -9,8 +9,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use burn::prelude::*;
 use detr_pose_app::Weights;
+use detr_pose_app::predictor::check_network_shape;
 use detr_pose_app::weights::describe_load;
-use detr_pose_dataset::image::prepare_rgb;
+use detr_pose_dataset::image::{ResizeConfig, RgbImage, prepare_rgb, resized_size};
 
 use crate::args::DeviceArg;
 
@@ -71,15 +72,32 @@ fn write_safetensors_atomic(
     Ok(detr_pose_fsio::write_atomic(path, &bytes)?)
 }
 
+/// Refuses an image the network cannot take at its input size (the image's own with
+/// `--no-resize`, else `resize`'s), naming the file.
+fn check_shape(args: &Args, rgb: &RgbImage, resize: &ResizeConfig) -> anyhow::Result<()> {
+    let (width, height) = (rgb.width(), rgb.height());
+    let network = if args.no_resize {
+        [height as usize, width as usize]
+    } else {
+        resized_size(width as usize, height as usize, resize)
+    };
+    check_network_shape(width, height, network).with_context(|| format!("{}", args.image.display()))
+}
+
 /// Runs `detr-pose forward`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (device, _) = args.device.resolve()?;
     // Read the image before the (slow) model, so a bad image fails fast.
     let rgb = detr_pose_dataset::image::load_rgb(&args.image)?;
+    if args.no_resize {
+        // The network's size is the image's: a too large one fails before the model loads.
+        check_shape(&args, &rgb, &ResizeConfig::default())?;
+    }
     let weights = Weights::File(args.weights.clone());
     let (model, config, report) = weights.load_for_inference(&device)?;
     eprintln!("{}", describe_load(&weights, &report));
     let resize = config.resize();
+    check_shape(&args, &rgb, &resize)?;
     let image = prepare_rgb(&rgb, (!args.no_resize).then_some(&resize))?;
     let batch = detr_pose_dataset::batch::ImageBatch::from_images(&[image])?;
     let (images, mask) = detr_pose_model::input::batch_tensors(&batch, &device);

@@ -91,10 +91,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Pose3dConfig::default(),
     );
     let predictor = announced(Predictor::on_device(config, device, choice)?);
+    // Every image's detections before any file is written: a failure leaves no partial output.
+    let found = args
+        .images
+        .iter()
+        .zip(&images)
+        .map(|(path, rgb)| {
+            predictor
+                .detect(rgb)
+                .with_context(|| format!("{}", path.display()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     let mut all = Vec::new();
-    for ((path, rgb), stem) in args.images.iter().zip(&images).zip(&stems) {
-        let detections = predictor.detect(rgb)?;
+    for (((path, rgb), stem), detections) in args.images.iter().zip(&images).zip(&stems).zip(found)
+    {
         let size = [rgb.width() as usize, rgb.height() as usize];
         let list = predictor.pick_list(path.display().to_string(), size, &detections);
         let (files, text) = write_pick_list(&args.out, stem, &list, rgb, &detections)?;
