@@ -155,6 +155,8 @@ fn bad_arguments_fail_with_one_line_and_write_nothing() {
     assert_refused(&["--width", "0"], "data", "--width");
     assert_refused(&["--format", "coco,png"], "data", "--format");
     assert_refused(&["--images", "0"], "data", "--images");
+    // Refused before anything is allocated for the job (it once reserved 8 GB up front).
+    assert_refused(&["--images", "999999999"], "data", "at most 1000000");
 }
 
 #[test]

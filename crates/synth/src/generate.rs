@@ -78,6 +78,11 @@ impl Default for GenerateConfig {
     }
 }
 
+/// Most images one job renders: its records are held in memory until annotations.json is written
+/// (about 12 kB each at the paper's mix of 23 objects per image), so a larger set is made as shards (`--start-index K --images
+/// N`, then `detr-pose merge`).
+pub const MAX_IMAGES_PER_JOB: u64 = 1_000_000;
+
 impl GenerateConfig {
     /// Checks every setting; nothing is written before this passes.
     pub fn validate(&self) -> Result<(), SynthError> {
@@ -86,6 +91,15 @@ impl GenerateConfig {
             return Err(SynthError::InvalidConfig {
                 what: "image count",
                 problem: "0 images; expected at least 1".into(),
+            });
+        }
+        if self.images > MAX_IMAGES_PER_JOB {
+            return Err(SynthError::InvalidConfig {
+                what: "image count",
+                problem: format!(
+                    "{} images; one job makes at most {MAX_IMAGES_PER_JOB} (make shards with --start-index and --images, then merge them)",
+                    self.images
+                ),
             });
         }
         if self
@@ -171,6 +185,64 @@ pub struct ImageRecord {
     pub annotations: Vec<CocoAnnotation>,
     /// The BOP entries, when BOP is written.
     pub bop: Option<BopImage>,
+    /// Every file of the image as written, with its size and checksum: a resumed job or a merge
+    /// re-reads each file and trusts it only if both match. Empty in records written before
+    /// 2026-12-18 (their files are trusted as found).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub files: Vec<FileDigest>,
+}
+
+/// A file of an image as written: its path in the dataset folder, its size and its CRC-32.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileDigest {
+    /// Path relative to the dataset folder (`images/000012.png`).
+    pub name: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// CRC-32 (IEEE) of the contents.
+    pub crc32: u32,
+}
+
+impl FileDigest {
+    /// The digest of `bytes` written as `name`.
+    pub fn of(name: &str, bytes: &[u8]) -> Self {
+        Self {
+            name: name.to_string(),
+            bytes: bytes.len() as u64,
+            crc32: crc32fast::hash(bytes),
+        }
+    }
+
+    /// Reads the file under `folder` and says what is wrong with it, if anything (without its
+    /// path): missing, unreadable, another size or another checksum than the record's.
+    pub fn check(&self, folder: &Path) -> Result<(), String> {
+        let bytes = fs::read(folder.join(&self.name)).map_err(|e| e.to_string())?;
+        if bytes.len() as u64 != self.bytes {
+            return Err(format!(
+                "{} bytes, its record says {}",
+                bytes.len(),
+                self.bytes
+            ));
+        }
+        let crc = crc32fast::hash(&bytes);
+        if crc != self.crc32 {
+            return Err(format!(
+                "checksum {crc:08x}, its record says {:08x}",
+                self.crc32
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How one image of a job was obtained.
+enum Outcome {
+    /// Its record and files were complete.
+    Resumed,
+    /// Rendered (it had no record).
+    Rendered(StageSeconds),
+    /// Rendered again: a file its record lists was missing or damaged.
+    Repaired(StageSeconds),
 }
 
 /// Seconds spent per stage, summed over images and threads.
@@ -205,8 +277,11 @@ impl StageSeconds {
 pub struct GenerateReport {
     /// Images rendered by this call.
     pub rendered: u64,
-    /// Images found complete from an earlier call and kept.
+    /// Images found complete from an earlier call and kept (every file as its record says).
     pub resumed: u64,
+    /// Of the rendered images, those rendered again because a file their record lists was
+    /// missing or damaged.
+    pub repaired: u64,
     /// Annotations written to annotations.json.
     pub annotations: u64,
     /// Stage times of the rendered images.
@@ -335,6 +410,10 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
         image: coco::image_entry(index, k, scene.objects.len()),
         annotations: coco::image_annotations(index, k, &objects),
         bop,
+        files: files
+            .iter()
+            .map(|(name, bytes)| FileDigest::of(name, bytes))
+            .collect(),
     };
     let t4 = Instant::now();
     seconds.physics = (t1 - t0).as_secs_f64();
@@ -421,36 +500,51 @@ pub fn generate(
     let total = config.images;
     let done = AtomicU64::new(0);
     let indices: Vec<u64> = (config.start_index..config.start_index + total).collect();
-    let results: Vec<Result<(ImageRecord, Option<StageSeconds>), SynthError>> = indices
+    let results: Vec<Result<(ImageRecord, Outcome), SynthError>> = indices
         .par_iter()
         .map(|&index| {
             let path = record_path(out, index);
-            let result = if path.exists() {
-                read_record(&path).map(|r| (r, None))
-            } else {
-                render_image(config, index).and_then(|image| {
-                    for (name, bytes) in &image.files {
-                        write_atomic(&out.join(name), bytes)?;
+            // A record is reused only when every file it lists is as it was written; a damaged
+            // or missing file makes the image be rendered again (the same bytes: it is seeded).
+            let mut damaged = false;
+            if path.exists() {
+                let record = read_record(&path);
+                match record {
+                    Ok(r) if r.files.iter().any(|f| f.check(out).is_err()) => damaged = true,
+                    other => {
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                        return other.map(|r| (r, Outcome::Resumed));
                     }
-                    write_atomic(&path, &to_json(&image.record))?;
-                    Ok((image.record, Some(image.seconds)))
-                })
-            };
+                }
+            }
+            let result = render_image(config, index).and_then(|image| {
+                for (name, bytes) in &image.files {
+                    write_atomic(&out.join(name), bytes)?;
+                }
+                write_atomic(&path, &to_json(&image.record))?;
+                let outcome = if damaged {
+                    Outcome::Repaired(image.seconds)
+                } else {
+                    Outcome::Rendered(image.seconds)
+                };
+                Ok((image.record, outcome))
+            });
             progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             result
         })
         .collect();
     let mut records = Vec::with_capacity(results.len());
     let mut seconds = StageSeconds::default();
-    let (mut rendered, mut resumed) = (0, 0);
+    let (mut rendered, mut resumed, mut repaired) = (0, 0, 0);
     for result in results {
-        let (record, s) = result?;
-        match s {
-            Some(s) => {
+        let (record, outcome) = result?;
+        match outcome {
+            Outcome::Rendered(s) | Outcome::Repaired(s) => {
                 seconds.add(&s);
                 rendered += 1;
+                repaired += u64::from(matches!(outcome, Outcome::Repaired(_)));
             }
-            None => resumed += 1,
+            Outcome::Resumed => resumed += 1,
         }
         records.push(record);
     }
@@ -458,6 +552,7 @@ pub fn generate(
     Ok(GenerateReport {
         rendered,
         resumed,
+        repaired,
         annotations,
         seconds,
     })
@@ -612,6 +707,17 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
                     return Err(invalid_file(&source, "missing from its shard"));
                 }
                 copies.push((source, name));
+            }
+            // Every file as its record says (records from before the digests: as found).
+            for digest in &record.files {
+                digest.check(shard).map_err(|problem| {
+                    invalid_file(
+                        &shard.join(&digest.name),
+                        format!(
+                            "damaged in its shard ({problem}); run the shard's generate again to repair it"
+                        ),
+                    )
+                })?;
             }
             records.push(record);
         }

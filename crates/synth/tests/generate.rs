@@ -230,6 +230,36 @@ fn shards_merge_into_the_same_bytes_as_one_run_and_resume_keeps_them() {
         .expect("resume");
     assert_eq!((resumed.rendered, resumed.resumed), (1, 4));
     assert_eq!(tree(&whole), a);
+    // Files damaged behind their records' backs (an image emptied, a depth map deleted, one byte
+    // of an image flipped): those images are rendered again, to the same bytes.
+    std::fs::write(whole.join("images/000001.png"), b"").expect("emptied");
+    std::fs::remove_file(whole.join("depth/000003.png")).expect("deleted");
+    let mut flipped = std::fs::read(whole.join("images/000004.png")).expect("image");
+    let middle = flipped.len() / 2;
+    flipped[middle] ^= 0x01;
+    std::fs::write(whole.join("images/000004.png"), &flipped).expect("flipped");
+    let repaired = pool
+        .install(|| generate(&small_config(9, 0, 5), &whole, |_, _| {}))
+        .expect("repair");
+    assert_eq!(
+        (repaired.rendered, repaired.repaired, repaired.resumed),
+        (3, 3, 2)
+    );
+    assert_eq!(tree(&whole), a);
+    // A shard with a damaged file is refused by merge, naming the file, before anything is
+    // written.
+    let shard_image = first.join("images/000001.png");
+    let mut bytes = std::fs::read(&shard_image).expect("image");
+    bytes.truncate(bytes.len() - 1);
+    std::fs::write(&shard_image, &bytes).expect("truncated");
+    let refused = dir.path().join("refused");
+    let err = merge(&refused, &[first.clone(), second.clone()]).expect_err("damaged shard");
+    let message = err.to_string();
+    assert!(
+        message.contains("images/000001.png") && message.contains("its record says"),
+        "{message}"
+    );
+    assert!(!refused.exists(), "nothing written");
     // Other settings into the same folder are refused.
     let err = generate(&small_config(10, 0, 5), &whole, |_, _| {}).expect_err("other seed");
     assert!(err.to_string().contains("other settings"), "{err}");

@@ -115,8 +115,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let report = generate_with_progress(&config, &args.out, args.threads)?;
     let s = &report.seconds;
     let total = s.total().max(1e-9);
+    let repaired = if report.repaired > 0 {
+        format!(
+            " ({} of them again: a file their record lists was missing or damaged)",
+            report.repaired
+        )
+    } else {
+        String::new()
+    };
     println!(
-        "wrote {} ({} images rendered, {} resumed, {} annotations)",
+        "wrote {} ({} images rendered{repaired}, {} resumed, {} annotations)",
         args.out.join("annotations.json").display(),
         report.rendered,
         report.resumed,
