@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
 use detr_pose_model::io::import::efficientnet::find_lite0_weights;
@@ -77,6 +77,11 @@ pub struct Args {
     /// estimates how well the box is placed (crates/model/src/loss/criterion.rs).
     #[arg(long)]
     pub iou_aware: bool,
+    /// One-to-many matching of the earlier decoder layers (lever 3 of docs/training.md; 0 = off):
+    /// each object gets up to K queries there, while the final layer stays one-to-one (H-DETR's
+    /// hybrid layers; crates/model/src/loss/criterion.rs).
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    pub one_to_many: usize,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
     /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
     /// without, the file's count stands.
@@ -241,6 +246,10 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         criterion.w_pol = w;
     }
     criterion.iou_aware = args.iou_aware;
+    if args.one_to_many == 1 {
+        bail!("invalid --one-to-many 1: 0 (off) or at least 2 queries per object");
+    }
+    criterion.one_to_many = args.one_to_many;
     let augment = (!args.no_augment).then(|| {
         AugmentConfig::for_short_side(model.image_short_side as u32, model.image_long_side as u32)
     });

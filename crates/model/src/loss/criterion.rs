@@ -43,7 +43,7 @@ use crate::box_ops::{
     cxcywh_to_xyxy, cxcywh_to_xyxy_tensor, generalized_iou_elementwise, iou_xyxy,
 };
 use crate::loss::matcher::{
-    BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch,
+    BatchPredictions, MatchError, MatchTargets, MatcherConfig, match_batch, match_one_to_many,
 };
 use crate::loss::rotation::angle_error_rad;
 use crate::nn::denoising::DenoisingPlan;
@@ -91,6 +91,12 @@ pub struct CriterionConfig {
     /// IoU-aware classification (off): a matched query's class target is its box's IoU with the
     /// object on the object's class and the rest on no object (see the module doc).
     pub iou_aware: bool,
+    /// One-to-many matching of the earlier decoder layers (0: off): with K >= 2 every earlier
+    /// decoder layer is matched to its targets repeated K times (each object gets up to K queries,
+    /// [`crate::loss::matcher::match_one_to_many`]), while the final layer and the encoder
+    /// proposals stay one-to-one, so inference keeps one detection per object (H-DETR's hybrid
+    /// layer scheme).
+    pub one_to_many: usize,
 }
 
 impl Default for CriterionConfig {
@@ -106,6 +112,7 @@ impl Default for CriterionConfig {
             w_pol: 2.0,
             aux: true,
             iou_aware: false,
+            one_to_many: 0,
         }
     }
 }
@@ -510,7 +517,8 @@ impl Criterion {
         targets: &[ImageTargets],
     ) -> Result<CriterionOutput, CriterionError> {
         let aux = self.aux_layers(output);
-        self.forward_layers(LayerPredictions::from(output), &aux, targets)
+        let decoder = aux.len().min(output.aux.len());
+        self.forward_with(LayerPredictions::from(output), &aux, decoder, targets, None)
     }
 
     /// The layers scored besides the final one: every earlier decoder layer, then query selection's
@@ -545,31 +553,35 @@ impl Criterion {
             });
         }
         let aux = self.aux_layers(output);
+        let decoder = aux.len().min(output.aux.len());
         self.forward_with(
             LayerPredictions::from(output),
             &aux,
+            decoder,
             targets,
             Some(whole_batch),
         )
     }
 
     /// [`Criterion::forward`] on borrowed layers: `final_layer` and `aux` (first to
-    /// last-but-one; pass none to skip auxiliary losses).
+    /// last-but-one decoder layers; pass none to skip auxiliary losses).
     pub fn forward_layers(
         &self,
         final_layer: LayerPredictions<'_>,
         aux: &[LayerPredictions<'_>],
         targets: &[ImageTargets],
     ) -> Result<CriterionOutput, CriterionError> {
-        self.forward_with(final_layer, aux, targets, None)
+        self.forward_with(final_layer, aux, aux.len(), targets, None)
     }
 
     /// The losses with the divisors of `whole_batch` (target counts per image) when given, else of
-    /// `targets`.
+    /// `targets`. The first `decoder` of `aux` are earlier decoder layers (matched one-to-many
+    /// when [`CriterionConfig::one_to_many`] asks), the rest encoder proposals.
     fn forward_with(
         &self,
         final_layer: LayerPredictions<'_>,
         aux: &[LayerPredictions<'_>],
+        decoder: usize,
         targets: &[ImageTargets],
         whole_batch: Option<&[usize]>,
     ) -> Result<CriterionOutput, CriterionError> {
@@ -587,7 +599,8 @@ impl Criterion {
         // A part of a batch divides by the whole batch's sums; a whole batch by its own (the CE
         // weight summed over its queries, as PyTorch does).
         let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
-        let num_boxes = (whole_batch.unwrap_or(&counts).iter().sum::<usize>() as f32).max(1.0);
+        let counts = whole_batch.unwrap_or(&counts);
+        let num_boxes = (counts.iter().sum::<usize>() as f32).max(1.0);
         let divisors = |layer: &LayerPredictions<'_>| Divisors {
             num_boxes,
             class_weight: whole_batch
@@ -599,10 +612,20 @@ impl Criterion {
         let stats = MatchStats::new(&final_detached, targets, &matches);
         let mut total = final_losses.weighted(&self.config);
         let mut aux_losses = Vec::with_capacity(aux.len());
-        for layer in aux {
-            let (_, layer_matches) = self.match_layer(*layer, targets)?;
+        let copies = self.config.one_to_many;
+        for (index, layer) in aux.iter().enumerate() {
+            let (layer_matches, layer_divisors) = if index < decoder && copies >= 2 {
+                let queries = layer.logits.dims()[1];
+                let matches = self.match_layer_one_to_many(*layer, targets, copies)?;
+                (
+                    matches,
+                    self.one_to_many_divisors(queries, counts, copies, whole_batch.is_some()),
+                )
+            } else {
+                (self.match_layer(*layer, targets)?.1, divisors(layer))
+            };
             let losses =
-                self.layer_losses(*layer, targets, &layer_matches, divisors(layer), None)?;
+                self.layer_losses(*layer, targets, &layer_matches, layer_divisors, None)?;
             total = total + losses.weighted(&self.config);
             aux_losses.push(losses);
         }
@@ -617,12 +640,69 @@ impl Criterion {
         })
     }
 
+    /// One-to-many matching of one layer: each image's targets repeated `copies` times.
+    fn match_layer_one_to_many(
+        &self,
+        layer: LayerPredictions<'_>,
+        targets: &[ImageTargets],
+        copies: usize,
+    ) -> Result<Matches, CriterionError> {
+        self.detached(layer)?
+            .images()
+            .iter()
+            .zip(targets)
+            .map(|(prediction, t)| {
+                // Sorted by query, as the one-to-one matches are.
+                Ok(match_one_to_many(
+                    &self.matcher,
+                    prediction,
+                    &t.as_match_targets(),
+                    copies,
+                )?)
+            })
+            .collect()
+    }
+
+    /// The divisors of a one-to-many layer for images with these target counts: N = the pairs
+    /// (each object counts once per query it gets, `min(n K, queries)` per image, as H-DETR divides
+    /// by its repeated targets) and, for a part of a batch, the whole batch's CE weight with those
+    /// pairs matched.
+    fn one_to_many_divisors(
+        &self,
+        queries: usize,
+        counts: &[usize],
+        copies: usize,
+        part: bool,
+    ) -> Divisors {
+        let matched = |n: usize| (n * copies).min(queries);
+        let pairs: usize = counts.iter().map(|&n| matched(n)).sum();
+        let class_weight = part.then(|| {
+            counts
+                .iter()
+                .map(|&n| matched(n) as f32 + (queries - matched(n)) as f32 * self.config.eos_coef)
+                .sum()
+        });
+        Divisors {
+            num_boxes: (pairs as f32).max(1.0),
+            class_weight,
+        }
+    }
+
     /// Hungarian matching of one layer (on detached predictions); also returns those predictions.
     fn match_layer(
         &self,
         layer: LayerPredictions<'_>,
         targets: &[ImageTargets],
     ) -> Result<(BatchPredictions, Matches), CriterionError> {
+        let detached = self.detached(layer)?;
+        let match_targets: Vec<MatchTargets> =
+            targets.iter().map(ImageTargets::as_match_targets).collect();
+        let matches = match_batch(&self.matcher, &detached.images(), &match_targets)?;
+        Ok((detached, matches))
+    }
+
+    /// One layer's predictions copied out of the graph for matching (its class count checked).
+    fn detached(&self, layer: LayerPredictions<'_>) -> Result<BatchPredictions, CriterionError> {
         let [_, _, classes] = layer.logits.dims();
         if classes != self.config.num_classes + 1 {
             return Err(CriterionError::Classes {
@@ -630,16 +710,12 @@ impl Criterion {
                 found: classes,
             });
         }
-        let detached = BatchPredictions::from_tensors(
+        Ok(BatchPredictions::from_tensors(
             layer.logits.clone(),
             layer.boxes.clone(),
             layer.rotation.cloned(),
             layer.visibility.cloned(),
-        );
-        let match_targets: Vec<MatchTargets> =
-            targets.iter().map(ImageTargets::as_match_targets).collect();
-        let matches = match_batch(&self.matcher, &detached.images(), &match_targets)?;
-        Ok((detached, matches))
+        ))
     }
 
     /// One layer's terms for given matches (`(query, target)` per image), without matching: for
@@ -1390,6 +1466,135 @@ mod tests {
         assert!((a - b).abs() < 1e-6, "{a} vs {b}");
     }
 
+    /// Hybrid layers by hand: with `one_to_many` 2 the earlier decoder layer gives the one object
+    /// its two nearest queries (both trained towards it, the divisor two pairs), while the final
+    /// layer keeps one.
+    #[test]
+    fn one_to_many_earlier_layers_by_hand() {
+        let device = Device::flex();
+        // Query 0 on the target, query 1 near it (box L1 0.2 off), query 2 far away; all three
+        // say bottle with logit 2, no object with logit 1 for query 2.
+        let logits = [
+            0.0, 2.0, 0.0, 0.0, 0.0, //
+            0.0, 2.0, 0.0, 0.0, 0.0, //
+            0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let boxes = [
+            0.5, 0.5, 0.2, 0.2, //
+            0.55, 0.45, 0.25, 0.2, //
+            0.1, 0.9, 0.05, 0.05,
+        ];
+        let rotation = [1.0, 0.0, 1.0, 0.0, 0.0, 1.0];
+        let visibility = [0.75, 0.75, 0.9];
+        let layer = output(&logits, &boxes, &rotation, &visibility, &device);
+        let out = DetrPoseOutput {
+            aux: vec![LayerOutput {
+                logits: layer.logits.clone(),
+                boxes: layer.boxes.clone(),
+                rotation: layer.rotation.clone(),
+                polarity: None,
+                visibility: layer.visibility.clone(),
+            }],
+            ..layer
+        };
+        let target = one_target(1, [0.5, 0.5, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let config = CriterionConfig {
+            one_to_many: 2,
+            ..CriterionConfig::default()
+        };
+        let got = Criterion::new(config, Preset::S1.config())
+            .forward(&out, std::slice::from_ref(&target))
+            .expect("valid");
+        assert_eq!(got.matches, vec![vec![(0, 0)]]);
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        let nll_bottle = -(e2 / (e2 + 4.0)).ln();
+        let nll_empty = -(e / (e + 4.0)).ln();
+        // Final layer: query 0 matched (CE weights 1, 0.1, 0.1), box exact.
+        let final_terms = got.final_layer.values();
+        // Query 1, unmatched, says bottle: its no-object probability is 1 / (e^2 + 4).
+        let nll_q1_empty = (e2 + 4.0).ln();
+        let ce_final = (nll_bottle + 0.1 * nll_q1_empty + 0.1 * nll_empty) / 1.2;
+        assert!(
+            (final_terms.ce - ce_final).abs() < 1e-6,
+            "{} vs {ce_final}",
+            final_terms.ce
+        );
+        assert!(final_terms.bbox.abs() < 1e-7);
+        // Earlier layer: queries 0 and 1 matched (weights 1, 1, 0.1), divisor 2 pairs.
+        let aux = got.aux[0].values();
+        let ce_aux = (2.0 * nll_bottle + 0.1 * nll_empty) / 2.1;
+        assert!((aux.ce - ce_aux).abs() < 1e-6, "{} vs {ce_aux}", aux.ce);
+        // Query 1's box is 0.05 + 0.05 + 0.05 + 0 off in L1.
+        assert!((aux.bbox - 0.15 / 2.0).abs() < 1e-6, "{}", aux.bbox);
+        assert!(aux.visibility.abs() < 1e-7 && aux.rotation.abs() < 1e-7);
+        // One-to-one everywhere without the setting: the earlier layer's CE is the final one's.
+        let plain = Criterion::new(CriterionConfig::default(), Preset::S1.config())
+            .forward(&out, &[target])
+            .expect("valid");
+        assert!((plain.aux[0].values().ce - ce_final).abs() < 1e-6);
+    }
+
+    /// With one-to-many layers, the parts of a batch still add up to the whole (the pairs and the
+    /// class weight of each image depend on its own target count only).
+    #[test]
+    fn one_to_many_parts_add_up_to_the_whole() {
+        let (doc, config, targets) = reference_fixture();
+        let config = CriterionConfig {
+            one_to_many: 3,
+            ..config
+        };
+        let device = Device::flex();
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let classes = config.num_classes + 1;
+        let layers = doc["layers"].as_array().expect("array");
+        let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
+        let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+        let criterion = Criterion::new(config, Preset::S5.config());
+        let whole = criterion
+            .forward(&two_layer_output(&last, aux.clone()), &targets)
+            .expect("valid");
+        let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        let slice = |layer: &LayerOutput, images: std::ops::Range<usize>| {
+            let part = |t: &Tensor<3>| t.clone().slice([images.clone(), 0..queries]);
+            LayerOutput {
+                logits: part(&layer.logits),
+                boxes: part(&layer.boxes),
+                rotation: layer.rotation.as_ref().map(part),
+                polarity: None,
+                visibility: layer.visibility.as_ref().map(part),
+            }
+        };
+        let (mut total, mut aux_ce) = (0.0, 0.0);
+        for images in [0..1, 1..batch] {
+            let output =
+                two_layer_output(&slice(&last, images.clone()), slice(&aux, images.clone()));
+            let got = criterion
+                .forward_part(&output, &targets[images], &counts)
+                .expect("valid");
+            total += value(&got.total);
+            aux_ce += got.aux[0].values().ce;
+        }
+        assert!(
+            (total - value(&whole.total)).abs() < 1e-5,
+            "{total} vs {}",
+            value(&whole.total)
+        );
+        assert!((aux_ce - whole.aux[0].values().ce).abs() < 1e-6);
+        // The earlier layer differs from one-to-one matching (more queries are positives).
+        let one_to_one = Criterion::new(
+            CriterionConfig {
+                one_to_many: 0,
+                ..config
+            },
+            Preset::S5.config(),
+        )
+        .forward(&two_layer_output(&last, aux), &targets)
+        .expect("valid");
+        assert!((one_to_one.aux[0].values().ce - whole.aux[0].values().ce).abs() > 1e-4);
+    }
+
     #[test]
     fn given_matches_by_hand() {
         let device = Device::flex();
@@ -1571,10 +1776,11 @@ mod tests {
             w_giou: w["w_giou"].as_f64().expect("number") as f32,
             w_rot: w["w_rot"].as_f64().expect("number") as f32,
             w_vis: w["w_vis"].as_f64().expect("number") as f32,
-            // The reference has no polarity head and hard class targets.
+            // The reference has no polarity head, hard class targets, one-to-one matching.
             w_pol: 0.0,
             aux: true,
             iou_aware: false,
+            one_to_many: 0,
         };
         let targets: Vec<ImageTargets> = doc["targets"]
             .as_array()
