@@ -15,7 +15,8 @@
 //! As in DETR, the class term is -p rather than 1 - p: the constant changes every complete
 //! assignment's total by the same amount, so the assignment is unchanged. Inputs are plain `f32`
 //! slices per image (detached from the graph) so the same code serves training and evaluation.
-//! [`match_groups`] (Group DETR) and [`match_one_to_many`] are training-only variants.
+//! [`match_one_to_many`] (H-DETR's repeated targets) is a training-only variant, used by the
+//! criterion's one-to-many earlier layers.
 
 use std::fmt;
 use std::str::FromStr;
@@ -380,42 +381,7 @@ pub fn match_batch(
         .collect()
 }
 
-/// Grouped matching (Group DETR, Chen et al. 2023), a training-only lever: the queries are split
-/// into `groups` equal contiguous blocks and each block is matched one-to-one to all targets on its
-/// own, so every target gets one query per group. Pairs carry the global query index, sorted by
-/// query. `groups = 1` is [`match_image`]. Panics if `groups` is 0 or does not divide the queries.
-pub fn match_groups(
-    config: &MatcherConfig,
-    prediction: &MatchInput<'_>,
-    targets: &MatchTargets<'_>,
-    groups: usize,
-) -> Result<Vec<(usize, usize)>, MatchError> {
-    let queries = prediction.queries();
-    assert!(
-        groups > 0 && queries.is_multiple_of(groups),
-        "match_groups: {groups} groups must divide {queries} queries"
-    );
-    let per_group = queries / groups;
-    let classes = prediction.probs.len().checked_div(queries).unwrap_or(0);
-    let mut pairs = Vec::with_capacity(groups * targets.len());
-    for g in 0..groups {
-        let (lo, hi) = (g * per_group, (g + 1) * per_group);
-        let block = MatchInput {
-            probs: &prediction.probs[lo * classes..hi * classes],
-            boxes: &prediction.boxes[lo * 4..hi * 4],
-            rotation: prediction.rotation.map(|r| &r[lo * 2..hi * 2]),
-            visibility: prediction.visibility.map(|v| &v[lo..hi]),
-        };
-        pairs.extend(
-            match_image(config, &block, targets)?
-                .into_iter()
-                .map(|(q, t)| (lo + q, t)),
-        );
-    }
-    Ok(pairs)
-}
-
-/// One-to-many matching (as H-DETR's auxiliary branch), a training-only lever: the targets are
+/// One-to-many matching (as H-DETR's hybrid matching), a training-only lever: the targets are
 /// repeated `copies` times and matched one-to-one, so each target gets up to `copies` distinct
 /// queries (fewer when queries run out). Pairs `(query, target)` sorted by query, target indices
 /// into the original targets. `copies = 1` is [`match_image`].
@@ -851,55 +817,6 @@ mod tests {
                 ..
             })
         ));
-    }
-
-    #[test]
-    fn grouped_matching_matches_each_block_alone() {
-        let (queries, classes, groups) = (12, 4, 3);
-        let mut rng = Rng(5);
-        for n in [0, 1, 4] {
-            let o = Owned::random(&mut rng, queries, n, classes);
-            let config = Preset::S4.config();
-            let pairs = match_groups(&config, &o.input(), &o.targets(), groups).expect("valid");
-            assert_eq!(pairs.len(), groups * n);
-            for g in 0..groups {
-                let block: Vec<(usize, usize)> = pairs
-                    .iter()
-                    .filter(|(q, _)| q / 4 == g)
-                    .map(|&(q, t)| (q - 4 * g, t))
-                    .collect();
-                // The block's optimum equals brute force on that block alone.
-                let sub = Owned {
-                    probs: o.probs[g * 4 * classes..(g + 1) * 4 * classes].to_vec(),
-                    boxes: o.boxes[g * 16..(g + 1) * 16].to_vec(),
-                    rotation: o.rotation[g * 8..(g + 1) * 8].to_vec(),
-                    visibility: o.visibility[g * 4..(g + 1) * 4].to_vec(),
-                    labels: o.labels.clone(),
-                    t_boxes: o.t_boxes.clone(),
-                    t_rotation: o.t_rotation.clone(),
-                    t_visibility: o.t_visibility.clone(),
-                    flip: o.flip.clone(),
-                };
-                let total: f32 = block
-                    .iter()
-                    .map(|&(q, t)| pair_cost(&config, &sub, classes, q, t))
-                    .sum();
-                let best = brute_force(&config, &sub, classes, 4);
-                assert!((total - best).abs() < 1e-4, "group {g} n={n}");
-                let mut seen: Vec<usize> = block.iter().map(|&(_, t)| t).collect();
-                seen.sort_unstable();
-                assert_eq!(
-                    seen,
-                    (0..n).collect::<Vec<_>>(),
-                    "every target once per group"
-                );
-            }
-            let one = match_groups(&config, &o.input(), &o.targets(), 1).expect("valid");
-            assert_eq!(
-                one,
-                match_image(&config, &o.input(), &o.targets()).expect("valid")
-            );
-        }
     }
 
     #[test]
