@@ -106,15 +106,54 @@ pub fn save_checkpoint_as(
         (FORMAT_KEY.to_string(), FORMAT.to_string()),
         (CONFIG_KEY.to_string(), json),
     ]);
-    let bytes =
-        safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Architecture {
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|e| e.to_string())
+        .and_then(canonical_header)
+        .map_err(|reason| ModelError::Architecture {
             path: path.to_path_buf(),
-            reason: format!("serialising: {e}"),
+            reason: format!("serialising: {reason}"),
         })?;
     detr_pose_fsio::write_atomic(path, &bytes).map_err(|e| ModelError::Io {
         path: e.path,
         error: e.source,
     })
+}
+
+/// A serialised safetensors file with its JSON header's keys sorted (the tensors' entries and the
+/// metadata's): `safetensors::serialize` takes the metadata as a `HashMap`, whose order changes
+/// from one process to the next, so the same weights gave different bytes. The header is padded
+/// with spaces to a multiple of 8 bytes, as the format recommends; the data section is unchanged
+/// (its offsets are relative to it).
+fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    let length = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")) as usize)
+        .ok_or("no header length")?;
+    let header = bytes.get(8..8 + length).ok_or("header past the end")?;
+    let value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    let mut json = serde_json::to_vec(&sorted(value)).map_err(|e| format!("header: {e}"))?;
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - length);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + length..]);
+    Ok(out)
+}
+
+/// `value` with every object's keys in sorted order, at every depth.
+fn sorted(value: serde_json::Value) -> serde_json::Value {
+    match value {
+        serde_json::Value::Object(map) => {
+            let ordered: std::collections::BTreeMap<String, serde_json::Value> =
+                map.into_iter().map(|(k, v)| (k, sorted(v))).collect();
+            serde_json::Value::Object(ordered.into_iter().collect())
+        }
+        serde_json::Value::Array(items) => {
+            serde_json::Value::Array(items.into_iter().map(sorted).collect())
+        }
+        other => other,
+    }
 }
 
 /// Whether `path` is a safetensors file with our `format` marker (reads the header only).

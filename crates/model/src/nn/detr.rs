@@ -1004,6 +1004,40 @@ mod tests {
         assert!(kept.rotation_head.is_some() && kept.rotation_roi.is_none());
     }
 
+    /// The same weights give the same bytes every time (the metadata was a `HashMap` whose order
+    /// changed between saves), and the file still loads.
+    #[test]
+    fn checkpoints_are_byte_reproducible() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(5);
+        let config = small_selecting_config();
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = dir.path().join("first.safetensors");
+        save_checkpoint(&model, &config, &first).expect("saved");
+        let bytes = std::fs::read(&first).expect("read");
+        for i in 0..16 {
+            let again = dir.path().join(format!("again-{i}.safetensors"));
+            save_checkpoint(&model, &config, &again).expect("saved");
+            assert!(
+                std::fs::read(&again).expect("read") == bytes,
+                "save {i} differs"
+            );
+        }
+        let header = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+        assert_eq!(header % 8, 0, "header padded to 8 bytes");
+        let text = std::str::from_utf8(&bytes[8..8 + header]).expect("JSON");
+        let at = |key: &str| text.find(&format!("\"{key}\"")).expect(key);
+        assert!(at("__metadata__") < at("query_embed.weight"), "keys sorted");
+        assert!(at("config") < at("format"), "metadata keys sorted");
+        let (_, loaded_config, report) =
+            load_model(&first, &LoadRequest::default(), &device).expect("loads");
+        assert_eq!(loaded_config, config);
+        assert!(report.initialised.is_empty());
+    }
+
     #[test]
     fn loading_with_more_queries_extends_the_query_content_and_keeps_the_rest() {
         use crate::io::checkpoint::save_checkpoint;
