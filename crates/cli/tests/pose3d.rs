@@ -270,6 +270,12 @@ fn pose3d_json_parses_and_the_chain_matches_predictions() {
             serde_json::json!(1.5),
             "polarity 1.5 is outside [0, 1]",
         ),
+        // Finite in f64 but infinite in the matcher's f32: refused by the reader.
+        (
+            "rotation",
+            serde_json::json!([1e308, 0.0]),
+            "has a value beyond 1e9",
+        ),
     ] {
         let good = all[1][key].clone();
         all[1][key] = value;

@@ -110,9 +110,15 @@ pub fn validate_against_dataset(
     Ok(num_classes)
 }
 
-/// Checks detections against the dataset: known image and category, finite numbers, non-negative box
-/// size, `score`, `visibility` and `polarity` in [0, 1], `probs` of length `num_classes + 1`. `path`
-/// names the source in errors.
+/// Largest magnitude a box coordinate (pixels) or a rotation component may have: far beyond any
+/// image, and small enough that the matcher's f32 costs (box L1 times 5, areas) stay finite. A
+/// file with 1e308 passed the finiteness check in f64 and then failed in the matcher as an
+/// infinite cost that named no file (found by the property test of the readers).
+pub const MAX_COORDINATE: f64 = 1e9;
+
+/// Checks detections against the dataset: known image and category, finite numbers (box and
+/// rotation within [`MAX_COORDINATE`]), non-negative box size, `score`, `visibility`, `polarity`
+/// and `probs` in [0, 1], `probs` of length `num_classes + 1`. `path` names the source in errors.
 ///
 /// # Errors
 /// [`EvalError::Detection`] for the first detection that breaks a rule.
@@ -146,6 +152,17 @@ pub fn validate_detections(
         if numbers.into_iter().any(|v| !v.is_finite()) {
             return Err(fail("bbox, rotation or score is not finite".into()));
         }
+        if det
+            .bbox
+            .iter()
+            .chain(rotation)
+            .any(|v| v.abs() > MAX_COORDINATE)
+        {
+            return Err(fail(format!(
+                "bbox {:?} or rotation {rotation:?} has a value beyond {MAX_COORDINATE:e}",
+                det.bbox
+            )));
+        }
         if det.bbox[2] < 0.0 || det.bbox[3] < 0.0 {
             return Err(fail(format!("bbox {:?} has a negative size", det.bbox)));
         }
@@ -170,8 +187,11 @@ pub fn validate_detections(
                     num_classes + 1
                 )));
             }
-            if probs.iter().any(|p| !p.is_finite()) {
-                return Err(fail("probs has a non-finite value".into()));
+            if probs
+                .iter()
+                .any(|p| !(p.is_finite() && (0.0..=1.0).contains(p)))
+            {
+                return Err(fail("probs has a value outside [0, 1]".into()));
             }
         }
     }
