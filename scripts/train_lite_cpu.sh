@@ -120,10 +120,10 @@ for set in test offmix; do
     "$bin" baseline pca --data "$run/$set" --out "$run/pca-$set.json"
     "$bin" eval --predictions "$run/pca-$set.json" --data "$run/$set" --out "$run/report-pca-$set" \
         --label pca
-    "$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/$set" \
+    "$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/$set" --matcher s5 \
         --out "$run/report-lite-$set" --label lite --compare "$run/report-pca-$set"
 done
-"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/test" \
+"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/test" --matcher s5 \
     --out "$run/report-lite-flip4-test" --label "lite, flip4" \
     --compare "$run/report-lite-test" "$run/report-pca-test"
 stamp "done: $run/report-lite-{test,offmix} and $run/report-lite-flip4-test (Table 1, Fig. 5/6, COCO AP, \

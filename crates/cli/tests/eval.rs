@@ -139,6 +139,28 @@ fn perfect_predictions_give_zero_errors_and_ap_one() {
     assert_eq!(m["center_error_px"], json!(0.0));
     assert_eq!(m["class_error_pct"], json!(0.0));
     assert_eq!(m["visibility_error"], json!(0.0));
+    // The paper's units, in metrics.json, report.md and the summary line.
+    let paper = &m["paper_units"];
+    assert_eq!(paper["center_error_normalised"], json!(0.0));
+    assert_eq!(paper["class_error_top1_pct"], json!(0.0));
+    assert_eq!(paper["visibility_error_signed"], json!(0.0));
+    assert!(
+        paper["angle_error_deg_mean_of_classes"]
+            .as_f64()
+            .expect("mean")
+            < 1e-3
+    );
+    assert!(
+        paper["angle_error_deg_every_axis"]["all"]
+            .as_f64()
+            .expect("all")
+            < 1e-3
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("in the paper's units: centre 0.0000 (normalised)"),
+        "{stdout}"
+    );
     assert!((m["coco"]["AP"].as_f64().expect("AP") - 1.0).abs() < 1e-9);
     for t in ["5", "10", "20"] {
         assert!((m["orientation_ap"][t].as_f64().expect("orientation AP") - 1.0).abs() < 1e-9);
@@ -165,6 +187,10 @@ fn perfect_predictions_give_zero_errors_and_ap_one() {
     );
     let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
     assert!(md.contains("| perfect |") && md.contains("fig5.png"));
+    assert!(
+        md.contains("| model | centre (normalised) | class top-1 (%) |"),
+        "{md}"
+    );
 }
 
 /// With a rotation cost, the matcher's pairs depend on the predicted vectors' length: each object
@@ -360,6 +386,87 @@ fn malformed_prediction_file_is_one_clear_line() {
         "{stderr}"
     );
     assert!(!report.exists(), "no partial report");
+}
+
+/// Each scenario with its own matcher: a checkpoint in a run folder is paired with the matcher the
+/// run trained with (its config.json), unless --matcher says otherwise; outside a run, s5.
+#[test]
+fn a_run_checkpoint_is_paired_with_the_run_matcher() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    make_dataset(&data);
+    let device = Device::flex();
+    device.seed(12);
+    let config = DetrPoseConfig::tiny();
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(run.join("checkpoints/step-00000004")).expect("run folder");
+    let weights = run.join("last.safetensors");
+    save_checkpoint(&config.init(&device), &config, &weights).expect("checkpoint saves");
+    let in_step = run.join("checkpoints/step-00000004/last.safetensors");
+    std::fs::copy(&weights, &in_step).expect("copied");
+    let loose = dir.path().join("loose.safetensors");
+    std::fs::copy(&weights, &loose).expect("copied");
+    // The run's config as train writes it (only its matcher is read): scenario s3's costs.
+    let s3 = json!({"cost_class": 1.0, "cost_bbox": 5.0, "cost_giou": 2.0, "cost_rot": 1.0,
+                    "rot_norm": "l1", "cost_vis": 0.0});
+    std::fs::write(
+        run.join("config.json"),
+        json!({"matcher": s3, "epochs": 1}).to_string(),
+    )
+    .expect("config");
+    let paired = |weights: &Path, extra: &[&str], name: &str| -> (Value, String) {
+        let report = dir.path().join(name);
+        let mut args = vec![
+            "eval",
+            "--weights",
+            path_str(weights),
+            "--data",
+            path_str(&data),
+            "--out",
+            path_str(&report),
+        ];
+        args.extend(extra);
+        let out = detr_pose(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+        (metrics(&report)["settings"].clone(), md)
+    };
+    for (weights, name) in [(&weights, "top"), (&in_step, "step")] {
+        let (settings, md) = paired(weights, &[], name);
+        assert_eq!(settings["matcher"], json!("s3"), "{name}");
+        assert_eq!(settings["matcher_from"], json!("run"), "{name}");
+        assert!(
+            md.contains("Hungarian matcher s3 (the one the run trained with"),
+            "{md}"
+        );
+    }
+    let (settings, _) = paired(&weights, &["--matcher", "s1"], "flag");
+    assert_eq!(
+        (&settings["matcher"], &settings["matcher_from"]),
+        (&json!("s1"), &json!("flag"))
+    );
+    let (settings, _) = paired(&loose, &[], "loose");
+    assert_eq!(
+        (&settings["matcher"], &settings["matcher_from"]),
+        (&json!("s5"), &json!("default"))
+    );
+    // A run config that is not JSON is an error naming it.
+    std::fs::write(run.join("config.json"), "{").expect("config");
+    let out = detr_pose(&[
+        "eval",
+        "--weights",
+        path_str(&weights),
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&dir.path().join("broken")),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("config.json"));
 }
 
 #[test]

@@ -29,5 +29,6 @@ pub use predictions::{
     Detection, RawOutputs, detections_from_raw, read_predictions, write_predictions,
 };
 pub use report::{
-    EvalSettings, Metrics, ReportFiles, evaluate, evaluate_to_report, read_metrics, write_report,
+    EvalSettings, MatcherSource, Metrics, ReportFiles, evaluate, evaluate_to_report, read_metrics,
+    write_report,
 };

@@ -14,6 +14,15 @@
 //! - class error: 1 - the predicted probability of the true class, in percent;
 //! - visibility error: |v' - v| (only when the detections carry `visibility`).
 //!
+//! The same pairs in the paper's units ([`PaperUnits`]), whose Table 1 reads differently from ours:
+//! its centre error (0.06-0.13 "pixels", which no DETR box reaches in pixels) can only be in
+//! normalised box coordinates, so the distance of the centres divided per axis by the image's width
+//! and height; its class error (Eq. 13) reads as the soft error above, while DETR logs the top-1 error
+//! of matched queries (the highest of the `num_classes + 1` scores, no object included, is not the
+//! true class), so both are given; its visibility error (Eq. 14) is the signed mean of v' - v; its
+//! overall angle (3.23 = (2.23 + 4.23) / 2) is the mean of the class means, not of all objects; and it
+//! has no rule for objects seen end-on, so the angle means are also given with them included.
+//!
 //! Fig. 5 / Fig. 6: in each image the matched pairs are ranked by true (Fig. 5) or predicted (Fig. 6)
 //! visibility, most visible first (rank 1; ties keep annotation order); per rank, the mean angle error
 //! over pairs with a defined angle and their count.
@@ -56,6 +65,12 @@ pub struct MatchedPair {
     pub center_error_px: f64,
     /// 1 - p(true class), percent.
     pub class_error_pct: f64,
+    /// Centre distance with x divided by the image width and y by its height.
+    pub center_error_normalised: f64,
+    /// The highest class score (no object included) is not the true class.
+    pub top1_wrong: bool,
+    /// Angle error in degrees, whatever the true axis length.
+    pub angle_error_deg_any_axis: f64,
     /// True visibility.
     pub true_visibility: f64,
     /// Predicted visibility, when given.
@@ -77,6 +92,25 @@ pub struct PairMetrics {
     pub n_matched: usize,
     /// Matched pairs left out of the angle means (axis shorter than `axis_px_min`).
     pub n_angle_excluded: usize,
+    /// The same pairs in the paper's units (see the module doc); absent in reports written before it.
+    #[serde(default)]
+    pub paper_units: PaperUnits,
+}
+
+/// Table 1 in the paper's units, over the same matched pairs as [`PairMetrics`].
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PaperUnits {
+    /// Mean centre distance in normalised coordinates (x / width, y / height): the paper's column.
+    pub center_error_normalised: Option<f64>,
+    /// Matched pairs whose top-scoring class (no object included) is wrong, percent (DETR's
+    /// `class_error`); the soft error `class_error_pct` is the paper's Eq. 13.
+    pub class_error_top1_pct: Option<f64>,
+    /// Mean of v' - v (the paper's Eq. 14); `None` without predicted visibility.
+    pub visibility_error_signed: Option<f64>,
+    /// Mean of the class means of `angle_error_deg` (the paper's overall angle).
+    pub angle_error_deg_mean_of_classes: Option<f64>,
+    /// Mean angle error per category name and `all` with every matched object, end-on ones included.
+    pub angle_error_deg_every_axis: BTreeMap<String, Option<f64>>,
 }
 
 /// One point of Fig. 5/6: `(rank, mean angle error in degrees, count)`, rank 1 = most visible.
@@ -214,6 +248,16 @@ fn measure(
     );
     let probs = det.class_probs(settings.num_classes);
     let p_true = probs.get(obj.category_id as usize).copied().unwrap_or(0.0);
+    // The first of equal highest scores, as argmax.
+    let top = probs
+        .iter()
+        .enumerate()
+        .fold((usize::MAX, f64::NEG_INFINITY), |best, (c, &p)| {
+            if p > best.1 { (c, p) } else { best }
+        })
+        .0;
+    let image = dataset.image(obj.image_id);
+    let (width, height) = image.map_or((1.0, 1.0), |i| (f64::from(i.width), f64::from(i.height)));
     MatchedPair {
         image_id: obj.image_id,
         detection: index,
@@ -222,6 +266,9 @@ fn measure(
         angle_error_deg: angle_error_deg(dataset, det, obj, settings.axis_px_min),
         center_error_px: (px - tx).hypot(py - ty),
         class_error_pct: 100.0 * (1.0 - p_true),
+        center_error_normalised: ((px - tx) / width).hypot((py - ty) / height),
+        top1_wrong: top != obj.category_id as usize,
+        angle_error_deg_any_axis: angle_error_deg(dataset, det, obj, 0.0).expect("no axis bound"),
         true_visibility: obj.visibility,
         predicted_visibility: det.visibility,
     }
@@ -256,6 +303,34 @@ pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
                 .map(|v| (v - p.true_visibility).abs())
         })
         .collect();
+    let class_means: Vec<f64> = dataset
+        .categories()
+        .iter()
+        .filter_map(|c| angle_error_deg.get(&c.name).copied().flatten())
+        .collect();
+    let mut every_axis = BTreeMap::new();
+    for category in dataset.categories() {
+        let errors = pairs
+            .iter()
+            .filter(|p| p.category_id == category.id)
+            .map(|p| p.angle_error_deg_any_axis);
+        every_axis.insert(category.name.clone(), mean(errors));
+    }
+    every_axis.insert(
+        "all".to_string(),
+        mean(pairs.iter().map(|p| p.angle_error_deg_any_axis)),
+    );
+    let signed: Option<Vec<f64>> = pairs
+        .iter()
+        .map(|p| p.predicted_visibility.map(|v| v - p.true_visibility))
+        .collect();
+    let paper_units = PaperUnits {
+        center_error_normalised: mean(pairs.iter().map(|p| p.center_error_normalised)),
+        class_error_top1_pct: mean(pairs.iter().map(|p| if p.top1_wrong { 100.0 } else { 0.0 })),
+        visibility_error_signed: signed.and_then(mean),
+        angle_error_deg_mean_of_classes: mean(class_means),
+        angle_error_deg_every_axis: every_axis,
+    };
     PairMetrics {
         angle_error_deg,
         center_error_px: mean(pairs.iter().map(|p| p.center_error_px)),
@@ -263,6 +338,7 @@ pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
         visibility_error: with_visibility.and_then(mean),
         n_matched: pairs.len(),
         n_angle_excluded: pairs.iter().filter(|p| p.angle_error_deg.is_none()).count(),
+        paper_units,
     }
 }
 
@@ -436,6 +512,45 @@ pub(crate) mod tests {
         assert!((m.center_error_px.expect("centre") - 5.0 / 3.0).abs() < 1e-9);
         assert!((m.class_error_pct.expect("class") - 25.0 / 3.0).abs() < 1e-9);
         assert!((m.visibility_error.expect("visibility") - 0.1).abs() < 1e-9);
+    }
+
+    #[test]
+    fn paper_units_by_hand() {
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [10.0, 10.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 2, [50.0, 10.0, 20.0, 20.0], [0.6, 0.8], 15.0, 0.5),
+            ann(3, 3, [10.0, 60.0, 30.0, 20.0], [1.0, 0.0], 5.0, 0.7),
+            ann(4, 2, [60.0, 60.0, 20.0, 20.0], [1.0, 0.0], 15.0, 0.8),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        // Bottle: 30 degrees off, centre moved by (3, 4) px of a 100 x 100 image, visibility 0.3 low.
+        let (s, c) = 30f64.to_radians().sin_cos();
+        dets[0].rotation = Some([-s, c]);
+        dets[0].bbox[0] += 3.0;
+        dets[0].bbox[1] += 4.0;
+        dets[0].visibility = Some(0.6);
+        // Can 2: right box, but no object scores highest (soft error 70 %, top-1 wrong).
+        dets[1].probs = Some(vec![0.0, 0.1, 0.3, 0.0, 0.6]);
+        // Box: seen end-on (axis 5 px), 20 degrees off: only in the every-axis means.
+        let (s, c) = 20f64.to_radians().sin_cos();
+        dets[2].rotation = Some([c, s]);
+        let pairs = match_pairs(&data, &dets, &settings()).expect("match");
+        let m = pair_metrics(&data, &pairs);
+        let paper = &m.paper_units;
+        // Angles go through f32 (about 1e-6 relative).
+        let close = |a: Option<f64>, b: f64| (a.expect("a mean") - b).abs() < 1e-4;
+        assert!(close(paper.center_error_normalised, 0.05 / 4.0));
+        assert!(close(m.center_error_px, 5.0 / 4.0));
+        assert!(close(paper.class_error_top1_pct, 100.0 / 4.0));
+        assert!(close(m.class_error_pct, 70.0 / 4.0));
+        assert!(close(paper.visibility_error_signed, -0.3 / 4.0));
+        assert!(close(m.visibility_error, 0.3 / 4.0));
+        // Objects' mean (30 + 0 + 0) / 3 = 10; classes' mean (30 + 0) / 2 = 15 (the box has none).
+        assert!(close(m.angle_error_deg["all"], 10.0));
+        assert!(close(paper.angle_error_deg_mean_of_classes, 15.0));
+        // With the end-on box: (30 + 0 + 20 + 0) / 4.
+        assert!(close(paper.angle_error_deg_every_axis["all"], 12.5));
+        assert!(close(paper.angle_error_deg_every_axis["box"], 20.0));
     }
 
     #[test]

@@ -23,11 +23,39 @@ use crate::predictions::{Detection, validate_against_dataset, write_atomic, writ
 /// The angle thresholds of orientation AP, degrees.
 pub const ORIENTATION_THRESHOLDS_DEG: [u32; 3] = [5, 10, 20];
 
+/// Where the matcher of Table 1's pairs came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatcherSource {
+    /// The default, s5 (the paper's best): no flag, and no training run (or its costs are none of
+    /// the presets).
+    #[default]
+    Default,
+    /// `--matcher`.
+    Flag,
+    /// The training run's own scenario, from the run folder's config.json: each scenario scored
+    /// with the matcher it trained with, as the paper's Table 1.
+    Run,
+}
+
+impl std::fmt::Display for MatcherSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            MatcherSource::Default => "the default, the paper's best",
+            MatcherSource::Flag => "given by --matcher",
+            MatcherSource::Run => "the one the run trained with (its config.json)",
+        })
+    }
+}
+
 /// Evaluation settings (the cli's flags).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EvalSettings {
     /// Matcher preset of the Hungarian pairs (default s5, the paper's best).
     pub matcher: Preset,
+    /// Why this matcher (absent in reports written before it).
+    #[serde(default)]
+    pub matcher_from: MatcherSource,
     /// Objects with a shorter projected axis (pixels) have no defined angle (default 10).
     pub axis_px_min: f64,
     /// Detections under this score are not candidates for `pick` (default 0.5).
@@ -38,6 +66,7 @@ impl Default for EvalSettings {
     fn default() -> Self {
         Self {
             matcher: Preset::S5,
+            matcher_from: MatcherSource::Default,
             axis_px_min: 10.0,
             pick_score_min: 0.5,
         }
@@ -314,11 +343,12 @@ fn markdown(all: &[&Metrics]) -> String {
     let _ = writeln!(md, "# Evaluation: {}\n", first.label);
     let _ = writeln!(
         md,
-        "{} images, {} objects, {} detections; Hungarian matcher {}; angles undefined below axis {} px.\n",
+        "{} images, {} objects, {} detections; Hungarian matcher {} ({}); angles undefined below axis {} px.\n",
         first.n_images,
         first.n_objects,
         first.n_detections,
         first.settings.matcher,
+        first.settings.matcher_from,
         first.settings.axis_px_min
     );
     let _ = writeln!(md, "## Table 1: errors over matched pairs\n");
@@ -350,6 +380,44 @@ fn markdown(all: &[&Metrics]) -> String {
             m.pairs.n_matched,
             m.pairs.n_angle_excluded
         );
+    }
+    let _ = writeln!(
+        md,
+        "\nThe same pairs in the paper's units (its centre error is in normalised box coordinates, its \
+         overall angle the mean of the class means, its visibility error signed; the soft class error \
+         above is its Eq. 13, the top-1 error DETR's `class_error`; the paper has no rule for objects \
+         seen end-on):\n"
+    );
+    let mut header = String::from(
+        "| model | centre (normalised) | class top-1 (%) | visibility, signed | angle, mean of class means (deg) |",
+    );
+    for class in classes.iter().map(|c| c.as_str()).chain(["all"]) {
+        let _ = write!(header, " angle {class}, end-on included (deg) |");
+    }
+    let _ = writeln!(md, "{header}");
+    let _ = writeln!(md, "|{}", "---|".repeat(classes.len() + 6));
+    for m in all {
+        let p = &m.pairs.paper_units;
+        let mut row = format!(
+            "| {} | {} | {} | {} | {} |",
+            m.label,
+            cell(p.center_error_normalised, 4),
+            cell(p.class_error_top1_pct, 2),
+            p.visibility_error_signed
+                .map_or("-".to_string(), |v| format!("{v:+.3}")),
+            cell(p.angle_error_deg_mean_of_classes, 2)
+        );
+        for class in classes.iter().map(|c| c.as_str()).chain(["all"]) {
+            let _ = write!(
+                row,
+                " {} |",
+                cell(
+                    p.angle_error_deg_every_axis.get(class).copied().flatten(),
+                    2
+                )
+            );
+        }
+        let _ = writeln!(md, "{row}");
     }
     for m in all {
         if let Some(unit) = &m.angle_error_deg_unit_vectors {

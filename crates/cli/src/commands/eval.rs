@@ -6,11 +6,12 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use detr_pose_app::{Detection, Predictor, Weights};
 use detr_pose_dataset::coco::{Dataset, load_dataset};
-use detr_pose_eval::{EvalSettings, Metrics, evaluate_to_report, read_predictions};
+use detr_pose_eval::{EvalSettings, MatcherSource, Metrics, evaluate_to_report, read_predictions};
 use detr_pose_model::infer::postprocess::PostProcessConfig;
-use detr_pose_model::loss::matcher::Preset;
+use detr_pose_model::loss::matcher::{MatcherConfig, Preset};
 use detr_pose_pose3d::Pose3dConfig;
 
 use crate::args::{DeviceArg, TtaArg, announced, predictor_config};
@@ -32,9 +33,10 @@ pub struct Args {
     /// Report folder to write (created if missing).
     #[arg(long, value_name = "REPORT")]
     pub out: PathBuf,
-    /// Hungarian matcher preset of the paper's metrics: s1..s5.
-    #[arg(long, value_name = "PRESET", default_value = "s5")]
-    pub matcher: Preset,
+    /// Hungarian matcher preset of the paper's metrics: s1..s5. Default: with --weights from a
+    /// training run, the scenario the run trained with (its config.json), else s5 (the paper's best).
+    #[arg(long, value_name = "PRESET")]
+    pub matcher: Option<Preset>,
     /// Other report folders whose curves and rows are shown beside this one.
     #[arg(long, value_name = "REPORT", num_args = 1..)]
     pub compare: Vec<PathBuf>,
@@ -78,9 +80,39 @@ fn run_model(
     Ok(detections)
 }
 
+/// The matcher scenario of the training run that wrote `weights`: the preset whose costs equal the
+/// `matcher` of the run folder's config.json (`RUN/last.safetensors`, `RUN/best.safetensors` or
+/// `RUN/checkpoints/step-N/last.safetensors`); `None` when there is no run folder or its costs are
+/// none of the presets. A config.json that exists but cannot be read is an error naming it.
+fn run_matcher(weights: &Path) -> anyhow::Result<Option<Preset>> {
+    let parent = weights.parent().unwrap_or(Path::new("."));
+    let candidates = [parent.join("config.json"), parent.join("../../config.json")];
+    let Some(config) = candidates.iter().find(|p| p.is_file()) else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(config).with_context(|| format!("{}", config.display()))?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}", config.display()))?;
+    let Some(matcher) = doc.get("matcher") else {
+        return Ok(None);
+    };
+    let costs: MatcherConfig = serde_json::from_value(matcher.clone())
+        .with_context(|| format!("{}: matcher", config.display()))?;
+    Ok(Preset::ALL.into_iter().find(|p| p.config() == costs))
+}
+
 /// Runs `detr-pose eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let dataset = load_dataset(&args.data)?;
+    // Before the (slow) model runs: a run config that cannot be read fails fast.
+    let (matcher, matcher_from) = match (args.matcher, &args.weights) {
+        (Some(preset), _) => (preset, MatcherSource::Flag),
+        (None, Some(weights)) if args.predictions.is_none() => match run_matcher(weights)? {
+            Some(preset) => (preset, MatcherSource::Run),
+            None => (Preset::S5, MatcherSource::Default),
+        },
+        _ => (Preset::S5, MatcherSource::Default),
+    };
     let (detections, source) = match &args.predictions {
         Some(file) => (read_predictions(file)?, file.clone()),
         None => {
@@ -99,7 +131,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .unwrap_or_else(|| "predictions".into())
     });
     let settings = EvalSettings {
-        matcher: args.matcher,
+        matcher,
+        matcher_from,
         axis_px_min: args.axis_px_min,
         pick_score_min: args.pick_score_min,
     };
@@ -132,6 +165,19 @@ fn print_summary(m: &Metrics, out: &Path) {
         m.pairs.n_matched,
         m.pairs.n_angle_excluded,
         by_class(&m.pairs.angle_error_deg)
+    );
+    let paper = &m.pairs.paper_units;
+    println!(
+        "in the paper's units: centre {} (normalised), class top-1 {} %, visibility signed {}, angle mean of classes {} deg; end-on objects included: {}",
+        paper
+            .center_error_normalised
+            .map_or("-".to_string(), |v| format!("{v:.4}")),
+        show(paper.class_error_top1_pct),
+        paper
+            .visibility_error_signed
+            .map_or("-".to_string(), |v| format!("{v:+.3}")),
+        show(paper.angle_error_deg_mean_of_classes),
+        by_class(&paper.angle_error_deg_every_axis)
     );
     println!(
         "centre {} px, class {} %, visibility {}; COCO AP {:.3} AP50 {:.3}; orientation AP 5/10/20: {}/{}/{}",
