@@ -132,6 +132,15 @@ impl PredictorConfig {
                 expected: "must be in (0, 1]",
             });
         }
+        if let Some(min) = self.postprocess.min_visibility
+            && !(0.0..=1.0).contains(&min)
+        {
+            return Err(AppError::Setting {
+                setting: "minimum visibility",
+                value: min.to_string(),
+                expected: "must be in [0, 1]",
+            });
+        }
         Ok(())
     }
 }
@@ -184,6 +193,17 @@ impl Predictor {
         device_choice: DeviceChoice,
     ) -> Result<Self, AppError> {
         let (model, model_config, load_report) = config.weights.load_for_inference(&device)?;
+        if config.postprocess.min_visibility.is_some() && !model_config.with_visibility {
+            return Err(AppError::Setting {
+                setting: "minimum visibility",
+                value: format!(
+                    "{} ({})",
+                    config.postprocess.min_visibility.unwrap_or(0.0),
+                    config.weights.path().display()
+                ),
+                expected: "needs a model with a visibility head",
+            });
+        }
         // The model's own class table when its checkpoint records one, else the generator's.
         let categories = if model_config.categories.is_empty() {
             builtin_categories()

@@ -109,6 +109,9 @@ pub struct PickList {
     /// Detections overlapping a better one above this IoU were dropped; `None`: none were.
     #[serde(default)]
     pub duplicate_iou: Option<f64>,
+    /// Detections predicted less visible than this were dropped; absent: none were for visibility.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_visibility: Option<f64>,
     /// The test-time augmentation the detections came from (`none`, `flip`, `flip4`).
     pub tta: String,
     /// In pick order: score times predicted visibility, highest first.
@@ -135,6 +138,7 @@ impl PickList {
             model,
             score_threshold: widen(postprocess.score_threshold),
             duplicate_iou: postprocess.duplicate_iou.map(widen),
+            min_visibility: postprocess.min_visibility.map(widen),
             tta: tta.name().to_string(),
             detections: detections
                 .iter()

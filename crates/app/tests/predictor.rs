@@ -21,6 +21,7 @@ fn out_of_range_settings_are_refused_before_loading() {
             postprocess: PostProcessConfig {
                 score_threshold: threshold,
                 duplicate_iou: iou,
+                min_visibility: None,
             },
             ..PredictorConfig::default()
         };

@@ -128,15 +128,64 @@ pub fn duplicate_iou(iou: f32) -> anyhow::Result<Option<f32>> {
     Ok((iou < 1.0).then_some(iou))
 }
 
-/// `--threshold` and `--duplicate-iou` as the pick list's post-processing, checked.
+/// The pick list's filters of `predict` and `pose3d`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PickArgs {
+    /// Keep detections whose class probability is above this, in [0, 1].
+    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
+    pub threshold: f32,
+    /// Drop a detection whose box overlaps a higher-scored one's by more than this IoU, whatever
+    /// their classes (the model still yields duplicates; real objects in a bin rarely overlap this
+    /// much); 1 keeps every detection.
+    #[arg(long, value_name = "IOU", default_value_t = DEFAULT_DUPLICATE_IOU)]
+    pub duplicate_iou: f32,
+    /// Keep detections predicted at least this visible, in [0, 1] (needs a visibility head).
+    #[arg(long, value_name = "V")]
+    pub min_visibility: Option<f32>,
+    /// The paper's Fig. 7 setting: class score and visibility both above 0.99, no duplicate
+    /// suppression.
+    #[arg(long, conflicts_with_all = ["threshold", "duplicate_iou", "min_visibility"])]
+    pub fig7: bool,
+}
+
+/// `--threshold` and `--duplicate-iou` as the pick list's post-processing, checked (`serve`'s flags).
 pub fn pick_list(threshold: f32, iou: f32) -> anyhow::Result<PostProcessConfig> {
-    if !(0.0..=1.0).contains(&threshold) {
-        bail!("--threshold {threshold}: must be in [0, 1]");
+    PickArgs {
+        threshold,
+        duplicate_iou: iou,
+        min_visibility: None,
+        fig7: false,
     }
-    Ok(PostProcessConfig {
-        score_threshold: threshold,
-        duplicate_iou: duplicate_iou(iou)?,
-    })
+    .postprocess()
+}
+
+/// The paper's Fig. 7 thresholds (class score and visibility).
+pub const FIG7_THRESHOLD: f32 = 0.99;
+
+impl PickArgs {
+    /// The pick list's post-processing, checked.
+    pub fn postprocess(&self) -> anyhow::Result<PostProcessConfig> {
+        if self.fig7 {
+            return Ok(PostProcessConfig {
+                score_threshold: FIG7_THRESHOLD,
+                duplicate_iou: None,
+                min_visibility: Some(FIG7_THRESHOLD),
+            });
+        }
+        if !(0.0..=1.0).contains(&self.threshold) {
+            bail!("--threshold {}: must be in [0, 1]", self.threshold);
+        }
+        if let Some(min) = self.min_visibility
+            && !(0.0..=1.0).contains(&min)
+        {
+            bail!("--min-visibility {min}: must be in [0, 1]");
+        }
+        Ok(PostProcessConfig {
+            score_threshold: self.threshold,
+            duplicate_iou: duplicate_iou(self.duplicate_iou)?,
+            min_visibility: self.min_visibility,
+        })
+    }
 }
 
 /// The default `--duplicate-iou`.

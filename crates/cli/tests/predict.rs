@@ -446,6 +446,92 @@ fn predict_above_every_score_draws_nothing() {
     assert_eq!(overlay, input);
 }
 
+/// `--min-visibility` keeps the detections predicted at least that visible and says so in the pick
+/// list; `--fig7` is the paper's setting (0.99 and 0.99, no suppression) and excludes the others.
+#[test]
+fn min_visibility_and_fig7_filter_the_pick_list() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(dir.path());
+    let image = fixtures().join("input.png");
+    let run = |extra: &[&str], out: &str| {
+        let mut args = vec![
+            "predict",
+            "--weights",
+            weights.to_str().unwrap(),
+            image.to_str().unwrap(),
+            "--out",
+            out,
+        ];
+        args.extend(extra);
+        detr_pose(&args, dir.path())
+    };
+    let read = |out: &str| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.path().join(out).join("input.json")).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    let visibilities = |list: &serde_json::Value| -> Vec<f64> {
+        list["detections"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d["visibility"].as_f64().unwrap())
+            .collect()
+    };
+    let all = run(&["--threshold", "0", "--duplicate-iou", "1"], "all");
+    assert!(all.status.success(), "{all:?}");
+    let every = visibilities(&read("all"));
+    let mut sorted = every.clone();
+    sorted.sort_by(f64::total_cmp);
+    // A bound between the random model's visibilities keeps exactly those at or above it.
+    let bound = (sorted[sorted.len() / 2] + sorted[sorted.len() / 2 - 1]) / 2.0;
+    let bound_text = format!("{bound}");
+    let some = run(
+        &[
+            "--threshold",
+            "0",
+            "--duplicate-iou",
+            "1",
+            "--min-visibility",
+            &bound_text,
+        ],
+        "some",
+    );
+    assert!(some.status.success(), "{some:?}");
+    let kept = visibilities(&read("some"));
+    assert_eq!(
+        kept.len(),
+        every
+            .iter()
+            .filter(|&&v| v as f32 >= bound as f32)
+            .count()
+    );
+    assert!(
+        !kept.is_empty() && kept.len() < every.len(),
+        "{kept:?} of {every:?}"
+    );
+    assert!(kept.iter().all(|&v| v as f32 >= bound as f32), "compared in f32");
+    assert!(read("some")["min_visibility"].as_f64().is_some());
+    assert!(read("all").get("min_visibility").is_none());
+    // Fig. 7's setting, recorded in the list.
+    let fig7 = run(&["--fig7"], "fig7");
+    assert!(fig7.status.success(), "{fig7:?}");
+    let list = read("fig7");
+    assert_eq!(list["score_threshold"], serde_json::json!(0.99));
+    assert_eq!(list["min_visibility"], serde_json::json!(0.99));
+    assert_eq!(list["duplicate_iou"], serde_json::Value::Null);
+    // Refused: a bound outside [0, 1], and --fig7 beside a threshold of its own.
+    for (extra, expected) in [
+        (vec!["--min-visibility", "2"], "--min-visibility 2"),
+        (vec!["--fig7", "--threshold", "0.5"], "--fig7"),
+    ] {
+        let out = run(&extra, "refused");
+        assert!(!out.status.success(), "{extra:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(expected), "{extra:?}: {stderr}");
+        assert!(!dir.path().join("refused").exists());
+    }
+}
+
 #[test]
 fn bad_inputs_end_in_one_line_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();

@@ -159,6 +159,8 @@ impl DetectQuery {
             postprocess: PostProcessConfig {
                 score_threshold: self.threshold.unwrap_or(model.postprocess.score_threshold),
                 duplicate_iou: self.duplicate_iou.or(model.postprocess.duplicate_iou),
+                // `min_visibility` is applied by the route, after the list is read back.
+                min_visibility: None,
             },
             tta,
             min_visibility: self.min_visibility,

@@ -10,12 +10,9 @@ use detr_pose_app::schema::{PoseList, detections_of_image, pick_list_detections,
 use detr_pose_app::{Detection, PosedDetection, Predictor, Weights, lift};
 use detr_pose_dataset::classes::{builtin_categories, class_name};
 use detr_pose_dataset::image::load_rgb;
-use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_pose3d::{Camera, DepthImage, PoseStatus};
 
-use crate::args::{
-    DEFAULT_DUPLICATE_IOU, DeviceArg, FitArgs, TtaArg, announced, pick_list, predictor_config,
-};
+use crate::args::{DeviceArg, FitArgs, PickArgs, TtaArg, announced, predictor_config};
 
 /// Arguments of `detr-pose pose3d`.
 #[derive(clap::Args, Debug)]
@@ -24,13 +21,9 @@ pub struct Args {
     /// pass --detections.
     #[arg(long, value_name = "CKPT", conflicts_with = "detections")]
     pub weights: Option<PathBuf>,
-    /// Detections under this score are ignored (with --weights).
-    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
-    pub threshold: f32,
-    /// With --weights: drop a detection whose box overlaps a higher-scored one's by more than this
-    /// IoU (as `predict`); 1 keeps every detection.
-    #[arg(long, value_name = "IOU", default_value_t = DEFAULT_DUPLICATE_IOU)]
-    pub duplicate_iou: f32,
+    /// With --weights: the pick list's filters (as `predict`).
+    #[command(flatten)]
+    pub pick: PickArgs,
     /// With --weights: test-time augmentation, none, flip or flip4 (as `predict`).
     #[arg(long, value_enum, default_value_t = TtaArg::None, conflicts_with = "detections")]
     pub tta: TtaArg,
@@ -76,7 +69,7 @@ fn read_detections(path: &Path, image_id: Option<u64>) -> anyhow::Result<Vec<Det
 pub fn run(args: Args) -> anyhow::Result<()> {
     let fit = args.fit.config()?;
     // Checked before any work, used with --weights.
-    let postprocess = pick_list(args.threshold, args.duplicate_iou)?;
+    let postprocess = args.pick.postprocess()?;
     let camera = Camera::load_json(&args.camera)?;
     let (width, height) = image::image_dimensions(&args.image)
         .with_context(|| format!("{}: cannot read image", args.image.display()))?;

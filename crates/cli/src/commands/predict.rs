@@ -10,12 +10,9 @@ use anyhow::{Context, bail};
 use detr_pose_app::files::write_pick_list;
 use detr_pose_app::{Predictor, Weights};
 use detr_pose_dataset::image::load_rgb;
-use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_pose3d::Pose3dConfig;
 
-use crate::args::{
-    DEFAULT_DUPLICATE_IOU, DeviceArg, TtaArg, announced, pick_list, predictor_config,
-};
+use crate::args::{DeviceArg, PickArgs, TtaArg, announced, predictor_config};
 
 /// Arguments of `detr-pose predict`.
 #[derive(clap::Args, Debug)]
@@ -29,14 +26,8 @@ pub struct Args {
     /// Folder for `<stem>.json` and `<stem>.png` per image (created if missing).
     #[arg(long, value_name = "DIR", default_value = "predictions")]
     pub out: PathBuf,
-    /// Keep detections whose class probability is above this, in [0, 1].
-    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
-    pub threshold: f32,
-    /// Drop a detection whose box overlaps a higher-scored one's by more than this IoU, whatever
-    /// their classes (the model still yields duplicates; real objects in a bin rarely overlap this
-    /// much); 1 keeps every detection.
-    #[arg(long, value_name = "IOU", default_value_t = DEFAULT_DUPLICATE_IOU)]
-    pub duplicate_iou: f32,
+    #[command(flatten)]
+    pub pick: PickArgs,
     /// Also print all results as one JSON array on stdout.
     #[arg(long)]
     pub json: bool,
@@ -74,7 +65,7 @@ fn stems(images: &[PathBuf]) -> anyhow::Result<Vec<String>> {
 
 /// Runs `detr-pose predict`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let postprocess = pick_list(args.threshold, args.duplicate_iou)?;
+    let postprocess = args.pick.postprocess()?;
     let stems = stems(&args.images)?;
     let (device, choice) = args.device.resolve()?;
     // Decode every image first: a corrupt one fails before the model loads and before any output.

@@ -32,6 +32,10 @@ pub struct PostProcessConfig {
     /// `None` keeps every detection, as DETR, whose set loss is meant to make this needless.
     #[serde(default)]
     pub duplicate_iou: Option<f32>,
+    /// Drop a detection whose predicted visibility is under this (the paper's Fig. 7 keeps those at
+    /// 0.99 and above); `None` keeps every one. A detection without a visibility does not pass.
+    #[serde(default)]
+    pub min_visibility: Option<f32>,
 }
 
 impl Default for PostProcessConfig {
@@ -40,6 +44,7 @@ impl Default for PostProcessConfig {
         Self {
             score_threshold: 0.7,
             duplicate_iou: None,
+            min_visibility: None,
         }
     }
 }
@@ -215,6 +220,11 @@ pub fn postprocess(
     if let Some(iou_max) = config.duplicate_iou {
         detections = suppress_duplicates(detections, iou_max);
     }
+    // After the duplicates: a less visible copy still suppresses its duplicates, as in `serve`.
+    // Compared in f32, the network's type (a widened 0.99 is below f64::from(0.99f32)).
+    if let Some(min) = config.min_visibility {
+        detections.retain(|d| d.visibility.is_some_and(|v| v as f32 >= min));
+    }
     sort_by_pick_order(&mut detections);
     detections
 }
@@ -387,6 +397,29 @@ mod tests {
             kept.iter().filter_map(|d| d.query).collect::<Vec<_>>(),
             vec![0, 2]
         );
+    }
+
+    #[test]
+    fn min_visibility_keeps_the_visible_ones() {
+        let keep = |min: Option<f32>, raw: &RawPredictions| {
+            let config = PostProcessConfig {
+                score_threshold: 0.0,
+                min_visibility: min,
+                ..PostProcessConfig::default()
+            };
+            postprocess(raw, [100, 200], &config)
+                .iter()
+                .filter_map(|d| d.query)
+                .collect::<Vec<_>>()
+        };
+        // Visibilities 0.4, 0.99, 0.9.
+        assert_eq!(keep(None, &raw()), vec![2, 0, 1]);
+        assert_eq!(keep(Some(0.9), &raw()), vec![2, 1]);
+        assert_eq!(keep(Some(0.99), &raw()), vec![1]);
+        // Without a visibility head nothing passes a visibility bound.
+        let mut blind = raw();
+        blind.visibility = None;
+        assert!(keep(Some(0.1), &blind).is_empty());
     }
 
     #[test]
