@@ -500,16 +500,16 @@ fn min_visibility_and_fig7_filter_the_pick_list() {
     let kept = visibilities(&read("some"));
     assert_eq!(
         kept.len(),
-        every
-            .iter()
-            .filter(|&&v| v as f32 >= bound as f32)
-            .count()
+        every.iter().filter(|&&v| v as f32 >= bound as f32).count()
     );
     assert!(
         !kept.is_empty() && kept.len() < every.len(),
         "{kept:?} of {every:?}"
     );
-    assert!(kept.iter().all(|&v| v as f32 >= bound as f32), "compared in f32");
+    assert!(
+        kept.iter().all(|&v| v as f32 >= bound as f32),
+        "compared in f32"
+    );
     assert!(read("some")["min_visibility"].as_f64().is_some());
     assert!(read("all").get("min_visibility").is_none());
     // Fig. 7's setting, recorded in the list.

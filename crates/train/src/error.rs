@@ -37,11 +37,14 @@ pub enum TrainError {
         problem: String,
     },
     /// A loss term is NaN or infinite: the run stops rather than train on garbage.
-    #[error("step {step}: loss term `{term}` is {value}")]
+    #[error(
+        "step {step}: loss term `{term}` is {value}; likely a learning rate too high for these weights (lower --lr or --lr-backbone, keep --clip-max-norm) or weights that already overflow"
+    )]
     NonFinite {
         /// Optimiser step, 1-based.
         step: usize,
-        /// The first non-finite term (`total`, `ce`, `bbox`, `giou`, `rotation`, `visibility`).
+        /// The first non-finite term (`ce`, `bbox`, `giou`, `rotation`, `visibility`, `polarity`,
+        /// else `total`).
         term: &'static str,
         /// Its value.
         value: f32,

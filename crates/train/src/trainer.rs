@@ -858,22 +858,15 @@ fn consecutive_parts(len: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
         .collect()
 }
 
-/// A NaN or infinite loss stops the run, naming the step and the term.
+/// A NaN or infinite loss stops the run, naming the step and the term: the first non-finite term
+/// of the final layer (every term, polarity included), else the total (an earlier layer's or the
+/// denoising terms).
 fn check_finite(step: usize, total: f32, terms: &LossValues) -> Result<(), TrainError> {
-    let named = [
-        ("total", total),
-        ("ce", terms.ce),
-        ("bbox", terms.bbox),
-        ("giou", terms.giou),
-        ("rotation", terms.rotation),
-        ("visibility", terms.visibility),
-    ];
-    match named.iter().find(|(_, v)| !v.is_finite()) {
-        Some((term, value)) => Err(TrainError::NonFinite {
-            step,
-            term,
-            value: *value,
-        }),
+    let found = terms
+        .first_non_finite()
+        .or_else(|| (!total.is_finite()).then_some(("total", total)));
+    match found {
+        Some((term, value)) => Err(TrainError::NonFinite { step, term, value }),
         None => Ok(()),
     }
 }
@@ -1138,9 +1131,29 @@ mod tests {
             ..Default::default()
         };
         let err = check_finite(12, 1.0, &terms).expect_err("NaN");
-        assert_eq!(err.to_string(), "step 12: loss term `giou` is NaN");
+        assert!(
+            err.to_string()
+                .starts_with("step 12: loss term `giou` is NaN; likely"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("--lr"), "names a cause: {err}");
         let err = check_finite(3, f32::INFINITY, &LossValues::default()).expect_err("inf");
-        assert_eq!(err.to_string(), "step 3: loss term `total` is inf");
+        assert!(
+            err.to_string()
+                .starts_with("step 3: loss term `total` is inf"),
+            "{err}"
+        );
+        // The specific term, not the total it spoils.
+        let polarity = LossValues {
+            polarity: f32::NAN,
+            ..Default::default()
+        };
+        let err = check_finite(5, f32::NAN, &polarity).expect_err("NaN");
+        assert!(
+            err.to_string()
+                .starts_with("step 5: loss term `polarity` is NaN"),
+            "{err}"
+        );
         assert!(check_finite(1, 0.5, &LossValues::default()).is_ok());
     }
 
