@@ -3,12 +3,14 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many]`
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
 //! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
 //! sets the object query count (0: the preset's; `--queries`); `polarity` 1 adds the polarity head
-//! (`lite` only, `--polarity-head`). The levers of the lite ablation, one step each, side by side.
+//! (`lite` only, `--polarity-head`); `iou-aware` 1 the IoU-aware class targets (`--iou-aware`);
+//! `one-to-many` K the one-to-many earlier layers (`--one-to-many K`). The levers of the lite
+//! ablation, one step each, side by side.
 
 use std::time::Instant;
 
@@ -59,6 +61,8 @@ fn main() {
     let criterion = Criterion::new(
         CriterionConfig {
             num_classes: config.num_classes,
+            iou_aware: number(10, 0) == 1,
+            one_to_many: number(11, 0),
             ..CriterionConfig::default()
         },
         Preset::S5.config(),
@@ -72,11 +76,17 @@ fn main() {
         indices: (0..batch).collect(),
     };
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}; IoU-aware {}; one-to-many {}",
         rayon_threads(),
         denoising.queries,
         config.queries,
-        if config.polarity_head { "on" } else { "off" }
+        if config.polarity_head { "on" } else { "off" },
+        if criterion.config.iou_aware {
+            "on"
+        } else {
+            "off"
+        },
+        criterion.config.one_to_many
     );
     let mut times = Vec::new();
     for i in 0..steps {
