@@ -23,9 +23,10 @@ fn label_scale(image: &RgbImage) -> u32 {
     if image.width() >= 1280 { 2 } else { 1 }
 }
 
-/// The overlay: for each detection its box, an arrow through the box centre along the predicted
-/// direction (tail to head = the vector's sense; for bottles base -> neck) reaching 80 % of the way
-/// to the box edge, and a label `name score v visibility` on a strip of the box colour above it.
+/// The overlay: for each detection its box, an arrow from the box centre along the predicted
+/// direction (the vector's sense; for bottles base -> neck), as the paper's Fig. 7 draws it,
+/// reaching 80 % of the way to the box edge, and a label `name score v visibility` on a strip of the
+/// box colour above it.
 /// `name` gives each category id's name. The first detection (the first to pick) ends on top.
 pub fn overlay(
     image: &RgbImage,
@@ -49,7 +50,7 @@ pub fn overlay(
             };
             let reach = 0.8 * half(x1 - x0, dx).min(half(y1 - y0, dy));
             if reach.is_finite() && reach > 1.0 {
-                let tail = [cx - dx * reach, cy - dy * reach];
+                let tail = [cx, cy];
                 let head = [cx + dx * reach, cy + dy * reach];
                 let barb = (0.3 * reach).clamp(4.0, 16.0);
                 draw::arrow(&mut canvas, tail, head, 2.0, barb, rgb);
@@ -107,8 +108,14 @@ mod tests {
         let orange = [255, 140, 0];
         // The box's left edge, away from the label.
         assert_eq!(out.get_pixel(10, 25).0, orange);
-        // The arrow runs horizontally through the centre (30, 20).
+        // The arrow starts at the centre (30, 20) and points right (to x 46), as the paper's Fig. 7.
         assert_eq!(out.get_pixel(30, 20).0, orange);
+        assert_eq!(out.get_pixel(40, 20).0, orange);
+        assert_eq!(
+            out.get_pixel(20, 20).0,
+            [0, 0, 0],
+            "nothing behind the centre"
+        );
         // A pixel inside the box, off the arrow, stays black.
         assert_eq!(out.get_pixel(20, 26).0, [0, 0, 0]);
         // The input is untouched.
