@@ -414,7 +414,7 @@ fn a_run_checkpoint_is_paired_with_the_run_matcher() {
         json!({"matcher": s3, "epochs": 1}).to_string(),
     )
     .expect("config");
-    let paired = |weights: &Path, extra: &[&str], name: &str| -> (Value, String) {
+    let eval = |weights: &Path, extra: &[&str], name: &str| -> Output {
         let report = dir.path().join(name);
         let mut args = vec![
             "eval",
@@ -426,12 +426,16 @@ fn a_run_checkpoint_is_paired_with_the_run_matcher() {
             path_str(&report),
         ];
         args.extend(extra);
-        let out = detr_pose(&args);
+        detr_pose(&args)
+    };
+    let paired = |weights: &Path, extra: &[&str], name: &str| -> (Value, String) {
+        let out = eval(weights, extra, name);
         assert!(
             out.status.success(),
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
+        let report = dir.path().join(name);
         let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
         (metrics(&report)["settings"].clone(), md)
     };
@@ -456,15 +460,7 @@ fn a_run_checkpoint_is_paired_with_the_run_matcher() {
     );
     // A run config that is not JSON is an error naming it.
     std::fs::write(run.join("config.json"), "{").expect("config");
-    let out = detr_pose(&[
-        "eval",
-        "--weights",
-        path_str(&weights),
-        "--data",
-        path_str(&data),
-        "--out",
-        path_str(&dir.path().join("broken")),
-    ]);
+    let out = eval(&weights, &[], "broken");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("config.json"));
 }

@@ -3,15 +3,9 @@
 //! refused before anything is written.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn detr_pose(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::detr_pose;
 
 fn shipped() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/lite/detr-pose-lite.safetensors")

@@ -1,23 +1,17 @@
 //! Fault injection: `generate` and `train` killed with SIGKILL at seeded random moments, then run
 //! again until they finish, end with the same files as a run that was never interrupted (the
 //! dataset byte for byte; the training's last and best weights byte for byte and its per-epoch
-//! losses), and
-//! leave no temporary files behind. A kill can land anywhere: mid-image, mid-write, mid-epoch, in
+//! losses), and leave no temporary files behind. A kill can land anywhere: mid-image, mid-write, mid-epoch, in
 //! the checkpoint commit. 12 kills of `generate` and 10 of `train`, bounded in time (the small
 //! images and the `tiny` model take about a second per uninterrupted run).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
-fn detr_pose(args: &[&str], dir: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::{detr_pose, small_datasets, small_generate_args, strs};
 
 /// A small deterministic generator for the kill schedule (xorshift64*).
 struct Schedule(u64);
@@ -79,37 +73,53 @@ fn temporaries(files: &BTreeMap<PathBuf, Vec<u8>>) -> Vec<&PathBuf> {
         .collect()
 }
 
-const GENERATE: [&str; 12] = [
-    "generate",
-    "--images",
-    "24",
-    "--width",
-    "160",
-    "--height",
-    "120",
-    "--objects",
-    "5,10",
-    "--seed",
-    "8",
-    "--threads",
-];
-
-/// `generate`'s arguments writing to `out`.
-fn generate_args(out: &str) -> Vec<&str> {
-    let mut args = GENERATE.to_vec();
-    args.extend(["2", "--out", out]);
-    args
+/// How many kills, at which delays (milliseconds after the start), drawn from which schedule.
+struct Kills {
+    count: usize,
+    delay_ms: (u64, u64),
+    schedule: Schedule,
 }
 
-/// `args` as `&str`s.
-fn strs(args: &[String]) -> Vec<&str> {
-    args.iter().map(String::as_str).collect()
+/// Runs `args(resuming)` in `dir` and kills it `kills.count` times, each after a delay drawn from
+/// the schedule, then lets it finish. `resuming()` says whether the folder holds work to resume
+/// (it picks the arguments and is counted: at least 4 kills must hit a resumed run, or the schedule
+/// tests little). A run that finishes before its kill is checked with `same_as_whole`, its folder
+/// removed, and the count goes on from scratch; the last run must succeed and pass it too.
+fn kill_and_resume(
+    dir: &Path,
+    folder: &Path,
+    mut kills: Kills,
+    args: impl Fn(bool) -> Vec<String>,
+    resuming: impl Fn() -> bool,
+    same_as_whole: impl Fn(),
+) {
+    let (mut done, mut into_a_resume) = (0, 0);
+    while done < kills.count {
+        let (lo, hi) = kills.delay_ms;
+        let ms = kills.schedule.delay_ms(lo, hi);
+        let resume = resuming();
+        into_a_resume += usize::from(resume);
+        if run_and_kill(&strs(&args(resume)), dir, ms) {
+            // It finished before the kill: check what the kills so far led to, and start over.
+            same_as_whole();
+            std::fs::remove_dir_all(folder).expect("removed");
+            continue;
+        }
+        done += 1;
+    }
+    assert!(
+        into_a_resume >= 4,
+        "only {into_a_resume} kills hit a resumed run"
+    );
+    let last = detr_pose(&strs(&args(resuming())), dir);
+    assert!(last.status.success(), "{last:?}");
+    same_as_whole();
 }
 
 #[test]
 fn generate_killed_twelve_times_gives_the_uninterrupted_dataset() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let whole = detr_pose(&generate_args("whole"), dir.path());
+    let whole = detr_pose(&small_generate_args("whole"), dir.path());
     assert!(whole.status.success(), "{whole:?}");
     let a = tree(&dir.path().join("whole"));
     let killed = dir.path().join("killed");
@@ -129,27 +139,19 @@ fn generate_killed_twelve_times_gives_the_uninterrupted_dataset() {
             );
         }
     };
-    let mut schedule = Schedule(0x5eed_0001);
-    let (mut kills, mut into_a_resume) = (0, 0);
-    while kills < 12 {
-        let ms = schedule.delay_ms(15, 250);
-        into_a_resume += usize::from(killed.join("records").is_dir());
-        if run_and_kill(&generate_args("killed"), dir.path(), ms) {
-            // It finished before the kill: check what the kills so far led to, and start over.
-            same_as_whole();
-            std::fs::remove_dir_all(&killed).expect("removed");
-            continue;
-        }
-        kills += 1;
-    }
-    // Some kills must hit a run that was itself resuming, or the schedule tests little.
-    assert!(
-        into_a_resume >= 4,
-        "only {into_a_resume} kills hit a resumed run"
-    );
-    let last = detr_pose(&generate_args("killed"), dir.path());
-    assert!(last.status.success(), "{last:?}");
-    same_as_whole();
+    let args = |_resuming: bool| {
+        small_generate_args("killed")
+            .into_iter()
+            .map(String::from)
+            .collect()
+    };
+    let resuming = || killed.join("records").is_dir();
+    let kills = Kills {
+        count: 12,
+        delay_ms: (15, 250),
+        schedule: Schedule(0x5eed_0001),
+    };
+    kill_and_resume(dir.path(), &killed, kills, args, resuming, same_as_whole);
 }
 
 /// Each epoch's loss terms from metrics.jsonl (the timing fields left out).
@@ -173,27 +175,7 @@ fn losses(run: &Path) -> Vec<BTreeMap<String, f64>> {
 #[test]
 fn train_killed_ten_times_resumes_to_the_uninterrupted_weights() {
     let dir = tempfile::tempdir().expect("tempdir");
-    for (name, images, seed) in [("train", "8", "1"), ("val", "4", "2")] {
-        let out = detr_pose(
-            &[
-                "generate",
-                "--out",
-                name,
-                "--images",
-                images,
-                "--width",
-                "160",
-                "--height",
-                "120",
-                "--seed",
-                seed,
-                "--threads",
-                "1",
-            ],
-            dir.path(),
-        );
-        assert!(out.status.success(), "{out:?}");
-    }
+    small_datasets(dir.path(), &["--threads", "1"]);
     let train = |out: &str, resume: bool| {
         let mut a = vec![
             "train",
@@ -242,24 +224,17 @@ fn train_killed_ten_times_resumes_to_the_uninterrupted_weights() {
             temporaries(&files)
         );
     };
-    let mut schedule = Schedule(0x5eed_0002);
-    let (mut kills, mut into_a_resume) = (0, 0);
-    while kills < 10 {
-        let ms = schedule.delay_ms(40, 900);
-        let resume = started();
-        into_a_resume += usize::from(resume);
-        if run_and_kill(&strs(&train("killed", resume)), dir.path(), ms) {
-            same_as_whole();
-            std::fs::remove_dir_all(&killed).expect("removed");
-            continue;
-        }
-        kills += 1;
-    }
-    assert!(
-        into_a_resume >= 4,
-        "only {into_a_resume} kills hit a resumed run"
+    let kills = Kills {
+        count: 10,
+        delay_ms: (40, 900),
+        schedule: Schedule(0x5eed_0002),
+    };
+    kill_and_resume(
+        dir.path(),
+        &killed,
+        kills,
+        |resume| train("killed", resume),
+        started,
+        same_as_whole,
     );
-    let last = detr_pose(&strs(&train("killed", started())), dir.path());
-    assert!(last.status.success(), "{last:?}");
-    same_as_whole();
 }

@@ -6,13 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn detr_pose(args: &[&str], dir: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::{detr_pose, small_datasets, small_generate_args};
 
 /// A tmpfs mounted on a folder, unmounted when dropped.
 struct Tmpfs(PathBuf);
@@ -56,11 +51,6 @@ fn error_line(output: &Output) -> String {
     line
 }
 
-/// `args` as `&str`s.
-fn strs(args: &[String]) -> Vec<&str> {
-    args.iter().map(String::as_str).collect()
-}
-
 fn same_files(a: &Path, b: &Path, names: &[&str]) {
     for name in names {
         assert!(
@@ -71,21 +61,6 @@ fn same_files(a: &Path, b: &Path, names: &[&str]) {
     }
 }
 
-const GENERATE: [&str; 12] = [
-    "generate",
-    "--images",
-    "24",
-    "--width",
-    "160",
-    "--height",
-    "120",
-    "--objects",
-    "5,10",
-    "--seed",
-    "8",
-    "--threads",
-];
-
 #[test]
 fn generate_on_a_full_disk_fails_clearly_and_resumes() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -95,21 +70,21 @@ fn generate_on_a_full_disk_fails_clearly_and_resumes() {
         eprintln!("skipped: cannot mount a tmpfs here (needs root)");
         return;
     };
-    let args = |out: &Path| {
-        let mut a: Vec<String> = GENERATE.iter().map(|s| s.to_string()).collect();
-        a.extend(["2".into(), "--out".into(), out.display().to_string()]);
-        a
-    };
     let whole = dir.path().join("whole");
-    assert!(detr_pose(&strs(&args(&whole)), dir.path()).status.success());
-    let data = disk.join("data");
-    let line = error_line(&detr_pose(&strs(&args(&data)), dir.path()));
+    let (whole_str, data) = (whole.display().to_string(), disk.join("data"));
+    let data_str = data.display().to_string();
+    assert!(
+        detr_pose(&small_generate_args(&whole_str), dir.path())
+            .status
+            .success()
+    );
+    let line = error_line(&detr_pose(&small_generate_args(&data_str), dir.path()));
     assert!(
         line.contains("No space left on device") && line.contains(&disk.display().to_string()),
         "{line}"
     );
     tmpfs.grow("8m");
-    let resumed = detr_pose(&strs(&args(&data)), dir.path());
+    let resumed = detr_pose(&small_generate_args(&data_str), dir.path());
     assert!(resumed.status.success(), "{resumed:?}");
     let stdout = String::from_utf8_lossy(&resumed.stdout);
     assert!(
@@ -131,27 +106,7 @@ fn generate_on_a_full_disk_fails_clearly_and_resumes() {
 #[test]
 fn train_on_a_full_disk_fails_clearly_and_resumes() {
     let dir = tempfile::tempdir().expect("tempdir");
-    for (name, images, seed) in [("train", "8", "1"), ("val", "4", "2")] {
-        let out = detr_pose(
-            &[
-                "generate",
-                "--out",
-                name,
-                "--images",
-                images,
-                "--width",
-                "160",
-                "--height",
-                "120",
-                "--seed",
-                seed,
-                "--threads",
-                "1",
-            ],
-            dir.path(),
-        );
-        assert!(out.status.success(), "{out:?}");
-    }
+    small_datasets(dir.path(), &["--threads", "1"]);
     let disk = dir.path().join("disk");
     // A committed set of the tiny model takes about 4.1 MB, the best weights 1.4 MB: the first
     // epoch commits, the second cannot.

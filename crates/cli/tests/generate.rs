@@ -2,16 +2,8 @@
 //! dataset is written and readable, and bad arguments end with one clear line, a non-zero exit and
 //! no output.
 
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn detr_pose(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::detr_pose;
 
 const SMALL: [&str; 8] = [
     "--images",

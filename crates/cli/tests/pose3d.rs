@@ -5,17 +5,12 @@
 //! input ending in one clear line that names the file.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 use serde_json::Value;
 
-fn detr_pose(args: &[&str], dir: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::detr_pose;
 
 fn assert_success(output: &Output, what: &str) {
     assert!(

@@ -6,13 +6,8 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
-fn detr_pose(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("the binary runs")
-}
+mod common;
+use common::{detr_pose, small_datasets};
 
 fn assert_success(output: &Output) {
     assert!(
@@ -24,28 +19,7 @@ fn assert_success(output: &Output) {
 
 /// 8 training and 4 validation images of 160x120.
 fn datasets(dir: &Path) {
-    for (name, images, seed) in [("train", "8", "1"), ("val", "4", "2")] {
-        assert_success(&detr_pose(
-            &[
-                "generate",
-                "--out",
-                name,
-                "--images",
-                images,
-                "--objects",
-                "3",
-                "--width",
-                "160",
-                "--height",
-                "120",
-                "--seed",
-                seed,
-                "--threads",
-                "2",
-            ],
-            dir,
-        ));
-    }
+    small_datasets(dir, &["--objects", "3", "--threads", "2"]);
 }
 
 const TRAIN: [&str; 13] = [
