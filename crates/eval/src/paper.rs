@@ -284,18 +284,7 @@ pub(crate) fn mean(values: impl IntoIterator<Item = f64>) -> Option<f64> {
 
 /// Table 1's means over the pairs; every category of the dataset gets an `angle_error_deg` entry.
 pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
-    let mut angle_error_deg = BTreeMap::new();
-    for category in dataset.categories() {
-        let errors = pairs
-            .iter()
-            .filter(|p| p.category_id == category.id)
-            .filter_map(|p| p.angle_error_deg);
-        angle_error_deg.insert(category.name.clone(), mean(errors));
-    }
-    angle_error_deg.insert(
-        "all".to_string(),
-        mean(pairs.iter().filter_map(|p| p.angle_error_deg)),
-    );
+    let angle_error_deg = per_category_means(dataset, pairs, |p| p.angle_error_deg);
     let with_visibility: Option<Vec<f64>> = pairs
         .iter()
         .map(|p| {
@@ -308,18 +297,7 @@ pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
         .iter()
         .filter_map(|c| angle_error_deg.get(&c.name).copied().flatten())
         .collect();
-    let mut every_axis = BTreeMap::new();
-    for category in dataset.categories() {
-        let errors = pairs
-            .iter()
-            .filter(|p| p.category_id == category.id)
-            .map(|p| p.angle_error_deg_any_axis);
-        every_axis.insert(category.name.clone(), mean(errors));
-    }
-    every_axis.insert(
-        "all".to_string(),
-        mean(pairs.iter().map(|p| p.angle_error_deg_any_axis)),
-    );
+    let every_axis = per_category_means(dataset, pairs, |p| Some(p.angle_error_deg_any_axis));
     let signed: Option<Vec<f64>> = pairs
         .iter()
         .map(|p| p.predicted_visibility.map(|v| v - p.true_visibility))
@@ -340,6 +318,28 @@ pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
         n_angle_excluded: pairs.iter().filter(|p| p.angle_error_deg.is_none()).count(),
         paper_units,
     }
+}
+
+/// The mean of `value` over the pairs of each category of the dataset (by name) and over all
+/// pairs (`all`), pairs whose value is `None` left out; `None` where nothing was averaged.
+fn per_category_means(
+    dataset: &Dataset,
+    pairs: &[MatchedPair],
+    value: impl Fn(&MatchedPair) -> Option<f64>,
+) -> BTreeMap<String, Option<f64>> {
+    let mut means: BTreeMap<String, Option<f64>> = dataset
+        .categories()
+        .iter()
+        .map(|category| {
+            let values = pairs
+                .iter()
+                .filter(|p| p.category_id == category.id)
+                .filter_map(&value);
+            (category.name.clone(), mean(values))
+        })
+        .collect();
+    means.insert("all".to_string(), mean(pairs.iter().filter_map(&value)));
+    means
 }
 
 /// Which visibility ranks the pairs of an image.

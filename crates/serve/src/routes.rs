@@ -159,7 +159,8 @@ impl DetectQuery {
             postprocess: PostProcessConfig {
                 score_threshold: self.threshold.unwrap_or(model.postprocess.score_threshold),
                 duplicate_iou: self.duplicate_iou.or(model.postprocess.duplicate_iou),
-                // `min_visibility` is applied by the route, after the list is read back.
+                // The query's `min_visibility` is applied in `pick` below, which keeps the
+                // detections of a model without a visibility head (post-processing drops them).
                 min_visibility: None,
             },
             tta,

@@ -679,7 +679,7 @@ impl Criterion {
         let class_weight = part.then(|| {
             counts
                 .iter()
-                .map(|&n| matched(n) as f32 + (queries - matched(n)) as f32 * self.config.eos_coef)
+                .map(|&n| self.image_class_weight(queries, matched(n)))
                 .sum()
         });
         Divisors {
@@ -783,10 +783,14 @@ impl Criterion {
     fn class_weight_sum(&self, queries: usize, target_counts: &[usize]) -> Option<f32> {
         target_counts
             .iter()
-            .map(|&n| {
-                (n <= queries).then(|| n as f32 + (queries - n) as f32 * self.config.eos_coef)
-            })
+            .map(|&n| (n <= queries).then(|| self.image_class_weight(queries, n)))
             .sum()
+    }
+
+    /// One image's total CE class weight with `matched` of its `queries` matched: 1 each, the
+    /// others `eos_coef`.
+    fn image_class_weight(&self, queries: usize, matched: usize) -> f32 {
+        matched as f32 + (queries - matched) as f32 * self.config.eos_coef
     }
 
     /// [`Criterion::losses_for_matches`] with its divisors; `left_out` (`[batch * queries]`, true =
