@@ -252,8 +252,8 @@ fn pose3d_json_parses_and_the_chain_matches_predictions() {
         ("score", serde_json::json!(5.0), "score 5 is outside [0, 1]"),
         (
             "visibility",
-            serde_json::json!(-3.0),
-            "visibility -3 is outside [0, 1]",
+            serde_json::json!(-3e12),
+            "visibility -3000000000000 is not a finite number within 1e9",
         ),
         (
             "image_id",

@@ -11,7 +11,9 @@
 //!   pycocotools and hotcoco read the file as it is;
 //! - `rotation`: the predicted long-axis vector, image axes (x right, y down); need not be unit length
 //!   (only its direction is scored); required;
-//! - `visibility`: predicted visible fraction in [0, 1]; optional (a method without a visibility estimate,
+//! - `visibility`: predicted visible fraction, in [0, 1] for our default models (a model with the
+//!   paper's unnormalised visibility, `visibility_activation = none`, can leave that range, and its
+//!   scores are taken as they are, within [`MAX_COORDINATE`]); optional (a method without a visibility estimate,
 //!   such as the PCA baseline, leaves it out, and the visibility metrics and Fig. 6 are then empty);
 //! - `probs`: optional full class distribution of the query, `num_classes + 1` numbers indexed by category
 //!   id (index 0 unused, as in DETR), the last being no-object; when absent, the matcher and the class error
@@ -117,8 +119,8 @@ pub fn validate_against_dataset(
 pub const MAX_COORDINATE: f64 = 1e9;
 
 /// Checks detections against the dataset: known image and category, finite numbers (box and
-/// rotation within [`MAX_COORDINATE`]), non-negative box size, `score`, `visibility`, `polarity`
-/// and `probs` in [0, 1], `probs` of length `num_classes + 1`. `path` names the source in errors.
+/// rotation within [`MAX_COORDINATE`]), non-negative box size, `score`, `polarity` and `probs` in
+/// [0, 1], `visibility` finite within [`MAX_COORDINATE`] (unnormalised models leave [0, 1]), `probs` of length `num_classes + 1`. `path` names the source in errors.
 ///
 /// # Errors
 /// [`EvalError::Detection`] for the first detection that breaks a rule.
@@ -169,10 +171,14 @@ pub fn validate_detections(
         if !(0.0..=1.0).contains(&det.score) {
             return Err(fail(format!("score {} is outside [0, 1]", det.score)));
         }
+        // A model with the paper's unnormalised visibility (`visibility_activation = none`) scores
+        // outside [0, 1]; such scores are kept as they are, only absurd ones refused.
         if let Some(v) = det.visibility
-            && !(v.is_finite() && (0.0..=1.0).contains(&v))
+            && !(v.is_finite() && v.abs() <= MAX_COORDINATE)
         {
-            return Err(fail(format!("visibility {v} is outside [0, 1]")));
+            return Err(fail(format!(
+                "visibility {v} is not a finite number within {MAX_COORDINATE:e}"
+            )));
         }
         if let Some(p) = det.polarity
             && !(p.is_finite() && (0.0..=1.0).contains(&p))

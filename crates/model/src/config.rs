@@ -185,6 +185,11 @@ pub struct DetrPoseConfig {
     pub with_rotation: bool,
     /// Whether the visibility head exists.
     pub with_visibility: bool,
+    /// What the visibility head's output goes through: `sigmoid` (a fraction in [0, 1], ours) or
+    /// `none` (the raw linear output, the paper's: its visibility score is not squashed and can leave
+    /// [0, 1]). Checkpoints written before this field read as `sigmoid`.
+    #[serde(default, skip_serializing_if = "VisibilityActivation::is_sigmoid")]
+    pub visibility_activation: VisibilityActivation,
     /// Image short side the model expects, pixels (DETR: 800).
     pub image_short_side: usize,
     /// Image long side cap, pixels (DETR: 1333).
@@ -226,6 +231,39 @@ pub struct DetrPoseConfig {
     /// (`detr_pose_dataset::classes::BUILTIN_CLASSES`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub categories: Vec<detr_pose_dataset::coco::Category>,
+}
+
+/// The visibility head's output activation ([`DetrPoseConfig::visibility_activation`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VisibilityActivation {
+    /// `sigmoid(v)`: a visible fraction in [0, 1] (the default).
+    #[default]
+    Sigmoid,
+    /// The head's raw output, as the paper has it: trained toward the same [0, 1] targets by the
+    /// same Huber loss, but free to overshoot (scores above 1 or below 0 are kept, not clamped).
+    None,
+}
+
+impl VisibilityActivation {
+    /// Whether this is the default (for `skip_serializing_if`).
+    pub fn is_sigmoid(&self) -> bool {
+        *self == Self::Sigmoid
+    }
+}
+
+impl std::str::FromStr for VisibilityActivation {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "sigmoid" => Ok(Self::Sigmoid),
+            "none" => Ok(Self::None),
+            other => Err(format!(
+                "unknown visibility activation `{other}` (known: sigmoid, none)"
+            )),
+        }
+    }
 }
 
 /// Contrastive query denoising ([`crate::nn::denoising`]), DINO's settings by default.
@@ -302,6 +340,7 @@ impl DetrPoseConfig {
             dropout: 0.1,
             with_rotation: true,
             with_visibility: true,
+            visibility_activation: VisibilityActivation::Sigmoid,
             image_short_side: 800,
             image_long_side: 1333,
             token_stride: 32,
@@ -333,6 +372,7 @@ impl DetrPoseConfig {
             dropout: 0.1,
             with_rotation: true,
             with_visibility: true,
+            visibility_activation: VisibilityActivation::Sigmoid,
             image_short_side: 160,
             image_long_side: 267,
             token_stride: 32,
@@ -362,6 +402,7 @@ impl DetrPoseConfig {
             dropout: 0.1,
             with_rotation: true,
             with_visibility: true,
+            visibility_activation: VisibilityActivation::Sigmoid,
             image_short_side: 320,
             image_long_side: 427,
             token_stride: 16,

@@ -31,7 +31,7 @@
 
 use std::path::Path;
 
-use detr_pose_dataset::classes::BUILTIN_CLASSES;
+use detr_pose_dataset::classes::{BUILTIN_CLASSES, CategoryIds};
 use detr_pose_dataset::coco::Symmetry;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -98,11 +98,17 @@ impl ClassPrior {
     /// (crates/synth/src/sample.rs): bottle body radius U(25, 45) mm -> 35 mm; can radius U(26, 45) mm
     /// -> 35.5 mm; box shortest side: long U(60, 200), middle U(30, long), short U(30, middle) mm, mean
     /// short side about 55 mm -> 27.5 mm; names and symmetries from the class table
-    /// ([`BUILTIN_CLASSES`]). A known half-thickness ([`estimate_pose_sized`]) wins.
+    /// ([`BUILTIN_CLASSES`]), each under our id and under its COCO id (datasets made with
+    /// `--category-ids coco`). A known half-thickness ([`estimate_pose_sized`]) wins.
     pub fn dataset_defaults() -> Vec<ClassPrior> {
-        BUILTIN_CLASSES
-            .iter()
-            .map(|class| {
+        [CategoryIds::Own, CategoryIds::Coco]
+            .into_iter()
+            .flat_map(|ids| {
+                BUILTIN_CLASSES
+                    .iter()
+                    .map(move |class| (ids.id(class), class))
+            })
+            .map(|(category_id, class)| {
                 let (shape, half_thickness_m, tip_half_width_m) = match class.name {
                     // Neck radius U(10, 14) mm, cap 1-3 mm wider.
                     "bottle" => (ShapeKind::Revolution, 0.035, Some(0.014)),
@@ -110,7 +116,7 @@ impl ClassPrior {
                     _ => (ShapeKind::Cuboid, 0.0275, None),
                 };
                 ClassPrior {
-                    category_id: class.id,
+                    category_id,
                     name: class.name.into(),
                     flip: class.symmetry == Symmetry::Flip,
                     shape,

@@ -11,6 +11,7 @@
 //! `px_count_all`, `bbox_obj` and `visib_fract` use the extended canvas, as the BOP toolkit's
 //! `calc_gt_info` does; `px_count_valid` counts silhouette pixels with a non-zero depth value.
 
+use detr_pose_dataset::classes::CategoryIds;
 use serde::{Deserialize, Serialize};
 
 use crate::annotate::ObjectAnnotation;
@@ -95,7 +96,13 @@ pub fn mask_visib_file(index: u64, gt_id: usize) -> String {
 }
 
 /// The BOP entries of one image. `depth_raw` is the written depth image (row-major, 0 = invalid).
-pub fn bop_image(scene: &Scene, objects: &[ObjectAnnotation], depth_raw: &[u16]) -> BopImage {
+/// Object ids follow `ids` (the dataset's category numbering).
+pub fn bop_image(
+    scene: &Scene,
+    objects: &[ObjectAnnotation],
+    depth_raw: &[u16],
+    ids: CategoryIds,
+) -> BopImage {
     let k = &scene.camera.intrinsics;
     let camera_from_world = scene.camera.world_from_camera.inverse();
     let (width, height) = (k.width, k.height);
@@ -104,7 +111,7 @@ pub fn bop_image(scene: &Scene, objects: &[ObjectAnnotation], depth_raw: &[u16])
         .map(|o| BopGt {
             cam_R_m2c: o.camera_r_object,
             cam_t_m2c: o.camera_t_object_m.map(|v| v * 1000.0),
-            obj_id: o.class.category_id(),
+            obj_id: o.class.category_id_in(ids),
         })
         .collect();
     let gt_info = objects

@@ -5,6 +5,7 @@
 //! `images/{i:06}.png` and `depth/{i:06}.png`; annotation ids count from 1 over the images in index
 //! order, so a dataset merged from shards numbers them exactly as one run does.
 
+use detr_pose_dataset::classes::CategoryIds;
 use serde::{Deserialize, Serialize};
 
 use crate::annotate::ObjectAnnotation;
@@ -93,9 +94,11 @@ pub struct CocoAnnotation {
     pub id: u64,
     /// Image id.
     pub image_id: u64,
-    /// Category id (bottle 1, can 2, box 3).
+    /// Category id (bottle 1, can 2, box 3; COCO's 44, 47, 84 with `--category-ids coco`).
     pub category_id: u32,
-    /// Amodal box `[x, y, w, h]`, pixels: the whole silhouette, clipped to the image.
+    /// Box `[x, y, w, h]`, pixels: amodal (the whole silhouette, clipped to the image; the
+    /// default) or modal (the visible pixels', as BlenderProc's COCO writer has it), as the
+    /// dataset's `generate --bbox` says.
     pub bbox: [u32; 4],
     /// Visible pixel count.
     pub area: u64,
@@ -137,15 +140,47 @@ pub struct CocoDataset {
     pub categories: Vec<CocoCategory>,
 }
 
-/// The categories of `classes`, in id order.
-pub fn categories(classes: &[ObjectClass]) -> Vec<CocoCategory> {
+/// Which box an annotation's `bbox` is (`generate --bbox`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoxKind {
+    /// The whole silhouette's box, hidden parts included, clipped to the image (ours; what a
+    /// grasp needs: the object's extent).
+    #[default]
+    Amodal,
+    /// The box of the visible pixels (BlenderProc's COCO writer, whose renderer family the paper
+    /// used).
+    Modal,
+}
+
+impl BoxKind {
+    /// Whether this is the default (for `skip_serializing_if`).
+    pub fn is_amodal(&self) -> bool {
+        *self == Self::Amodal
+    }
+}
+
+impl std::str::FromStr for BoxKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "amodal" => Ok(Self::Amodal),
+            "modal" => Ok(Self::Modal),
+            other => Err(format!("unknown box kind `{other}` (known: amodal, modal)")),
+        }
+    }
+}
+
+/// The categories of `classes` under the numbering `ids`, in id order.
+pub fn categories(classes: &[ObjectClass], ids: CategoryIds) -> Vec<CocoCategory> {
     let mut classes = classes.to_vec();
-    classes.sort_by_key(|c| c.category_id());
+    classes.sort_by_key(|c| c.category_id_in(ids));
     classes.dedup();
     classes
         .into_iter()
         .map(|class| CocoCategory {
-            id: class.category_id(),
+            id: class.category_id_in(ids),
             name: class.name().to_string(),
             supercategory: detr_pose_dataset::classes::SUPERCATEGORY.to_string(),
             symmetry: class.symmetry(),
@@ -177,11 +212,13 @@ pub fn image_entry(index: u64, intrinsics: &Intrinsics, num_objects: usize) -> C
 }
 
 /// The annotations of image `index` (ids 0: [`number_annotations`] sets them), objects that COCO
-/// keeps only ([`ObjectAnnotation::in_coco`]).
+/// keeps only ([`ObjectAnnotation::in_coco`]), with category ids under `ids` and boxes of `kind`.
 pub fn image_annotations(
     index: u64,
     intrinsics: &Intrinsics,
     objects: &[ObjectAnnotation],
+    ids: CategoryIds,
+    kind: BoxKind,
 ) -> Vec<CocoAnnotation> {
     objects
         .iter()
@@ -189,8 +226,12 @@ pub fn image_annotations(
         .map(|o| CocoAnnotation {
             id: 0,
             image_id: index,
-            category_id: o.class.category_id(),
-            bbox: o.bbox.expect("in_coco implies a box"),
+            category_id: o.class.category_id_in(ids),
+            bbox: match kind {
+                BoxKind::Amodal => o.bbox.expect("in_coco implies a box"),
+                // in_coco needs visible pixels, so the visible box exists.
+                BoxKind::Modal => o.bbox_visib.expect("in_coco implies visible pixels"),
+            },
             area: o.px_count_visib,
             iscrowd: 0,
             segmentation: Rle {
@@ -221,7 +262,10 @@ mod tests {
 
     #[test]
     fn categories_are_sorted_with_symmetry() {
-        let c = categories(&[ObjectClass::Can, ObjectClass::Bottle, ObjectClass::Can]);
+        let c = categories(
+            &[ObjectClass::Can, ObjectClass::Bottle, ObjectClass::Can],
+            CategoryIds::Own,
+        );
         assert_eq!(c.len(), 2);
         assert_eq!(
             (c[0].id, c[0].name.as_str(), c[0].symmetry),

@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+use detr_pose_dataset::classes::CategoryIds;
 use image::ImageEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use rand::RngCore;
@@ -27,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::annotate::annotate;
 use crate::bop::{self, BopCameraFile, BopImage};
-use crate::coco::{self, CameraJson, CocoAnnotation, CocoDataset, CocoImage, DEPTH_SCALE};
+use crate::coco::{self, BoxKind, CameraJson, CocoAnnotation, CocoDataset, CocoImage, DEPTH_SCALE};
 use crate::error::SynthError;
 use crate::render::{self, RenderOptions, SceneGeometry};
 use crate::sample::{SceneConfig, sample_scene, scene_rng};
@@ -60,6 +61,10 @@ pub struct GenerateConfig {
     pub rgb_noise_sigma: f32,
     /// Adaptive 2x2 anti-aliasing at edges.
     pub antialias: bool,
+    /// Category numbering (`--category-ids`): ours (1, 2, 3) or COCO's (44, 47, 84).
+    pub category_ids: CategoryIds,
+    /// Annotation boxes (`--bbox`): amodal (ours) or modal (the visible pixels').
+    pub bbox: BoxKind,
 }
 
 impl Default for GenerateConfig {
@@ -74,6 +79,8 @@ impl Default for GenerateConfig {
             depth_noise: false,
             rgb_noise_sigma: 0.01,
             antialias: true,
+            category_ids: CategoryIds::Own,
+            bbox: BoxKind::Amodal,
         }
     }
 }
@@ -138,6 +145,8 @@ impl GenerateConfig {
             depth_noise: self.depth_noise,
             rgb_noise_sigma: self.rgb_noise_sigma,
             antialias: self.antialias,
+            category_ids: self.category_ids,
+            bbox: self.bbox,
         }
     }
 }
@@ -157,6 +166,12 @@ struct JobFile {
     depth_noise: bool,
     rgb_noise_sigma: f32,
     antialias: bool,
+    /// Absent in folders generated before the option: ours.
+    #[serde(default, skip_serializing_if = "CategoryIds::is_own")]
+    category_ids: CategoryIds,
+    /// Absent in folders generated before the option: amodal.
+    #[serde(default, skip_serializing_if = "BoxKind::is_amodal")]
+    bbox: BoxKind,
 }
 
 impl JobFile {
@@ -401,14 +416,19 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
                 encode_mask_png(rendered.instance.iter().map(|&i| i == id), width, height),
             ));
         }
-        Some(bop::bop_image(&scene, &objects, &depth_raw))
+        Some(bop::bop_image(
+            &scene,
+            &objects,
+            &depth_raw,
+            config.category_ids,
+        ))
     } else {
         None
     };
     let record = ImageRecord {
         version: FORMAT_VERSION,
         image: coco::image_entry(index, k, scene.objects.len()),
-        annotations: coco::image_annotations(index, k, &objects),
+        annotations: coco::image_annotations(index, k, &objects, config.category_ids, config.bbox),
         bop,
         files: files
             .iter()
@@ -619,7 +639,7 @@ fn write_dataset_files(
             .iter()
             .flat_map(|r| r.annotations.iter().cloned())
             .collect(),
-        categories: coco::categories(&job.classes),
+        categories: coco::categories(&job.classes, job.category_ids),
     };
     coco::number_annotations(&mut dataset.annotations);
     write_atomic(&out.join("annotations.json"), &to_json(&dataset))?;

@@ -8,7 +8,7 @@
 //! Object frames have their origin at the object's bounding-box centre and z along the long axis
 //! (towards the neck for bottles), as docs/design.md fixes for the `pose` annotation.
 
-use detr_pose_dataset::classes::{BUILTIN_CLASSES, ClassInfo};
+use detr_pose_dataset::classes::{BUILTIN_CLASSES, CategoryIds, ClassInfo};
 use parry3d::math::{Pose, Vector};
 use serde::{Deserialize, Serialize};
 
@@ -37,9 +37,14 @@ impl ObjectClass {
         &BUILTIN_CLASSES[self as usize]
     }
 
-    /// COCO category id.
+    /// Category id under our numbering (bottle 1, can 2, box 3).
     pub fn category_id(self) -> u32 {
         self.info().id as u32
+    }
+
+    /// Category id under `ids` (ours, or COCO's: bottle 44, can 47, box 84).
+    pub fn category_id_in(self, ids: CategoryIds) -> u32 {
+        ids.id(self.info()) as u32
     }
 
     /// Category name as written in annotations.json and accepted by `--classes`.

@@ -5,9 +5,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use detr_pose_dataset::classes::CategoryIds;
 use detr_pose_synth::ObjectClass;
 use detr_pose_synth::bop::BopGtInfo;
-use detr_pose_synth::coco::CocoDataset;
+use detr_pose_synth::coco::{BoxKind, CocoDataset};
 use detr_pose_synth::generate::{GenerateConfig, generate, merge};
 use detr_pose_synth::rle;
 use detr_pose_synth::sample::SceneConfig;
@@ -262,6 +263,98 @@ fn shards_merge_into_the_same_bytes_as_one_run_and_resume_keeps_them() {
     assert!(!refused.exists(), "nothing written");
     // Other settings into the same folder are refused.
     let err = generate(&small_config(10, 0, 5), &whole, |_, _| {}).expect_err("other seed");
+    assert!(err.to_string().contains("other settings"), "{err}");
+}
+
+#[test]
+fn coco_ids_and_modal_boxes_change_only_the_ids_and_the_boxes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (ours, theirs) = (dir.path().join("ours"), dir.path().join("theirs"));
+    // Full bins, so that objects hide each other.
+    let mut crowded = small_config(5, 0, 3);
+    crowded.scene.object_counts = vec![25];
+    run(&crowded, &ours, 2);
+    let paper = GenerateConfig {
+        category_ids: CategoryIds::Coco,
+        bbox: BoxKind::Modal,
+        ..crowded.clone()
+    };
+    run(&paper, &theirs, 2);
+    let (a, b) = (read_dataset(&ours), read_dataset(&theirs));
+    let ids: Vec<(u32, &str)> = b
+        .categories
+        .iter()
+        .map(|c| (c.id, c.name.as_str()))
+        .collect();
+    assert_eq!(ids, [(44, "bottle"), (47, "can"), (84, "box")]);
+    assert_eq!(a.annotations.len(), b.annotations.len());
+    let (mut smaller, mut occluded) = (0, 0);
+    for (own, coco) in a.annotations.iter().zip(&b.annotations) {
+        let expected = match own.category_id {
+            1 => 44,
+            2 => 47,
+            3 => 84,
+            other => panic!("category {other}"),
+        };
+        assert_eq!(coco.category_id, expected);
+        assert_eq!(
+            (
+                coco.image_id,
+                &coco.segmentation,
+                coco.rotation,
+                coco.visibility
+            ),
+            (
+                own.image_id,
+                &own.segmentation,
+                own.rotation,
+                own.visibility
+            )
+        );
+        // The modal box is the tight box of the visible mask, inside the amodal one.
+        let image = &b.images[coco.image_id as usize];
+        let (w, h) = (image.width as usize, image.height as usize);
+        let counts = rle::string_to_counts(&coco.segmentation.counts).expect("rle");
+        let mask = rle::decode_counts(&counts, w, h).expect("mask");
+        let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+        for (i, _) in mask.iter().enumerate().filter(|(_, on)| **on) {
+            let (x, y) = (i % w, i / w);
+            (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+        }
+        let modal = [x0, y0, x1 - x0, y1 - y0].map(|v| v as u32);
+        assert_eq!(coco.bbox, modal, "annotation {}", coco.id);
+        let [ax, ay, aw, ah] = own.bbox;
+        let [mx, my, mw, mh] = coco.bbox;
+        assert!(mx >= ax && my >= ay && mx + mw <= ax + aw && my + mh <= ay + ah);
+        // Only an object partly hidden can have a smaller visible box.
+        if mw * mh < aw * ah {
+            smaller += 1;
+            assert!(own.visibility < 1.0, "annotation {}", own.id);
+        }
+        occluded += usize::from(own.visibility < 0.95);
+    }
+    assert!(
+        smaller > 0 && smaller <= occluded,
+        "{smaller} smaller, {occluded} hidden"
+    );
+    // The pixels are the same, and BOP numbers its objects as the dataset does.
+    assert_eq!(
+        std::fs::read(ours.join("images/000002.png")).expect("png"),
+        std::fs::read(theirs.join("images/000002.png")).expect("png")
+    );
+    let gt: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(theirs.join("bop/train/000000/scene_gt.json")).expect("scene_gt"),
+    )
+    .expect("json");
+    let obj_ids: Vec<u64> = gt["0"]
+        .as_array()
+        .expect("image 0")
+        .iter()
+        .map(|g| g["obj_id"].as_u64().expect("id"))
+        .collect();
+    assert!(!obj_ids.is_empty() && obj_ids.iter().all(|id| [44, 47, 84].contains(id)));
+    // A folder made with one numbering does not resume with the other.
+    let err = generate(&crowded, &theirs, |_, _| {}).expect_err("other ids");
     assert!(err.to_string().contains("other settings"), "{err}");
 }
 

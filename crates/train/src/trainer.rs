@@ -35,7 +35,8 @@ use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
 use detr_pose_dataset::augment::AugmentConfig;
 use detr_pose_dataset::batch::ImageBatch;
-use detr_pose_dataset::coco::load_dataset;
+use detr_pose_dataset::classes::{BUILTIN_CLASSES, COCO_NUM_CLASSES, coco_id_note};
+use detr_pose_dataset::coco::{Dataset, load_dataset};
 use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::io::checkpoint::save_checkpoint;
@@ -441,10 +442,8 @@ pub fn train(
     let mut config = config.clone();
     let train_data = load_dataset(&paths.train)?;
     let train_set = Arc::new(TrainSet::from_dataset(&train_data, &config.targets));
-    let val_set = Arc::new(TrainSet::from_dataset(
-        &load_dataset(&paths.val)?,
-        &config.targets,
-    ));
+    let val_data = load_dataset(&paths.val)?;
+    let val_set = Arc::new(TrainSet::from_dataset(&val_data, &config.targets));
     if train_set.is_empty() {
         return Err(TrainError::InvalidConfig {
             what: "training set",
@@ -504,6 +503,9 @@ pub fn train(
                         // Asked for: a file without the head gets a fresh one; not asked for:
                         // as the file (a trained head is kept).
                         polarity_head: config.model.polarity_head.then_some(true),
+                        // Likewise: asked for `none`, the paper's raw output; else as the file.
+                        visibility_activation: (!config.model.visibility_activation.is_sigmoid())
+                            .then_some(config.model.visibility_activation),
                         queries: *queries,
                         seed: config.seed,
                     };
@@ -550,6 +552,9 @@ pub fn train(
         }
     };
 
+    for (data, path) in [(&train_data, &paths.train), (&val_data, &paths.val)] {
+        check_category_ids(data, path, config.model.num_classes)?;
+    }
     let criterion = Criterion::new(config.criterion, config.matcher);
     let steps_per_epoch = train_set.len().div_ceil(config.batch_size);
     on_event(TrainEvent::Start {
@@ -786,6 +791,46 @@ struct DenoisingLayout {
     groups: usize,
     /// The whole batch's largest object count.
     per_group: usize,
+}
+
+/// Refuses a dataset whose category ids the model's class head cannot hold (index 0 is unused and
+/// `num_classes` is no object, so ids run 1..num_classes-1), and, for a model with COCO's class head
+/// (`train --class-head coco`, [`COCO_NUM_CLASSES`] indices), a built-in class under another id than
+/// its COCO one: bottle 1 would train COCO's person.
+fn check_category_ids(data: &Dataset, path: &Path, num_classes: usize) -> Result<(), TrainError> {
+    let set = |problem: String| TrainError::InvalidConfig {
+        what: "training set",
+        problem: format!("{}: {problem}", path.display()),
+    };
+    for category in data.categories() {
+        let id = category.id;
+        if id == 0 || id >= num_classes as u64 {
+            let hint = if num_classes < COCO_NUM_CLASSES && id < COCO_NUM_CLASSES as u64 {
+                "; a dataset with COCO's ids trains with --class-head coco"
+            } else {
+                ""
+            };
+            return Err(set(format!(
+                "category {id} ({}) is outside the model's class ids 1..{}{hint}",
+                category.name,
+                num_classes.saturating_sub(1)
+            )));
+        }
+        if num_classes == COCO_NUM_CLASSES
+            && let Some(class) = BUILTIN_CLASSES.iter().find(|c| c.name == category.name)
+            && class.coco_id != id
+        {
+            return Err(set(format!(
+                "category {id} ({}) is not COCO's id for it ({}), and COCO's class head reads \
+                 id {id} as another COCO class: generate the data with --category-ids coco \
+                 ({})",
+                category.name,
+                class.coco_id,
+                coco_id_note()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// One replica's forward and backward over `images` (all of the batch, or the part `whole`'s counts

@@ -7,7 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, bail};
 use detr_pose_dataset::augment::AugmentConfig;
-use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig};
+use detr_pose_dataset::classes::COCO_NUM_CLASSES;
+use detr_pose_model::config::{DenoisingConfig, DetrPoseConfig, VisibilityActivation};
 use detr_pose_model::io::import::efficientnet::find_lite0_weights;
 use detr_pose_model::loss::criterion::CriterionConfig;
 use detr_pose_model::loss::matcher::Preset;
@@ -30,6 +31,15 @@ pub enum ModelPreset {
     /// ImageNet EfficientNet-Lite0, stride-16 tokens, query selection, d 128, 3+3 layers, 64 queries,
     /// short side 320: trainable on a CPU.
     Lite,
+}
+
+/// The class heads of `--class-head`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ClassHead {
+    /// A head for the generator's classes: 4 indices (bottle 1, can 2, box 3).
+    Own,
+    /// COCO's: 91 indices + no object, ids as COCO numbers them (bottle 44).
+    Coco,
 }
 
 /// Flags of `detr-pose train`.
@@ -69,6 +79,16 @@ pub struct Args {
     /// the head gets a fresh one.
     #[arg(long)]
     pub polarity_head: bool,
+    /// The class head: own (a fresh head for the dataset's classes, ids 1..3) or coco (DETR's 92-way
+    /// head, fine-tuned from --init where the file has it, as the paper keeps it; needs data made
+    /// with `generate --category-ids coco`).
+    #[arg(long, value_name = "HEAD", default_value = "own")]
+    pub class_head: ClassHead,
+    /// What the visibility head's output goes through: sigmoid (a fraction in [0, 1]) or none (the
+    /// paper's unnormalised score, which can leave [0, 1]). With --init: none asks for it, sigmoid
+    /// keeps the file's.
+    #[arg(long, value_name = "ACT", default_value = "sigmoid")]
+    pub visibility_activation: VisibilityActivation,
     /// Weight of the polarity loss (default 2), with --polarity-head.
     #[arg(long, value_name = "W")]
     pub loss_pol: Option<f32>,
@@ -186,6 +206,10 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--polarity-head: {reason}"))?;
+    }
+    model.visibility_activation = args.visibility_activation;
+    if args.class_head == ClassHead::Coco {
+        model.num_classes = COCO_NUM_CLASSES;
     }
     if let Some(queries) = args.queries {
         anyhow::ensure!(queries > 0, "--queries must be at least 1");

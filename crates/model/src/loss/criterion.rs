@@ -63,7 +63,9 @@ pub type Matches = Vec<Vec<(usize, usize)>>;
 ///   scenario weights rotation 5 as well.
 /// - visibility: a sigmoid output in [0, 1], so its Huber loss is always quadratic (at most 0.5);
 ///   it ranks objects for grasping rather than locating them, and weight 1 (CE's) keeps it from
-///   competing with the box and direction terms.
+///   competing with the box and direction terms. With the paper's unnormalised output
+///   (`visibility_activation = none`) the same loss applies to the raw score, which is then linear
+///   beyond an error of 1.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct CriterionConfig {

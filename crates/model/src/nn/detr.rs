@@ -14,7 +14,7 @@ use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{DType, FloatDType};
 
-use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE};
+use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE, VisibilityActivation};
 use crate::nn::backbone::Backbone;
 use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
@@ -34,7 +34,8 @@ pub struct LayerOutput {
     /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes (x right,
     /// y down); `None` without the rotation head.
     pub rotation: Option<Tensor<3>>,
-    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid); `None` without the visibility head.
+    /// Visibility `[batch, queries, 1]`: in [0, 1] (sigmoid), or the head's raw output with
+    /// `visibility_activation = none`; `None` without the visibility head.
     pub visibility: Option<Tensor<3>>,
     /// Polarity logit `[batch, queries, 1]` with the polarity head ([`crate::nn::polarity`]): > 0
     /// when the head is at the `+axis` end of the rotation head's axis, so `rotation` (that axis
@@ -103,7 +104,7 @@ pub struct DetrPoseOutput {
     pub boxes: Tensor<3>,
     /// Rotation `[batch, queries, 2]`: raw (not normalised) long-axis vector, image axes.
     pub rotation: Option<Tensor<3>>,
-    /// Visibility `[batch, queries, 1]` in [0, 1] (sigmoid).
+    /// Visibility `[batch, queries, 1]` (see [`LayerOutput::visibility`]).
     pub visibility: Option<Tensor<3>>,
     /// Polarity logit `[batch, queries, 1]` with the polarity head (see [`LayerOutput::polarity`]).
     pub polarity: Option<Tensor<3>>,
@@ -158,8 +159,11 @@ pub struct DetrPose {
     pub rotation_roi: Option<RoiRotationHead>,
     /// Which end of the axis is the head (config `polarity_head`; [`crate::nn::polarity`]).
     pub polarity_head: Option<PolarityHead>,
-    /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward`.
+    /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward` unless
+    /// `visibility_raw`.
     pub visibility_head: Option<MlpHead>,
+    /// Config `visibility_activation = none`: the visibility head's output is used as it is.
+    pub visibility_raw: bool,
     /// With query denoising (config `denoising`): the content each denoising query starts from,
     /// one row per class index `[num_classes + 1, d_model]`. Training only.
     pub denoising_labels: Option<Embedding>,
@@ -244,6 +248,7 @@ impl DetrPoseConfig {
             visibility_head: self
                 .with_visibility
                 .then(|| MlpHeadConfig::three_layers(d, 1).init(device)),
+            visibility_raw: self.visibility_activation == VisibilityActivation::None,
             denoising_labels: (!self.denoising.is_off())
                 .then(|| EmbeddingConfig::new(self.num_classes + 1, d).init(device)),
         }
@@ -536,10 +541,14 @@ impl DetrPose {
             boxes,
             rotation,
             polarity,
-            visibility: self
-                .visibility_head
-                .as_ref()
-                .map(|head| sigmoid(head.forward(hidden))),
+            visibility: self.visibility_head.as_ref().map(|head| {
+                let raw = head.forward(hidden);
+                if self.visibility_raw {
+                    raw
+                } else {
+                    sigmoid(raw)
+                }
+            }),
         }
     }
 
@@ -1208,5 +1217,72 @@ mod tests {
         assert_eq!(out.aux.len(), config.decoder_layers - 1);
         let boxes: Vec<f32> = out.boxes.into_data().try_to_vec().expect("f32");
         assert!(boxes.iter().all(|b| (0.0..=1.0).contains(b)));
+    }
+
+    #[test]
+    fn unnormalised_visibility_is_the_sigmoids_input() {
+        // The same weights with each activation: the sigmoid model's visibility is the sigmoid of
+        // the raw model's, every layer, and the raw one leaves [0, 1] once the head's bias says so
+        // (the paper's score can exceed 1). One model, copied, so no other test's seeding between
+        // two inits can make their weights differ.
+        let device = Device::flex();
+        device.seed(5);
+        let raw_config = DetrPoseConfig {
+            visibility_activation: VisibilityActivation::None,
+            ..DetrPoseConfig::tiny()
+        };
+        let raw_model = raw_config.init(&device);
+        assert!(raw_model.visibility_raw);
+        assert!(!DetrPoseConfig::tiny().init(&device).visibility_raw);
+        let images = Tensor::<4>::random([1, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
+            &device,
+        );
+        let forward = |activation: VisibilityActivation, bias: f32| {
+            let mut model = raw_model.clone();
+            model.visibility_raw = activation == VisibilityActivation::None;
+            let head = model.visibility_head.as_mut().expect("head");
+            let last = head.layers.last_mut().expect("layers");
+            let shifted = last.bias.clone().expect("bias").val() + bias;
+            last.bias = Some(Param::from_tensor(shifted));
+            let out = model.forward(images.clone(), mask.clone());
+            let values = |t: Option<Tensor<3>>| -> Vec<f32> {
+                t.expect("visibility")
+                    .into_data()
+                    .try_to_vec()
+                    .expect("f32")
+            };
+            let mut all = values(out.visibility);
+            for layer in out.aux {
+                all.extend(values(layer.visibility));
+            }
+            all
+        };
+        let squashed = forward(VisibilityActivation::Sigmoid, 0.0);
+        let raw = forward(VisibilityActivation::None, 0.0);
+        assert_eq!(squashed.len(), raw.len());
+        for (s, r) in squashed.iter().zip(&raw) {
+            assert!(
+                (s - 1.0 / (1.0 + (-r).exp())).abs() < 1e-6,
+                "{s} vs sigmoid({r})"
+            );
+        }
+        let high = forward(VisibilityActivation::None, 4.0);
+        assert!(high.iter().all(|v| *v > 1.0), "{high:?}");
+        assert!(
+            forward(VisibilityActivation::Sigmoid, 4.0)
+                .iter()
+                .all(|v| *v < 1.0)
+        );
+        // The field is written only when it is not the default.
+        let json = serde_json::to_value(DetrPoseConfig {
+            visibility_activation: VisibilityActivation::None,
+            ..DetrPoseConfig::tiny()
+        })
+        .expect("json");
+        assert_eq!(json["visibility_activation"], "none");
+        let default = serde_json::to_value(DetrPoseConfig::tiny()).expect("json");
+        assert!(default.get("visibility_activation").is_none());
     }
 }

@@ -66,6 +66,9 @@ pub struct LoadRequest {
     /// The polarity head (`DetrPoseConfig::polarity_head`; fresh when the file lacks it), applied to
     /// models with the rotation head on pixels only; `None`: as the file.
     pub polarity_head: Option<bool>,
+    /// The visibility head's activation (`DetrPoseConfig::visibility_activation`; no parameter
+    /// changes, only what the output goes through); `None`: as the file.
+    pub visibility_activation: Option<crate::config::VisibilityActivation>,
     /// Object queries (`DetrPoseConfig::queries`); a count other than the file's resizes the learnt
     /// query content `query_embed` (see [`resize_rows`]); `None`: as the file.
     pub queries: Option<usize>,
@@ -334,6 +337,9 @@ fn build(
     }
     if let Some(polarity) = request.polarity_head {
         config.polarity_head = polarity && config.rotation_roi_grid > 0;
+    }
+    if let Some(activation) = request.visibility_activation {
+        config.visibility_activation = activation;
     }
     if let Some(queries) = request.queries.filter(|&q| q != config.queries) {
         if !config.query_selection {
