@@ -42,7 +42,7 @@ const GENERATE_FLAGS: &[(&str, &str)] = &[
 ];
 
 /// A refused setting as `invalid FLAG: problem`; other errors as they are.
-fn flag_advice(error: SynthError) -> anyhow::Error {
+pub(crate) fn flag_advice(error: SynthError) -> anyhow::Error {
     match &error {
         SynthError::InvalidConfig { what, problem } => {
             with_flag(what, problem, GENERATE_FLAGS).unwrap_or_else(|| error.into())

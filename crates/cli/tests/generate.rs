@@ -170,3 +170,56 @@ fn unwritable_folder_fails_with_one_line() {
         b"not a folder"
     );
 }
+
+#[test]
+fn splits_come_from_distinct_seeds_and_equal_plain_runs() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "generate",
+            "--objects",
+            "3",
+            "--width",
+            "96",
+            "--height",
+            "72",
+            "--threads",
+            "2",
+        ];
+        args.extend(extra);
+        detr_pose(&args, dir.path())
+    };
+    let splits = ["--out", "sets", "--splits", "2,1,1", "--seed", "1"];
+    let output = run(&splits);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let read = |path: &str| std::fs::read(dir.path().join(path)).expect(path);
+    let record: serde_json::Value =
+        serde_json::from_slice(&read("sets/splits.json")).expect("json");
+    for (name, images, seed) in [("train", 2, 1), ("val", 1, 2), ("test", 1, 3)] {
+        assert_eq!(record[name]["images"], images, "{record}");
+        assert_eq!(record[name]["seed"], seed, "{record}");
+    }
+    // The test split is the plain run of its seed, byte for byte; the splits' scenes differ.
+    let output = run(&["--out", "plain-test", "--images", "1", "--seed", "3"]);
+    assert!(output.status.success());
+    assert!(read("sets/test/annotations.json") == read("plain-test/annotations.json"));
+    assert!(read("sets/test/images/000000.png") == read("plain-test/images/000000.png"));
+    assert!(read("sets/train/images/000000.png") != read("sets/val/images/000000.png"));
+    // A second call resumes every split (nothing rendered again).
+    let again = run(&splits);
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert_eq!(stdout.matches("(0 images rendered").count(), 3, "{stdout}");
+    // Two counts, or a zero, are one clear line and nothing written.
+    for bad in ["2,1", "2,0,1"] {
+        let output = run(&["--out", "bad", "--splits", bad]);
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+        assert!(stderr.contains("--splits"), "{stderr}");
+        assert!(!dir.path().join("bad").exists());
+    }
+}

@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use detr_pose_dataset::classes::CategoryIds;
 use detr_pose_synth::ObjectClass;
+use detr_pose_synth::coco::BoxKind;
 use detr_pose_synth::generate::GenerateConfig;
 use detr_pose_synth::sample::SceneConfig;
 
@@ -42,6 +44,19 @@ pub struct Args {
     /// Sensor-like depth: noise growing with z^2 and holes (grazing angles, edges, dropouts).
     #[arg(long)]
     pub depth_noise: bool,
+    /// Category ids: own (bottle 1, can 2, box 3) or coco (bottle 44, can 47 = COCO's cup, box 84
+    /// = COCO's book), for a model that keeps COCO's class head (`train --class-head coco`).
+    #[arg(long, value_name = "IDS", default_value = "own")]
+    pub category_ids: CategoryIds,
+    /// Annotation boxes: amodal (the whole object, hidden parts included, clipped to the image) or
+    /// modal (the visible pixels only, as BlenderProc writes them).
+    #[arg(long, value_name = "KIND", default_value = "amodal")]
+    pub bbox: BoxKind,
+    /// Train / validation / test splits `T,V,E` (image counts) instead of one set: OUT/train,
+    /// OUT/val and OUT/test, from seeds --seed, --seed + 1 and --seed + 2, so that no scene of one
+    /// split is in another; OUT/splits.json records them. Each split resumes on its own.
+    #[arg(long, value_name = "T,V,E", conflicts_with_all = ["images", "start_index"])]
+    pub splits: Option<String>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -105,14 +120,89 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
         images: args.images,
         bop: formats.iter().any(|f| f == "bop"),
         depth_noise: args.depth_noise,
+        category_ids: args.category_ids,
+        bbox: args.bbox,
         ..GenerateConfig::default()
+    })
+}
+
+/// The splits of `--splits`, in order: name, image count, seed offset.
+pub const SPLITS: [&str; 3] = ["train", "val", "test"];
+
+/// Parses `--splits T,V,E` into the three image counts.
+fn split_counts(value: &str) -> anyhow::Result<[u64; 3]> {
+    let items = list("--splits", value)?;
+    let counts = items
+        .iter()
+        .map(|n| {
+            n.parse::<u64>()
+                .ok()
+                .filter(|&n| n > 0)
+                .with_context(|| format!("invalid --splits: `{n}` is not a whole number above 0"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    counts.try_into().map_err(|counts: Vec<u64>| {
+        anyhow::anyhow!(
+            "invalid --splits: `{value}` has {} counts; expected three (train,val,test)",
+            counts.len()
+        )
     })
 }
 
 /// Runs `detr-pose generate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config(&args)?;
-    let report = generate_with_progress(&config, &args.out, args.threads)?;
+    let Some(splits) = &args.splits else {
+        return run_one(&config, &args.out, args.threads);
+    };
+    let counts = split_counts(splits)?;
+    // Every split's settings are checked before the first is written.
+    let jobs: Vec<(&str, GenerateConfig)> = SPLITS
+        .iter()
+        .zip(counts)
+        .enumerate()
+        .map(|(offset, (name, images))| {
+            let seed = args.seed.checked_add(offset as u64).with_context(|| {
+                format!(
+                    "invalid --seed {}: the test split's seed overflows",
+                    args.seed
+                )
+            })?;
+            let job = GenerateConfig {
+                images,
+                seed,
+                ..config.clone()
+            };
+            job.validate().map_err(crate::jobs::flag_advice)?;
+            Ok((*name, job))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let record: serde_json::Map<String, serde_json::Value> = jobs
+        .iter()
+        .map(|(name, job)| {
+            let entry = serde_json::json!({"folder": name, "images": job.images, "seed": job.seed});
+            (name.to_string(), entry)
+        })
+        .collect();
+    for (name, job) in &jobs {
+        println!("split {name}: {} images, seed {}", job.images, job.seed);
+        run_one(job, &args.out.join(name), args.threads)?;
+    }
+    // Written once every split is complete, so its presence says the three are.
+    let text = serde_json::to_string_pretty(&record).expect("json") + "\n";
+    let path = args.out.join("splits.json");
+    detr_pose_fsio::write_atomic(&path, text.as_bytes())
+        .with_context(|| format!("could not write {}", path.display()))?;
+    Ok(())
+}
+
+/// One dataset into `out`.
+fn run_one(
+    config: &GenerateConfig,
+    out: &std::path::Path,
+    threads: Option<usize>,
+) -> anyhow::Result<()> {
+    let report = generate_with_progress(config, out, threads)?;
     let s = &report.seconds;
     let total = s.total().max(1e-9);
     let repaired = if report.repaired > 0 {
@@ -125,7 +215,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     println!(
         "wrote {} ({} images rendered{repaired}, {} resumed, {} annotations)",
-        args.out.join("annotations.json").display(),
+        out.join("annotations.json").display(),
         report.rendered,
         report.resumed,
         report.annotations
