@@ -15,6 +15,8 @@
 # 8/25/40 objects (reported beside it). Seeds 3 and 4 are never used for training or for choosing a
 # checkpoint. Rerun the same command to resume a stopped arm. BIN=PATH runs that detr-pose binary
 # instead of building target/release/detr-pose (arms that must not pick up later source changes).
+# BBOX=modal makes and uses the same sets with modal boxes (`generate --bbox modal`, folders suffixed
+# -modal): the arm trains and is scored on the visible pixels' boxes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 arm="${1:?usage: ablate_lite.sh ARM [TRAIN FLAGS...]}"
@@ -27,20 +29,24 @@ if [[ -z "$bin" ]]; then
 fi
 data=runs/dn-ablation
 sets=runs/eval-sets
-"$bin" generate --out "$data/train1k" --images 1000 --seed 1 --threads "$threads"
-"$bin" generate --out "$data/val100" --images 100 --seed 2 --threads "$threads"
-"$bin" generate --out "$sets/test" --images 200 --seed 3 --threads "$threads"
-"$bin" generate --out "$sets/offmix" --images 42 --objects 8,25,40 --seed 4 --threads "$threads"
+bbox="${BBOX:-amodal}"
+suffix=""
+[[ "$bbox" == amodal ]] || suffix="-$bbox"
+gen=(--threads "$threads" --bbox "$bbox")
+"$bin" generate --out "$data/train1k$suffix" --images 1000 --seed 1 "${gen[@]}"
+"$bin" generate --out "$data/val100$suffix" --images 100 --seed 2 "${gen[@]}"
+"$bin" generate --out "$sets/test$suffix" --images 200 --seed 3 "${gen[@]}"
+"$bin" generate --out "$sets/offmix$suffix" --images 42 --objects 8,25,40 --seed 4 "${gen[@]}"
 
 out="$data/$arm"
 start=(--init models/lite/detr-pose-lite.safetensors)
 [[ -f "$out/state.json" ]] && start=(--resume)
 started=$(date +%s)
-"$bin" train --model lite --train "$data/train1k" --val "$data/val100" --out "$out" "${start[@]}" \
+"$bin" train --model lite --train "$data/train1k$suffix" --val "$data/val100$suffix" --out "$out" "${start[@]}" \
     --epochs 2 --lr-drop 1 --lr 2e-4 --lr-backbone 2e-5 --matcher s1 --seed 50 \
     --batch-size 4 --replicas 2 --workers 2 "$@"
 echo "[$(( $(date +%s) - started )) s] trained $arm"
 for set in test offmix; do
-    "$bin" eval --weights "$out/last.safetensors" --data "$sets/$set" --out "$out/eval-$set" \
+    "$bin" eval --weights "$out/last.safetensors" --data "$sets/$set$suffix" --out "$out/eval-$set" \
         --label "$arm" --matcher s5
 done

@@ -125,6 +125,65 @@ fn forward_matches_the_pytorch_reference() {
     assert_eq!(names, vec![std::ffi::OsString::from("raw.safetensors")]);
 }
 
+#[test]
+fn forward_checks_itself_against_a_reference_file() {
+    // What scripts/gpu_check.sh runs on a GPU: the reference equality of the Rust tests, from the
+    // binary alone.
+    let dir = tempfile::tempdir().unwrap();
+    let weights = fixtures().join("notimm.pth");
+    let image = fixtures().join("input.png");
+    let out = dir.path().join("raw.safetensors");
+    let reference = fixtures().join("notimm-reference.safetensors");
+    let reference = reference.to_str().unwrap();
+    let output = forward(
+        &weights,
+        &image,
+        &out,
+        &["--no-resize", "--reference", reference],
+        dir.path(),
+    );
+    assert!(output.status.success(), "{output:?}");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains("largest difference from") && stdout.contains("pred_logits"),
+        "{stdout}"
+    );
+    // Tighter than f32 rounding: refused, naming the tensor.
+    let output = forward(
+        &weights,
+        &image,
+        &out,
+        &[
+            "--no-resize",
+            "--reference",
+            reference,
+            "--max-diff",
+            "1e-12",
+        ],
+        dir.path(),
+    );
+    assert!(!output.status.success());
+    let last = |output: &Output| {
+        let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+        stderr.trim().lines().last().unwrap_or_default().to_string()
+    };
+    assert!(last(&output).contains("more than --max-diff"), "{output:?}");
+    // Another model's reference (same shapes, other weights): refused at the default 1e-4.
+    let other = fixtures().join("timm-reference.safetensors");
+    let output = forward(
+        &weights,
+        &image,
+        &out,
+        &["--no-resize", "--reference", other.to_str().unwrap()],
+        dir.path(),
+    );
+    assert!(!output.status.success());
+    assert!(
+        last(&output).contains("timm-reference.safetensors"),
+        "{output:?}"
+    );
+}
+
 /// `--precision bf16 / f16` computes in that type (the outputs move away from f32's) and stays close
 /// to the PyTorch reference: measured on this fixture, largest logit difference 4.4e-2 (bf16) and
 /// 3.4e-3 (f16) against 1.2e-6 in f32.

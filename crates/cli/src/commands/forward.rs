@@ -31,6 +31,15 @@ pub struct Args {
     /// short/long side.
     #[arg(long)]
     pub no_resize: bool,
+    /// Compare the outputs with a reference file (e.g. PyTorch's, from
+    /// scripts/make_reference_fixtures.py): every tensor both files hold, the reference's first
+    /// image when it holds a batch. Prints the largest difference of each; fails above --max-diff
+    /// (the outputs are written either way, to be looked at).
+    #[arg(long, value_name = "REF.safetensors")]
+    pub reference: Option<PathBuf>,
+    /// With --reference: the largest absolute difference allowed.
+    #[arg(long, value_name = "D", default_value_t = 1e-4, requires = "reference")]
+    pub max_diff: f32,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -84,6 +93,73 @@ fn check_shape(args: &Args, rgb: &RgbImage, resize: &ResizeConfig) -> anyhow::Re
     check_network_shape(width, height, network).with_context(|| format!("{}", args.image.display()))
 }
 
+/// The float32 tensors of a safetensors file by name: (shape, values).
+fn read_f32_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, (Vec<usize>, Vec<f32>)>> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    let file = safetensors::SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    file.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            anyhow::ensure!(
+                view.dtype() == safetensors::Dtype::F32,
+                "{}: tensor {name} is {:?}, expected F32",
+                path.display(),
+                view.dtype()
+            );
+            let values = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            Ok((name, (view.shape().to_vec(), values)))
+        })
+        .collect()
+}
+
+/// The largest |ours - reference| of every tensor both hold (`ours` `[Q, k]`; the reference `[Q, k]`
+/// or a batch `[B, Q, k]`, of which the first image is compared). Errors name the file and tensor
+/// when the shapes disagree or no tensor is shared.
+fn compare_with_reference(
+    ours: &BTreeMap<String, (Vec<usize>, Vec<u8>)>,
+    path: &Path,
+) -> anyhow::Result<Vec<(String, f32)>> {
+    let reference = read_f32_tensors(path)?;
+    let mut differences = Vec::new();
+    for (name, (shape, bytes)) in ours {
+        let Some((ref_shape, ref_values)) = reference.get(name) else {
+            continue;
+        };
+        let inner = if ref_shape.len() == shape.len() + 1 {
+            &ref_shape[1..]
+        } else {
+            &ref_shape[..]
+        };
+        anyhow::ensure!(
+            inner == &shape[..],
+            "{}: {name} has shape {ref_shape:?}, the model's output {shape:?}",
+            path.display()
+        );
+        let worst = bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .zip(ref_values)
+            .map(|(a, b)| (a - b).abs())
+            .fold(
+                0f32,
+                |worst, d| if d.is_nan() || d > worst { d } else { worst },
+            );
+        differences.push((name.clone(), worst));
+    }
+    anyhow::ensure!(
+        !differences.is_empty(),
+        "{}: holds none of the outputs ({})",
+        path.display(),
+        ours.keys().cloned().collect::<Vec<_>>().join(", ")
+    );
+    Ok(differences)
+}
+
 /// Runs `detr-pose forward`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (device, _) = args.device.resolve()?;
@@ -112,6 +188,30 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tensors.insert("pred_vis".to_string(), first_image(visibility));
     }
     write_safetensors_atomic(&args.out, &tensors)?;
+    if let Some(reference) = &args.reference {
+        let differences = compare_with_reference(&tensors, reference)?;
+        let listed: Vec<String> = differences
+            .iter()
+            .map(|(name, d)| format!("{name} {d:.2e}"))
+            .collect();
+        println!(
+            "largest difference from {}: {} (allowed {:.0e})",
+            reference.display(),
+            listed.join(", "),
+            args.max_diff
+        );
+        if let Some((name, d)) = differences
+            .iter()
+            .find(|(_, d)| d.is_nan() || *d > args.max_diff)
+        {
+            anyhow::bail!(
+                "{}: {name} differs from {} by {d:.2e}, more than --max-diff {:.0e}",
+                args.image.display(),
+                reference.display(),
+                args.max_diff
+            );
+        }
+    }
     let [height, width] = batch.image_sizes[0];
     eprintln!(
         "{}: {} queries, input {width}x{height}, wrote {}",
