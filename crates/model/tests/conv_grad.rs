@@ -1,8 +1,11 @@
 //! A 2-D convolution on the Flex backend against PyTorch, output and gradients. Two are the
 //! project's patches of burn's CPU backend (vendor/README.md): the weight gradient
-//! (vendor/burn-flex/src/ops/conv_weight_grad.rs) and the forward of strided depthwise and narrow
-//! convolutions (`conv_plane_accumulate_strided` in vendor/burn-flex/src/ops/conv.rs); the input
-//! and bias gradients are burn's own. The cases (tests/data/conv_grad_reference.json, made by
+//! (vendor/burn-flex/src/ops/conv_weight_grad.rs), the depthwise input gradient
+//! (vendor/burn-flex/src/ops/conv_input_grad.rs) and the forward of strided depthwise and narrow
+//! convolutions (`conv_plane_accumulate_strided` in vendor/burn-flex/src/ops/conv.rs); the other
+//! input gradients and the bias gradient are burn's own. The depthwise input gradient is also
+//! checked against its definition in f64 on the layouts EfficientNet uses (TensorFlow's "same"
+//! padding, one-sided at stride 2) and a few more. The cases (tests/data/conv_grad_reference.json, made by
 //! scripts/make_conv_grad_fixture.py) cover a narrow stem, depthwise layers at stride 1 and 2,
 //! channel multipliers, groups, dilation, 1x1 projections and padding on one side only.
 
@@ -111,5 +114,102 @@ fn convolution_gradients_match_pytorch() {
                 "{name}: {what} gradient off by {err} (relative)"
             );
         }
+    }
+}
+
+/// `dL/dx` of a depthwise-like convolution (one input channel per group, `m` outputs each) from its
+/// definition, one term at a time, in f64: `dx[b, ci, ih, iw] += W[co, 0, kh, kw] * g[b, co, oh, ow]`.
+#[allow(clippy::too_many_arguments)]
+fn depthwise_input_grad_definition(
+    w: &[f32],
+    g: &[f32],
+    [batch, c_in, in_h, in_w]: [usize; 4],
+    [c_out, k_h, k_w]: [usize; 3],
+    [out_h, out_w]: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    dilation: [usize; 2],
+) -> Vec<f32> {
+    let m = c_out / c_in;
+    let mut dx = vec![0f64; batch * c_in * in_h * in_w];
+    for b in 0..batch {
+        for co in 0..c_out {
+            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
+                for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
+                    let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
+                    let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
+                    if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
+                        continue;
+                    }
+                    let at = ((b * c_in + co / m) * in_h + ih as usize) * in_w + iw as usize;
+                    dx[at] += f64::from(w[(co * k_h + kh) * k_w + kw])
+                        * f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
+                }
+            }
+        }
+    }
+    dx.into_iter().map(|v| v as f32).collect()
+}
+
+#[test]
+fn depthwise_input_gradient_matches_its_definition() {
+    let device = Device::flex().autodiff();
+    // (channels in, multiplier, input h x w, kernel, stride, padding (top, bottom, left, right),
+    // dilation)
+    let cases = [
+        // EfficientNet-Lite0's stride-2 layers: TensorFlow "same", the extra row and column after.
+        (8, 1, [10, 12], [3, 3], [2, 2], [0, 1, 0, 1], [1, 1]),
+        (5, 1, [11, 9], [5, 5], [2, 2], [1, 2, 1, 2], [1, 1]),
+        (6, 1, [9, 40], [3, 3], [1, 1], [1, 1, 1, 1], [1, 1]),
+        (3, 2, [8, 8], [3, 3], [2, 2], [1, 1, 0, 0], [1, 1]),
+        (2, 1, [12, 7], [3, 3], [1, 2], [2, 2, 1, 1], [2, 1]),
+        // A stride that leaves the last row and column unread.
+        (3, 1, [8, 8], [3, 3], [2, 2], [0, 0, 0, 0], [1, 1]),
+    ];
+    for (c_in, m, [in_h, in_w], [k_h, k_w], stride, [top, bottom, left, right], dilation) in cases {
+        let batch = 2;
+        let c_out = c_in * m;
+        let w: Vec<f32> = (0..c_out * k_h * k_w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let x: Vec<f32> = (0..batch * c_in * in_h * in_w)
+            .map(|i| ((i * 29 % 17) as f32 - 8.0) / 5.0)
+            .collect();
+        let options =
+            ConvOptions::new_with_padding(stride, [(top, bottom), (left, right)], dilation, c_in);
+        let xt = Tensor::<4>::from_data(TensorData::new(x, [batch, c_in, in_h, in_w]), &device)
+            .require_grad();
+        let wt = Tensor::<4>::from_data(TensorData::new(w.clone(), [c_out, 1, k_h, k_w]), &device);
+        let y = conv2d(xt.clone(), wt, None, options);
+        let [_, _, out_h, out_w] = y.dims();
+        let g: Vec<f32> = (0..batch * c_out * out_h * out_w)
+            .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
+            .collect();
+        let upstream = Tensor::<4>::from_data(
+            TensorData::new(g.clone(), [batch, c_out, out_h, out_w]),
+            &device,
+        );
+        let grads = (y * upstream).sum().backward();
+        let got: Vec<f32> = xt
+            .grad(&grads)
+            .expect("gradient")
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32");
+        let want = depthwise_input_grad_definition(
+            &w,
+            &g,
+            [batch, c_in, in_h, in_w],
+            [c_out, k_h, k_w],
+            [out_h, out_w],
+            stride,
+            [top, left],
+            dilation,
+        );
+        let err = relative_error(&got, &want);
+        let label =
+            format!("{c_in}x{m} {in_h}x{in_w} k{k_h} s{stride:?} p{top}{bottom}{left}{right}");
+        println!("{label}: input gradient, relative error {err:.2e}");
+        assert!(err < 1e-6, "{label}: off by {err} (relative)");
     }
 }
