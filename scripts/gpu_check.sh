@@ -49,9 +49,18 @@ if [[ -n "$bundle" ]]; then
         cp "$root/crates/model/tests/fixtures/$f" "$bundle/fixtures/"
     done
     cp "$0" "$bundle/gpu_check.sh"
+    # The shared libraries the binary links beyond glibc (LLVM's libz3, libzstd, libstdc++, ...),
+    # which a bare GPU machine may lack; the check puts lib/ on the loader's path.
+    mkdir -p "$bundle/lib"
+    ldd "$bundle/detr-pose" | awk '/=> \// { print $3 }' | while read -r lib; do
+        case "$(basename "$lib")" in
+            libc.so*|libm.so*|libdl.so*|libpthread.so*|librt.so*|ld-linux*|libgcc_s.so*) ;;
+            *) cp -L "$lib" "$bundle/lib/" ;;
+        esac
+    done
     size=$(du -sm "$bundle" | cut -f1)
     echo "gpu_check: bundle $bundle: ${size} MiB (limit ${limit_mib} MiB)"
-    ls -l "$bundle" "$bundle/fixtures"
+    ls -l "$bundle" "$bundle/fixtures" "$bundle/lib"
     if (( size > limit_mib )); then
         echo "gpu_check: the bundle is over ${limit_mib} MiB" >&2
         exit 1
@@ -105,7 +114,16 @@ EOF
         missing+=("libnvrtc.so (NVRTC: a CUDA toolkit, or pip's nvidia-cuda-nvrtc)")
     fi
 fi
-[[ -x "$bin" ]] || missing+=("the detr-pose binary at $bin (make it with --bundle, or pass --bin)")
+# The bundle's libraries for detr-pose only (python3 and nvidia-smi keep the system's).
+libpath="${LD_LIBRARY_PATH:-}"
+[[ -d "$here/lib" ]] && libpath="$here/lib${libpath:+:$libpath}"
+dp() { LD_LIBRARY_PATH="$libpath" "$bin" "$@"; }
+
+if [[ ! -x "$bin" ]]; then
+    missing+=("the detr-pose binary at $bin (make it with --bundle, or pass --bin)")
+elif ! started=$(dp --version 2>&1); then
+    missing+=("what the binary needs to start ($(echo "$started" | tail -n 1))")
+fi
 [[ -f "$fixtures/notimm.pth" ]] || missing+=("the reference fixtures in $fixtures")
 if (( ${#missing[@]} > 0 )); then
     echo "gpu_check: GPU $gpu found, but missing: $(IFS=';'; echo "${missing[*]}")" >&2
@@ -123,7 +141,7 @@ seconds() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.2f", b - a }'; }
 threads=$(nproc)
 
 # 1. Reference equality on the device.
-if "$bin" forward --weights "$fixtures/notimm.pth" --image "$fixtures/input.png" --no-resize \
+if dp forward --weights "$fixtures/notimm.pth" --image "$fixtures/input.png" --no-resize \
     --out raw.safetensors --reference "$fixtures/notimm-reference.safetensors" --max-diff 1e-4 \
     --device "$device" >reference.log 2>&1; then
     row "reference equality ($device, 1e-4)" "pass: $(grep -o 'pred_logits [^,]*' reference.log)"
@@ -133,13 +151,13 @@ else
 fi
 
 # 2. 50 r50 training steps at batch 16, from random weights (the timing does not depend on them).
-"$bin" generate --out train --images 800 --seed 1 --threads "$threads" >generate.log 2>&1 &&
-    "$bin" generate --out val --images 100 --seed 2 --threads "$threads" >>generate.log 2>&1 ||
+dp generate --out train --images 800 --seed 1 --threads "$threads" >generate.log 2>&1 &&
+    dp generate --out val --images 100 --seed 2 --threads "$threads" >>generate.log 2>&1 ||
     { row "data" "FAIL: $(last_line generate.log)"; failed=1; }
 rm -rf r50-run
 if [[ -d val ]]; then
     start=$(now)
-    if "$bin" train --model r50 --train train --val val --out r50-run --epochs 1 --batch-size 16 \
+    if dp train --model r50 --train train --val val --out r50-run --epochs 1 --batch-size 16 \
         --workers "$threads" --device "$device" >train.log 2>&1; then
         wall=$(seconds "$start" "$(now)")
         rate=$(python3 -c "import json,sys; print('%.2f' % json.loads(open(sys.argv[1]).readline())['images_per_s'])" r50-run/metrics.jsonl 2>/dev/null || echo "?")
@@ -157,10 +175,10 @@ if [[ -d val ]]; then
     for precision in f32 bf16; do
         t0=$(now)
         ok=1
-        "$bin" predict "${images[0]}" --out "predict-$precision-1" --device "$device" \
+        dp predict "${images[0]}" --out "predict-$precision-1" --device "$device" \
             --precision "$precision" >"predict-$precision.log" 2>&1 || ok=0
         t1=$(now)
-        "$bin" predict "${images[@]}" --out "predict-$precision-50" --device "$device" \
+        dp predict "${images[@]}" --out "predict-$precision-50" --device "$device" \
             --precision "$precision" >>"predict-$precision.log" 2>&1 || ok=0
         t2=$(now)
         if (( ok )); then
@@ -175,7 +193,7 @@ fi
 
 # 4. The shipped lite model's validation eval on the device.
 if [[ -d val ]]; then
-    if "$bin" eval --data val --out lite-eval --device "$device" --matcher s5 >eval.log 2>&1; then
+    if dp eval --data val --out lite-eval --device "$device" --matcher s5 >eval.log 2>&1; then
         summary=$(python3 - lite-eval/metrics.json <<'EOF' 2>/dev/null
 import json, sys
 m = json.load(open(sys.argv[1]))
