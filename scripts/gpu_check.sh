@@ -8,8 +8,9 @@
 # Made for a GPU machine with no Rust toolchain and no internet, where a few tens of MiB can be
 # brought: build the bundle here, copy the folder there, run it there.
 #
-#   bash scripts/gpu_check.sh --bundle DIR        # here: DIR/detr-pose (stripped, --features cuda,
-#                                                 # CubeCL: NVRTC at run time), DIR/fixtures/, this script
+#   bash scripts/gpu_check.sh --bundle DIR        # here: DIR/detr-pose.xz (stripped, --features cuda,
+#                                                 # CubeCL: NVRTC at run time; 43 MiB), DIR/lib/,
+#                                                 # DIR/fixtures/, this script: about 48 MiB
 #   bash DIR/gpu_check.sh [--device cuda|tch-cuda] [--bin PATH] [--out DIR]   # there
 #
 # burn-tch's libtorch pin (2.9.0) refuses a newer PyTorch (2.11, CUDA 13), so the route there is the
@@ -44,6 +45,9 @@ if [[ -n "$bundle" ]]; then
     [[ -f "$root/Cargo.toml" ]] || die "--bundle runs from the repository (scripts/gpu_check.sh)"
     bash "$root/scripts/setup_cuda.sh" || die "building the cuda binary failed (scripts/setup_cuda.sh)"
     mkdir -p "$bundle/fixtures"
+    # Stripped it is about 150 MiB (LLVM, which cubecl-cuda links statically, and the embedded lite
+    # model); xz brings it to about 43 MiB. The check unpacks it on the GPU machine (xz, or Python's
+    # lzma where xz is missing).
     strip -o "$bundle/detr-pose" "$root/target-cuda/release/detr-pose"
     for f in notimm.pth input.png notimm-reference.safetensors; do
         cp "$root/crates/model/tests/fixtures/$f" "$bundle/fixtures/"
@@ -58,6 +62,8 @@ if [[ -n "$bundle" ]]; then
             *) cp -L "$lib" "$bundle/lib/" ;;
         esac
     done
+    rm -f "$bundle/detr-pose.xz"
+    xz -9e -T0 "$bundle/detr-pose"
     size=$(du -sm "$bundle" | cut -f1)
     echo "gpu_check: bundle $bundle: ${size} MiB (limit ${limit_mib} MiB)"
     ls -l "$bundle" "$bundle/fixtures" "$bundle/lib"
@@ -69,10 +75,9 @@ if [[ -n "$bundle" ]]; then
 fi
 
 # ---- There: the check. ----
-bin="${bin:-$here/detr-pose}"
+out="${out:-${TMPDIR:-/tmp}/detr-pose-gpu-check}"
 fixtures="$here/fixtures"
 [[ -d "$fixtures" ]] || fixtures="$here/../crates/model/tests/fixtures"
-out="${out:-${TMPDIR:-/tmp}/detr-pose-gpu-check}"
 
 if ! command -v nvidia-smi >/dev/null 2>&1; then
     echo "gpu_check: no NVIDIA GPU here (nvidia-smi not found): nothing to check" >&2
@@ -83,6 +88,21 @@ if [[ -z "$gpu" ]]; then
     echo "gpu_check: nvidia-smi lists no GPU: nothing to check" >&2
     exit 3
 fi
+
+if [[ -z "$bin" && ! -e "$here/detr-pose" && -f "$here/detr-pose.xz" ]]; then
+    # The bundle's compressed binary, unpacked once next to the check's files.
+    mkdir -p "$out/bin"
+    bin="$out/bin/detr-pose"
+    if [[ ! -x "$bin" ]]; then
+        if command -v xz >/dev/null 2>&1; then
+            xz -dc "$here/detr-pose.xz" >"$bin.tmp"
+        else
+            python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' \
+                "$here/detr-pose.xz" "$bin.tmp"
+        fi && chmod +x "$bin.tmp" && mv "$bin.tmp" "$bin"
+    fi
+fi
+bin="${bin:-$here/detr-pose}"
 
 # The libraries the device opens at run time, looked for where the loader and PyTorch keep them.
 missing=()
