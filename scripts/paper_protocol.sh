@@ -117,11 +117,9 @@ for i in 0 1 2; do
     pids=()
     parts=()
     for (( k = 0; k < n; k++ )); do
-        first=$(( images * k / n ))
-        last=$(( images * (k + 1) / n ))
         part="$data/shards/$name-$k"
         parts+=("$part")
-        "$bin" generate --out "$part" --start-index "$first" --images $(( last - first )) \
+        "$bin" generate --out "$part" --images "$images" --shard "$k/$n" \
             --seed "$split_seed" "${size[@]}" --objects "$objects" --classes bottle,can \
             --category-ids coco --bbox modal --threads 1 >"$part.log" 2>&1 &
         pids+=($!)

@@ -100,6 +100,24 @@ fn shards_merge_like_one_run() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
+    // The same with --shard K/N doing the index arithmetic: shard 0 of 2 is image 0, shard 1 images
+    // 1 and 2.
+    run(&["--out", "s0", "--images", "3", "--shard", "0/2"]);
+    run(&["--out", "s1", "--images", "3", "--shard", "1/2"]);
+    let count = |name: &str| {
+        let json: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(dir.path().join(name).join("annotations.json")).expect("written"),
+        )
+        .expect("json");
+        json["images"].as_array().map(Vec::len)
+    };
+    assert_eq!((count("s0"), count("s1")), (Some(1), Some(2)));
+    let output = detr_pose(&["merge", "--out", "sharded", "s1", "s0"], dir.path());
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     for name in [
         "annotations.json",
         "images/000002.png",
@@ -108,8 +126,10 @@ fn shards_merge_like_one_run() {
         "generate.json",
     ] {
         let one = std::fs::read(dir.path().join("whole").join(name)).expect("one run");
-        let merged = std::fs::read(dir.path().join("merged").join(name)).expect("merged");
-        assert!(one == merged, "{name} differs");
+        for other in ["merged", "sharded"] {
+            let merged = std::fs::read(dir.path().join(other).join(name)).expect("merged");
+            assert!(one == merged, "{name} differs in {other}");
+        }
     }
 }
 
@@ -147,6 +167,9 @@ fn bad_arguments_fail_with_one_line_and_write_nothing() {
     assert_refused(&["--width", "0"], "data", "--width");
     assert_refused(&["--format", "coco,png"], "data", "--format");
     assert_refused(&["--images", "0"], "data", "--images");
+    assert_refused(&["--shard", "2/2"], "data", "--shard 2/2");
+    assert_refused(&["--shard", "1/5"], "data", "5 shards of 3 images");
+    assert_refused(&["--shard", "one/two"], "data", "expected K/N");
     // Refused before anything is allocated for the job (it once reserved 8 GB up front).
     assert_refused(&["--images", "999999999"], "data", "at most 1000000");
 }

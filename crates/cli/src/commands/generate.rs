@@ -52,6 +52,11 @@ pub struct Args {
     /// modal (the visible pixels only, as BlenderProc writes them).
     #[arg(long, value_name = "KIND", default_value = "amodal")]
     pub bbox: BoxKind,
+    /// Shard K of N (K from 0) of the --images set: images [images*K/N, images*(K+1)/N), the same
+    /// bytes as those images of one run, so that N processes, machines or array-job tasks each write a
+    /// part and `detr-pose merge` joins them.
+    #[arg(long, value_name = "K/N", conflicts_with_all = ["start_index", "splits"])]
+    pub shard: Option<String>,
     /// Train / validation / test splits `T,V,E` (image counts) instead of one set: OUT/train,
     /// OUT/val and OUT/test, from seeds --seed, --seed + 1 and --seed + 2, so that no scene of one
     /// split is in another; OUT/splits.json records them. Each split resumes on its own.
@@ -108,6 +113,10 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
     if args.threads == Some(0) {
         anyhow::bail!("invalid --threads: 0; expected at least 1");
     }
+    let (start_index, images) = match &args.shard {
+        Some(shard) => shard_range(shard, args.images)?,
+        None => (args.start_index, args.images),
+    };
     Ok(GenerateConfig {
         scene: SceneConfig {
             width: args.width,
@@ -116,14 +125,34 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
             object_counts,
         },
         seed: args.seed,
-        start_index: args.start_index,
-        images: args.images,
+        start_index,
+        images,
         bop: formats.iter().any(|f| f == "bop"),
         depth_noise: args.depth_noise,
         category_ids: args.category_ids,
         bbox: args.bbox,
         ..GenerateConfig::default()
     })
+}
+
+/// The image range of `--shard K/N` over `images` images: (first index, count).
+fn shard_range(shard: &str, images: u64) -> anyhow::Result<(u64, u64)> {
+    let invalid = |why: &str| anyhow::anyhow!("invalid --shard {shard}: {why}");
+    let (k, n) = shard
+        .split_once('/')
+        .and_then(|(k, n)| Some((k.trim().parse::<u64>().ok()?, n.trim().parse::<u64>().ok()?)))
+        .ok_or_else(|| invalid("expected K/N, two whole numbers (shard K of N, K from 0)"))?;
+    if n == 0 || k >= n {
+        return Err(invalid("K must be below N (shards are numbered 0 to N-1)"));
+    }
+    if n > images {
+        return Err(invalid(&format!(
+            "{n} shards of {images} images leave some empty"
+        )));
+    }
+    // In u128: images * n fits whatever the u64s are.
+    let first = |k: u64| (u128::from(images) * u128::from(k) / u128::from(n)) as u64;
+    Ok((first(k), first(k + 1) - first(k)))
 }
 
 /// The splits of `--splits`, in order: name, image count, seed offset.
