@@ -224,6 +224,10 @@ pub struct EpochAccumulator {
     pub denoising: f64,
     /// Seconds spent in training steps.
     pub seconds: f64,
+    /// Seconds the loop waited for the loader's next batch (0 in state files written before
+    /// this field).
+    #[serde(default)]
+    pub waiting_seconds: f64,
 }
 
 impl EpochAccumulator {
@@ -275,8 +279,12 @@ pub struct EpochStats {
     pub lr: f64,
     /// Learning rate of the backbone in this epoch.
     pub lr_backbone: f64,
-    /// Training images per second.
+    /// Training images per second (step time only; the loader's waits are in `loader_wait_share`).
     pub images_per_s: f64,
+    /// Share of the epoch's training time the loop spent waiting for a batch from the loader:
+    /// waits / (waits + steps); 0 when the loader always had the next batch ready.
+    #[serde(default)]
+    pub loader_wait_share: f64,
     /// Mean weighted total loss on the validation set.
     pub val_loss: f64,
     /// Mean angle error over matched validation objects with a defined direction, degrees.
@@ -575,8 +583,13 @@ pub fn train(
             skip_batches: state.batches_done,
             workers: config.workers.max(1),
         };
-        let loader = Loader::start(train_set.clone(), plan);
-        for batch in loader {
+        let mut loader = Loader::start(train_set.clone(), plan);
+        loop {
+            let asked = Instant::now();
+            let Some(batch) = loader.next() else {
+                break;
+            };
+            state.partial.waiting_seconds += asked.elapsed().as_secs_f64();
             let batch = batch?;
             let started = Instant::now();
             let seed = step_seed(config.seed, state.global_step);
@@ -643,6 +656,7 @@ pub fn train(
             lr,
             lr_backbone,
             images_per_s: acc.images as f64 / acc.seconds.max(1e-9),
+            loader_wait_share: acc.waiting_seconds / (acc.waiting_seconds + acc.seconds).max(1e-9),
             val_loss,
             val_angle_error_deg: val_angle,
             val_angle_count: val_count,

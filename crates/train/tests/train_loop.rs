@@ -108,6 +108,15 @@ fn two_epochs_equal_one_epoch_then_resume() {
         la.iter()
             .all(|s| s.loss.is_finite() && s.val_loss.is_finite())
     );
+    // The loader's waits are a share of the epoch's training time (the first batch at least is
+    // waited for; a loader that never keeps up would give about 1).
+    assert!(
+        la.iter()
+            .chain(&lb)
+            .all(|s| s.loader_wait_share > 0.0 && s.loader_wait_share < 1.0),
+        "{:?}",
+        la.iter().map(|s| s.loader_wait_share).collect::<Vec<_>>()
+    );
     for name in [files::CONFIG, files::STATE, files::OPTIMIZER] {
         assert!(straight.run.join(name).exists(), "{name} missing");
     }

@@ -423,13 +423,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             TrainEvent::Epoch(stats) => {
                 say(format!(
-                    "epoch {:>3}  loss {:.4}  val loss {:.4}  val angle error {:.2} deg over {} objects  {:.2} img/s",
+                    "epoch {:>3}  loss {:.4}  val loss {:.4}  val angle error {:.2} deg over {} objects  {:.2} img/s  loader waits {:.1} %",
                     stats.epoch,
                     stats.loss,
                     stats.val_loss,
                     stats.val_angle_error_deg,
                     stats.val_angle_count,
-                    stats.images_per_s
+                    stats.images_per_s,
+                    100.0 * stats.loader_wait_share
                 ));
                 bar.set_position(0);
             }
