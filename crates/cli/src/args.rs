@@ -101,6 +101,12 @@ impl From<TtaArg> for TestTimeAugmentation {
     }
 }
 
+/// A flag's value as a library enum's serde name (`coco`, `modal`, `none`): the enums of the
+/// config files are the flags' values, spelt the same, and serde's error lists the known ones.
+pub fn serde_name<T: serde::de::DeserializeOwned>(value: &str) -> Result<T, String> {
+    serde_json::from_value(serde_json::Value::String(value.to_string())).map_err(|e| e.to_string())
+}
+
 /// `invalid FLAG: problem` when `flags` (setting, flag) names the flag of the library's `setting`.
 pub fn with_flag(setting: &str, problem: &str, flags: &[(&str, &str)]) -> Option<anyhow::Error> {
     flags

@@ -83,6 +83,31 @@ fn coco_head_and_unnormalised_visibility_train_and_evaluate() {
         .collect();
     assert_eq!(categories, [44, 47]);
 
+    // An unknown value names the known ones.
+    for (command, flag, value, known) in [
+        (
+            "generate",
+            "--bbox",
+            "fuzzy",
+            "expected `amodal` or `modal`",
+        ),
+        (
+            "generate",
+            "--category-ids",
+            "imagenet",
+            "expected `own` or `coco`",
+        ),
+        (
+            "train",
+            "--visibility-activation",
+            "tanh",
+            "expected `sigmoid` or `none`",
+        ),
+    ] {
+        let out = detr_pose(&[command, flag, value], d);
+        assert!(!out.status.success());
+        assert!(stderr(&out).contains(known), "{}", stderr(&out));
+    }
     // COCO's ids with a fresh head of our 4 indices: refused, naming the file and the flag.
     let out = detr_pose(&train_args("train", "val", "refused", &[]), d);
     assert!(!out.status.success());

@@ -80,18 +80,6 @@ impl CategoryIds {
     }
 }
 
-impl std::str::FromStr for CategoryIds {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "own" => Ok(Self::Own),
-            "coco" => Ok(Self::Coco),
-            other => Err(format!("unknown category ids `{other}` (known: own, coco)")),
-        }
-    }
-}
-
 /// Class indices of a model with COCO's class head (DETR's 91: ids 1..=90, index 91 no object).
 pub const COCO_NUM_CLASSES: usize = 91;
 
@@ -150,7 +138,5 @@ mod tests {
             coco.iter()
                 .all(|&id| (3..COCO_NUM_CLASSES as u64).contains(&id))
         );
-        assert_eq!("coco".parse::<CategoryIds>(), Ok(CategoryIds::Coco));
-        assert!("imagenet".parse::<CategoryIds>().is_err());
     }
 }

@@ -252,20 +252,6 @@ impl VisibilityActivation {
     }
 }
 
-impl std::str::FromStr for VisibilityActivation {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "sigmoid" => Ok(Self::Sigmoid),
-            "none" => Ok(Self::None),
-            other => Err(format!(
-                "unknown visibility activation `{other}` (known: sigmoid, none)"
-            )),
-        }
-    }
-}
-
 /// Contrastive query denoising ([`crate::nn::denoising`]), DINO's settings by default.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

@@ -160,18 +160,6 @@ impl BoxKind {
     }
 }
 
-impl std::str::FromStr for BoxKind {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "amodal" => Ok(Self::Amodal),
-            "modal" => Ok(Self::Modal),
-            other => Err(format!("unknown box kind `{other}` (known: amodal, modal)")),
-        }
-    }
-}
-
 /// The categories of `classes` under the numbering `ids`, in id order.
 pub fn categories(classes: &[ObjectClass], ids: CategoryIds) -> Vec<CocoCategory> {
     let mut classes = classes.to_vec();

@@ -46,11 +46,11 @@ pub struct Args {
     pub depth_noise: bool,
     /// Category ids: own (bottle 1, can 2, box 3) or coco (bottle 44, can 47 = COCO's cup, box 84
     /// = COCO's book), for a model that keeps COCO's class head (`train --class-head coco`).
-    #[arg(long, value_name = "IDS", default_value = "own")]
+    #[arg(long, value_name = "IDS", default_value = "own", value_parser = crate::args::serde_name::<CategoryIds>)]
     pub category_ids: CategoryIds,
     /// Annotation boxes: amodal (the whole object, hidden parts included, clipped to the image) or
     /// modal (the visible pixels only, as BlenderProc writes them).
-    #[arg(long, value_name = "KIND", default_value = "amodal")]
+    #[arg(long, value_name = "KIND", default_value = "amodal", value_parser = crate::args::serde_name::<BoxKind>)]
     pub bbox: BoxKind,
     /// Shard K of N (K from 0) of the --images set: images [images*K/N, images*(K+1)/N), the same
     /// bytes as those images of one run, so that N processes, machines or array-job tasks each write a

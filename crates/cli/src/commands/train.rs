@@ -87,7 +87,7 @@ pub struct Args {
     /// What the visibility head's output goes through: sigmoid (a fraction in [0, 1]) or none (the
     /// paper's unnormalised score, which can leave [0, 1]). With --init: none asks for it, sigmoid
     /// keeps the file's.
-    #[arg(long, value_name = "ACT", default_value = "sigmoid")]
+    #[arg(long, value_name = "ACT", default_value = "sigmoid", value_parser = crate::args::serde_name::<VisibilityActivation>)]
     pub visibility_activation: VisibilityActivation,
     /// Weight of the polarity loss (default 2), with --polarity-head.
     #[arg(long, value_name = "W")]
