@@ -39,6 +39,9 @@ const GENERATE_FLAGS: &[(&str, &str)] = &[
     ("object counts", "--objects"),
     ("image count", "--images"),
     ("start index", "--start-index"),
+    ("rgb noise sigma", "--rgb-noise"),
+    ("exposure stops", "--exposure-stops"),
+    ("blur", "--blur-px"),
 ];
 
 /// A refused setting as `invalid FLAG: problem`; other errors as they are.

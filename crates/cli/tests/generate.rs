@@ -168,6 +168,11 @@ fn bad_arguments_fail_with_one_line_and_write_nothing() {
     assert_refused(&["--format", "coco,png"], "data", "--format");
     assert_refused(&["--images", "0"], "data", "--images");
     assert_refused(&["--shard", "2/2"], "data", "--shard 2/2");
+    assert_refused(
+        &["--blur-px", "20"],
+        "data",
+        "invalid --blur-px: 20; expected 0 to 10",
+    );
     assert_refused(&["--shard", "1/5"], "data", "5 shards of 3 images");
     assert_refused(&["--shard", "one/two"], "data", "expected K/N");
     // Refused before anything is allocated for the job (it once reserved 8 GB up front).

@@ -22,7 +22,7 @@ use std::time::Instant;
 use detr_pose_dataset::classes::CategoryIds;
 use image::ImageEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use rand::RngCore;
+use rand::{Rng, RngCore};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +38,8 @@ use crate::scene::ObjectClass;
 pub const STREAM_RGB_NOISE: u64 = 100;
 /// Random stream of image `i` for its depth noise.
 pub const STREAM_DEPTH_NOISE: u64 = 101;
+/// [`scene_rng`] stream of the camera's randomised exposure and blur.
+pub const STREAM_CAMERA: u64 = 102;
 
 /// Version of the per-image record and `generate.json` formats.
 const FORMAT_VERSION: u32 = 1;
@@ -65,6 +67,12 @@ pub struct GenerateConfig {
     pub category_ids: CategoryIds,
     /// Annotation boxes (`--bbox`): amodal (ours) or modal (the visible pixels').
     pub bbox: BoxKind,
+    /// Exposure randomisation (`--exposure-stops E`): each image's light times 2^s, s drawn
+    /// uniformly in [-E, E] (0 = none).
+    pub exposure_stops: f32,
+    /// Optical blur randomisation (`--blur-px B`): each image blurred by a Gaussian of a standard
+    /// deviation drawn uniformly in [0, B] pixels (0 = none).
+    pub blur_px: f32,
 }
 
 impl Default for GenerateConfig {
@@ -81,6 +89,8 @@ impl Default for GenerateConfig {
             antialias: true,
             category_ids: CategoryIds::Own,
             bbox: BoxKind::Amodal,
+            exposure_stops: 0.0,
+            blur_px: 0.0,
         }
     }
 }
@@ -122,6 +132,17 @@ impl GenerateConfig {
                 ),
             });
         }
+        for (what, value, max) in [
+            ("exposure stops", self.exposure_stops, 4.0),
+            ("blur", self.blur_px, 10.0),
+        ] {
+            if !(value.is_finite() && (0.0..=max).contains(&value)) {
+                return Err(SynthError::InvalidConfig {
+                    what,
+                    problem: format!("{value}; expected 0 to {max}"),
+                });
+            }
+        }
         if !(self.rgb_noise_sigma.is_finite() && (0.0..=1.0).contains(&self.rgb_noise_sigma)) {
             return Err(SynthError::InvalidConfig {
                 what: "rgb noise sigma",
@@ -147,6 +168,8 @@ impl GenerateConfig {
             antialias: self.antialias,
             category_ids: self.category_ids,
             bbox: self.bbox,
+            exposure_stops: self.exposure_stops,
+            blur_px: self.blur_px,
         }
     }
 }
@@ -172,6 +195,16 @@ struct JobFile {
     /// Absent in folders generated before the option: amodal.
     #[serde(default, skip_serializing_if = "BoxKind::is_amodal")]
     bbox: BoxKind,
+    /// Absent in folders generated before the option, and when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    exposure_stops: f32,
+    /// Absent in folders generated before the option, and when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    blur_px: f32,
+}
+
+fn is_zero(value: &f32) -> bool {
+    *value == 0.0
 }
 
 impl JobFile {
@@ -373,10 +406,21 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
     let scene = sample_scene(&config.scene, config.seed, index)?;
     let t1 = Instant::now();
     let geometry = SceneGeometry::new(&scene);
+    // The camera's randomised exposure and blur, from a stream of their own (drawn only when
+    // asked for, so other images and settings are unchanged).
+    let (exposure_gain, blur_sigma_px) = if config.exposure_stops > 0.0 || config.blur_px > 0.0 {
+        let mut rng = scene_rng(config.seed, index, STREAM_CAMERA);
+        let stops = config.exposure_stops * (2.0 * rng.random::<f32>() - 1.0);
+        (2f32.powf(stops), config.blur_px * rng.random::<f32>())
+    } else {
+        (1.0, 0.0)
+    };
     let options = RenderOptions {
         antialias: config.antialias,
         rgb_noise_sigma: config.rgb_noise_sigma,
         noise_seed: scene_rng(config.seed, index, STREAM_RGB_NOISE).next_u64(),
+        exposure_gain,
+        blur_sigma_px,
     };
     let rendered = render::render(&scene, &geometry, &options);
     let t2 = Instant::now();

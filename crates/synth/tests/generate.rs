@@ -359,6 +359,54 @@ fn coco_ids_and_modal_boxes_change_only_the_ids_and_the_boxes() {
 }
 
 #[test]
+fn camera_randomisation_changes_the_pixels_only() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (plain, varied) = (dir.path().join("plain"), dir.path().join("varied"));
+    let mut config = small_config(6, 0, 3);
+    config.rgb_noise_sigma = 0.0;
+    run(&config, &plain, 2);
+    let camera = GenerateConfig {
+        exposure_stops: 1.0,
+        blur_px: 2.0,
+        ..config.clone()
+    };
+    run(&camera, &varied, 2);
+    let (a, b) = (read_dataset(&plain), read_dataset(&varied));
+    assert_eq!(
+        a.annotations, b.annotations,
+        "labels come from the geometry"
+    );
+    let job: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(varied.join("generate.json")).expect("job"))
+            .expect("json");
+    assert_eq!(
+        (job["exposure_stops"].as_f64(), job["blur_px"].as_f64()),
+        (Some(1.0), Some(2.0))
+    );
+    // Each image gets its own exposure: the mean brightness ratio to the plain render differs
+    // between images, and every image's pixels changed.
+    let mut ratios = Vec::new();
+    for i in 0..3 {
+        let name = format!("images/{i:06}.png");
+        let (p, v) = (read_rgb(&plain.join(&name)), read_rgb(&varied.join(&name)));
+        assert_ne!(p, v, "{name}");
+        let mean = |x: &[u8]| x.iter().map(|&c| f64::from(c)).sum::<f64>() / x.len() as f64;
+        ratios.push(mean(&v) / mean(&p));
+    }
+    let spread = ratios.iter().cloned().fold(f64::MIN, f64::max)
+        - ratios.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 0.02, "{ratios:?}");
+    // Refused beyond its range.
+    let mut bad = config.clone();
+    bad.blur_px = 50.0;
+    assert!(generate(&bad, &dir.path().join("bad"), |_, _| {}).is_err());
+}
+
+fn read_rgb(path: &Path) -> Vec<u8> {
+    image::open(path).expect("png").to_rgb8().into_raw()
+}
+
+#[test]
 fn bad_settings_write_nothing() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("never");

@@ -62,6 +62,18 @@ pub struct Args {
     /// split is in another; OUT/splits.json records them. Each split resumes on its own.
     #[arg(long, value_name = "T,V,E", conflicts_with_all = ["images", "start_index"])]
     pub splits: Option<String>,
+    /// Sensor noise: the standard deviation of the Gaussian noise added to each sRGB channel, in
+    /// [0, 1] units (0 = none).
+    #[arg(long, value_name = "SIGMA", default_value_t = 0.01)]
+    pub rgb_noise: f32,
+    /// Exposure randomisation: each image's light times 2^s, s uniform in [-E, E] stops (applied
+    /// in linear light, so highlights saturate; 0 = as lit).
+    #[arg(long, value_name = "E", default_value_t = 0.0)]
+    pub exposure_stops: f32,
+    /// Optical blur randomisation: each image blurred by a Gaussian of a standard deviation uniform
+    /// in [0, B] pixels, before the sensor noise (0 = sharp). Masks, boxes and depth are unchanged.
+    #[arg(long, value_name = "B", default_value_t = 0.0)]
+    pub blur_px: f32,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -131,6 +143,9 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
         depth_noise: args.depth_noise,
         category_ids: args.category_ids,
         bbox: args.bbox,
+        rgb_noise_sigma: args.rgb_noise,
+        exposure_stops: args.exposure_stops,
+        blur_px: args.blur_px,
         ..GenerateConfig::default()
     })
 }

@@ -21,6 +21,12 @@ pub struct RenderOptions {
     pub rgb_noise_sigma: f32,
     /// Seed of the sensor noise.
     pub noise_seed: u64,
+    /// Exposure: every linear-light value times this (1 = as lit; 2 = one stop brighter), before
+    /// the sRGB curve, so a brighter exposure saturates highlights as a sensor does.
+    pub exposure_gain: f32,
+    /// Optical blur: a Gaussian of this standard deviation, pixels, over the linear image (0 = none),
+    /// before the sensor noise, which stays per pixel.
+    pub blur_sigma_px: f32,
 }
 
 impl Default for RenderOptions {
@@ -30,6 +36,8 @@ impl Default for RenderOptions {
             antialias: true,
             rgb_noise_sigma: 0.01,
             noise_seed: 0,
+            exposure_gain: 1.0,
+            blur_sigma_px: 0.0,
         }
     }
 }
@@ -81,6 +89,9 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
         }
     }
     let mut srgb: Vec<[f32; 3]> = linear.iter().map(|c| c.map(linear_to_srgb)).collect();
+    // With camera effects the anti-aliased pixels go back into the linear image, which the
+    // effects then change; without, they are written to sRGB directly, as they always were.
+    let effects = options.exposure_gain != 1.0 || options.blur_sigma_px > 0.0;
     if options.antialias {
         let edges = edge_pixels(width, height, &instance, &depth_m, &srgb);
         for (i, _) in edges.iter().enumerate().filter(|(_, e)| **e) {
@@ -97,8 +108,22 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
                     *total += 0.25 * value;
                 }
             }
-            srgb[i] = sum.map(linear_to_srgb);
+            if effects {
+                linear[i] = sum;
+            } else {
+                srgb[i] = sum.map(linear_to_srgb);
+            }
         }
+    }
+    if effects {
+        let gain = options.exposure_gain;
+        for c in &mut linear {
+            *c = c.map(|v| v * gain);
+        }
+        if options.blur_sigma_px > 0.0 {
+            gaussian_blur(&mut linear, width, height, options.blur_sigma_px);
+        }
+        srgb = linear.iter().map(|c| c.map(linear_to_srgb)).collect();
     }
     let mut rng = ChaCha8Rng::seed_from_u64(options.noise_seed);
     let mut rgb = Vec::with_capacity(3 * n);
@@ -120,6 +145,40 @@ pub fn render(scene: &Scene, geometry: &SceneGeometry, options: &RenderOptions) 
         instance,
         cos_incidence,
     }
+}
+
+/// Blurs a row-major `[height, width]` RGB image in place with a normalised Gaussian of `sigma`
+/// pixels (radius 3 sigma), separable, edges clamped (the border pixel repeats).
+pub fn gaussian_blur(image: &mut [[f32; 3]], width: usize, height: usize, sigma: f32) {
+    let radius = (3.0 * sigma).ceil() as isize;
+    let weights: Vec<f32> = (-radius..=radius)
+        .map(|d| (-(d * d) as f32 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let total: f32 = weights.iter().sum();
+    let weights: Vec<f32> = weights.iter().map(|w| w / total).collect();
+    let pass = |src: &[[f32; 3]], dst: &mut [[f32; 3]], along_rows: bool| {
+        for y in 0..height {
+            for x in 0..width {
+                let mut sum = [0.0f32; 3];
+                for (k, w) in weights.iter().enumerate() {
+                    let d = k as isize - radius;
+                    let (sx, sy) = if along_rows {
+                        ((x as isize + d).clamp(0, width as isize - 1) as usize, y)
+                    } else {
+                        (x, (y as isize + d).clamp(0, height as isize - 1) as usize)
+                    };
+                    let c = src[sy * width + sx];
+                    for (s, v) in sum.iter_mut().zip(c) {
+                        *s += w * v;
+                    }
+                }
+                dst[y * width + x] = sum;
+            }
+        }
+    };
+    let mut scratch = vec![[0.0f32; 3]; image.len()];
+    pass(image, &mut scratch, true);
+    pass(&scratch, image, false);
 }
 
 /// Pixels whose 4-neighbourhood changes id, depth (> 2 %) or colour strongly (> 0.2 in sRGB
@@ -243,7 +302,7 @@ mod tests {
         let plain = RenderOptions {
             antialias: false,
             rgb_noise_sigma: 0.0,
-            noise_seed: 0,
+            ..RenderOptions::default()
         };
         let a = render(&scene, &geometry, &plain);
         let b = render(
@@ -266,5 +325,88 @@ mod tests {
             "most pixels are not at an edge ({changed})"
         );
         assert_eq!(a.instance, b.instance);
+    }
+
+    #[test]
+    fn exposure_scales_linear_light_and_blur_spreads_a_point_as_a_gaussian() {
+        let mut scene = empty_scene(64, 48, 60.0, 1.0);
+        scene.objects.push(cuboid(
+            Vector::new(0.1, 0.1, 0.2),
+            Pose::from_parts(Vector::new(0.0, 0.0, 0.05), Rotation::IDENTITY),
+        ));
+        let geometry = SceneGeometry::new(&scene);
+        let plain = RenderOptions {
+            rgb_noise_sigma: 0.0,
+            ..RenderOptions::default()
+        };
+        let base = render(&scene, &geometry, &plain);
+        // A gain of 1 and no blur take the old path: the same bytes.
+        let unity = RenderOptions {
+            exposure_gain: 1.0,
+            blur_sigma_px: 0.0,
+            ..plain.clone()
+        };
+        assert_eq!(render(&scene, &geometry, &unity).rgb, base.rgb);
+        // Half the light: every unsaturated pixel's linear value halves (within the u8 steps).
+        let dark = render(
+            &scene,
+            &geometry,
+            &RenderOptions {
+                exposure_gain: 0.5,
+                ..plain.clone()
+            },
+        );
+        let to_linear = |v: u8| {
+            let c = f32::from(v) / 255.0;
+            if c <= 0.04045 {
+                c / 12.92
+            } else {
+                ((c + 0.055) / 1.055).powf(2.4)
+            }
+        };
+        let mut compared = 0;
+        for (&a, &b) in base.rgb.iter().zip(&dark.rgb) {
+            if (20..250).contains(&a) {
+                let ratio = to_linear(b) / to_linear(a);
+                assert!((ratio - 0.5).abs() < 0.06, "{a} -> {b}: ratio {ratio}");
+                compared += 1;
+            }
+        }
+        assert!(compared > 1000, "{compared}");
+        assert_eq!(dark.instance, base.instance);
+        assert_eq!(dark.depth_m, base.depth_m);
+        // Blur: a point keeps its energy and spreads as a Gaussian (its 1-pixel neighbour at
+        // exp(-1 / (2 sigma^2)) of the peak, separably); the border pixel repeats.
+        let (w, h) = (15, 11);
+        let mut image = vec![[0.0f32; 3]; w * h];
+        image[5 * w + 7] = [1.0, 2.0, 0.0];
+        gaussian_blur(&mut image, w, h, 1.0);
+        let total: f32 = image.iter().map(|c| c[0]).sum();
+        assert!((total - 1.0).abs() < 1e-5, "{total}");
+        let (peak, next) = (image[5 * w + 7][0], image[5 * w + 8][0]);
+        assert!(
+            (next / peak - (-0.5f32).exp()).abs() < 1e-4,
+            "{next} / {peak}"
+        );
+        assert!((image[5 * w + 7][1] - 2.0 * peak).abs() < 1e-6);
+        let mut flat = vec![[0.3f32; 3]; w * h];
+        gaussian_blur(&mut flat, w, h, 2.0);
+        assert!(flat.iter().all(|c| (c[0] - 0.3).abs() < 1e-6));
+        // And in a render: edges soften (less total variation along rows), ids stay.
+        let blurred = render(
+            &scene,
+            &geometry,
+            &RenderOptions {
+                blur_sigma_px: 1.5,
+                ..plain
+            },
+        );
+        let variation = |rgb: &[u8]| -> u64 {
+            rgb.chunks(3 * 64)
+                .flat_map(|row| row.windows(4).map(|p| u64::from(p[0].abs_diff(p[3]))))
+                .sum()
+        };
+        assert!(variation(&blurred.rgb) < variation(&base.rgb) * 3 / 4);
+        assert_eq!(blurred.instance, base.instance);
     }
 }
