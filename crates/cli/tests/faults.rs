@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 mod common;
-use common::{detr_pose, small_datasets, small_generate_args, strs};
+use common::{detr_pose, small_datasets, small_generate_args, strs, tiny_train};
 
 /// A small deterministic generator for the kill schedule (xorshift64*).
 struct Schedule(u64);
@@ -177,23 +177,7 @@ fn train_killed_ten_times_resumes_to_the_uninterrupted_weights() {
     let dir = tempfile::tempdir().expect("tempdir");
     small_datasets(dir.path(), &["--threads", "1"]);
     let train = |out: &str, resume: bool| {
-        let mut a = vec![
-            "train",
-            "--train",
-            "train",
-            "--val",
-            "val",
-            "--model",
-            "tiny",
-            "--workers",
-            "1",
-            "--epochs",
-            "10",
-            "--seed",
-            "4",
-            "--out",
-            out,
-        ];
+        let mut a = tiny_train("train", "val", out, &["--epochs", "10", "--seed", "4"]);
         if resume {
             a.push("--resume");
         }

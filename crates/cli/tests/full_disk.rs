@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 mod common;
-use common::{detr_pose, small_datasets, small_generate_args};
+use common::{detr_pose, small_datasets, small_generate_args, tiny_train};
 
 /// A tmpfs mounted on a folder, unmounted when dropped.
 struct Tmpfs(PathBuf);
@@ -117,23 +117,7 @@ fn train_on_a_full_disk_fails_clearly_and_resumes() {
     let run = disk.join("run");
     let run_str = run.display().to_string();
     let train = |out: &str, resume: bool| {
-        let mut a = vec![
-            "train",
-            "--train",
-            "train",
-            "--val",
-            "val",
-            "--model",
-            "tiny",
-            "--workers",
-            "1",
-            "--epochs",
-            "3",
-            "--seed",
-            "4",
-            "--out",
-            out,
-        ];
+        let mut a = tiny_train("train", "val", out, &["--epochs", "3", "--seed", "4"]);
         if resume {
             a.push("--resume");
         }

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
 mod common;
-use common::{detr_pose, small_datasets};
+use common::{detr_pose, small_datasets, tiny_train};
 
 fn assert_success(output: &Output) {
     assert!(
@@ -22,21 +22,17 @@ fn datasets(dir: &Path) {
     small_datasets(dir, &["--objects", "3", "--threads", "2"]);
 }
 
-const TRAIN: [&str; 13] = [
-    "train",
-    "--train",
-    "train",
-    "--val",
-    "val",
-    "--model",
-    "tiny",
-    "--batch-size",
-    "2",
-    "--workers",
-    "1",
-    "--short-side",
-    "64",
-];
+/// The tiny run of these tests into `out` (batch 2, short side 64), then `extra`.
+fn train_args<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = tiny_train(
+        "train",
+        "val",
+        out,
+        &["--batch-size", "2", "--short-side", "64"],
+    );
+    args.extend(extra);
+    args
+}
 
 /// Starts a long run in `out`, sends `signal` once its first epoch has ended (its progress line on
 /// stderr), and returns the exit code and stderr.
@@ -52,8 +48,7 @@ fn stopped_by_after(
     meanwhile: impl FnOnce(u32),
 ) -> (Option<i32>, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_detr-pose"))
-        .args(TRAIN)
-        .args(["--out", out, "--epochs", "200"])
+        .args(train_args(out, &["--epochs", "200"]))
         .current_dir(dir)
         .stderr(Stdio::piped())
         .stdout(Stdio::null())
@@ -105,8 +100,7 @@ fn sigterm_and_sigint_checkpoint_exit_non_zero_and_resume() {
         assert!(run.join("last.safetensors").exists());
         // The run resumes to the end of a shorter schedule: the epochs it still lacks.
         let epochs = (done + 1).to_string();
-        let mut args = TRAIN.to_vec();
-        args.extend(["--out", &out, "--resume", "--epochs", &epochs]);
+        let args = train_args(&out, &["--resume", "--epochs", &epochs]);
         let resumed = detr_pose(&args, dir.path());
         assert_success(&resumed);
         let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics");
@@ -120,8 +114,7 @@ fn a_second_writer_is_refused_while_a_run_trains() {
     datasets(dir.path());
     let (status, stderr) = stopped_by_after(dir.path(), "run", "-TERM", |pid| {
         for extra in [vec!["--resume"], vec!["--seed", "7"]] {
-            let mut args = TRAIN.to_vec();
-            args.extend(["--out", "run", "--epochs", "3"]);
+            let mut args = train_args("run", &["--epochs", "3"]);
             args.extend(extra.iter().copied());
             let second = detr_pose(&args, dir.path());
             assert!(!second.status.success(), "a second writer ran");
@@ -135,7 +128,6 @@ fn a_second_writer_is_refused_while_a_run_trains() {
     });
     assert_eq!(status, Some(143), "{stderr}");
     // Once the first has stopped, the folder is free: the run resumes.
-    let mut args = TRAIN.to_vec();
-    args.extend(["--out", "run", "--resume", "--epochs", "2"]);
+    let args = train_args("run", &["--resume", "--epochs", "2"]);
     assert_success(&detr_pose(&args, dir.path()));
 }

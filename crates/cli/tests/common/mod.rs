@@ -33,6 +33,31 @@ pub fn small_datasets(dir: &Path, extra: &[&str]) {
     }
 }
 
+/// `detr-pose train` of the tiny preset from `train` to `val` into `out` with one loader thread,
+/// then `extra` flags (the tests' epochs, seed, batch and input size).
+pub fn tiny_train<'a>(
+    train: &'a str,
+    val: &'a str,
+    out: &'a str,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut args = vec![
+        "train",
+        "--train",
+        train,
+        "--val",
+        val,
+        "--out",
+        out,
+        "--model",
+        "tiny",
+        "--workers",
+        "1",
+    ];
+    args.extend(extra);
+    args
+}
+
 /// A 24-image dataset of 160x120 bins of 5 and 10 objects (seed 8, 2 threads), written to `out`:
 /// about 1.8 MB, a second or so.
 pub fn small_generate_args(out: &str) -> Vec<&str> {
