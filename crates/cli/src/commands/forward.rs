@@ -12,6 +12,8 @@ use detr_pose_app::Weights;
 use detr_pose_app::predictor::check_network_shape;
 use detr_pose_app::weights::describe_load;
 use detr_pose_dataset::image::{ResizeConfig, RgbImage, prepare_rgb, resized_size};
+use detr_pose_model::io::import::SourceTensor;
+use detr_pose_model::io::import::huggingface::read_safetensors;
 
 use crate::args::DeviceArg;
 
@@ -93,30 +95,6 @@ fn check_shape(args: &Args, rgb: &RgbImage, resize: &ResizeConfig) -> anyhow::Re
     check_network_shape(width, height, network).with_context(|| format!("{}", args.image.display()))
 }
 
-/// The float32 tensors of a safetensors file by name: (shape, values).
-fn read_f32_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, (Vec<usize>, Vec<f32>)>> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
-    let file = safetensors::SafeTensors::deserialize(&bytes)
-        .with_context(|| format!("{}: not a safetensors file", path.display()))?;
-    file.tensors()
-        .into_iter()
-        .map(|(name, view)| {
-            anyhow::ensure!(
-                view.dtype() == safetensors::Dtype::F32,
-                "{}: tensor {name} is {:?}, expected F32",
-                path.display(),
-                view.dtype()
-            );
-            let values = view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            Ok((name, (view.shape().to_vec(), values)))
-        })
-        .collect()
-}
-
 /// The largest |ours - reference| of every tensor both hold (`ours` `[Q, k]`; the reference `[Q, k]`
 /// or a batch `[B, Q, k]`, of which the first image is compared). Errors name the file and tensor
 /// when the shapes disagree or no tensor is shared.
@@ -124,10 +102,15 @@ fn compare_with_reference(
     ours: &BTreeMap<String, (Vec<usize>, Vec<u8>)>,
     path: &Path,
 ) -> anyhow::Result<Vec<(String, f32)>> {
-    let reference = read_f32_tensors(path)?;
+    // The model crate's reader: every float tensor as f32, errors naming the file.
+    let reference = read_safetensors(path)?;
     let mut differences = Vec::new();
     for (name, (shape, bytes)) in ours {
-        let Some((ref_shape, ref_values)) = reference.get(name) else {
+        let Some(SourceTensor {
+            shape: ref_shape,
+            data: ref_values,
+        }) = reference.tensors.get(name)
+        else {
             continue;
         };
         let inner = if ref_shape.len() == shape.len() + 1 {
