@@ -9,7 +9,7 @@ use std::path::Path;
 use serde_json::Value;
 
 mod common;
-use common::detr_pose;
+use common::{detr_pose, tiny_train};
 
 fn read_json(path: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(path).expect("readable")).expect("json")
@@ -43,26 +43,14 @@ fn generate(dir: &Path, name: &str, images: &str, seed: &str, extra: &[&str]) {
     assert!(out.status.success(), "{}", stderr(&out));
 }
 
+/// A one-epoch tiny run (batch 2, short side 64) from `train` to `val` into `out`, then `extra`.
 fn train_args<'a>(train: &'a str, val: &'a str, out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut args = vec![
-        "train",
-        "--train",
+    let mut args = tiny_train(
         train,
-        "--val",
         val,
-        "--out",
         out,
-        "--model",
-        "tiny",
-        "--epochs",
-        "1",
-        "--batch-size",
-        "2",
-        "--workers",
-        "1",
-        "--short-side",
-        "64",
-    ];
+        &["--epochs", "1", "--batch-size", "2", "--short-side", "64"],
+    );
     args.extend(extra);
     args
 }
@@ -117,6 +105,14 @@ fn coco_head_and_unnormalised_visibility_train_and_evaluate() {
         "{message}"
     );
     assert!(message.contains("train"), "{message}");
+    // The same in the validation set alone: its flag is named.
+    let out = detr_pose(&train_args("own", "val", "refused-val", &[]), d);
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("invalid --val") && message.contains("category 44 (bottle)"),
+        "{message}"
+    );
     // Our ids with COCO's head: bottle 1 would be COCO's person; refused, naming the generate flag.
     let out = detr_pose(
         &train_args("own", "own", "refused-own", &["--class-head", "coco"]),

@@ -560,8 +560,11 @@ pub fn train(
         }
     };
 
-    for (data, path) in [(&train_data, &paths.train), (&val_data, &paths.val)] {
-        check_category_ids(data, path, config.model.num_classes)?;
+    for (what, data, path) in [
+        ("training set", &train_data, &paths.train),
+        ("validation set", &val_data, &paths.val),
+    ] {
+        check_category_ids(what, data, path, config.model.num_classes)?;
     }
     let criterion = Criterion::new(config.criterion, config.matcher);
     let steps_per_epoch = train_set.len().div_ceil(config.batch_size);
@@ -810,10 +813,15 @@ struct DenoisingLayout {
 /// Refuses a dataset whose category ids the model's class head cannot hold (index 0 is unused and
 /// `num_classes` is no object, so ids run 1..num_classes-1), and, for a model with COCO's class head
 /// (`train --class-head coco`, [`COCO_NUM_CLASSES`] indices), a built-in class under another id than
-/// its COCO one: bottle 1 would train COCO's person.
-fn check_category_ids(data: &Dataset, path: &Path, num_classes: usize) -> Result<(), TrainError> {
+/// its COCO one: bottle 1 would train COCO's person. `what` names the set in the error.
+fn check_category_ids(
+    what: &'static str,
+    data: &Dataset,
+    path: &Path,
+    num_classes: usize,
+) -> Result<(), TrainError> {
     let set = |problem: String| TrainError::InvalidConfig {
-        what: "training set",
+        what,
         problem: format!("{}: {problem}", path.display()),
     };
     for category in data.categories() {

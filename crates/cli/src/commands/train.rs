@@ -312,6 +312,7 @@ const TRAIN_FLAGS: &[(&str, &str)] = &[
     ("rotation loss weight", "--loss-rot"),
     ("visibility loss weight", "--loss-vis"),
     ("training set", "--train"),
+    ("validation set", "--val"),
     ("backbone weights", "--backbone-weights"),
     ("run folder", "--out (--resume resumes it)"),
 ];
