@@ -34,7 +34,7 @@ while [[ $# -gt 0 ]]; do
         --device) device="${2:-}"; shift 2 ;;
         --bin) bin="${2:-}"; shift 2 ;;
         --out) out="${2:-}"; shift 2 ;;
-        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+        -h|--help) awk 'NR > 1 && /^#/ { print; next } NR > 1 { exit }' "$0"; exit 0 ;;
         *) die "unknown option $1 (see --help)" ;;
     esac
 done
@@ -180,9 +180,9 @@ if [[ -d val ]]; then
     if dp train --model r50 --train train --val val --out r50-run --epochs 1 --batch-size 16 \
         --workers "$threads" --device "$device" >train.log 2>&1; then
         wall=$(seconds "$start" "$(now)")
-        rate=$(python3 -c "import json,sys; print('%.2f' % json.loads(open(sys.argv[1]).readline())['images_per_s'])" r50-run/metrics.jsonl 2>/dev/null || echo "?")
-        step=$(python3 -c "print('%.3f' % (16 / float('$rate')))" 2>/dev/null || echo "?")
-        row "r50 training, batch 16, 50 steps" "$step s/step ($rate images/s); ${wall} s with validation and checkpoints"
+        rate=$(python3 -c "import json,sys; r = json.loads(open(sys.argv[1]).readline())['images_per_s']; print('%.3f s/step (%.2f images/s)' % (16 / r, r))" \
+            r50-run/metrics.jsonl 2>/dev/null || echo "see $out/r50-run/metrics.jsonl")
+        row "r50 training, batch 16, 50 steps" "$rate; ${wall} s with validation and checkpoints"
     else
         row "r50 training, batch 16, 50 steps" "FAIL: $(last_line train.log)"
         failed=1

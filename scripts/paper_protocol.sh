@@ -50,7 +50,7 @@ while [[ $# -gt 0 ]]; do
         --detr-checkpoint) checkpoint="$2"; shift 2 ;;
         --shards) shards="$2"; shift 2 ;;
         --seed) seed="$2"; shift 2 ;;
-        -h|--help) sed -n '2,33p' "$0"; exit 0 ;;
+        -h|--help) awk 'NR > 1 && /^#/ { print; next } NR > 1 { exit }' "$0"; exit 0 ;;
         *) echo "paper_protocol.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -58,10 +58,10 @@ done
 case "$scale" in
     full)
         counts=(9500 500 500); size=(--width 640 --height 480); objects=5,10,20,30,50
-        model=r50; batch=16; epochs=20; replicas=1 ;;
+        model=r50; batch=16; epochs=20 ;;
     toy)
         counts=(8 4 4); size=(--width 160 --height 120); objects=5,10
-        model=tiny; batch=2; epochs=1; replicas=1
+        model=tiny; batch=2; epochs=1
         checkpoint="${checkpoint:-crates/model/tests/fixtures/notimm.pth}" ;;
     *) echo "paper_protocol.sh: --scale is full or toy, not $scale" >&2; exit 2 ;;
 esac
@@ -145,7 +145,7 @@ for scenario in s1 s2 s3 s4 s5; do
     fi
     "$bin" train --model "$model" --train "$data/train" --val "$data/val" --out "$run" "${start[@]}" \
         --class-head coco --visibility-activation none --matcher "$scenario" \
-        --epochs "$epochs" --batch-size "$batch" --replicas "$replicas" --seed 42 "${device_args[@]}"
+        --epochs "$epochs" --batch-size "$batch" --seed 42 "${device_args[@]}"
     log "trained $scenario"
     # Scored on the test split; eval pairs with the matcher the run trained with (its config.json).
     "$bin" eval --weights "$run/best.safetensors" --data "$data/test" --out "$run/eval-test" \

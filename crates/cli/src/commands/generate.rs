@@ -170,7 +170,7 @@ fn shard_range(shard: &str, images: u64) -> anyhow::Result<(u64, u64)> {
     Ok((first(k), first(k + 1) - first(k)))
 }
 
-/// The splits of `--splits`, in order: name, image count, seed offset.
+/// The folders of `--splits`, in order; the k-th (from 0) takes seed `--seed + k`.
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 
 /// Parses `--splits T,V,E` into the three image counts.
