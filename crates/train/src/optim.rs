@@ -28,6 +28,57 @@ pub struct OptimizerSettings {
     pub lr_drop: usize,
     /// Factor of each drop (StepLR's gamma, 0.1).
     pub gamma: f64,
+    /// The only parts trained (`train --train-only`); empty = every part DETR trains. Every other
+    /// part is frozen: no gradient, and its dropout off, so the trained parts learn on the features
+    /// inference computes (a phase of its own for a new head on a trained network).
+    pub train_only: Vec<ModelPart>,
+}
+
+/// A part of the model that `train --train-only` can name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelPart {
+    /// The backbone (its stem and first blocks stay frozen as always).
+    Backbone,
+    /// The input projections, the query content and selection, the encoder and decoder, and the
+    /// denoising label embedding: everything between the backbone and the heads.
+    Transformer,
+    /// The class head of the decoder output.
+    Class,
+    /// The box head of the decoder output.
+    Box,
+    /// The rotation head (the MLP, or the head on the object's pixels).
+    Rotation,
+    /// The polarity head (config `polarity_head`).
+    Polarity,
+    /// The visibility head.
+    Visibility,
+}
+
+impl ModelPart {
+    /// Every part, in the model's order.
+    pub const ALL: [ModelPart; 7] = [
+        ModelPart::Backbone,
+        ModelPart::Transformer,
+        ModelPart::Class,
+        ModelPart::Box,
+        ModelPart::Rotation,
+        ModelPart::Polarity,
+        ModelPart::Visibility,
+    ];
+
+    /// The name `--train-only` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelPart::Backbone => "backbone",
+            ModelPart::Transformer => "transformer",
+            ModelPart::Class => "class",
+            ModelPart::Box => "box",
+            ModelPart::Rotation => "rotation",
+            ModelPart::Polarity => "polarity",
+            ModelPart::Visibility => "visibility",
+        }
+    }
 }
 
 impl Default for OptimizerSettings {
@@ -39,6 +90,7 @@ impl Default for OptimizerSettings {
             clip_max_norm: 0.1,
             lr_drop: 200,
             gamma: 0.1,
+            train_only: Vec::new(),
         }
     }
 }
@@ -71,6 +123,57 @@ pub fn freeze_untrained(model: DetrPose, lr_backbone: f64) -> DetrPose {
     }
     model.backbone = model.backbone.freeze_early_layers();
     model
+}
+
+/// With `parts` non-empty, freezes every part of the model it does not name ([`Module::freeze`]: no
+/// gradient and no dropout); the named parts keep what [`freeze_untrained`] left them. Refuses a
+/// part the model does not have (a polarity head the config lacks, say), naming it.
+pub fn train_only(model: DetrPose, parts: &[ModelPart]) -> Result<DetrPose, String> {
+    if parts.is_empty() {
+        return Ok(model);
+    }
+    let has = |part: ModelPart| match part {
+        ModelPart::Rotation => model.rotation_head.is_some() || model.rotation_roi.is_some(),
+        ModelPart::Polarity => model.polarity_head.is_some(),
+        ModelPart::Visibility => model.visibility_head.is_some(),
+        _ => true,
+    };
+    if let Some(missing) = parts.iter().find(|part| !has(**part)) {
+        return Err(format!(
+            "the model has no {} head to train (the config lacks it)",
+            missing.name()
+        ));
+    }
+    let frozen = |part: ModelPart| !parts.contains(&part);
+    let mut m = model;
+    if frozen(ModelPart::Backbone) {
+        m.backbone = m.backbone.freeze();
+    }
+    if frozen(ModelPart::Transformer) {
+        m.input_proj = m.input_proj.freeze();
+        m.input_proj_stride16 = m.input_proj_stride16.map(Module::freeze);
+        m.query_embed = m.query_embed.freeze();
+        m.query_selection = m.query_selection.map(Module::freeze);
+        m.transformer = m.transformer.freeze();
+        m.denoising_labels = m.denoising_labels.map(Module::freeze);
+    }
+    if frozen(ModelPart::Class) {
+        m.class_embed = m.class_embed.freeze();
+    }
+    if frozen(ModelPart::Box) {
+        m.bbox_embed = m.bbox_embed.freeze();
+    }
+    if frozen(ModelPart::Rotation) {
+        m.rotation_head = m.rotation_head.map(Module::freeze);
+        m.rotation_roi = m.rotation_roi.map(Module::freeze);
+    }
+    if frozen(ModelPart::Polarity) {
+        m.polarity_head = m.polarity_head.map(Module::freeze);
+    }
+    if frozen(ModelPart::Visibility) {
+        m.visibility_head = m.visibility_head.map(Module::freeze);
+    }
+    Ok(m)
 }
 
 /// The gradients of one step split into DETR's two parameter groups.

@@ -58,7 +58,7 @@ use crate::error::TrainError;
 use crate::lock::RunLock;
 use crate::optim::{
     GroupedGradients, OptimizerSettings, assign_parameter_ids, clip_global_norm, freeze_untrained,
-    parameter_ids, step,
+    parameter_ids, step, train_only,
 };
 
 /// Everything a run is made of; saved as `config.json` in the run folder.
@@ -426,6 +426,16 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError>
 }
 
 /// SplitMix64 of (seed, step): the device seed before each step, so dropout is a function of the step.
+/// What a run freezes: DETR's untrained parameters, and with `train_only` every part it does not
+/// name (refused, as the setting, when it names a part the model lacks).
+fn freeze_for(model: DetrPose, optimizer: &OptimizerSettings) -> Result<DetrPose, TrainError> {
+    let model = freeze_untrained(model, optimizer.lr_backbone);
+    train_only(model, &optimizer.train_only).map_err(|problem| TrainError::InvalidConfig {
+        what: "parts to train",
+        problem,
+    })
+}
+
 fn step_seed(seed: u64, step: usize) -> u64 {
     let mut z = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -550,7 +560,7 @@ pub fn train(
             // The checkpoints name the classes they detect: the training set's table.
             config.model.categories = train_data.categories().to_vec();
             write_json(&run.join(files::CONFIG), &config)?;
-            let model = freeze_untrained(model, config.optimizer.lr_backbone);
+            let model = freeze_for(model, &config.optimizer)?;
             (
                 model,
                 config.optimizer.optimizer(),
@@ -1019,7 +1029,7 @@ fn resume(
         ..LoadRequest::default()
     };
     let (model, _, _) = load_model(&set.join(files::LAST), &request, device)?;
-    let model = freeze_untrained(model, config.optimizer.lr_backbone);
+    let model = freeze_for(model, &config.optimizer)?;
     let model =
         assign_parameter_ids(model, &state.parameter_ids).ok_or_else(|| TrainError::RunFile {
             path: set.join(files::STATE),

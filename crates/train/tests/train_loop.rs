@@ -12,12 +12,14 @@ use detr_pose_model::config::DenoisingConfig;
 use detr_pose_model::input::batch_tensors;
 use detr_pose_model::loss::criterion::Criterion;
 use detr_pose_train::data::{EpochPlan, Loader, TrainSet};
-use detr_pose_train::optim::{GroupedGradients, clip_global_norm, freeze_untrained, step};
+use detr_pose_train::optim::{
+    GroupedGradients, ModelPart, clip_global_norm, freeze_untrained, step, train_only,
+};
 use detr_pose_train::trainer::{
     EpochStats, RunPaths, Start, TrainEvent, files, forward_backward, train,
 };
 
-use common::{same_weights, small_config, write_bar_dataset};
+use common::{differing_tensors, same_weights, small_config, write_bar_dataset};
 
 /// The device RNG (dropout, initialisation) is process-wide: trainings in one process must not overlap,
 /// or they draw from each other's stream. Every test that trains holds this lock.
@@ -602,6 +604,124 @@ fn gradients_reach_trainable_parameters_and_frozen_ones_stay() {
     assert_eq!(before.4, after.4, "frozen batch norm must not change");
     assert_ne!(before.2, after.2, "layer2 must train");
     assert_ne!(before.3, after.3, "the class head must train");
+}
+
+/// `--train-only rotation`: only the rotation head gets gradients, the frozen rest runs without
+/// dropout (two forward passes agree), and a run from a checkpoint changes the rotation head's
+/// tensors and no other; a part the model lacks is refused, naming it.
+#[test]
+fn train_only_trains_the_named_part_and_freezes_the_rest() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let config = small_config(1);
+    assert!(config.model.dropout > 0.0);
+    let device = Device::flex().autodiff();
+    device.seed(11);
+    let full = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);
+    let model = train_only(full.clone(), &[ModelPart::Rotation]).expect("tiny has a rotation head");
+    let batch = first_batch(
+        &dir.path().join("train"),
+        &config,
+        4,
+        AugmentConfig::none(48, 64),
+        false,
+    );
+    let run = |m: &detr_pose_model::nn::detr::DetrPose| {
+        let (images, mask) = batch_tensors(&batch.images, &device);
+        m.forward(images, mask)
+    };
+    let values = |t: Tensor<3>| {
+        t.into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .expect("f32")
+    };
+    assert_eq!(
+        values(run(&model).boxes),
+        values(run(&model).boxes),
+        "frozen parts run without dropout"
+    );
+    assert_ne!(
+        values(run(&full).boxes),
+        values(run(&full).boxes),
+        "the untouched model has dropout on (the check above could fail)"
+    );
+    let criterion = Criterion::new(config.criterion.clone(), config.matcher.clone());
+    let losses = criterion
+        .forward(&run(&model), &batch.targets)
+        .expect("loss");
+    let grads = GroupedGradients::split(losses.total.backward(), &model);
+    assert!(grads.backbone.is_empty(), "the backbone is frozen");
+    let with_grad = flat_gradients(&model, &grads)
+        .iter()
+        .filter(|g| !g.is_empty())
+        .count();
+    let rotation = model
+        .rotation_head
+        .as_ref()
+        .expect("rotation head")
+        .num_params();
+    let rotation_tensors = parameter_count(model.rotation_head.as_ref().expect("rotation head"));
+    assert!(rotation > 0);
+    assert_eq!(
+        with_grad, rotation_tensors,
+        "only the rotation head's tensors get gradients"
+    );
+
+    // Through the trainer: a run from a checkpoint changes the rotation head alone.
+    let never = AtomicBool::new(false);
+    let base = paths(dir.path(), "base");
+    train(
+        &config,
+        &base,
+        Start::Scratch,
+        &Device::flex(),
+        &never,
+        |_| {},
+    )
+    .expect("base run");
+    let mut only = small_config(1);
+    only.optimizer.train_only = vec![ModelPart::Rotation];
+    let phase = paths(dir.path(), "phase");
+    let start = Start::Init {
+        path: base.run.join(files::LAST),
+        queries: None,
+    };
+    train(&only, &phase, start, &Device::flex(), &never, |_| {}).expect("phase run");
+    let changed = differing_tensors(&base.run.join(files::LAST), &phase.run.join(files::LAST));
+    assert!(!changed.is_empty(), "the rotation head trains");
+    assert!(
+        changed.iter().all(|name| name.contains("rotation")),
+        "only the rotation head changes: {changed:?}"
+    );
+
+    only.optimizer.train_only = vec![ModelPart::Polarity];
+    let error = train(
+        &only,
+        &paths(dir.path(), "refused"),
+        Start::Scratch,
+        &Device::flex(),
+        &never,
+        |_| {},
+    )
+    .err()
+    .expect("a part the model lacks is refused")
+    .to_string();
+    assert!(error.contains("polarity"), "{error}");
+}
+
+/// Float tensors of a module.
+fn parameter_count<M: burn::module::Module>(module: &M) -> usize {
+    struct Count(usize);
+    impl burn::module::ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, _: &burn::module::Param<Tensor<D>>) {
+            self.0 += 1;
+        }
+    }
+    let mut count = Count(0);
+    module.visit(&mut count);
+    count.0
 }
 
 /// A fresh one-epoch run in `root/run` that must fail (`why`); its error message.

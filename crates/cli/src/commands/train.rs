@@ -15,7 +15,7 @@ use detr_pose_model::loss::matcher::Preset;
 use detr_pose_model::loss::rotation::RotNorm;
 use detr_pose_train::data::TargetFilter;
 use detr_pose_train::error::TrainError;
-use detr_pose_train::optim::OptimizerSettings;
+use detr_pose_train::optim::{ModelPart, OptimizerSettings};
 use detr_pose_train::trainer::{RunPaths, Start, TrainConfig, TrainEvent, files, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -155,6 +155,12 @@ pub struct Args {
     /// Learning rate of the transformer and heads.
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
+    /// Train only these parts, comma-separated (backbone, transformer, class, box, rotation,
+    /// polarity, visibility; default: all): every other part is frozen, its dropout off, so a new head
+    /// learns in a phase of its own on the features inference computes, at a fraction of a full
+    /// step's cost (e.g. `--init CKPT --polarity-head --train-only polarity`).
+    #[arg(long, value_name = "PARTS", value_delimiter = ',', value_parser = crate::args::serde_name::<ModelPart>)]
+    pub train_only: Vec<ModelPart>,
     /// Learning rate of the backbone (0 freezes it).
     #[arg(long, default_value_t = 1e-5)]
     pub lr_backbone: f64,
@@ -288,6 +294,7 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
             clip_max_norm: args.clip_max_norm,
             lr_drop: args.lr_drop,
             gamma: 0.1,
+            train_only: args.train_only.clone(),
         },
         targets: TargetFilter::default(),
         augment,
@@ -314,6 +321,7 @@ const TRAIN_FLAGS: &[(&str, &str)] = &[
     ("training set", "--train"),
     ("validation set", "--val"),
     ("backbone weights", "--backbone-weights"),
+    ("parts to train", "--train-only"),
     ("run folder", "--out (--resume resumes it)"),
 ];
 

@@ -144,3 +144,25 @@ pub fn same_weights(a: &Path, b: &Path) -> bool {
             x.shape() == y.shape() && x.data() == y.data()
         })
 }
+
+/// The names of the tensors whose values differ between two checkpoints with the same tensors.
+pub fn differing_tensors(a: &Path, b: &Path) -> Vec<String> {
+    let (a, b) = (
+        std::fs::read(a).expect("checkpoint readable"),
+        std::fs::read(b).expect("checkpoint readable"),
+    );
+    let a = safetensors::SafeTensors::deserialize(&a).expect("safetensors");
+    let b = safetensors::SafeTensors::deserialize(&b).expect("safetensors");
+    let mut names: Vec<String> = a
+        .names()
+        .into_iter()
+        .filter(|n| {
+            let x = a.tensor(n).expect("tensor");
+            let y = b.tensor(n).expect("the same tensors in both");
+            x.data() != y.data()
+        })
+        .map(|n| n.to_string())
+        .collect();
+    names.sort();
+    names
+}
