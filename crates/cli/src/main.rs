@@ -44,6 +44,8 @@ enum Command {
     Pose3dEval(commands::pose3d_eval::Args),
     /// Serve pick lists and 6DoF poses over HTTP: batching, a bounded queue, metrics.
     Serve(commands::serve::Args),
+    /// Draw a contact sheet of a dataset's first images with their annotations.
+    Sheet(commands::sheet::Args),
 }
 
 fn main() {
@@ -61,6 +63,7 @@ fn main() {
         Command::Pose3d(args) => commands::pose3d::run(args),
         Command::Pose3dEval(args) => commands::pose3d_eval::run(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::Sheet(args) => commands::sheet::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -6,9 +6,10 @@ use std::collections::BTreeSet;
 use std::process::Command;
 
 /// The subcommands, as typed (the baseline's method included).
-const COMMANDS: [&str; 12] = [
+const COMMANDS: [&str; 13] = [
     "generate",
     "merge",
+    "sheet",
     "demo",
     "train",
     "eval",

@@ -13,7 +13,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use detr_pose_app::draw;
 use detr_pose_app::files::write_pick_list;
 use detr_pose_app::{Detection, Predictor, PredictorConfig, Weights};
 use detr_pose_dataset::coco::{Dataset, load_dataset};
@@ -22,14 +21,12 @@ use detr_pose_eval::baseline::{PcaSettings, pca_baseline};
 use detr_pose_eval::stage2::{Stage2Metrics, Stage2Settings, evaluate_stage2, write_stage2_report};
 use detr_pose_eval::{EvalSettings, Metrics, evaluate_to_report, write_predictions};
 use detr_pose_pose3d::Pose3dConfig;
-use detr_pose_synth::ObjectClass;
 use detr_pose_synth::coco::CocoDataset;
 use detr_pose_synth::generate::GenerateConfig;
-use detr_pose_synth::rle;
 use detr_pose_synth::sample::SceneConfig;
-use image::RgbImage;
 
 use crate::args::{TtaArg, announced};
+use crate::commands::sheet::{annotated_image, contact_sheet};
 use crate::jobs::generate_with_progress;
 
 /// Flags of `detr-pose demo`.
@@ -73,94 +70,6 @@ fn summary_row(label: &str, eval: Option<&Metrics>, pose: &Stage2Metrics) -> Str
 
 /// The demo's fixed dataset seed.
 const DEMO_SEED: u64 = 2026;
-
-/// A distinct colour per annotation.
-fn palette(i: usize) -> [u8; 3] {
-    const COLORS: [[u8; 3]; 8] = [
-        [230, 25, 75],
-        [60, 180, 75],
-        [255, 225, 25],
-        [0, 130, 200],
-        [245, 130, 48],
-        [145, 30, 180],
-        [70, 240, 240],
-        [240, 50, 230],
-    ];
-    COLORS[i % COLORS.len()]
-}
-
-/// Draws every annotation of `image_id` over its image.
-fn annotated_image(
-    dataset_dir: &Path,
-    dataset: &CocoDataset,
-    image_index: usize,
-) -> anyhow::Result<RgbImage> {
-    let entry = &dataset.images[image_index];
-    let path = dataset_dir.join(&entry.file_name);
-    let mut image = image::open(&path)
-        .with_context(|| format!("{}: cannot read the image", path.display()))?
-        .to_rgb8();
-    let (width, height) = (entry.width as usize, entry.height as usize);
-    let annotations: Vec<_> = dataset
-        .annotations
-        .iter()
-        .filter(|a| a.image_id == entry.id)
-        .collect();
-    for (i, a) in annotations.iter().enumerate() {
-        let counts = rle::string_to_counts(&a.segmentation.counts)
-            .with_context(|| format!("annotation {}: malformed RLE", a.id))?;
-        let mask = rle::decode_counts(&counts, width, height)
-            .with_context(|| format!("annotation {}: RLE does not cover the image", a.id))?;
-        draw::tint(&mut image, &mask, palette(i), 0.45);
-    }
-    for (i, a) in annotations.iter().enumerate() {
-        let color = palette(i);
-        let [x, y, w, h] = a.bbox.map(|v| v as f32);
-        draw::rectangle(&mut image, [x, y, w, h], 1, color);
-        // Arrow from the box centre along the annotated direction, as long as half the projected
-        // axis (at least 12 px so short ones stay visible).
-        let centre = [x + 0.5 * w - 0.5, y + 0.5 * h - 0.5];
-        let length = (0.5 * a.axis_px).max(12.0);
-        let tip = [
-            centre[0] + length * a.rotation[0],
-            centre[1] + length * a.rotation[1],
-        ];
-        draw::arrow(&mut image, centre, tip, 2.0, 7.0, [255, 255, 255]);
-        let name = ObjectClass::ALL
-            .iter()
-            .find(|c| c.category_id() == a.category_id)
-            .map_or("?", |c| c.name());
-        let label = format!("{name} {:.2}", a.visibility);
-        draw::text(
-            &mut image,
-            x as i64 + 1,
-            (y as i64 - 9).max(0),
-            &label,
-            1,
-            color,
-        );
-    }
-    Ok(image)
-}
-
-/// A grid of images, `columns` wide.
-fn contact_sheet(images: &[RgbImage], columns: usize) -> RgbImage {
-    let (w, h) = (images[0].width(), images[0].height());
-    let rows = images.len().div_ceil(columns);
-    let gap = 4;
-    let mut sheet = RgbImage::new(
-        columns as u32 * (w + gap) - gap,
-        rows as u32 * (h + gap) - gap,
-    );
-    for (i, image) in images.iter().enumerate() {
-        let (cx, cy) = (
-            (i % columns) as u32 * (w + gap),
-            (i / columns) as u32 * (h + gap),
-        );
-        image::imageops::replace(&mut sheet, image, i64::from(cx), i64::from(cy));
-    }
-    sheet
-}
 
 /// Generates the demo dataset into `out/dataset` and writes `out/contact_sheet.png`; returns the
 /// sheet's path.

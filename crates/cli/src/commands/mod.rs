@@ -11,4 +11,5 @@ pub mod pose3d;
 pub mod pose3d_eval;
 pub mod predict;
 pub mod serve;
+pub mod sheet;
 pub mod train;
