@@ -145,6 +145,100 @@ pub fn bop_image(
     }
 }
 
+/// Folder of the object models, relative to the dataset folder.
+pub const MODELS_DIR: &str = "bop/models";
+
+/// `models_info.json`'s entry of one model (millimetres, as BOP's models).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BopModelInfo {
+    /// Largest distance between two vertices.
+    pub diameter: f32,
+    /// Bounding box: lowest x.
+    pub min_x: f32,
+    /// Bounding box: lowest y.
+    pub min_y: f32,
+    /// Bounding box: lowest z.
+    pub min_z: f32,
+    /// Bounding box: size along x.
+    pub size_x: f32,
+    /// Bounding box: size along y.
+    pub size_y: f32,
+    /// Bounding box: size along z.
+    pub size_z: f32,
+    /// Continuous symmetries: about the long axis (object z) through the origin, when the class
+    /// has one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub symmetries_continuous: Vec<serde_json::Value>,
+    /// Discrete symmetries as row-major 4x4 transforms: a flip-symmetric class's half turn about x.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub symmetries_discrete: Vec<[f32; 16]>,
+}
+
+/// The files of `bop/models/` for the mesh classes among `classes` (ids under `ids`): each mesh in
+/// the object frame as `obj_{id:06}.ply` in millimetres, and `models_info.json`. Empty without a
+/// mesh class (the built-in classes have no one model: each object has its own dimensions).
+pub fn model_files(
+    classes: &[crate::scene::ObjectClass],
+    ids: CategoryIds,
+) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    let mut info = std::collections::BTreeMap::new();
+    for class in classes {
+        let crate::scene::ObjectClass::Mesh(mesh) = class else {
+            continue;
+        };
+        let id = class.category_id_in(ids);
+        let model = &mesh.model;
+        let vertices: Vec<[f32; 3]> = model.vertices.iter().map(|v| v.to_array()).collect();
+        files.push((
+            format!("{MODELS_DIR}/obj_{id:06}.ply"),
+            crate::objects::mesh_file::ply_text(&vertices, &model.triangles, 1000.0).into_bytes(),
+        ));
+        let (hull, _) = parry3d::transformation::convex_hull(&model.vertices);
+        let mut diameter = 0.0f32;
+        for (i, a) in hull.iter().enumerate() {
+            for b in &hull[i + 1..] {
+                diameter = diameter.max(a.distance(*b));
+            }
+        }
+        let [hx, hy, hz] = model.half_extents;
+        let flip = [
+            1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        info.insert(
+            id,
+            BopModelInfo {
+                diameter: diameter * 1000.0,
+                min_x: -hx * 1000.0,
+                min_y: -hy * 1000.0,
+                min_z: -hz * 1000.0,
+                size_x: 2.0 * hx * 1000.0,
+                size_y: 2.0 * hy * 1000.0,
+                size_z: 2.0 * hz * 1000.0,
+                symmetries_continuous: if mesh.continuous {
+                    vec![serde_json::json!({"axis": [0, 0, 1], "offset": [0, 0, 0]})]
+                } else {
+                    Vec::new()
+                },
+                symmetries_discrete: if mesh.symmetry == crate::scene::Symmetry::Flip {
+                    vec![flip]
+                } else {
+                    Vec::new()
+                },
+            },
+        );
+    }
+    if !files.is_empty() {
+        let entries: Vec<(u64, BopModelInfo)> =
+            info.into_iter().map(|(id, i)| (u64::from(id), i)).collect();
+        files.push((
+            format!("{MODELS_DIR}/models_info.json"),
+            numbered_json(&entries).into_bytes(),
+        ));
+    }
+    files
+}
+
 /// `bop/camera.json`: BOP's keys for the dataset camera.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BopCameraFile {

@@ -15,6 +15,14 @@ pub enum SynthError {
         /// What is wrong with it.
         problem: String,
     },
+    /// The objects spec or one of its meshes is unusable (`generate --objects-spec`).
+    #[error("{}: {problem}", path.display())]
+    ObjectsSpec {
+        /// The spec or the mesh file.
+        path: PathBuf,
+        /// What is wrong with it (and, for a mesh, which class of which spec reads it).
+        problem: String,
+    },
     /// Reading or writing a file failed.
     #[error("{}: {error}", path.display())]
     Io {

@@ -30,6 +30,7 @@ use crate::annotate::annotate;
 use crate::bop::{self, BopCameraFile, BopImage};
 use crate::coco::{self, BoxKind, CameraJson, CocoAnnotation, CocoDataset, CocoImage, DEPTH_SCALE};
 use crate::error::SynthError;
+use crate::objects::ObjectsSpec;
 use crate::render::{self, RenderOptions, SceneGeometry};
 use crate::sample::{SceneConfig, sample_scene, scene_rng};
 use crate::scene::ObjectClass;
@@ -73,6 +74,9 @@ pub struct GenerateConfig {
     /// Optical blur randomisation (`--blur-px B`): each image blurred by a Gaussian of a standard
     /// deviation drawn uniformly in [0, B] pixels (0 = none).
     pub blur_px: f32,
+    /// The objects spec the scene's classes came from (`--objects-spec`), if any: its digest goes
+    /// into generate.json and, with BOP, its meshes into `bop/models/`.
+    pub objects_spec: Option<ObjectsSpec>,
 }
 
 impl Default for GenerateConfig {
@@ -91,6 +95,7 @@ impl Default for GenerateConfig {
             bbox: BoxKind::Amodal,
             exposure_stops: 0.0,
             blur_px: 0.0,
+            objects_spec: None,
         }
     }
 }
@@ -143,6 +148,20 @@ impl GenerateConfig {
                 });
             }
         }
+        if self.category_ids == CategoryIds::Coco
+            && let Some(class) = self.scene.classes.iter().find_map(|c| match c {
+                ObjectClass::Mesh(class) if class.coco_id.is_none() => Some(class),
+                _ => None,
+            })
+        {
+            return Err(SynthError::InvalidConfig {
+                what: "category ids",
+                problem: format!(
+                    "COCO's numbering needs a `coco_id` for every mesh class of the objects spec; '{}' has none",
+                    class.name
+                ),
+            });
+        }
         if !(self.rgb_noise_sigma.is_finite() && (0.0..=1.0).contains(&self.rgb_noise_sigma)) {
             return Err(SynthError::InvalidConfig {
                 what: "rgb noise sigma",
@@ -157,7 +176,22 @@ impl GenerateConfig {
             version: FORMAT_VERSION,
             width: self.scene.width,
             height: self.scene.height,
-            classes: self.scene.classes.clone(),
+            classes: self
+                .scene
+                .classes
+                .iter()
+                .map(|c| c.name().to_string())
+                .collect(),
+            categories: if self.objects_spec.is_some() {
+                coco::categories(&self.scene.classes, self.category_ids)
+            } else {
+                Vec::new()
+            },
+            objects_spec: self.objects_spec.as_ref().map(|spec| SpecStamp {
+                file: spec.path.display().to_string(),
+                crc32: spec.digest,
+                weights: spec.weights.clone(),
+            }),
             object_counts: self.scene.object_counts.clone(),
             seed: self.seed,
             start_index: self.start_index,
@@ -180,7 +214,15 @@ struct JobFile {
     version: u32,
     width: u32,
     height: u32,
-    classes: Vec<ObjectClass>,
+    /// Class names (the built-in ones: `--classes`).
+    classes: Vec<String>,
+    /// The categories annotations.json lists, when an objects spec gave the classes (built-in
+    /// classes only: derived from their names, absent).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    categories: Vec<coco::CocoCategory>,
+    /// The objects spec, when one gave the classes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    objects_spec: Option<SpecStamp>,
     object_counts: Vec<usize>,
     seed: u64,
     start_index: u64,
@@ -201,6 +243,15 @@ struct JobFile {
     /// Absent in folders generated before the option, and when 0.
     #[serde(default, skip_serializing_if = "is_zero")]
     blur_px: f32,
+}
+
+/// What generate.json records of an objects spec: the file, the CRC-32 of its text and meshes (a
+/// resumed job or a merge must see the same), and the class weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct SpecStamp {
+    file: String,
+    crc32: u32,
+    weights: Vec<f32>,
 }
 
 fn is_zero(value: &f32) -> bool {
@@ -561,6 +612,11 @@ pub fn generate(
     let job = config.job_file();
     prepare_output(out, &job)?;
     write_atomic(&out.join("generate.json"), &to_json(&job))?;
+    if config.bop {
+        for (name, bytes) in bop::model_files(&config.scene.classes, config.category_ids) {
+            write_atomic(&out.join(name), &bytes)?;
+        }
+    }
     let total = config.images;
     let done = AtomicU64::new(0);
     let indices: Vec<u64> = (config.start_index..config.start_index + total).collect();
@@ -683,11 +739,29 @@ fn write_dataset_files(
             .iter()
             .flat_map(|r| r.annotations.iter().cloned())
             .collect(),
-        categories: coco::categories(&job.classes, job.category_ids),
+        categories: job_categories(job)?,
     };
     coco::number_annotations(&mut dataset.annotations);
     write_atomic(&out.join("annotations.json"), &to_json(&dataset))?;
     Ok(dataset.annotations.len() as u64)
+}
+
+/// The categories of a job: those it recorded (an objects spec), else its built-in classes'.
+fn job_categories(job: &JobFile) -> Result<Vec<coco::CocoCategory>, SynthError> {
+    if !job.categories.is_empty() {
+        return Ok(job.categories.clone());
+    }
+    let classes = job
+        .classes
+        .iter()
+        .map(|name| {
+            ObjectClass::from_name(name).ok_or_else(|| SynthError::InvalidConfig {
+                what: "classes",
+                problem: format!("generate.json names an unknown class '{name}'"),
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(coco::categories(&classes, job.category_ids))
 }
 
 /// What [`merge`] did.
@@ -784,6 +858,16 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
                 })?;
             }
             records.push(record);
+        }
+    }
+    // The mesh classes' BOP models: the same in every shard (one spec digest), copied from the first.
+    let models = jobs[0].0.join(bop::MODELS_DIR);
+    if first.bop && models.is_dir() {
+        let entries = fs::read_dir(&models).map_err(io_error(&models))?;
+        for entry in entries {
+            let entry = entry.map_err(io_error(&models))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            copies.push((entry.path(), format!("{}/{name}", bop::MODELS_DIR)));
         }
     }
     if out.exists() && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {

@@ -27,6 +27,7 @@ pub mod bop;
 pub mod coco;
 pub mod error;
 pub mod generate;
+pub mod objects;
 pub mod physics;
 pub mod render;
 pub mod rle;

@@ -41,8 +41,10 @@ pub struct SceneConfig {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
-    /// Classes to draw objects from, uniformly (`--classes`).
+    /// Classes to draw objects from (`--classes`, or the objects spec's).
     pub classes: Vec<ObjectClass>,
+    /// Relative share of each class (the objects spec's `weight`); empty = every class alike.
+    pub weights: Vec<f32>,
     /// Object counts; image i holds `object_counts[i % len]` objects before the drop (`--objects`).
     pub object_counts: Vec<usize>,
 }
@@ -54,6 +56,7 @@ impl Default for SceneConfig {
             width: 640,
             height: 480,
             classes: vec![ObjectClass::Bottle, ObjectClass::Can],
+            weights: Vec::new(),
             object_counts: vec![5, 10, 20, 30, 50],
         }
     }
@@ -75,6 +78,19 @@ impl SceneConfig {
         }
         if self.object_counts.is_empty() {
             return invalid("object counts", "no object count given".into());
+        }
+        if !self.weights.is_empty()
+            && (self.weights.len() != self.classes.len()
+                || self.weights.iter().any(|w| !(w.is_finite() && *w > 0.0)))
+        {
+            return invalid(
+                "class weights",
+                format!(
+                    "{:?}: one positive weight per class ({} classes)",
+                    self.weights,
+                    self.classes.len()
+                ),
+            );
         }
         if let Some(&bad) = self
             .object_counts
@@ -129,7 +145,8 @@ pub fn sample_scene_with_report(
     let count = config.object_count(index);
     let mut objects: Vec<PlacedObject> = (0..count)
         .map(|_| {
-            let class = config.classes[layout.random_range(0..config.classes.len())];
+            let class =
+                config.classes[pick_class(&config.weights, config.classes.len(), &mut layout)];
             sample_object(class, &mut layout)
         })
         .collect();
@@ -148,6 +165,23 @@ pub fn sample_scene_with_report(
         camera,
     };
     Ok((scene, report))
+}
+
+/// The index of the next object's class among `count`: uniform without weights (one
+/// `random_range` draw, as every dataset made before weights existed), else in proportion to them.
+fn pick_class(weights: &[f32], count: usize, rng: &mut ChaCha8Rng) -> usize {
+    if weights.is_empty() {
+        return rng.random_range(0..count);
+    }
+    let total: f32 = weights.iter().sum();
+    let mut u = rng.random::<f32>() * total;
+    for (i, w) in weights.iter().enumerate() {
+        if u < *w {
+            return i;
+        }
+        u -= w;
+    }
+    count - 1
 }
 
 /// A uniform draw in `[low, high)`.
@@ -235,6 +269,8 @@ pub fn sample_shape(class: ObjectClass, rng: &mut ChaCha8Rng) -> ObjectShape {
             radius: uniform(rng, 0.026, 0.045),
             height: uniform(rng, 0.06, 0.17),
         },
+        // A mesh has the one size its spec gives.
+        ObjectClass::Mesh(class) => ObjectShape::Mesh(class),
         ObjectClass::Box => {
             // Longest side first, the others no longer than it, all within 0.03-0.20.
             let long = uniform(rng, 0.06, 0.20);
@@ -321,6 +357,20 @@ pub fn sample_object(class: ObjectClass, rng: &mut ChaCha8Rng) -> PlacedObject {
                 label: None,
             };
             (wall, ends)
+        }
+        ObjectShape::Mesh(class) => {
+            // The spec's colour and specular ranges, one material for the whole mesh.
+            let c = &class.colour;
+            let hue = uniform(rng, c.hue[0], c.hue[1]);
+            let saturation = uniform(rng, c.saturation[0], c.saturation[1]);
+            let value = uniform(rng, c.value[0], c.value[1]);
+            let surface = Material {
+                albedo: hsv(hue, saturation, value),
+                specular: uniform(rng, class.specular[0], class.specular[1]),
+                shininess: uniform(rng, 10.0, 80.0),
+                label: None,
+            };
+            (surface.clone(), surface)
         }
         ObjectShape::Box { .. } => {
             // Cardboard or printed carton: mostly matte; no accent parts.

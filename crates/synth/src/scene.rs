@@ -10,12 +10,13 @@
 
 use detr_pose_dataset::classes::{BUILTIN_CLASSES, CategoryIds, ClassInfo};
 use parry3d::math::{Pose, Vector};
-use serde::{Deserialize, Serialize};
 
-/// Object classes; ids, names and symmetries are the class table's
-/// (`detr_pose_dataset::classes::BUILTIN_CLASSES`: bottle 1, can 2, box 3).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+use crate::objects::MeshClass;
+
+/// Object classes: the built-in parametric ones, whose ids, names and symmetries are the class
+/// table's (`detr_pose_dataset::classes::BUILTIN_CLASSES`: bottle 1, can 2, box 3), and classes
+/// read from the user's meshes (`generate --objects-spec`, [`crate::objects`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ObjectClass {
     /// A bottle: body, shoulder, neck and cap; the direction points from base to neck.
     Bottle,
@@ -23,43 +24,71 @@ pub enum ObjectClass {
     Can,
     /// A box: a cuboid; long axis along its longest side, either sign (`flip` symmetry).
     Box,
+    /// A class of the objects spec: a mesh with its own name, id and symmetry.
+    Mesh(&'static MeshClass),
 }
 
 /// Rotational symmetry of a class as it matters for the 2-D direction (the category's `symmetry`).
 pub use detr_pose_dataset::coco::Symmetry;
 
 impl ObjectClass {
-    /// Every class, in category-id order.
+    /// Every built-in class, in category-id order.
     pub const ALL: [ObjectClass; 3] = [ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box];
 
-    /// The class's row of the class table ([`BUILTIN_CLASSES`], in the same order as [`Self::ALL`]).
-    fn info(self) -> &'static ClassInfo {
-        &BUILTIN_CLASSES[self as usize]
+    /// A built-in class's row of the class table ([`BUILTIN_CLASSES`], in the order of [`Self::ALL`]).
+    fn info(self) -> Option<&'static ClassInfo> {
+        match self {
+            ObjectClass::Bottle => Some(&BUILTIN_CLASSES[0]),
+            ObjectClass::Can => Some(&BUILTIN_CLASSES[1]),
+            ObjectClass::Box => Some(&BUILTIN_CLASSES[2]),
+            ObjectClass::Mesh(_) => None,
+        }
     }
 
-    /// Category id under our numbering (bottle 1, can 2, box 3).
+    /// Category id under our numbering (bottle 1, can 2, box 3; a mesh class's own).
     pub fn category_id(self) -> u32 {
-        self.info().id as u32
+        match (self, self.info()) {
+            (_, Some(info)) => info.id as u32,
+            (ObjectClass::Mesh(class), None) => class.id,
+            _ => unreachable!("built-in classes have a row"),
+        }
     }
 
-    /// Category id under `ids` (ours, or COCO's: bottle 44, can 47, box 84).
+    /// Category id under `ids` (ours, or COCO's: bottle 44, can 47, box 84; a mesh class's
+    /// `coco_id`, else its own id, which `generate` refuses with COCO's numbering).
     pub fn category_id_in(self, ids: CategoryIds) -> u32 {
-        ids.id(self.info()) as u32
+        match (self, self.info()) {
+            (_, Some(info)) => ids.id(info) as u32,
+            (ObjectClass::Mesh(class), None) => match ids {
+                CategoryIds::Own => class.id,
+                CategoryIds::Coco => class.coco_id.unwrap_or(class.id),
+            },
+            _ => unreachable!("built-in classes have a row"),
+        }
     }
 
-    /// Category name as written in annotations.json and accepted by `--classes`.
+    /// Category name as written in annotations.json (and accepted by `--classes` for the built-in
+    /// classes).
     pub fn name(self) -> &'static str {
-        self.info().name
+        match (self, self.info()) {
+            (_, Some(info)) => info.name,
+            (ObjectClass::Mesh(class), None) => class.name.as_str(),
+            _ => unreachable!("built-in classes have a row"),
+        }
     }
 
-    /// Parses a `--classes` entry.
+    /// Parses a `--classes` entry (a built-in class).
     pub fn from_name(name: &str) -> Option<ObjectClass> {
         ObjectClass::ALL.into_iter().find(|c| c.name() == name)
     }
 
     /// Symmetry of the class's direction.
     pub fn symmetry(self) -> Symmetry {
-        self.info().symmetry
+        match (self, self.info()) {
+            (_, Some(info)) => info.symmetry,
+            (ObjectClass::Mesh(class), None) => class.symmetry,
+            _ => unreachable!("built-in classes have a row"),
+        }
     }
 }
 
@@ -95,6 +124,8 @@ pub enum ObjectShape {
         /// Half sizes along x, y, z.
         half_extents: Vector,
     },
+    /// A mesh class's mesh, as placed in the object frame ([`crate::objects::model`]).
+    Mesh(&'static MeshClass),
 }
 
 /// Surface appearance of one part, in linear RGB [0, 1].
@@ -209,12 +240,12 @@ pub struct Scene {
 mod tests {
     use super::*;
 
-    /// The class table's rows follow the variants: each class's name is its serde name.
+    /// The class table's rows follow the variants.
     #[test]
     fn classes_take_their_row_of_the_class_table() {
-        for class in ObjectClass::ALL {
-            let serde_name = serde_json::to_string(&class).expect("serialises");
-            assert_eq!(serde_name, format!("\"{}\"", class.name()));
+        for (class, row) in ObjectClass::ALL.into_iter().zip(&BUILTIN_CLASSES) {
+            assert_eq!(class.name(), row.name);
+            assert_eq!(u64::from(class.category_id()), row.id);
         }
         assert_eq!(ObjectClass::Can.symmetry(), Symmetry::Flip);
         assert_eq!(ObjectClass::Bottle.category_id(), 1);

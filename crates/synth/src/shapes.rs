@@ -147,6 +147,32 @@ pub fn parts(shape: &ObjectShape) -> Vec<ShapePart> {
             object_from_part: Pose::IDENTITY,
             shape: SharedShape::cuboid(half_extents.x, half_extents.y, half_extents.z),
         }],
+        // The mesh's convex parts (its collision geometry): what the physics collides and the
+        // containment and penetration checks measure; the renderer draws the mesh itself
+        // ([`render_parts`]).
+        ObjectShape::Mesh(class) => class
+            .model
+            .convex_parts
+            .iter()
+            .map(|shape| ShapePart {
+                kind: PartKind::Main,
+                object_from_part: Pose::IDENTITY,
+                shape: shape.clone(),
+            })
+            .collect(),
+    }
+}
+
+/// What the renderer draws of an object, object frame: its [`parts`], but for a mesh class the
+/// triangle mesh itself (not its convex parts).
+pub fn render_parts(shape: &ObjectShape) -> Vec<ShapePart> {
+    match shape {
+        ObjectShape::Mesh(class) => vec![ShapePart {
+            kind: PartKind::Main,
+            object_from_part: Pose::IDENTITY,
+            shape: class.model.render_shape.clone(),
+        }],
+        _ => parts(shape),
     }
 }
 
@@ -162,6 +188,7 @@ pub fn half_length(shape: &ObjectShape) -> f32 {
         } => 0.5 * (body_height + shoulder_height + neck_height + cap_height),
         ObjectShape::Can { height, .. } => 0.5 * height,
         ObjectShape::Box { half_extents } => half_extents.z,
+        ObjectShape::Mesh(class) => class.model.half_length,
     }
 }
 
@@ -178,6 +205,7 @@ pub fn bounding_radius(shape: &ObjectShape) -> f32 {
         } => half.hypot(body_radius.max(cap_radius)),
         ObjectShape::Can { radius, .. } => half.hypot(radius),
         ObjectShape::Box { half_extents } => half_extents.length(),
+        ObjectShape::Mesh(class) => class.model.bounding_radius,
     }
 }
 

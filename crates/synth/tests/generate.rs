@@ -19,6 +19,7 @@ fn small_config(seed: u64, start_index: u64, images: u64) -> GenerateConfig {
             width: 160,
             height: 120,
             classes: vec![ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box],
+            weights: Vec::new(),
             object_counts: vec![4, 8],
         },
         seed,

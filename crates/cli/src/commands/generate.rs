@@ -26,6 +26,12 @@ pub struct Args {
     /// Classes: bottle, can, box.
     #[arg(long, default_value = "bottle,can")]
     pub classes: String,
+    /// Take the classes from an objects spec (TOML, or JSON by extension) instead of --classes: the
+    /// user's meshes (OBJ, STL, PLY) with units, long axis, symmetry, colours, density, collision
+    /// geometry and count weights, and built-in presets (crates/synth/src/objects.rs; an example:
+    /// examples/objects/objects.toml).
+    #[arg(long, value_name = "FILE", conflicts_with = "classes")]
+    pub objects_spec: Option<PathBuf>,
     /// Image width, pixels.
     #[arg(long, default_value_t = 640)]
     pub width: u32,
@@ -90,6 +96,11 @@ fn list(flag: &str, value: &str) -> anyhow::Result<Vec<String>> {
 
 /// Maps the flags onto the job's configuration (the one place that does).
 pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
+    let spec = args
+        .objects_spec
+        .as_deref()
+        .map(detr_pose_synth::objects::load_spec)
+        .transpose()?;
     let classes = list("--classes", &args.classes)?
         .iter()
         .map(|name| {
@@ -102,6 +113,10 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
             })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let (classes, weights) = match &spec {
+        Some(spec) => (spec.classes.clone(), spec.weights.clone()),
+        None => (classes, Vec::new()),
+    };
     let object_counts = list("--objects", &args.objects)?
         .iter()
         .map(|n| {
@@ -134,6 +149,7 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
             width: args.width,
             height: args.height,
             classes,
+            weights,
             object_counts,
         },
         seed: args.seed,
@@ -146,6 +162,7 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
         rgb_noise_sigma: args.rgb_noise,
         exposure_stops: args.exposure_stops,
         blur_px: args.blur_px,
+        objects_spec: spec,
         ..GenerateConfig::default()
     })
 }
@@ -193,9 +210,29 @@ fn split_counts(value: &str) -> anyhow::Result<[u64; 3]> {
     })
 }
 
+/// One stderr line per mesh class: its mesh, size and collision geometry.
+fn describe_mesh_classes(classes: &[ObjectClass]) {
+    for class in classes {
+        if let ObjectClass::Mesh(mesh) = class {
+            let m = &mesh.model;
+            let [x, y, z] = m.half_extents.map(|h| 2000.0 * h);
+            eprintln!(
+                "class {} (id {}): {} ({} triangles), {x:.0} x {y:.0} x {z:.0} mm, {} convex part(s) in {:.2} s",
+                mesh.name,
+                mesh.id,
+                m.source.display(),
+                m.triangles.len(),
+                m.convex_parts.len(),
+                m.collision_seconds
+            );
+        }
+    }
+}
+
 /// Runs `detr-pose generate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config(&args)?;
+    describe_mesh_classes(&config.scene.classes);
     let Some(splits) = &args.splits else {
         return run_one(&config, &args.out, args.threads);
     };

@@ -145,6 +145,7 @@ pub(super) fn density(class: ObjectClass) -> f32 {
         ObjectClass::Bottle => 300.0,
         ObjectClass::Can => 500.0,
         ObjectClass::Box => 200.0,
+        ObjectClass::Mesh(class) => class.density,
     }
 }
 

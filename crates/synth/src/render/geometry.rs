@@ -156,7 +156,7 @@ impl SceneGeometry {
         };
         for (index, object) in scene.objects.iter().enumerate() {
             let start = aabbs.len();
-            for part in shapes::parts(&object.shape) {
+            for part in shapes::render_parts(&object.shape) {
                 push(
                     &mut primitives,
                     &mut aabbs,

@@ -75,7 +75,14 @@ impl LocalShape {
             LocalShape::Other(shape) => {
                 let ray = Ray::new(origin, dir);
                 let hit = shape.cast_local_ray_and_get_normal(&ray, max_t, false)?;
-                (hit.time_of_impact > 0.0).then_some((hit.time_of_impact, hit.normal))
+                // A triangle mesh (a mesh class) may be hit from behind a face: the normal that
+                // faces the ray, as shading and shadow offsets expect.
+                let normal = if hit.normal.dot(dir) > 0.0 {
+                    -hit.normal
+                } else {
+                    hit.normal
+                };
+                (hit.time_of_impact > 0.0).then_some((hit.time_of_impact, normal))
             }
         }
     }
