@@ -42,6 +42,12 @@ const GENERATE_FLAGS: &[(&str, &str)] = &[
     ("rgb noise sigma", "--rgb-noise"),
     ("exposure stops", "--exposure-stops"),
     ("blur", "--blur-px"),
+    ("renderer", "--renderer"),
+    ("cycles samples", "--cycles-samples"),
+    ("cycles light radius", "--cycles-light-radius"),
+    ("cycles denoise", "--cycles-denoise"),
+    ("category ids", "--category-ids"),
+    ("class weights", "--objects-spec"),
 ];
 
 /// A refused setting as `invalid FLAG: problem`; other errors as they are.

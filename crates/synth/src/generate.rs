@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::annotate::annotate;
 use crate::bop::{self, BopCameraFile, BopImage};
 use crate::coco::{self, BoxKind, CameraJson, CocoAnnotation, CocoDataset, CocoImage, DEPTH_SCALE};
+use crate::cycles::{self, Renderer};
 use crate::error::SynthError;
 use crate::objects::ObjectsSpec;
 use crate::render::{self, RenderOptions, SceneGeometry};
@@ -77,6 +78,9 @@ pub struct GenerateConfig {
     /// The objects spec the scene's classes came from (`--objects-spec`), if any: its digest goes
     /// into generate.json and, with BOP, its meshes into `bop/models/`.
     pub objects_spec: Option<ObjectsSpec>,
+    /// What makes the RGB image (`--renderer`): the ray caster, or Blender Cycles on the same scene
+    /// (masks, depth and annotations from the ray caster either way).
+    pub renderer: Renderer,
 }
 
 impl Default for GenerateConfig {
@@ -96,6 +100,7 @@ impl Default for GenerateConfig {
             exposure_stops: 0.0,
             blur_px: 0.0,
             objects_spec: None,
+            renderer: Renderer::Raycast,
         }
     }
 }
@@ -162,6 +167,32 @@ impl GenerateConfig {
                 ),
             });
         }
+        if let Renderer::Cycles(options) = &self.renderer {
+            if self.blur_px > 0.0 {
+                return Err(SynthError::InvalidConfig {
+                    what: "blur",
+                    problem: "the blur is the ray caster's; Cycles renders sharp images (leave --blur-px at 0)".into(),
+                });
+            }
+            if options.samples == 0 || options.samples > 65536 {
+                return Err(SynthError::InvalidConfig {
+                    what: "cycles samples",
+                    problem: format!("{}; expected 1 to 65536", options.samples),
+                });
+            }
+            if !(options.light_radius_m.is_finite()
+                && (0.0..=1.0).contains(&options.light_radius_m))
+            {
+                return Err(SynthError::InvalidConfig {
+                    what: "cycles light radius",
+                    problem: format!("{} m; expected 0 to 1", options.light_radius_m),
+                });
+            }
+            cycles::check_blender()?;
+            if options.denoise {
+                cycles::check_denoiser()?;
+            }
+        }
         if !(self.rgb_noise_sigma.is_finite() && (0.0..=1.0).contains(&self.rgb_noise_sigma)) {
             return Err(SynthError::InvalidConfig {
                 what: "rgb noise sigma",
@@ -193,6 +224,7 @@ impl GenerateConfig {
                 weights: spec.weights.clone(),
             }),
             object_counts: self.scene.object_counts.clone(),
+            renderer: self.renderer.clone(),
             seed: self.seed,
             start_index: self.start_index,
             images: self.images,
@@ -223,6 +255,9 @@ struct JobFile {
     /// The objects spec, when one gave the classes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     objects_spec: Option<SpecStamp>,
+    /// Absent for the ray caster (and in folders generated before the option).
+    #[serde(default, skip_serializing_if = "Renderer::is_raycast")]
+    renderer: Renderer,
     object_counts: Vec<usize>,
     seed: u64,
     start_index: u64,
@@ -355,6 +390,8 @@ pub struct StageSeconds {
     pub visibility: f64,
     /// PNG and JSON encoding and writing.
     pub encode: f64,
+    /// Blender Cycles (`--renderer cycles`): writing the scene, the Blender process, reading back.
+    pub cycles: f64,
 }
 
 impl StageSeconds {
@@ -363,11 +400,12 @@ impl StageSeconds {
         self.render += other.render;
         self.visibility += other.visibility;
         self.encode += other.encode;
+        self.cycles += other.cycles;
     }
 
     /// Sum of the stages.
     pub fn total(&self) -> f64 {
-        self.physics + self.render + self.visibility + self.encode
+        self.physics + self.render + self.visibility + self.encode + self.cycles
     }
 }
 
@@ -473,10 +511,21 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
         exposure_gain,
         blur_sigma_px,
     };
-    let rendered = render::render(&scene, &geometry, &options);
+    let mut rendered = render::render(&scene, &geometry, &options);
     let t2 = Instant::now();
     let objects = annotate(&scene, &geometry, &rendered);
     let t3 = Instant::now();
+    if let Renderer::Cycles(cycles_options) = &config.renderer {
+        // The path-traced image replaces the ray caster's RGB; everything else stays the ray
+        // caster's, from the same geometry.
+        let stops = exposure_gain.log2();
+        let seed = scene_rng(config.seed, index, STREAM_RGB_NOISE).next_u64();
+        let work = std::env::temp_dir().join("detr-pose-cycles");
+        let path_traced = cycles::render_cycles(&scene, cycles_options, stops, seed, &work)?;
+        rendered.rgb = path_traced.rgb;
+        seconds.cycles = t3.elapsed().as_secs_f64();
+    }
+    let encode_start = Instant::now();
     let depth_m = if config.depth_noise {
         render::noisy_depth(
             &rendered,
@@ -534,7 +583,7 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
     seconds.physics = (t1 - t0).as_secs_f64();
     seconds.render = (t2 - t1).as_secs_f64();
     seconds.visibility = (t3 - t2).as_secs_f64();
-    seconds.encode = (t4 - t3).as_secs_f64();
+    seconds.encode = (t4 - encode_start).as_secs_f64();
     Ok(RenderedImage {
         record,
         files,

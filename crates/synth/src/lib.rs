@@ -25,6 +25,7 @@
 pub mod annotate;
 pub mod bop;
 pub mod coco;
+pub mod cycles;
 pub mod error;
 pub mod generate;
 pub mod objects;

@@ -6,6 +6,7 @@ use anyhow::Context;
 use detr_pose_dataset::classes::CategoryIds;
 use detr_pose_synth::ObjectClass;
 use detr_pose_synth::coco::BoxKind;
+use detr_pose_synth::cycles::{CyclesOptions, Renderer};
 use detr_pose_synth::generate::GenerateConfig;
 use detr_pose_synth::sample::SceneConfig;
 
@@ -80,6 +81,21 @@ pub struct Args {
     /// in [0, B] pixels, before the sensor noise (0 = sharp). Masks, boxes and depth are unchanged.
     #[arg(long, value_name = "B", default_value_t = 0.0)]
     pub blur_px: f32,
+    /// What renders the RGB images: raycast (the project's ray caster) or cycles (Blender's path
+    /// tracer on the same scenes, headless; Debian's `blender` package or $DETR_POSE_BLENDER). Masks,
+    /// depth, visibility and every annotation come from the ray caster either way.
+    #[arg(long, value_name = "R", default_value = "raycast", value_parser = ["raycast", "cycles"])]
+    pub renderer: String,
+    /// With --renderer cycles: path-tracing samples per pixel.
+    #[arg(long, value_name = "N", default_value_t = 64)]
+    pub cycles_samples: u32,
+    /// With --renderer cycles: denoise with OpenImageDenoise (needs a Blender built with it; Debian's
+    /// is not).
+    #[arg(long)]
+    pub cycles_denoise: bool,
+    /// With --renderer cycles: radius of the spherical area lights, metres (shadow softness).
+    #[arg(long, value_name = "M", default_value_t = 0.05)]
+    pub cycles_light_radius: f32,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -163,7 +179,24 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
         exposure_stops: args.exposure_stops,
         blur_px: args.blur_px,
         objects_spec: spec,
+        renderer: renderer(args),
         ..GenerateConfig::default()
+    })
+}
+
+/// `--renderer` and its settings. Each image is one Blender process; with W workers each takes
+/// cores / W render threads.
+fn renderer(args: &Args) -> Renderer {
+    if args.renderer != "cycles" {
+        return Renderer::Raycast;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let workers = args.threads.unwrap_or(cores).max(1);
+    Renderer::Cycles(CyclesOptions {
+        samples: args.cycles_samples,
+        denoise: args.cycles_denoise,
+        light_radius_m: args.cycles_light_radius,
+        threads: (cores / workers).max(1),
     })
 }
 
@@ -302,8 +335,17 @@ fn run_one(
         report.annotations
     );
     if report.rendered > 0 {
+        let cycles = if s.cycles > 0.0 {
+            format!(
+                ", cycles {:.0} % ({:.2} s per image)",
+                100.0 * s.cycles / total,
+                s.cycles / report.rendered as f64
+            )
+        } else {
+            String::new()
+        };
         println!(
-            "time per image (one thread): {:.3} s; physics {:.0} %, render {:.0} %, visibility {:.0} %, encode {:.0} %",
+            "time per image (one thread): {:.3} s; physics {:.0} %, render {:.0} %, visibility {:.0} %, encode {:.0} %{cycles}",
             total / report.rendered as f64,
             100.0 * s.physics / total,
             100.0 * s.render / total,

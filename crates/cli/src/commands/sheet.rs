@@ -1,6 +1,7 @@
 //! `detr-pose sheet`: a contact sheet of a dataset's images with their annotations drawn back
 //! (visible masks tinted, boxes, direction arrows, class and visibility), to see what a generator
-//! setting makes before training on it; the demo draws its own with the same code.
+//! setting makes before training on it, or of several datasets' same images side by side (a row
+//! each: renderers, randomisation settings); the demo draws its own with the same code.
 
 use std::path::{Path, PathBuf};
 
@@ -13,18 +14,36 @@ use image::RgbImage;
 /// Flags of `detr-pose sheet`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Dataset folder (annotations.json + images/).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Dataset folder (annotations.json + images/); given several times, one row per dataset with
+    /// the same images side by side (e.g. the ray caster's and Cycles' renders of the same scenes).
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// The sheet to write (PNG, or JPEG by extension).
     #[arg(long)]
     pub out: PathBuf,
-    /// How many images, the first of the dataset.
+    /// How many images, the first of each dataset.
     #[arg(long, default_value_t = 4)]
     pub images: usize,
-    /// Images per row.
+    /// Images per row (with one dataset; with several, a row holds one dataset's images).
     #[arg(long, default_value_t = 2)]
     pub columns: usize,
+    /// The images as they are, without the annotations drawn over them.
+    #[arg(long)]
+    pub plain: bool,
+}
+
+/// A dataset's annotations.json.
+fn read_dataset(folder: &Path) -> anyhow::Result<CocoDataset> {
+    let path = folder.join("annotations.json");
+    let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let dataset: CocoDataset = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a COCO+pose file", path.display()))?;
+    anyhow::ensure!(
+        !dataset.images.is_empty(),
+        "{}: the dataset has no images",
+        path.display()
+    );
+    Ok(dataset)
 }
 
 /// Runs `detr-pose sheet`.
@@ -34,19 +53,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.columns > 0,
         "invalid --columns: 0; expected at least 1"
     );
-    let path = args.data.join("annotations.json");
-    let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
-    let dataset: CocoDataset = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: not a COCO+pose file", path.display()))?;
-    anyhow::ensure!(
-        !dataset.images.is_empty(),
-        "{}: the dataset has no images",
-        path.display()
-    );
-    let images = (0..args.images.min(dataset.images.len()))
-        .map(|i| annotated_image(&args.data, &dataset, i))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let sheet = contact_sheet(&images, args.columns.min(images.len()));
+    let mut images = Vec::new();
+    let mut size: Option<(PathBuf, (u32, u32))> = None;
+    for folder in &args.data {
+        let dataset = read_dataset(folder)?;
+        let count = args.images.min(dataset.images.len());
+        if args.data.len() > 1 {
+            anyhow::ensure!(
+                count == args.images,
+                "{}: {} images, fewer than --images {}",
+                folder.display(),
+                dataset.images.len(),
+                args.images
+            );
+        }
+        for i in 0..count {
+            let image = if args.plain {
+                let path = folder.join(&dataset.images[i].file_name);
+                image::open(&path)
+                    .with_context(|| format!("{}: cannot read the image", path.display()))?
+                    .to_rgb8()
+            } else {
+                annotated_image(folder, &dataset, i)?
+            };
+            let dimensions = image.dimensions();
+            if let Some((first, first_size)) = &size
+                && *first_size != dimensions
+            {
+                anyhow::bail!(
+                    "{}: images of {}x{}, but {} has {}x{}: a sheet needs one size",
+                    folder.display(),
+                    dimensions.0,
+                    dimensions.1,
+                    first.display(),
+                    first_size.0,
+                    first_size.1
+                );
+            }
+            size.get_or_insert((folder.clone(), dimensions));
+            images.push(image);
+        }
+    }
+    let columns = if args.data.len() > 1 {
+        args.images
+    } else {
+        args.columns.min(images.len())
+    };
+    let sheet = contact_sheet(&images, columns);
     let format = image::ImageFormat::from_path(&args.out).unwrap_or(image::ImageFormat::Png);
     let mut bytes = std::io::Cursor::new(Vec::new());
     sheet
