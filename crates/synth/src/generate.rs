@@ -225,6 +225,7 @@ impl GenerateConfig {
             }),
             object_counts: self.scene.object_counts.clone(),
             renderer: self.renderer.clone(),
+            look: self.scene.look.clone(),
             seed: self.seed,
             start_index: self.start_index,
             images: self.images,
@@ -258,6 +259,9 @@ struct JobFile {
     /// Absent for the ray caster (and in folders generated before the option).
     #[serde(default, skip_serializing_if = "Renderer::is_raycast")]
     renderer: Renderer,
+    /// The look file's ranges; absent when they are the sampler's own.
+    #[serde(default, skip_serializing_if = "crate::look::Look::is_default")]
+    look: crate::look::Look,
     object_counts: Vec<usize>,
     seed: u64,
     start_index: u64,

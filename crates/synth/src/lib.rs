@@ -28,6 +28,7 @@ pub mod coco;
 pub mod cycles;
 pub mod error;
 pub mod generate;
+pub mod look;
 pub mod objects;
 pub mod physics;
 pub mod render;

@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::SynthError;
+use crate::look::{BinLook, CameraLook, LightLook, Look};
 use crate::physics::{self, DropConfig, DropReport};
 use crate::scene::{
     Bin, Camera, Intrinsics, Label, Light, Material, ObjectClass, ObjectShape, PlacedObject, Scene,
@@ -47,6 +48,8 @@ pub struct SceneConfig {
     pub weights: Vec<f32>,
     /// Object counts; image i holds `object_counts[i % len]` objects before the drop (`--objects`).
     pub object_counts: Vec<usize>,
+    /// The ranges of the lights, the camera and the bin (`--look`; default: the sampler's own).
+    pub look: Look,
 }
 
 impl Default for SceneConfig {
@@ -58,6 +61,7 @@ impl Default for SceneConfig {
             classes: vec![ObjectClass::Bottle, ObjectClass::Can],
             weights: Vec::new(),
             object_counts: vec![5, 10, 20, 30, 50],
+            look: Look::default(),
         }
     }
 }
@@ -78,6 +82,9 @@ impl SceneConfig {
         }
         if self.object_counts.is_empty() {
             return invalid("object counts", "no object count given".into());
+        }
+        if let Err(problem) = self.look.validate() {
+            return invalid("look", problem);
         }
         if !self.weights.is_empty()
             && (self.weights.len() != self.classes.len()
@@ -141,7 +148,7 @@ pub fn sample_scene_with_report(
 ) -> Result<(Scene, DropReport), SynthError> {
     config.validate()?;
     let mut layout = scene_rng(seed, index, STREAM_LAYOUT);
-    let bin = sample_bin(&mut layout);
+    let bin = sample_bin_with(&mut layout, &config.look.bin);
     let count = config.object_count(index);
     let mut objects: Vec<PlacedObject> = (0..count)
         .map(|_| {
@@ -152,8 +159,14 @@ pub fn sample_scene_with_report(
         .collect();
 
     let mut view = scene_rng(seed, index, STREAM_VIEW);
-    let (lights, ambient) = sample_lights(&bin, &mut view);
-    let camera = sample_camera(config.width, config.height, &bin, &mut view);
+    let (lights, ambient) = sample_lights_with(&bin, &mut view, &config.look.lights);
+    let camera = sample_camera_with(
+        config.width,
+        config.height,
+        &bin,
+        &mut view,
+        &config.look.camera,
+    );
 
     let mut drop = scene_rng(seed, index, STREAM_DROP);
     let report = physics::settle(&bin, &mut objects, &mut drop, &DropConfig::default())?;
@@ -217,18 +230,27 @@ fn colour(rng: &mut ChaCha8Rng, saturation: (f32, f32), value: (f32, f32)) -> [f
 
 /// The bin: inner size, wall height and thickness, colour and (60 % of bins) a checker floor.
 pub fn sample_bin(rng: &mut ChaCha8Rng) -> Bin {
+    sample_bin_with(rng, &BinLook::default())
+}
+
+/// [`sample_bin`] with the colour, gloss and floor ranges of `look`.
+pub fn sample_bin_with(rng: &mut ChaCha8Rng, look: &BinLook) -> Bin {
     let half_x = uniform(rng, 0.30, 0.40);
     let half_y = uniform(rng, 0.22, 0.30);
     let wall_height = uniform(rng, 0.15, 0.25);
     let wall_thickness = uniform(rng, 0.01, 0.02);
     let material = Material {
-        albedo: colour(rng, (0.0, 0.7), (0.15, 0.8)),
-        specular: uniform(rng, 0.0, 0.2),
+        albedo: colour(
+            rng,
+            (look.saturation[0], look.saturation[1]),
+            (look.value[0], look.value[1]),
+        ),
+        specular: uniform(rng, look.specular[0], look.specular[1]),
         shininess: uniform(rng, 5.0, 40.0),
         label: None,
     };
-    let texture_cell = if rng.random_bool(0.6) {
-        uniform(rng, 0.02, 0.08)
+    let texture_cell = if rng.random_bool(look.checker_share) {
+        uniform(rng, look.checker_cell_m[0], look.checker_cell_m[1])
     } else {
         0.0
     };
@@ -397,23 +419,43 @@ pub fn sample_object(class: ObjectClass, rng: &mut ChaCha8Rng) -> PlacedObject {
 /// linear RGB multipliers of the shading: the first light 0.7-1.1, the second 0.3-0.6, ambient
 /// 0.05-0.2.
 pub fn sample_lights(bin: &Bin, rng: &mut ChaCha8Rng) -> (Vec<Light>, [f32; 3]) {
-    let count = if rng.random_bool(0.5) { 1 } else { 2 };
+    sample_lights_with(bin, rng, &LightLook::default())
+}
+
+/// [`sample_lights`] with the ranges of `look`.
+pub fn sample_lights_with(
+    bin: &Bin,
+    rng: &mut ChaCha8Rng,
+    look: &LightLook,
+) -> (Vec<Light>, [f32; 3]) {
+    // One or two at even odds is one Bernoulli draw, as every dataset made before the look file.
+    let count = match look.count {
+        [1, 2] => {
+            if rng.random_bool(0.5) {
+                1
+            } else {
+                2
+            }
+        }
+        [low, high] => rng.random_range(low..=high),
+    };
+    let spread = look.spread;
     let lights = (0..count)
         .map(|i| {
             let position_world = Vector::new(
-                uniform(rng, -1.3, 1.3) * bin.half_x,
-                uniform(rng, -1.3, 1.3) * bin.half_y,
-                uniform(rng, 0.8, 1.8),
+                uniform(rng, -spread, spread) * bin.half_x,
+                uniform(rng, -spread, spread) * bin.half_y,
+                uniform(rng, look.height_m[0], look.height_m[1]),
             );
             let intensity = if i == 0 {
-                uniform(rng, 0.7, 1.1)
+                uniform(rng, look.first_intensity[0], look.first_intensity[1])
             } else {
-                uniform(rng, 0.3, 0.6)
+                uniform(rng, look.other_intensity[0], look.other_intensity[1])
             };
             let tint = [
-                uniform(rng, 0.8, 1.0),
-                uniform(rng, 0.8, 1.0),
-                uniform(rng, 0.8, 1.0),
+                uniform(rng, look.tint_min, 1.0),
+                uniform(rng, look.tint_min, 1.0),
+                uniform(rng, look.tint_min, 1.0),
             ];
             let peak = tint[0].max(tint[1]).max(tint[2]);
             Light {
@@ -422,7 +464,7 @@ pub fn sample_lights(bin: &Bin, rng: &mut ChaCha8Rng) -> (Vec<Light>, [f32; 3]) 
             }
         })
         .collect();
-    let level = uniform(rng, 0.05, 0.2);
+    let level = uniform(rng, look.ambient[0], look.ambient[1]);
     let ambient = [
         level * uniform(rng, 0.9, 1.0),
         level * uniform(rng, 0.9, 1.0),
@@ -436,16 +478,29 @@ pub fn sample_lights(bin: &Bin, rng: &mut ChaCha8Rng) -> (Vec<Light>, [f32; 3]) 
 /// centre, square pixels, focal length such that the floor's projection spans 80-95 % of the
 /// image in its limiting direction.
 pub fn sample_camera(width: u32, height: u32, bin: &Bin, rng: &mut ChaCha8Rng) -> Camera {
-    let tilt = uniform(rng, 0.0, MAX_TILT);
+    sample_camera_with(width, height, bin, rng, &CameraLook::default())
+}
+
+/// [`sample_camera`] with the ranges of `look`.
+pub fn sample_camera_with(
+    width: u32,
+    height: u32,
+    bin: &Bin,
+    rng: &mut ChaCha8Rng,
+    look: &CameraLook,
+) -> Camera {
+    let degrees = |d: f32| d * std::f32::consts::PI / 180.0;
+    let tilt = uniform(rng, degrees(look.tilt_deg[0]), degrees(look.tilt_deg[1]));
     let azimuth = uniform(rng, 0.0, std::f32::consts::TAU);
     let roll = uniform(rng, 0.0, std::f32::consts::TAU);
-    let distance = uniform(rng, 0.9, 1.6);
+    let distance = uniform(rng, look.distance_m[0], look.distance_m[1]);
+    let jitter = look.target_jitter;
     let target = Vector::new(
-        uniform(rng, -0.05, 0.05) * bin.half_x,
-        uniform(rng, -0.05, 0.05) * bin.half_y,
+        uniform(rng, -jitter, jitter) * bin.half_x,
+        uniform(rng, -jitter, jitter) * bin.half_y,
         0.0,
     );
-    let fill = uniform(rng, 0.80, 0.95);
+    let fill = uniform(rng, look.fill[0], look.fill[1]);
 
     let (sin_tilt, cos_tilt) = tilt.sin_cos();
     let (sin_az, cos_az) = azimuth.sin_cos();

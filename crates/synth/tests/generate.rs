@@ -21,6 +21,7 @@ fn small_config(seed: u64, start_index: u64, images: u64) -> GenerateConfig {
             classes: vec![ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box],
             weights: Vec::new(),
             object_counts: vec![4, 8],
+            look: Default::default(),
         },
         seed,
         start_index,

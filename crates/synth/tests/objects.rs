@@ -168,6 +168,7 @@ fn a_dataset_of_mesh_classes_generates_with_bop_models() {
             classes: spec.classes.clone(),
             weights: spec.weights.clone(),
             object_counts: vec![4, 12],
+            look: Default::default(),
         },
         images: 2,
         seed: 3,

@@ -81,6 +81,12 @@ pub struct Args {
     /// in [0, B] pixels, before the sensor noise (0 = sharp). Masks, boxes and depth are unchanged.
     #[arg(long, value_name = "B", default_value_t = 0.0)]
     pub blur_px: f32,
+    /// Domain randomisation ranges (TOML): the lights' count, intensity, height, spread and tint,
+    /// the ambient level, the camera's distance, tilt, fill and aim, the bin's colour, gloss and
+    /// checker (crates/synth/src/look.rs; every default is today's, so a file of defaults changes
+    /// nothing).
+    #[arg(long, value_name = "FILE")]
+    pub look: Option<PathBuf>,
     /// What renders the RGB images: raycast (the project's ray caster) or cycles (Blender's path
     /// tracer on the same scenes, headless; Debian's `blender` package or $DETR_POSE_BLENDER). Masks,
     /// depth, visibility and every annotation come from the ray caster either way.
@@ -167,6 +173,10 @@ pub fn config(args: &Args) -> anyhow::Result<GenerateConfig> {
             classes,
             weights,
             object_counts,
+            look: match &args.look {
+                Some(path) => detr_pose_synth::look::load_look(path)?,
+                None => Default::default(),
+            },
         },
         seed: args.seed,
         start_index,
