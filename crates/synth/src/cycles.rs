@@ -266,6 +266,12 @@ pub fn scene_description(
             "material": material_json(&scene.bin.material, false),
             "texture_cell": scene.bin.texture_cell,
             "table_top": -scene.bin.wall_thickness,
+            "table_image": scene.background.as_ref().map(|b| json!({
+                "path": b.image.path.canonicalize().unwrap_or_else(|_| b.image.path.clone()),
+                "size_m": b.size_m,
+                "centre_m": b.centre_m,
+                "angle": b.angle,
+            })),
         },
         "samples": options.samples,
         "denoise": options.denoise,

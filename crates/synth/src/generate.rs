@@ -225,7 +225,12 @@ impl GenerateConfig {
             }),
             object_counts: self.scene.object_counts.clone(),
             renderer: self.renderer.clone(),
-            look: self.scene.look.clone(),
+            // The images themselves are not part of the record: their CRC-32 is.
+            look: {
+                let mut look = self.scene.look.clone();
+                look.background.loaded = Default::default();
+                look
+            },
             seed: self.seed,
             start_index: self.start_index,
             images: self.images,

@@ -25,7 +25,15 @@
 //! specular = [0.0, 0.2]
 //! checker_share = 0.6         # bins with a checker floor
 //! checker_cell_m = [0.02, 0.08]
+//!
+//! [background]
+//! images = "backgrounds/"     # PNG / JPEG files (relative to this file): the table under the bin
+//! size_m = [1.5, 3.0]         # side of the square each image covers, metres
 //! ```
+//!
+//! With background images, each scene lays one of them (sorted by name, drawn per image from a
+//! stream of its own, so nothing else about the scene changes) flat on the table, turned and moved
+//! at random; both renderers draw it (crates/synth/src/render/shading.rs, the Cycles script).
 //!
 //! Exposure, blur and sensor noise are flags of their own (`--exposure-stops`, `--blur-px`,
 //! `--rgb-noise`); object colours belong to the classes (the objects spec's `colour`).
@@ -46,6 +54,73 @@ pub struct Look {
     pub camera: CameraLook,
     /// The bin's colour, gloss and floor texture.
     pub bin: BinLook,
+    /// Images on the table under the bin.
+    pub background: BackgroundLook,
+}
+
+/// Background images: a folder, and the size each image covers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BackgroundLook {
+    /// Folder of PNG / JPEG images (relative to the look file); none = the grey checker table.
+    pub images: Option<std::path::PathBuf>,
+    /// Side of the square each image covers on the table, metres.
+    pub size_m: [f32; 2],
+    /// The folder's images, loaded by [`load_look`] (sorted by name); not part of the file.
+    #[serde(skip)]
+    pub loaded: std::sync::Arc<Vec<BackgroundImage>>,
+    /// CRC-32 of the images' bytes in order (generate.json records it, so a resume sees the same).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crc32: Option<u32>,
+}
+
+impl Default for BackgroundLook {
+    fn default() -> Self {
+        Self {
+            images: None,
+            size_m: [1.5, 3.0],
+            loaded: Default::default(),
+            crc32: None,
+        }
+    }
+}
+
+/// One background image in linear RGB.
+#[derive(Clone, PartialEq)]
+pub struct BackgroundImage {
+    /// The file.
+    pub path: std::path::PathBuf,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Linear RGB, row-major from the top row.
+    pub linear: Vec<[f32; 3]>,
+}
+
+impl std::fmt::Debug for BackgroundImage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "BackgroundImage({}, {}x{})",
+            self.path.display(),
+            self.width,
+            self.height
+        )
+    }
+}
+
+impl BackgroundImage {
+    /// The colour at texture coordinates (u, v) in [0, 1)^2 (u along the image's width, v up from
+    /// its bottom row), nearest texel; `None` outside.
+    pub fn at(&self, u: f32, v: f32) -> Option<[f32; 3]> {
+        if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
+            return None;
+        }
+        let column = ((u * self.width as f32) as u32).min(self.width - 1);
+        let row = (((1.0 - v) * self.height as f32) as u32).min(self.height - 1);
+        Some(self.linear[(row * self.width + column) as usize])
+    }
 }
 
 /// Light ranges.
@@ -143,7 +218,8 @@ impl Look {
 
     /// Every range increasing and within its bounds; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
-        let ranges: [(&str, [f32; 2], f32, f32); 11] = [
+        let ranges: [(&str, [f32; 2], f32, f32); 12] = [
+            ("background.size_m", self.background.size_m, 0.1, 100.0),
             (
                 "lights.first_intensity",
                 self.lights.first_intensity,
@@ -214,8 +290,64 @@ pub fn load_look(path: &Path) -> Result<Look, SynthError> {
         problem,
     };
     let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
-    let look: Look =
+    let mut look: Look =
         toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().replace('\n', " ")))?;
     look.validate().map_err(fail)?;
+    if let Some(folder) = look.background.images.clone() {
+        let folder = path.parent().unwrap_or(Path::new(".")).join(folder);
+        let (images, crc32) = load_backgrounds(&folder)?;
+        look.background.images = Some(folder);
+        look.background.loaded = std::sync::Arc::new(images);
+        look.background.crc32 = Some(crc32);
+    }
     Ok(look)
+}
+
+/// The PNG and JPEG files of `folder`, sorted by name, in linear RGB; and the CRC-32 of their bytes.
+fn load_backgrounds(folder: &Path) -> Result<(Vec<BackgroundImage>, u32), SynthError> {
+    let fail = |path: &Path, problem: String| SynthError::ObjectsSpec {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let entries =
+        std::fs::read_dir(folder).map_err(|e| fail(folder, format!("background images: {e}")))?;
+    let mut paths: Vec<std::path::PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
+        .collect();
+    paths.sort();
+    if paths.is_empty() {
+        return Err(fail(
+            folder,
+            "no PNG or JPEG background images in the folder".to_string(),
+        ));
+    }
+    let mut crc = crc32fast::Hasher::new();
+    let mut images = Vec::new();
+    for path in paths {
+        let bytes = std::fs::read(&path).map_err(|e| fail(&path, e.to_string()))?;
+        crc.update(&bytes);
+        let rgb = image::load_from_memory(&bytes)
+            .map_err(|e| fail(&path, format!("not a readable image: {e}")))?
+            .to_rgb8();
+        let to_linear = |c: u8| {
+            let c = f32::from(c) / 255.0;
+            if c <= 0.04045 {
+                c / 12.92
+            } else {
+                ((c + 0.055) / 1.055).powf(2.4)
+            }
+        };
+        images.push(BackgroundImage {
+            path: path.clone(),
+            width: rgb.width(),
+            height: rgb.height(),
+            linear: rgb.pixels().map(|p| p.0.map(to_linear)).collect(),
+        });
+    }
+    Ok((images, crc.finalize()))
 }

@@ -15,10 +15,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::SynthError;
-use crate::look::{BinLook, CameraLook, LightLook, Look};
+use crate::look::{BackgroundLook, BinLook, CameraLook, LightLook, Look};
 use crate::physics::{self, DropConfig, DropReport};
 use crate::scene::{
     Bin, Camera, Intrinsics, Label, Light, Material, ObjectClass, ObjectShape, PlacedObject, Scene,
+    TableImage,
 };
 use crate::shapes::{can_end_thickness, half_length};
 
@@ -31,6 +32,8 @@ pub const STREAM_LAYOUT: u64 = 0;
 pub const STREAM_VIEW: u64 = 1;
 /// Stream of the physics drop (release poses, re-drops).
 pub const STREAM_DROP: u64 = 2;
+/// Stream of the background image on the table (which, where, how turned), with background images.
+pub const STREAM_BACKGROUND: u64 = 3;
 
 /// Camera tilt from vertical, radians: uniform in [0, `MAX_TILT`] (25 degrees).
 pub const MAX_TILT: f32 = 25.0 * std::f32::consts::PI / 180.0;
@@ -170,14 +173,34 @@ pub fn sample_scene_with_report(
 
     let mut drop = scene_rng(seed, index, STREAM_DROP);
     let report = physics::settle(&bin, &mut objects, &mut drop, &DropConfig::default())?;
+    let background = sample_background(
+        &config.look.background,
+        &mut scene_rng(seed, index, STREAM_BACKGROUND),
+    );
     let scene = Scene {
         bin,
         objects,
         lights,
         ambient,
         camera,
+        background,
     };
     Ok((scene, report))
+}
+
+/// One of the look's background images laid on the table: which (uniformly), its size, where its
+/// centre lies (within 0.5 m of the bin's) and how it is turned; `None` without background images.
+fn sample_background(look: &BackgroundLook, rng: &mut ChaCha8Rng) -> Option<TableImage> {
+    if look.loaded.is_empty() {
+        return None;
+    }
+    let image = std::sync::Arc::new(look.loaded[rng.random_range(0..look.loaded.len())].clone());
+    Some(TableImage {
+        image,
+        size_m: uniform(rng, look.size_m[0], look.size_m[1]),
+        centre_m: [uniform(rng, -0.5, 0.5), uniform(rng, -0.5, 0.5)],
+        angle: uniform(rng, 0.0, std::f32::consts::TAU),
+    })
 }
 
 /// The index of the next object's class among `count`: uniform without weights (one

@@ -234,6 +234,32 @@ pub struct Scene {
     pub ambient: [f32; 3],
     /// Camera.
     pub camera: Camera,
+    /// An image laid on the table under the bin (the look file's backgrounds), if any.
+    pub background: Option<TableImage>,
+}
+
+/// A background image on the table: it covers the square of side `size_m` centred on `centre_m`
+/// (world x, y), turned by `angle` about the vertical.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TableImage {
+    /// The image.
+    pub image: std::sync::Arc<crate::look::BackgroundImage>,
+    /// Side of the square, metres.
+    pub size_m: f32,
+    /// Centre of the square, world x and y, metres.
+    pub centre_m: [f32; 2],
+    /// Turn about world z, radians.
+    pub angle: f32,
+}
+
+impl TableImage {
+    /// The image's colour at world point `p` on the table (linear RGB), `None` outside it.
+    pub fn colour_at(&self, p: Vector) -> Option<[f32; 3]> {
+        let (s, c) = self.angle.sin_cos();
+        let (x, y) = (p.x - self.centre_m[0], p.y - self.centre_m[1]);
+        let (u, v) = (c * x + s * y, -s * x + c * y);
+        self.image.at(u / self.size_m + 0.5, v / self.size_m + 0.5)
+    }
 }
 
 #[cfg(test)]

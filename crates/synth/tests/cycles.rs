@@ -85,4 +85,65 @@ fn cycles_pixels_fit_the_ray_casters_labels() {
             "mean sRGB level {theirs:.1} (Cycles) against {ours:.1} (ray caster)"
         );
     }
+
+    // A background image on the table: Cycles draws it where the ray caster does (a red and blue
+    // image large enough to fill the view under the bin).
+    let dir = tempfile::tempdir().expect("temporary folder");
+    std::fs::create_dir_all(dir.path().join("bg")).expect("folder");
+    let mut picture = image::RgbImage::new(8, 8);
+    for (x, _, p) in picture.enumerate_pixels_mut() {
+        *p = if x < 4 {
+            image::Rgb([230, 20, 20])
+        } else {
+            image::Rgb([20, 20, 230])
+        };
+    }
+    picture.save(dir.path().join("bg/a.png")).expect("png");
+    std::fs::write(
+        dir.path().join("look.toml"),
+        "[background]\nimages = \"bg\"\nsize_m = [40.0, 40.0]\n",
+    )
+    .expect("write");
+    let look = detr_pose_synth::look::load_look(&dir.path().join("look.toml")).expect("look");
+    let scene = sample_scene(
+        &SceneConfig {
+            look,
+            ..config.clone()
+        },
+        5,
+        0,
+    )
+    .expect("scene");
+    let geometry = SceneGeometry::new(&scene);
+    let ours = render(&scene, &geometry, &RenderOptions::default());
+    let work = tempfile::tempdir().expect("temporary folder");
+    let options = CyclesOptions {
+        samples: 8,
+        ..CyclesOptions::default()
+    };
+    let theirs = render_cycles(&scene, &options, 0.0, 1, work.path()).expect("Cycles renders");
+    let table: Vec<usize> = ours
+        .instance
+        .iter()
+        .enumerate()
+        .filter(|(_, id)| **id == detr_pose_synth::render::BACKGROUND_ID)
+        .map(|(i, _)| i)
+        .collect();
+    let coloured = |rgb: &[u8]| {
+        table
+            .iter()
+            .filter(|&&i| {
+                let p = &rgb[3 * i..3 * i + 3];
+                (p[0] as i32 - p[1] as i32).max(p[2] as i32 - p[1] as i32) > 30
+            })
+            .count()
+    };
+    assert!(table.len() > 500, "{}", table.len());
+    assert!(coloured(&ours.rgb) * 10 > table.len() * 9);
+    assert!(
+        coloured(&theirs.rgb) * 10 > table.len() * 8,
+        "{} of {} table pixels coloured in Cycles' image",
+        coloured(&theirs.rgb),
+        table.len()
+    );
 }

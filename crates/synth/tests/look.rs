@@ -81,3 +81,94 @@ fn defaults_change_nothing_and_ranges_are_drawn_from() {
         "{error}"
     );
 }
+
+/// Background images: each scene lays one on the table (here a two-colour image large enough to fill
+/// the view under the bin), the ray caster draws it, and generate.json records the images' CRC-32;
+/// the objects, lights and camera stay what they were without it.
+#[test]
+fn background_images_cover_the_table() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let folder = dir.path().join("backgrounds");
+    std::fs::create_dir_all(&folder).expect("folder");
+    let mut picture = image::RgbImage::new(8, 8);
+    for (x, _, p) in picture.enumerate_pixels_mut() {
+        *p = if x < 4 {
+            image::Rgb([230, 20, 20])
+        } else {
+            image::Rgb([20, 20, 230])
+        };
+    }
+    picture.save(folder.join("a.png")).expect("png");
+    let path = dir.path().join("look.toml");
+    std::fs::write(
+        &path,
+        "[background]\nimages = \"backgrounds\"\nsize_m = [40.0, 40.0]\n",
+    )
+    .expect("write");
+    let look = load_look(&path).expect("loads");
+    assert_eq!(look.background.loaded.len(), 1);
+    let plain = SceneConfig {
+        width: 160,
+        height: 120,
+        object_counts: vec![3],
+        ..SceneConfig::default()
+    };
+    let pictured = SceneConfig {
+        look,
+        ..plain.clone()
+    };
+    let (a, b) = (
+        sample_scene(&plain, 8, 0).expect("scene"),
+        sample_scene(&pictured, 8, 0).expect("scene"),
+    );
+    assert_eq!(a.objects, b.objects);
+    assert_eq!(a.camera, b.camera);
+    assert!(a.background.is_none() && b.background.is_some());
+    let render = |scene: &detr_pose_synth::Scene| {
+        let geometry = detr_pose_synth::render::SceneGeometry::new(scene);
+        detr_pose_synth::render::render(
+            scene,
+            &geometry,
+            &detr_pose_synth::render::RenderOptions::default(),
+        )
+    };
+    let table = detr_pose_synth::render::BACKGROUND_ID;
+    let frame = render(&b);
+    let coloured = frame
+        .instance
+        .iter()
+        .zip(frame.rgb.chunks_exact(3))
+        .filter(|(id, _)| **id == table)
+        .map(|(_, p)| {
+            (p[0] as i32 - p[1] as i32)
+                .abs()
+                .max((p[2] as i32 - p[1] as i32).abs())
+        })
+        .filter(|d| *d > 40)
+        .count();
+    let table_pixels = frame.instance.iter().filter(|id| **id == table).count();
+    assert!(table_pixels > 500, "{table_pixels}");
+    assert!(
+        coloured * 10 > table_pixels * 9,
+        "{coloured} of {table_pixels} table pixels show the image"
+    );
+    let grey = render(&a);
+    assert_eq!(grey.instance, frame.instance, "the same geometry");
+
+    // generate.json records the images' digest, and a resumed job with the same look finds its
+    // image done.
+    let config = GenerateConfig {
+        scene: pictured,
+        images: 1,
+        ..GenerateConfig::default()
+    };
+    let out = dir.path().join("data");
+    generate(&config, &out, |_, _| {}).expect("generates");
+    let job = std::fs::read_to_string(out.join("generate.json")).expect("written");
+    assert!(
+        job.contains("crc32") && job.contains("backgrounds"),
+        "{job}"
+    );
+    let again = generate(&config, &out, |_, _| {}).expect("resumes");
+    assert_eq!((again.rendered, again.resumed), (0, 1));
+}

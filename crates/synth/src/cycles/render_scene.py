@@ -245,7 +245,35 @@ table_material, table_bsdf = principled("table", {"albedo": [0.32, 0.30, 0.28], 
 tree = table_material.node_tree
 xyz = object_coordinates(tree)
 total = math_node(tree, "ADD", math_node(tree, "FLOOR", math_node(tree, "DIVIDE", xyz[0], 0.25)), math_node(tree, "FLOOR", math_node(tree, "DIVIDE", xyz[1], 0.25)))
-mix_colour(tree, parity(tree, total), [0.32, 0.30, 0.28], [0.85 * 0.32, 0.85 * 0.30, 0.85 * 0.28], table_bsdf.inputs["Base Color"])
+checker = mix_colour(tree, parity(tree, total), [0.32, 0.30, 0.28], [0.85 * 0.32, 0.85 * 0.30, 0.85 * 0.28], table_bsdf.inputs["Base Color"])
+picture = b.get("table_image")
+if picture:
+    # The background image over the checker: texture coordinates u, v = R(-angle) (p - centre) / size
+    # + 1/2, nearest texel, nothing outside the square (as the ray caster's TableImage::colour_at).
+    coords = tree.nodes.new("ShaderNodeTexCoord")
+    shift = tree.nodes.new("ShaderNodeVectorMath")
+    shift.operation = "SUBTRACT"
+    tree.links.new(coords.outputs["Object"], shift.inputs[0])
+    shift.inputs[1].default_value = (picture["centre_m"][0], picture["centre_m"][1], 0.0)
+    turn = tree.nodes.new("ShaderNodeVectorRotate")
+    turn.rotation_type = "Z_AXIS"
+    turn.inputs["Angle"].default_value = -picture["angle"]
+    tree.links.new(shift.outputs[0], turn.inputs["Vector"])
+    scale = tree.nodes.new("ShaderNodeVectorMath")
+    scale.operation = "MULTIPLY_ADD"
+    tree.links.new(turn.outputs[0], scale.inputs[0])
+    scale.inputs[1].default_value = (1.0 / picture["size_m"], 1.0 / picture["size_m"], 0.0)
+    scale.inputs[2].default_value = (0.5, 0.5, 0.0)
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(picture["path"])
+    texture.interpolation = "Closest"
+    texture.extension = "CLIP"
+    tree.links.new(scale.outputs[0], texture.inputs["Vector"])
+    over = tree.nodes.new("ShaderNodeMixRGB")
+    tree.links.new(texture.outputs["Alpha"], over.inputs["Fac"])
+    tree.links.new(checker, over.inputs[1])
+    tree.links.new(texture.outputs["Color"], over.inputs[2])
+    tree.links.new(over.outputs[0], table_bsdf.inputs["Base Color"])
 top, half = b["table_top"], 20.0
 mesh_object(
     "table",

@@ -44,5 +44,6 @@ pub fn scene_with(objects: Vec<PlacedObject>) -> Scene {
         lights: vec![],
         ambient: [0.1; 3],
         camera,
+        background: None,
     }
 }

@@ -128,6 +128,9 @@ impl<'a> Shader<'a> {
                 (albedo, &bin.material)
             }
             Surface::Table => {
+                if let Some(colour) = self.scene.background.as_ref().and_then(|b| b.colour_at(p)) {
+                    return (colour, &self.table);
+                }
                 let cell = |v: f32| floor_to_i64(v / 0.25);
                 let mut albedo = self.table.albedo;
                 if (cell(p.x) + cell(p.y)).rem_euclid(2) == 1 {

@@ -50,6 +50,7 @@ pub fn empty_scene(width: u32, height_px: u32, f: f32, height: f32) -> Scene {
             },
             world_from_camera,
         },
+        background: None,
     }
 }
 
