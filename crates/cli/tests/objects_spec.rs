@@ -18,7 +18,7 @@ fn stderr(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-fn spec() -> PathBuf {
+fn spec_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/objects/objects.toml")
 }
 
@@ -26,7 +26,7 @@ fn spec() -> PathBuf {
 fn mesh_classes_generate_train_and_evaluate() {
     let dir = tempfile::tempdir().expect("temporary folder");
     let d = dir.path();
-    let spec = spec().display().to_string();
+    let spec = spec_path().display().to_string();
     for (name, images, seed) in [("train", "6", "1"), ("val", "3", "2")] {
         let out = detr_pose(
             &[
@@ -139,6 +139,57 @@ fn mesh_classes_generate_train_and_evaluate() {
     let metrics = read_json(&d.join("report/metrics.json"));
     let ap = metrics["coco"]["AP"].as_f64().expect("COCO AP");
     assert!((0.0..=1.0).contains(&ap), "{ap}");
+
+    // More ids than the preset's head holds (a mug numbered 5): a fresh own head grows to hold them.
+    let text = std::fs::read_to_string(spec_path()).expect("spec");
+    let mug = &text[text.find("[[class]]\nname = \"mug\"").expect("mug")
+        ..text.find("[[class]]\nname = \"bracket\"").expect("bracket")];
+    let mug = mug
+        .replace(
+            "mug.obj",
+            &spec_path().with_file_name("mug.obj").display().to_string(),
+        )
+        .replace("id = 1", "id = 5");
+    std::fs::write(d.join("mug5.toml"), mug).expect("write");
+    for (name, seed) in [("mug5", "3"), ("mug5-val", "4")] {
+        let out = detr_pose(
+            &[
+                "generate",
+                "--out",
+                name,
+                "--images",
+                "2",
+                "--seed",
+                seed,
+                "--width",
+                "160",
+                "--height",
+                "120",
+                "--objects",
+                "3",
+                "--threads",
+                "2",
+                "--objects-spec",
+                "mug5.toml",
+            ],
+            d,
+        );
+        assert!(out.status.success(), "{}", stderr(&out));
+    }
+    let out = detr_pose(
+        &tiny_train(
+            "mug5",
+            "mug5-val",
+            "run5",
+            &["--epochs", "1", "--batch-size", "2", "--short-side", "64"],
+        ),
+        d,
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(
+        read_json(&d.join("run5/config.json"))["model"]["num_classes"],
+        6
+    );
 
     // A spec and --classes together are refused by the parser; a spec naming a missing mesh in one
     // line naming the mesh file and the class, before anything is written.

@@ -502,6 +502,7 @@ pub fn train(
                     ),
                 });
             }
+            grow_own_class_head(&mut config, &train_data);
             let (model, report) = match &start {
                 Start::Init { path, queries } => {
                     let request = LoadRequest {
@@ -824,6 +825,22 @@ struct DenoisingLayout {
 /// `num_classes` is no object, so ids run 1..num_classes-1), and, for a model with COCO's class head
 /// (`train --class-head coco`, [`COCO_NUM_CLASSES`] indices), a built-in class under another id than
 /// its COCO one: bottle 1 would train COCO's person. `what` names the set in the error.
+/// A fresh own class head (not COCO's) holds every id of a training set whose classes are not all
+/// the built-in ones (an objects spec's): the head grows to the largest id + 1 when the preset's is
+/// smaller. Built-in classes keep the preset's head, so data numbered as COCO's still meets the
+/// refusal that names `--class-head coco`.
+fn grow_own_class_head(config: &mut TrainConfig, data: &Dataset) {
+    let custom = data
+        .categories()
+        .iter()
+        .any(|c| !BUILTIN_CLASSES.iter().any(|b| b.name == c.name));
+    let top = data.categories().iter().map(|c| c.id).max().unwrap_or(0) as usize;
+    if custom && config.model.num_classes != COCO_NUM_CLASSES && top >= config.model.num_classes {
+        config.model.num_classes = top + 1;
+        config.criterion.num_classes = top + 1;
+    }
+}
+
 fn check_category_ids(
     what: &'static str,
     data: &Dataset,
