@@ -85,6 +85,41 @@ fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
         theirs.get_pixel(6, 6),
         "the second row's second image is Cycles' second image"
     );
+    assert!(
+        job["renderer"]["cycles"].get("threads").is_none(),
+        "threads are the machine's"
+    );
+    // Resuming on fewer workers (another thread count per Blender) finds every image done.
+    let out = detr_pose(
+        &[
+            "generate",
+            "--out",
+            "cycles",
+            "--images",
+            "2",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--objects",
+            "6",
+            "--seed",
+            "4",
+            "--threads",
+            "1",
+            "--renderer",
+            "cycles",
+            "--cycles-samples",
+            "4",
+        ],
+        d,
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("0 images rendered"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     // Resuming with the ray caster's settings is refused for the Cycles folder.
     let out = generate(d, "cycles", &[]);
     assert!(!out.status.success());

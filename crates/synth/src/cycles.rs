@@ -70,7 +70,9 @@ pub struct CyclesOptions {
     pub denoise: bool,
     /// Radius of the spherical area lights, metres (the softness of the shadows).
     pub light_radius_m: f32,
-    /// Render threads of each Blender process (0 = all cores).
+    /// Render threads of each Blender process (0 = all cores); a machine setting, not recorded in
+    /// generate.json.
+    #[serde(default, skip_serializing)]
     pub threads: usize,
 }
 

@@ -224,7 +224,14 @@ impl GenerateConfig {
                 weights: spec.weights.clone(),
             }),
             object_counts: self.scene.object_counts.clone(),
-            renderer: self.renderer.clone(),
+            // Render threads are the machine's, not the dataset's: a resume on another may differ.
+            renderer: match &self.renderer {
+                Renderer::Cycles(options) => Renderer::Cycles(cycles::CyclesOptions {
+                    threads: 0,
+                    ..options.clone()
+                }),
+                other => other.clone(),
+            },
             // The images themselves are not part of the record: their CRC-32 is.
             look: {
                 let mut look = self.scene.look.clone();

@@ -334,19 +334,14 @@ fn load_backgrounds(folder: &Path) -> Result<(Vec<BackgroundImage>, u32), SynthE
         let rgb = image::load_from_memory(&bytes)
             .map_err(|e| fail(&path, format!("not a readable image: {e}")))?
             .to_rgb8();
-        let to_linear = |c: u8| {
-            let c = f32::from(c) / 255.0;
-            if c <= 0.04045 {
-                c / 12.92
-            } else {
-                ((c + 0.055) / 1.055).powf(2.4)
-            }
-        };
         images.push(BackgroundImage {
             path: path.clone(),
             width: rgb.width(),
             height: rgb.height(),
-            linear: rgb.pixels().map(|p| p.0.map(to_linear)).collect(),
+            linear: rgb
+                .pixels()
+                .map(|p| p.0.map(crate::render::srgb_to_linear))
+                .collect(),
         });
     }
     Ok((images, crc.finalize()))

@@ -356,14 +356,7 @@ mod tests {
                 ..plain.clone()
             },
         );
-        let to_linear = |v: u8| {
-            let c = f32::from(v) / 255.0;
-            if c <= 0.04045 {
-                c / 12.92
-            } else {
-                ((c + 0.055) / 1.055).powf(2.4)
-            }
-        };
+        let to_linear = crate::render::srgb_to_linear;
         let mut compared = 0;
         for (&a, &b) in base.rgb.iter().zip(&dark.rgb) {
             if (20..250).contains(&a) {

@@ -57,4 +57,4 @@ pub use camera::{pixel_direction_camera, project_camera_point};
 pub use depth::{depth_to_u16, noisy_depth};
 pub use frame::{Render, RenderOptions, render, standard_normal};
 pub use geometry::{BACKGROUND_ID, BIN_ID, Hit, SceneGeometry, Surface};
-pub use shading::linear_to_srgb;
+pub use shading::{linear_to_srgb, srgb_to_linear};

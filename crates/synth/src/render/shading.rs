@@ -31,6 +31,16 @@ fn floor_to_i64(x: f32) -> i64 {
     }
 }
 
+/// An 8-bit sRGB value -> linear [0, 1] (IEC 61966-2-1), the inverse of [`linear_to_srgb`].
+pub fn srgb_to_linear(v: u8) -> f32 {
+    let c = f32::from(v) / 255.0;
+    if c <= 0.04045 {
+        c / 12.92
+    } else {
+        ((c + 0.055) / 1.055).powf(2.4)
+    }
+}
+
 /// Linear [0, 1] -> sRGB [0, 1] (IEC 61966-2-1).
 pub fn linear_to_srgb(c: f32) -> f32 {
     let c = c.clamp(0.0, 1.0);
