@@ -216,8 +216,10 @@ pub fn scene_description(
                         "vertices": vertices,
                         "triangles": faces,
                         "material": material_json(material, metallic),
-                        "labelled": matches!(object.class, ObjectClass::Bottle | ObjectClass::Can)
-                            && part.kind == PartKind::Main,
+                        "labelled": matches!(
+                            object.class,
+                            ObjectClass::Bottle | ObjectClass::Can | ObjectClass::Mesh(_)
+                        ) && part.kind == PartKind::Main,
                     })
                 })
                 .collect();

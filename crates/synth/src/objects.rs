@@ -15,6 +15,8 @@
 //! colour = { hue = [0.0, 1.0], saturation = [0.2, 0.9], value = [0.3, 0.95] }
 //! specular = [0.1, 0.5]
 //! density = 600.0             # kg / m^3
+//! label = { share = 0.8, z = [0.2, 0.8] }  # a printed band on 80 % of them, over this share of
+//!                             # the length (0 = base), with 0-8 stripes around it, as on bottles
 //! collision = "decomposition" # or "hull"
 //! weight = 1.0                # share of the objects, relative to the other classes
 //! id = 4                      # category id; default: the class's position in the list (1-based)
@@ -60,8 +62,31 @@ pub struct MeshClass {
     pub specular: [f32; 2],
     /// Density, kg / m^3.
     pub density: f32,
+    /// A printed band, as the bottles' and cans' labels, when the spec asks for one.
+    pub label: Option<LabelSpec>,
     /// The mesh in the object frame.
     pub model: MeshModel,
+}
+
+/// `label = { share, z }`: a band of another colour around the long axis on a share of the objects,
+/// over a range of the length (fractions from the base), with 0-8 stripes (the built-in labels'
+/// draw).
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelSpec {
+    /// Share of the objects that carry one.
+    #[serde(default = "label_share")]
+    pub share: f64,
+    /// Where the band lies along the length, fractions from the base (z = -L/2) to the top.
+    #[serde(default = "label_z")]
+    pub z: [f32; 2],
+}
+
+fn label_share() -> f64 {
+    0.8
+}
+fn label_z() -> [f32; 2] {
+    [0.2, 0.8]
 }
 
 impl std::fmt::Debug for MeshClass {
@@ -158,6 +183,7 @@ struct ClassEntry {
     density: Option<f32>,
     #[serde(default)]
     collision: Collision,
+    label: Option<LabelSpec>,
     weight: Option<f32>,
     id: Option<u32>,
     coco_id: Option<u32>,
@@ -270,6 +296,7 @@ fn preset_class(preset: &str, entry: &ClassEntry) -> Result<ObjectClass, String>
         ("density", entry.density.is_some()),
         ("id", entry.id.is_some()),
         ("coco_id", entry.coco_id.is_some()),
+        ("label", entry.label.is_some()),
     ];
     if let Some((key, _)) = extra.iter().find(|(_, given)| *given) {
         return Err(format!(
@@ -340,6 +367,15 @@ fn mesh_class(entry: ClassEntry, position: usize, mesh_path: &Path) -> Result<Me
             ));
         }
     }
+    if let Some(label) = &entry.label {
+        let [low, high] = label.z;
+        if !((0.0..=1.0).contains(&label.share) && 0.0 <= low && low < high && high <= 1.0) {
+            return Err(format!(
+                "label: share {} must be within [0, 1] and z [{low}, {high}] an increasing range within [0, 1]",
+                label.share
+            ));
+        }
+    }
     let density = entry.density.unwrap_or(DEFAULT_DENSITY);
     if !(density.is_finite() && density > 0.0) {
         return Err(format!("density {density} must be a positive number"));
@@ -361,6 +397,7 @@ fn mesh_class(entry: ClassEntry, position: usize, mesh_path: &Path) -> Result<Me
         colour: entry.colour,
         specular: entry.specular.unwrap_or([0.1, 0.5]),
         density,
+        label: entry.label,
         model,
     })
 }

@@ -409,12 +409,22 @@ pub fn sample_object(class: ObjectClass, rng: &mut ChaCha8Rng) -> PlacedObject {
             let hue = uniform(rng, c.hue[0], c.hue[1]);
             let saturation = uniform(rng, c.saturation[0], c.saturation[1]);
             let value = uniform(rng, c.value[0], c.value[1]);
-            let surface = Material {
+            let mut surface = Material {
                 albedo: hsv(hue, saturation, value),
                 specular: uniform(rng, class.specular[0], class.specular[1]),
                 shininess: uniform(rng, 10.0, 80.0),
                 label: None,
             };
+            if let Some(label) = &class.label
+                && rng.random_bool(label.share)
+            {
+                let length = 2.0 * half;
+                surface.label = Some(sample_label(
+                    rng,
+                    -half + label.z[0] * length,
+                    -half + label.z[1] * length,
+                ));
+            }
             (surface.clone(), surface)
         }
         ObjectShape::Box { .. } => {

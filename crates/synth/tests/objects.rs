@@ -48,6 +48,30 @@ fn the_example_spec_loads_with_its_sizes() {
     }
     // The mug's handle is concave: V-HACD keeps it apart from the cup (more than one part).
     assert!(mesh_of(spec.classes[0]).model.convex_parts.len() > 1);
+    // The mug's printed band: on about 70 % of the mugs, over 30-75 % of its 95 mm height.
+    let mut rng = detr_pose_synth::sample::scene_rng(1, 2, 0);
+    let mugs: Vec<_> = (0..200)
+        .map(|_| detr_pose_synth::sample::sample_object(spec.classes[0], &mut rng))
+        .collect();
+    let labelled: Vec<_> = mugs
+        .iter()
+        .filter_map(|m| m.material.label.clone())
+        .collect();
+    assert!(
+        (110..=170).contains(&labelled.len()),
+        "{} of 200",
+        labelled.len()
+    );
+    for label in &labelled {
+        assert!(
+            (label.z_min - (-0.0475 + 0.3 * 0.095)).abs() < 1e-4,
+            "{label:?}"
+        );
+        assert!(
+            (label.z_max - (-0.0475 + 0.75 * 0.095)).abs() < 1e-4,
+            "{label:?}"
+        );
+    }
     // Loading again reads the same files: the same digest.
     assert_eq!(load_spec(&examples()).expect("loads").digest, spec.digest);
 }

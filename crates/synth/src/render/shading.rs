@@ -105,8 +105,11 @@ impl<'a> Shader<'a> {
                     PartKind::Accent => &object.accent,
                 };
                 let mut albedo = material.albedo;
-                if let (Some(label), PartKind::Main, ObjectClass::Bottle | ObjectClass::Can) =
-                    (&material.label, part, object.class)
+                if let (
+                    Some(label),
+                    PartKind::Main,
+                    ObjectClass::Bottle | ObjectClass::Can | ObjectClass::Mesh(_),
+                ) = (&material.label, part, object.class)
                 {
                     let q = self.object_from_world[index as usize].transform_point(p);
                     if q.z >= label.z_min && q.z <= label.z_max {
