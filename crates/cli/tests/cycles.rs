@@ -147,6 +147,38 @@ fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
     );
     assert_eq!(message.trim().lines().count(), 1, "{message}");
     assert!(!d.join("none").exists());
+    // A Blender that fails while rendering: its reason in one line, the job left to resume.
+    let fake = d.join("fake-blender");
+    std::fs::write(
+        &fake,
+        "#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'Blender 9.9'; exit 0; fi\necho 'DETR_POSE_ERROR: out of memory'\nexit 2\n",
+    )
+    .expect("write");
+    std::fs::set_permissions(&fake, std::os::unix::fs::PermissionsExt::from_mode(0o755))
+        .expect("chmod");
+    let out = Command::new(env!("CARGO_BIN_EXE_detr-pose"))
+        .args([
+            "generate",
+            "--out",
+            "failing",
+            "--images",
+            "1",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--renderer",
+            "cycles",
+        ])
+        .env("DETR_POSE_BLENDER", &fake)
+        .current_dir(d)
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(message.contains("cycles: out of memory"), "{message}");
+    assert_eq!(message.trim().lines().count(), 1, "{message}");
+    assert!(!d.join("failing/annotations.json").exists());
     // Debian's Blender has no OpenImageDenoise: refused with the reason.
     let out = generate(
         d,

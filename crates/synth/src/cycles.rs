@@ -326,7 +326,11 @@ pub fn render_cycles(
         let rgb_path = dir.join("rgb.png");
         let index_path = dir.join("index.u16");
         if !output.status.success() || !rgb_path.exists() || !index_path.exists() {
-            let log = String::from_utf8_lossy(&output.stdout);
+            let log = format!(
+                "{}\n{}",
+                String::from_utf8_lossy(&output.stdout),
+                String::from_utf8_lossy(&output.stderr)
+            );
             let reason = log
                 .lines()
                 .filter(|l| l.contains("DETR_POSE_ERROR") || l.contains("Error"))
