@@ -12,7 +12,8 @@ fn stderr(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-fn generate(dir: &Path, out: &str, extra: &[&str]) -> std::process::Output {
+/// Two 160x120 bins of 6 objects (seed 4) into `out` on `threads` workers, then `extra`.
+fn generate(dir: &Path, out: &str, threads: &str, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "generate",
         "--out",
@@ -28,7 +29,7 @@ fn generate(dir: &Path, out: &str, extra: &[&str]) -> std::process::Output {
         "--seed",
         "4",
         "--threads",
-        "2",
+        threads,
     ];
     args.extend(extra);
     detr_pose(&args, dir)
@@ -38,11 +39,12 @@ fn generate(dir: &Path, out: &str, extra: &[&str]) -> std::process::Output {
 fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
     let dir = tempfile::tempdir().expect("temporary folder");
     let d = dir.path();
-    let out = generate(d, "raycast", &[]);
+    let out = generate(d, "raycast", "2", &[]);
     assert!(out.status.success(), "{}", stderr(&out));
     let out = generate(
         d,
         "cycles",
+        "2",
         &["--renderer", "cycles", "--cycles-samples", "4"],
     );
     assert!(out.status.success(), "{}", stderr(&out));
@@ -90,29 +92,11 @@ fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
         "threads are the machine's"
     );
     // Resuming on fewer workers (another thread count per Blender) finds every image done.
-    let out = detr_pose(
-        &[
-            "generate",
-            "--out",
-            "cycles",
-            "--images",
-            "2",
-            "--width",
-            "160",
-            "--height",
-            "120",
-            "--objects",
-            "6",
-            "--seed",
-            "4",
-            "--threads",
-            "1",
-            "--renderer",
-            "cycles",
-            "--cycles-samples",
-            "4",
-        ],
+    let out = generate(
         d,
+        "cycles",
+        "1",
+        &["--renderer", "cycles", "--cycles-samples", "4"],
     );
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(
@@ -121,7 +105,7 @@ fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
         String::from_utf8_lossy(&out.stdout)
     );
     // Resuming with the ray caster's settings is refused for the Cycles folder.
-    let out = generate(d, "cycles", &[]);
+    let out = generate(d, "cycles", "2", &[]);
     assert!(!out.status.success());
 
     // No Blender: one line naming the package, nothing written.
@@ -183,6 +167,7 @@ fn cycles_renders_the_ray_casters_scenes_with_its_labels() {
     let out = generate(
         d,
         "denoised",
+        "2",
         &[
             "--renderer",
             "cycles",

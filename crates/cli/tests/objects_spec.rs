@@ -18,6 +18,39 @@ fn stderr(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// `images` 160x120 bins of `objects` objects from `spec` (seed `seed`, 2 workers) into `out`.
+fn generate_from(
+    dir: &Path,
+    out: &str,
+    images: &str,
+    seed: &str,
+    objects: &str,
+    spec: &str,
+) -> std::process::Output {
+    detr_pose(
+        &[
+            "generate",
+            "--out",
+            out,
+            "--images",
+            images,
+            "--seed",
+            seed,
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--objects",
+            objects,
+            "--threads",
+            "2",
+            "--objects-spec",
+            spec,
+        ],
+        dir,
+    )
+}
+
 fn spec_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/objects/objects.toml")
 }
@@ -28,28 +61,7 @@ fn mesh_classes_generate_train_and_evaluate() {
     let d = dir.path();
     let spec = spec_path().display().to_string();
     for (name, images, seed) in [("train", "6", "1"), ("val", "3", "2")] {
-        let out = detr_pose(
-            &[
-                "generate",
-                "--out",
-                name,
-                "--images",
-                images,
-                "--seed",
-                seed,
-                "--width",
-                "160",
-                "--height",
-                "120",
-                "--objects",
-                "4,8",
-                "--threads",
-                "2",
-                "--objects-spec",
-                &spec,
-            ],
-            d,
-        );
+        let out = generate_from(d, name, images, seed, "4,8", &spec);
         assert!(out.status.success(), "{}", stderr(&out));
         // Each mesh class is described once: its file, size and collision parts.
         let log = stderr(&out);
@@ -152,28 +164,7 @@ fn mesh_classes_generate_train_and_evaluate() {
         .replace("id = 1", "id = 5");
     std::fs::write(d.join("mug5.toml"), mug).expect("write");
     for (name, seed) in [("mug5", "3"), ("mug5-val", "4")] {
-        let out = detr_pose(
-            &[
-                "generate",
-                "--out",
-                name,
-                "--images",
-                "2",
-                "--seed",
-                seed,
-                "--width",
-                "160",
-                "--height",
-                "120",
-                "--objects",
-                "3",
-                "--threads",
-                "2",
-                "--objects-spec",
-                "mug5.toml",
-            ],
-            d,
-        );
+        let out = generate_from(d, name, "2", seed, "3", "mug5.toml");
         assert!(out.status.success(), "{}", stderr(&out));
     }
     let out = detr_pose(
