@@ -189,12 +189,12 @@ pub fn model_files(
         };
         let id = class.category_id_in(ids);
         let model = &mesh.model;
-        let vertices: Vec<[f32; 3]> = model.vertices.iter().map(|v| v.to_array()).collect();
+        let vertices: Vec<[f32; 3]> = model.vertices().iter().map(|v| v.to_array()).collect();
         files.push((
             format!("{MODELS_DIR}/obj_{id:06}.ply"),
-            crate::objects::mesh_file::ply_text(&vertices, &model.triangles, 1000.0).into_bytes(),
+            crate::objects::mesh_file::ply_text(&vertices, model.triangles(), 1000.0).into_bytes(),
         ));
-        let (hull, _) = parry3d::transformation::convex_hull(&model.vertices);
+        let (hull, _) = parry3d::transformation::convex_hull(model.vertices());
         let mut diameter = 0.0f32;
         for (i, a) in hull.iter().enumerate() {
             for b in &hull[i + 1..] {

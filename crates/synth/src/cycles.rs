@@ -343,10 +343,7 @@ pub fn render_cycles(
             });
         }
         let image = image::open(&rgb_path)
-            .map_err(|e| SynthError::Io {
-                path: rgb_path.clone(),
-                error: std::io::Error::other(e.to_string()),
-            })?
+            .map_err(|e| SynthError::invalid_file(&rgb_path, e))?
             .to_rgb8();
         if (image.width() as usize, image.height() as usize) != (width, height) {
             return Err(SynthError::InvalidConfig {

@@ -15,12 +15,13 @@ pub enum SynthError {
         /// What is wrong with it.
         problem: String,
     },
-    /// The objects spec or one of its meshes is unusable (`generate --objects-spec`).
+    /// A file the job reads is unusable: the objects spec, a mesh, the look file, a background
+    /// image, a record or a shard's file.
     #[error("{}: {problem}", path.display())]
-    ObjectsSpec {
-        /// The spec or the mesh file.
+    InvalidFile {
+        /// The file or folder.
         path: PathBuf,
-        /// What is wrong with it (and, for a mesh, which class of which spec reads it).
+        /// What is wrong with it (for a mesh, also which class of which spec reads it).
         problem: String,
     },
     /// Reading or writing a file failed.
@@ -31,4 +32,14 @@ pub enum SynthError {
         /// The underlying error (shown in the message, not chained, so `{:#}` prints it once).
         error: std::io::Error,
     },
+}
+
+impl SynthError {
+    /// [`SynthError::InvalidFile`] of `path`: `problem` names what is wrong, not the path.
+    pub fn invalid_file(path: &std::path::Path, problem: impl std::fmt::Display) -> SynthError {
+        SynthError::InvalidFile {
+            path: path.to_path_buf(),
+            problem: problem.to_string(),
+        }
+    }
 }

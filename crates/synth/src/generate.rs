@@ -448,13 +448,6 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
     }
 }
 
-fn invalid_file(path: &Path, problem: impl std::fmt::Display) -> SynthError {
-    SynthError::Io {
-        path: path.to_path_buf(),
-        error: std::io::Error::new(std::io::ErrorKind::InvalidData, problem.to_string()),
-    }
-}
-
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename
 /// ([`detr_pose_fsio::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
@@ -535,9 +528,9 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
         // The path-traced image replaces the ray caster's RGB; everything else stays the ray
         // caster's, from the same geometry.
         let stops = exposure_gain.log2();
-        let seed = scene_rng(config.seed, index, STREAM_RGB_NOISE).next_u64();
         let work = std::env::temp_dir().join("detr-pose-cycles");
-        let path_traced = cycles::render_cycles(&scene, cycles_options, stops, seed, &work)?;
+        let path_traced =
+            cycles::render_cycles(&scene, cycles_options, stops, options.noise_seed, &work)?;
         rendered.rgb = path_traced.rgb;
         seconds.cycles = t3.elapsed().as_secs_f64();
     }
@@ -610,9 +603,10 @@ pub fn render_image(config: &GenerateConfig, index: u64) -> Result<RenderedImage
 /// Reads a per-image record.
 fn read_record(path: &Path) -> Result<ImageRecord, SynthError> {
     let bytes = fs::read(path).map_err(io_error(path))?;
-    let record: ImageRecord = serde_json::from_slice(&bytes).map_err(|e| invalid_file(path, e))?;
+    let record: ImageRecord =
+        serde_json::from_slice(&bytes).map_err(|e| SynthError::invalid_file(path, e))?;
     if record.version != FORMAT_VERSION {
-        return Err(invalid_file(
+        return Err(SynthError::invalid_file(
             path,
             format!(
                 "record version {} (expected {FORMAT_VERSION})",
@@ -626,14 +620,14 @@ fn read_record(path: &Path) -> Result<ImageRecord, SynthError> {
 fn read_job(path: &Path) -> Result<JobFile, SynthError> {
     let bytes = fs::read(path).map_err(io_error(path))?;
     serde_json::from_slice(&bytes)
-        .map_err(|e| invalid_file(path, format!("not a generate.json: {e}")))
+        .map_err(|e| SynthError::invalid_file(path, format!("not a generate.json: {e}")))
 }
 
 /// Creates `out` if needed and checks that it can be written and is free for this job: a folder
 /// generated with other settings is refused. Returns whether the folder was created.
 fn prepare_output(out: &Path, job: &JobFile) -> Result<bool, SynthError> {
     if out.exists() && !out.is_dir() {
-        return Err(invalid_file(out, "exists and is not a folder"));
+        return Err(SynthError::invalid_file(out, "exists and is not a folder"));
     }
     let created = !out.exists();
     fs::create_dir_all(out).map_err(io_error(out))?;
@@ -653,13 +647,13 @@ fn prepare_output(out: &Path, job: &JobFile) -> Result<bool, SynthError> {
     if job_path.exists() {
         let existing = read_job(&job_path)?;
         if &existing != job {
-            return Err(invalid_file(
+            return Err(SynthError::invalid_file(
                 &job_path,
                 "this folder was generated with other settings; use another --out or the same flags",
             ));
         }
     } else if !created && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {
-        return Err(invalid_file(
+        return Err(SynthError::invalid_file(
             out,
             "folder is not empty and holds no generate.json; use an empty or new folder",
         ));
@@ -775,7 +769,7 @@ fn write_dataset_files(
         let mut infos = Vec::new();
         for r in records {
             let b = r.bop.as_ref().ok_or_else(|| {
-                invalid_file(
+                SynthError::invalid_file(
                     &record_path(out, r.image.id),
                     "record has no BOP entries but the job writes BOP",
                 )
@@ -854,7 +848,7 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
         let path = shard.join("generate.json");
         let job = read_job(&path)?;
         if !shard.join("annotations.json").exists() {
-            return Err(invalid_file(
+            return Err(SynthError::invalid_file(
                 shard,
                 "shard is unfinished (no annotations.json); run its generate again to finish it",
             ));
@@ -866,13 +860,13 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
     let mut next = first.start_index;
     for (shard, job) in &jobs {
         if !job.same_dataset(&first) {
-            return Err(invalid_file(
+            return Err(SynthError::invalid_file(
                 &shard.join("generate.json"),
                 format!("settings differ from {}'s", jobs[0].0.display()),
             ));
         }
         if job.start_index != next {
-            return Err(invalid_file(
+            return Err(SynthError::invalid_file(
                 shard,
                 format!(
                     "shard starts at index {} but the shards before end at {next} (gap or overlap)",
@@ -907,14 +901,14 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
             for name in names {
                 let source = shard.join(&name);
                 if !source.is_file() {
-                    return Err(invalid_file(&source, "missing from its shard"));
+                    return Err(SynthError::invalid_file(&source, "missing from its shard"));
                 }
                 copies.push((source, name));
             }
             // Every file as its record says (records from before the digests: as found).
             for digest in &record.files {
                 digest.check(shard).map_err(|problem| {
-                    invalid_file(
+                    SynthError::invalid_file(
                         &shard.join(&digest.name),
                         format!(
                             "damaged in its shard ({problem}); run the shard's generate again to repair it"
@@ -936,7 +930,10 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<MergeReport, SynthError> 
         }
     }
     if out.exists() && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {
-        return Err(invalid_file(out, "merge output folder is not empty"));
+        return Err(SynthError::invalid_file(
+            out,
+            "merge output folder is not empty",
+        ));
     }
     prepare_output(out, &merged)?;
     write_atomic(&out.join("generate.json"), &to_json(&merged))?;

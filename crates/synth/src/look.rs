@@ -68,7 +68,7 @@ pub struct BackgroundLook {
     pub size_m: [f32; 2],
     /// The folder's images, loaded by [`load_look`] (sorted by name); not part of the file.
     #[serde(skip)]
-    pub loaded: std::sync::Arc<Vec<BackgroundImage>>,
+    pub loaded: Vec<std::sync::Arc<BackgroundImage>>,
     /// CRC-32 of the images' bytes in order (generate.json records it, so a resume sees the same).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub crc32: Option<u32>,
@@ -242,12 +242,8 @@ impl Look {
             ("bin.specular", self.bin.specular, 0.0, 1.0),
             ("bin.checker_cell_m", self.bin.checker_cell_m, 0.001, 1.0),
         ];
-        for (key, [low, high], min, max) in ranges {
-            if !(low.is_finite() && high.is_finite() && min <= low && low <= high && high <= max) {
-                return Err(format!(
-                    "{key} [{low}, {high}] must be an increasing range within [{min}, {max}]"
-                ));
-            }
+        for (key, range, min, max) in ranges {
+            check_range(key, range, min, max)?;
         }
         let [a, b] = self.lights.count;
         if !(1 <= a && a <= b && b <= 8) {
@@ -283,12 +279,26 @@ impl Look {
     }
 }
 
+/// `[low, high]` of the setting `key` is finite, increasing and within `[min, max]`; the error names
+/// the key (the look file's ranges and the objects spec's).
+pub(crate) fn check_range(
+    key: &str,
+    [low, high]: [f32; 2],
+    min: f32,
+    max: f32,
+) -> Result<(), String> {
+    if low.is_finite() && high.is_finite() && min <= low && low <= high && high <= max {
+        Ok(())
+    } else {
+        Err(format!(
+            "{key} [{low}, {high}] must be an increasing range within [{min}, {max}]"
+        ))
+    }
+}
+
 /// Reads a look file (TOML); one error naming the file and the key.
 pub fn load_look(path: &Path) -> Result<Look, SynthError> {
-    let fail = |problem: String| SynthError::ObjectsSpec {
-        path: path.to_path_buf(),
-        problem,
-    };
+    let fail = |problem: String| SynthError::invalid_file(path, problem);
     let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
     let mut look: Look =
         toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().replace('\n', " ")))?;
@@ -297,7 +307,7 @@ pub fn load_look(path: &Path) -> Result<Look, SynthError> {
         let folder = path.parent().unwrap_or(Path::new(".")).join(folder);
         let (images, crc32) = load_backgrounds(&folder)?;
         look.background.images = Some(folder);
-        look.background.loaded = std::sync::Arc::new(images);
+        look.background.loaded = images.into_iter().map(std::sync::Arc::new).collect();
         look.background.crc32 = Some(crc32);
     }
     Ok(look)
@@ -305,12 +315,8 @@ pub fn load_look(path: &Path) -> Result<Look, SynthError> {
 
 /// The PNG and JPEG files of `folder`, sorted by name, in linear RGB; and the CRC-32 of their bytes.
 fn load_backgrounds(folder: &Path) -> Result<(Vec<BackgroundImage>, u32), SynthError> {
-    let fail = |path: &Path, problem: String| SynthError::ObjectsSpec {
-        path: path.to_path_buf(),
-        problem,
-    };
-    let entries =
-        std::fs::read_dir(folder).map_err(|e| fail(folder, format!("background images: {e}")))?;
+    let entries = std::fs::read_dir(folder)
+        .map_err(|e| SynthError::invalid_file(folder, format!("background images: {e}")))?;
     let mut paths: Vec<std::path::PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -321,7 +327,7 @@ fn load_backgrounds(folder: &Path) -> Result<(Vec<BackgroundImage>, u32), SynthE
         .collect();
     paths.sort();
     if paths.is_empty() {
-        return Err(fail(
+        return Err(SynthError::invalid_file(
             folder,
             "no PNG or JPEG background images in the folder".to_string(),
         ));
@@ -329,10 +335,11 @@ fn load_backgrounds(folder: &Path) -> Result<(Vec<BackgroundImage>, u32), SynthE
     let mut crc = crc32fast::Hasher::new();
     let mut images = Vec::new();
     for path in paths {
-        let bytes = std::fs::read(&path).map_err(|e| fail(&path, e.to_string()))?;
+        let bytes =
+            std::fs::read(&path).map_err(|e| SynthError::invalid_file(&path, e.to_string()))?;
         crc.update(&bytes);
         let rgb = image::load_from_memory(&bytes)
-            .map_err(|e| fail(&path, format!("not a readable image: {e}")))?
+            .map_err(|e| SynthError::invalid_file(&path, format!("not a readable image: {e}")))?
             .to_rgb8();
         images.push(BackgroundImage {
             path: path.clone(),

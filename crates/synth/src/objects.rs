@@ -210,10 +210,7 @@ pub const DEFAULT_DENSITY: f32 = 400.0;
 /// Reads and loads the spec at `path`. Every problem is one error naming the spec (or the mesh
 /// file) and the class.
 pub fn load_spec(path: &Path) -> Result<ObjectsSpec, SynthError> {
-    let fail = |problem: String| SynthError::ObjectsSpec {
-        path: path.to_path_buf(),
-        problem,
-    };
+    let fail = |problem: String| SynthError::invalid_file(path, problem);
     let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
     let is_json = path
         .extension()
@@ -254,16 +251,18 @@ pub fn load_spec(path: &Path) -> Result<ObjectsSpec, SynthError> {
             (Some(preset), None) => preset_class(preset, &entry).map_err(in_class)?,
             (None, Some(mesh)) => {
                 let mesh_path = folder.join(mesh);
-                let bytes = std::fs::read(&mesh_path).map_err(|e| SynthError::ObjectsSpec {
-                    path: mesh_path.clone(),
-                    problem: format!("{e} (mesh of [[class]] {label} in {})", path.display()),
+                let bytes = std::fs::read(&mesh_path).map_err(|e| {
+                    SynthError::invalid_file(
+                        &mesh_path,
+                        format!("{e} (mesh of [[class]] {label} in {})", path.display()),
+                    )
                 })?;
                 digest.update(&bytes);
                 let class = mesh_class(entry, position, &mesh_path).map_err(|problem| {
-                    SynthError::ObjectsSpec {
-                        path: mesh_path.clone(),
-                        problem: format!("{problem} ([[class]] {label} in {})", path.display()),
-                    }
+                    SynthError::invalid_file(
+                        &mesh_path,
+                        format!("{problem} ([[class]] {label} in {})", path.display()),
+                    )
                 })?;
                 ObjectClass::Mesh(Box::leak(Box::new(class)))
             }
@@ -360,12 +359,8 @@ fn mesh_class(entry: ClassEntry, position: usize, mesh_path: &Path) -> Result<Me
         ("colour.value", entry.colour.value, 0.0, 1.0),
         ("specular", entry.specular.unwrap_or([0.1, 0.5]), 0.0, 1.0),
     ];
-    for (key, [low, high], min, max) in ranges {
-        if !(low.is_finite() && high.is_finite() && min <= low && low <= high && high <= max) {
-            return Err(format!(
-                "{key} [{low}, {high}] must be an increasing range within [{min}, {max}]"
-            ));
-        }
+    for (key, range, min, max) in ranges {
+        crate::look::check_range(key, range, min, max)?;
     }
     if let Some(label) = &entry.label {
         let [low, high] = label.z;

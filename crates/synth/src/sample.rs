@@ -194,7 +194,7 @@ fn sample_background(look: &BackgroundLook, rng: &mut ChaCha8Rng) -> Option<Tabl
     if look.loaded.is_empty() {
         return None;
     }
-    let image = std::sync::Arc::new(look.loaded[rng.random_range(0..look.loaded.len())].clone());
+    let image = look.loaded[rng.random_range(0..look.loaded.len())].clone();
     Some(TableImage {
         image,
         size_m: uniform(rng, look.size_m[0], look.size_m[1]),

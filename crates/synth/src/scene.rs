@@ -35,45 +35,41 @@ impl ObjectClass {
     /// Every built-in class, in category-id order.
     pub const ALL: [ObjectClass; 3] = [ObjectClass::Bottle, ObjectClass::Can, ObjectClass::Box];
 
-    /// A built-in class's row of the class table ([`BUILTIN_CLASSES`], in the order of [`Self::ALL`]).
-    fn info(self) -> Option<&'static ClassInfo> {
+    /// A built-in class's row of the class table ([`BUILTIN_CLASSES`], in the order of [`Self::ALL`]),
+    /// or a mesh class's own entry.
+    fn info(self) -> Result<&'static ClassInfo, &'static MeshClass> {
         match self {
-            ObjectClass::Bottle => Some(&BUILTIN_CLASSES[0]),
-            ObjectClass::Can => Some(&BUILTIN_CLASSES[1]),
-            ObjectClass::Box => Some(&BUILTIN_CLASSES[2]),
-            ObjectClass::Mesh(_) => None,
+            ObjectClass::Bottle => Ok(&BUILTIN_CLASSES[0]),
+            ObjectClass::Can => Ok(&BUILTIN_CLASSES[1]),
+            ObjectClass::Box => Ok(&BUILTIN_CLASSES[2]),
+            ObjectClass::Mesh(class) => Err(class),
         }
     }
 
     /// Category id under our numbering (bottle 1, can 2, box 3; a mesh class's own).
     pub fn category_id(self) -> u32 {
-        match (self, self.info()) {
-            (_, Some(info)) => info.id as u32,
-            (ObjectClass::Mesh(class), None) => class.id,
-            _ => unreachable!("built-in classes have a row"),
+        match self.info() {
+            Ok(info) => info.id as u32,
+            Err(mesh) => mesh.id,
         }
     }
 
     /// Category id under `ids` (ours, or COCO's: bottle 44, can 47, box 84; a mesh class's
     /// `coco_id`, else its own id, which `generate` refuses with COCO's numbering).
     pub fn category_id_in(self, ids: CategoryIds) -> u32 {
-        match (self, self.info()) {
-            (_, Some(info)) => ids.id(info) as u32,
-            (ObjectClass::Mesh(class), None) => match ids {
-                CategoryIds::Own => class.id,
-                CategoryIds::Coco => class.coco_id.unwrap_or(class.id),
-            },
-            _ => unreachable!("built-in classes have a row"),
+        match (self.info(), ids) {
+            (Ok(info), _) => ids.id(info) as u32,
+            (Err(mesh), CategoryIds::Own) => mesh.id,
+            (Err(mesh), CategoryIds::Coco) => mesh.coco_id.unwrap_or(mesh.id),
         }
     }
 
     /// Category name as written in annotations.json (and accepted by `--classes` for the built-in
     /// classes).
     pub fn name(self) -> &'static str {
-        match (self, self.info()) {
-            (_, Some(info)) => info.name,
-            (ObjectClass::Mesh(class), None) => class.name.as_str(),
-            _ => unreachable!("built-in classes have a row"),
+        match self.info() {
+            Ok(info) => info.name,
+            Err(mesh) => mesh.name.as_str(),
         }
     }
 
@@ -84,10 +80,9 @@ impl ObjectClass {
 
     /// Symmetry of the class's direction.
     pub fn symmetry(self) -> Symmetry {
-        match (self, self.info()) {
-            (_, Some(info)) => info.symmetry,
-            (ObjectClass::Mesh(class), None) => class.symmetry,
-            _ => unreachable!("built-in classes have a row"),
+        match self.info() {
+            Ok(info) => info.symmetry,
+            Err(mesh) => mesh.symmetry,
         }
     }
 }

@@ -264,7 +264,7 @@ fn describe_mesh_classes(classes: &[ObjectClass]) {
                 mesh.name,
                 mesh.id,
                 m.source.display(),
-                m.triangles.len(),
+                m.triangles().len(),
                 m.convex_parts.len(),
                 m.collision_seconds
             );

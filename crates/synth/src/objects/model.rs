@@ -53,11 +53,8 @@ pub enum Collision {
 pub struct MeshModel {
     /// The file it was read from.
     pub source: PathBuf,
-    /// Vertices, object frame, metres.
-    pub vertices: Vec<Vector>,
-    /// Triangles (indices into `vertices`).
-    pub triangles: Vec<[u32; 3]>,
-    /// The triangle mesh the renderer casts rays against (parry TriMesh, its own BVH inside).
+    /// The triangle mesh the renderer casts rays against (parry TriMesh, its own BVH inside), in
+    /// the object frame, metres: [`MeshModel::vertices`] and [`MeshModel::triangles`] are its.
     pub render_shape: SharedShape,
     /// Convex parts in the object frame: the physics' colliders and the containment checks.
     pub convex_parts: Vec<SharedShape>,
@@ -72,12 +69,31 @@ pub struct MeshModel {
     pub collision_seconds: f64,
 }
 
+impl MeshModel {
+    fn mesh(&self) -> &parry3d::shape::TriMesh {
+        self.render_shape
+            .as_trimesh()
+            .expect("a mesh model's render shape is its triangle mesh")
+    }
+
+    /// Vertices, object frame, metres (the buffer as built: the TriMesh is made without flags,
+    /// which keep it as given).
+    pub fn vertices(&self) -> &[Vector] {
+        self.mesh().vertices()
+    }
+
+    /// Triangles, indices into [`MeshModel::vertices`].
+    pub fn triangles(&self) -> &[[u32; 3]] {
+        self.mesh().indices()
+    }
+}
+
 impl std::fmt::Debug for MeshModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("MeshModel")
             .field("source", &self.source)
-            .field("vertices", &self.vertices.len())
-            .field("triangles", &self.triangles.len())
+            .field("vertices", &self.vertices().len())
+            .field("triangles", &self.triangles().len())
             .field("convex_parts", &self.convex_parts.len())
             .field("half_extents", &self.half_extents)
             .finish()
@@ -211,10 +227,11 @@ pub fn build_model(
         .map_err(|e| format!("not a usable triangle mesh: {e:?}"))?;
     let started = Instant::now();
     let convex_parts = convex_parts(&vertices, &raw.triangles, collision)?;
+    let collision_seconds = started.elapsed().as_secs_f64();
     let part_points = convex_parts
         .iter()
         .filter_map(|p| p.as_convex_polyhedron())
-        .flat_map(|p| p.points().to_vec());
+        .flat_map(|p| p.points().iter().copied());
     let bounding_radius = vertices
         .iter()
         .copied()
@@ -223,14 +240,12 @@ pub fn build_model(
         .fold(0.0f32, f32::max);
     Ok(MeshModel {
         source,
-        vertices,
-        triangles: raw.triangles.clone(),
         render_shape,
         convex_parts,
         half_length: half_extents[2],
         bounding_radius,
         half_extents,
-        collision_seconds: started.elapsed().as_secs_f64(),
+        collision_seconds,
     })
 }
 

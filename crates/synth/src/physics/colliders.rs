@@ -36,14 +36,6 @@ pub(super) fn collision_shape(shape: &crate::scene::ObjectShape) -> SharedShape 
     let corner = |radius: f32| radius / (std::f32::consts::PI / PRISM_SIDES as f32).cos();
     // A can's end discs are only paint: one prism of its full height has no thin slabs for a
     // falling corner to slip between.
-    // A mesh's convex parts are its collider as they are (no cylinders among them).
-    if let crate::scene::ObjectShape::Mesh(_) = shape {
-        let parts = parts(shape)
-            .into_iter()
-            .map(|part| (part.object_from_part, part.shape))
-            .collect();
-        return SharedShape::compound(parts);
-    }
     if let crate::scene::ObjectShape::Can { radius, height } = *shape {
         let prism = z_frustum(corner(radius), corner(radius), 0.5 * height, PRISM_SIDES);
         return SharedShape::compound(vec![(Pose::IDENTITY, prism)]);
@@ -61,6 +53,7 @@ pub(super) fn collision_shape(shape: &crate::scene::ObjectShape) -> SharedShape 
                     PRISM_SIDES,
                 ),
             ),
+            // Every other part (a bottle's shoulder, a box, a mesh class's convex parts) as it is.
             None => (part.object_from_part, part.shape),
         })
         .collect();
