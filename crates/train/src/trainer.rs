@@ -27,8 +27,8 @@
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use burn::optim::ModuleOptimizer;
@@ -762,11 +762,13 @@ pub fn forward_backward(
         });
     }
     let parts = consecutive_parts(batch.targets.len(), replicas);
+    let pools = replica_pools(parts.len());
     let results: Vec<Result<StepGradients, CriterionError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = parts
             .iter()
+            .zip(pools.iter())
             .enumerate()
-            .map(|(replica, images)| {
+            .map(|(replica, (images, pool))| {
                 let model = model.clone().fork(device);
                 let (pixels, targets) = (
                     batch.images.slice(images.clone()),
@@ -775,16 +777,18 @@ pub fn forward_backward(
                 let whole = &whole;
                 let first_image = images.start;
                 scope.spawn(move || {
-                    with_mask_seed(step_seed(seed, replica), || {
-                        replica_step(
-                            &model,
-                            criterion,
-                            &pixels,
-                            targets,
-                            Some(whole),
-                            device,
-                            dn.map(|layout| (layout, seed, first_image)),
-                        )
+                    pool.install(|| {
+                        with_mask_seed(step_seed(seed, replica), || {
+                            replica_step(
+                                &model,
+                                criterion,
+                                &pixels,
+                                targets,
+                                Some(whole),
+                                device,
+                                dn.map(|layout| (layout, seed, first_image)),
+                            )
+                        })
                     })
                 })
             })
@@ -811,6 +815,34 @@ pub fn forward_backward(
         });
     }
     Ok(sum.expect("at least one part"))
+}
+
+/// One thread pool per replica, each with an equal share of the global pool's threads (at least
+/// one): a replica's parallel kernels then run on its own threads instead of queueing in the pool
+/// every replica shares, where on two cores two replicas' matrix products and elementwise loops
+/// fought over two workers (docs/benchmarks.md, "Elementwise loops on both cores"). The kernels'
+/// results do not depend on the thread count, so the step's numbers are unchanged. Built once per
+/// replica count and kept: threads started anew every step took fresh allocator arenas.
+fn replica_pools(replicas: usize) -> Arc<[rayon::ThreadPool]> {
+    static POOLS: Mutex<Vec<(usize, Arc<[rayon::ThreadPool]>)>> = Mutex::new(Vec::new());
+    let mut pools = POOLS
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, kept)) = pools.iter().find(|(count, _)| *count == replicas) {
+        return kept.clone();
+    }
+    let threads = (rayon::current_num_threads() / replicas).max(1);
+    let built: Arc<[rayon::ThreadPool]> = (0..replicas)
+        .map(|replica| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(move |i| format!("replica-{replica}-{i}"))
+                .build()
+                .expect("a replica's thread pool starts")
+        })
+        .collect();
+    pools.push((replicas, built.clone()));
+    built
 }
 
 /// The denoising queries' layout of one step, shared by its replicas.
