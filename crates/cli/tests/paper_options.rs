@@ -125,6 +125,18 @@ fn coco_head_and_unnormalised_visibility_train_and_evaluate() {
         "{message}"
     );
     assert!(!d.join("refused-own/last.safetensors").exists());
+    // The ground-truth-box rotation term trains the rotation head on pixels, which tiny has not.
+    let out = detr_pose(
+        &train_args("own", "own", "refused-truth", &["--rotation-on-truth", "1"]),
+        d,
+    );
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("--rotation-on-truth 1") && message.contains("--rotation-roi-grid 0"),
+        "{message}"
+    );
+    assert!(!d.join("refused-truth/last.safetensors").exists());
 
     // The paper's choices train and evaluate.
     let flags = [

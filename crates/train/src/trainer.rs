@@ -47,6 +47,7 @@ use detr_pose_model::loss::criterion::{
 };
 use detr_pose_model::loss::matcher::MatcherConfig;
 use detr_pose_model::loss::rotation::angle_error_rad;
+use detr_pose_model::loss::rotation_on_truth::rotation_on_truth_loss;
 use detr_pose_model::nn::denoising::{DenoisingPlan, groups_for};
 use detr_pose_model::nn::detr::DetrPose;
 use detr_pose_model::nn::dropout::with_mask_seed;
@@ -119,7 +120,7 @@ impl TrainConfig {
         // as a NaN matching cost naming no cause.
         let o = &self.optimizer;
         let c = &self.criterion;
-        let numbers: [(&'static str, f64, bool); 12] = [
+        let numbers: [(&'static str, f64, bool); 13] = [
             ("learning rate", o.lr, true),
             ("backbone learning rate", o.lr_backbone, false),
             ("weight decay", f64::from(o.weight_decay), false),
@@ -132,6 +133,11 @@ impl TrainConfig {
             ("rotation loss weight", f64::from(c.w_rot), false),
             ("visibility loss weight", f64::from(c.w_vis), false),
             ("polarity loss weight", f64::from(c.w_pol), false),
+            (
+                "ground-truth-box rotation loss weight",
+                f64::from(c.w_rot_truth),
+                false,
+            ),
         ];
         for (what, value, positive) in numbers {
             if !value.is_finite() {
@@ -949,7 +955,10 @@ fn replica_step(
         None => criterion.forward(&output, targets)?,
         Some(whole) => criterion.forward_part(&output, targets, whole)?,
     };
-    let mut total = losses.total;
+    let mut total = losses.total.clone();
+    if let Some(term) = rotation_on_truth_loss(model, criterion, &output, targets, &losses)? {
+        total = total + term;
+    }
     let mut denoising = 0.0;
     if let (Some(plan), Some(rebuilt)) = (&plan, rebuilt) {
         let dn_losses = criterion.denoising(&rebuilt, targets, plan, whole)?;

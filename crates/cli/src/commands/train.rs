@@ -92,6 +92,11 @@ pub struct Args {
     /// Weight of the polarity loss (default 2), with --polarity-head.
     #[arg(long, value_name = "W")]
     pub loss_pol: Option<f32>,
+    /// Also train the rotation head on each matched object's ground-truth box (lever 5 of
+    /// docs/training.md), with this weight relative to the rotation loss's (0 = off, the default);
+    /// needs the rotation head on pixels (`lite`). Inference still reads the predicted box.
+    #[arg(long, value_name = "W")]
+    pub rotation_on_truth: Option<f32>,
     /// IoU-aware classification (lever 4 of docs/training.md): a matched query's class target is
     /// its box's IoU with its object on the object's class, the rest on no object, so the score
     /// estimates how well the box is placed (crates/model/src/loss/criterion.rs).
@@ -274,6 +279,15 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     }
     if let Some(w) = args.loss_pol {
         criterion.w_pol = w;
+    }
+    if let Some(w) = args.rotation_on_truth {
+        if w > 0.0 && model.rotation_roi_grid == 0 {
+            bail!(
+                "invalid --rotation-on-truth {w}: it trains the rotation head on pixels, and this \
+                 model has the paper's MLP head (--rotation-roi-grid 0)"
+            );
+        }
+        criterion.w_rot_truth = w;
     }
     criterion.iou_aware = args.iou_aware;
     if args.one_to_many == 1 {

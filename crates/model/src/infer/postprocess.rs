@@ -484,6 +484,7 @@ mod tests {
             )),
             aux: Vec::new(),
             encoder: None,
+            rotation_inputs: None,
         };
         let raws = RawPredictions::from_output(&output);
         assert_eq!(raws.len(), 2);

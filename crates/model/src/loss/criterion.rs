@@ -99,6 +99,9 @@ pub struct CriterionConfig {
     /// proposals stay one-to-one, so inference keeps one detection per object (H-DETR's hybrid
     /// layer scheme).
     pub one_to_many: usize,
+    /// Weight, relative to `w_rot`, of the rotation loss of the head on pixels run again on each
+    /// matched object's ground-truth box (0: off; [`crate::loss::rotation_on_truth`]).
+    pub w_rot_truth: f32,
 }
 
 impl Default for CriterionConfig {
@@ -115,6 +118,7 @@ impl Default for CriterionConfig {
             aux: true,
             iou_aware: false,
             one_to_many: 0,
+            w_rot_truth: 0.0,
         }
     }
 }
@@ -1106,6 +1110,7 @@ mod tests {
             visibility: Some(tensor3(visibility, [1, q, 1], device)),
             aux: Vec::new(),
             encoder: None,
+            rotation_inputs: None,
         }
     }
 
@@ -1763,6 +1768,7 @@ mod tests {
             visibility: last.visibility.clone(),
             aux: vec![aux],
             encoder: None,
+            rotation_inputs: None,
         }
     }
 
@@ -1787,6 +1793,7 @@ mod tests {
             aux: true,
             iou_aware: false,
             one_to_many: 0,
+            w_rot_truth: 0.0,
         };
         let targets: Vec<ImageTargets> = doc["targets"]
             .as_array()

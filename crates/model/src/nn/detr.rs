@@ -113,6 +113,20 @@ pub struct DetrPoseOutput {
     /// With query selection, the kept encoder proposals (trained with the same matched losses as a
     /// decoder layer); `None` otherwise.
     pub encoder: Option<LayerOutput>,
+    /// What the rotation head on pixels read for the last layer, so that training can run it again
+    /// on other boxes ([`DetrPose::rotation_on_boxes`]); `None` without that head.
+    pub rotation_inputs: Option<RotationInputs>,
+}
+
+/// The inputs of the rotation head on pixels ([`crate::nn::roi_rotation`]) at the last decoder
+/// layer.
+#[derive(Clone, Debug)]
+pub struct RotationInputs {
+    /// The sampled stride-8 map.
+    pub roi: RoiMap,
+    /// The last layer's normalised decoder output `[batch, queries, d_model]` (selected queries
+    /// only: denoising slots are left out).
+    pub hidden: Tensor<3>,
 }
 
 /// What the refining decoder returns.
@@ -123,6 +137,8 @@ struct Decoded {
     encoder: LayerOutput,
     /// With a denoising plan, every layer's predictions for its slots, first to last.
     denoising: Option<Vec<LayerOutput>>,
+    /// The last layer's normalised decoder output for the selected queries.
+    last_hidden: Tensor<3>,
 }
 
 /// `logit(p)` with `p` clamped to `[1e-4, 1 - 1e-4]` (the reference boxes' space).
@@ -331,7 +347,7 @@ impl DetrPose {
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
         let padding = mask.clone().reshape([batch, h * w]);
-        let (mut layers, encoder, denoising) = match &self.query_selection {
+        let (mut layers, encoder, denoising, last_hidden) = match &self.query_selection {
             None => {
                 assert!(plan.is_none(), "query denoising needs query selection");
                 let hidden = self.transformer.forward(
@@ -340,11 +356,12 @@ impl DetrPose {
                     padding,
                     self.query_embed.weight.val(),
                 );
+                let last_hidden = hidden.last().cloned();
                 let layers: Vec<LayerOutput> = hidden
                     .into_iter()
                     .map(|x| self.heads(x, roi).into_f32())
                     .collect();
-                (layers, None, None)
+                (layers, None, None, last_hidden)
             }
             Some(selection) => {
                 let decoded = self.decode_selected(
@@ -356,8 +373,20 @@ impl DetrPose {
                     roi,
                     plan,
                 );
-                (decoded.selected, Some(decoded.encoder), decoded.denoising)
+                (
+                    decoded.selected,
+                    Some(decoded.encoder),
+                    decoded.denoising,
+                    Some(decoded.last_hidden),
+                )
             }
+        };
+        let rotation_inputs = match (&self.rotation_roi, roi, last_hidden) {
+            (Some(_), Some(roi), Some(hidden)) => Some(RotationInputs {
+                roi: roi.clone(),
+                hidden,
+            }),
+            _ => None,
         };
         let last = layers.pop().expect("at least one decoder layer");
         let output = DetrPoseOutput {
@@ -368,6 +397,7 @@ impl DetrPose {
             polarity: last.polarity,
             aux: layers,
             encoder,
+            rotation_inputs,
         };
         (output, denoising)
     }
@@ -479,6 +509,7 @@ impl DetrPose {
         }
         let mut selected = Vec::with_capacity(self.transformer.decoder.layers.len());
         let mut denoising = plan.map(|_| Vec::with_capacity(selected.capacity()));
+        let mut last_hidden = None;
         for layer in &self.transformer.decoder.layers {
             let query_pos = selection.query_position(reference.clone());
             tgt = layer.forward(
@@ -493,6 +524,7 @@ impl DetrPose {
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
             let logits = self.class_embed.forward(hidden.clone());
+            last_hidden = Some(hidden.clone().slice([0..batch, 0..kept, 0..d_model]));
             let output = self
                 .layer_output(logits, box_logits, hidden, roi)
                 .into_f32();
@@ -509,6 +541,7 @@ impl DetrPose {
             selected,
             encoder,
             denoising,
+            last_hidden: last_hidden.expect("at least one decoder layer"),
         }
     }
 
@@ -550,6 +583,25 @@ impl DetrPose {
                 }
             }),
         }
+    }
+
+    /// The rotation head on pixels run again on `boxes` `[batch, queries, 4]` (cx, cy, w, h in [0, 1]
+    /// of each unpadded image) with the last layer's decoder output: raw rotation vectors `[batch,
+    /// queries, 2]` in f32, as [`LayerOutput::rotation`] for those boxes. Training uses it to show
+    /// the head each matched object's ground-truth box (`train --rotation-on-truth`). `None`
+    /// without that head.
+    pub fn rotation_on_boxes(
+        &self,
+        inputs: &RotationInputs,
+        boxes: &Tensor<3>,
+    ) -> Option<Tensor<3>> {
+        let head = self.rotation_roi.as_ref()?;
+        let rotation = head.forward(&inputs.roi, boxes, inputs.hidden.clone());
+        Some(if rotation.dtype() == DType::F32 {
+            rotation
+        } else {
+            rotation.cast(FloatDType::F32)
+        })
     }
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
