@@ -44,6 +44,15 @@ fn outputs(a: &[f32], b: &[f32], row: &[f32], col: &[f32]) -> Vec<Vec<u32>> {
         shared.clone().mask_fill(b2().lower_elem(0.5), 2.0), // mask, new buffer
         a2().clamp(0.0, 6.0),                                // ReLU6 as the backbone runs it
         a2().greater(b2()).float(),                          // comparison
+        // One long run (a one-element tensor broadcast over the whole flattened one): cut by elements.
+        a2().reshape([ROWS * COLS])
+            .mul(Tensor::<1>::from_floats([2.5], &device))
+            .reshape([ROWS, COLS]),
+        shared
+            .clone()
+            .reshape([ROWS * COLS])
+            .sub(Tensor::<1>::from_floats([0.5], &device))
+            .reshape([ROWS, COLS]),
     ];
     outs.into_iter()
         .map(|t| {
@@ -98,4 +107,14 @@ fn elementwise_ops_split_across_threads_equal_the_serial_loops_to_the_bit() {
         "mask"
     );
     assert_eq!(parallel[16], host(&|i| a[i].clamp(0.0, 6.0)), "clamp");
+    assert_eq!(
+        parallel[18],
+        host(&|i| a[i] * 2.5),
+        "one long broadcast run, in place"
+    );
+    assert_eq!(
+        parallel[19],
+        host(&|i| a[i] - 0.5),
+        "one long broadcast run, new buffer"
+    );
 }
