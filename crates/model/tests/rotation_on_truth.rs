@@ -86,7 +86,6 @@ fn on_its_own_boxes_the_head_repeats_the_last_layer_and_the_term_is_the_weighted
         }
     }
     let term = rotation_on_truth_loss(&model, &criterion, &output, &on_own_boxes, &losses)
-        .expect("term")
         .expect("on with weight 0.5");
     let rotation = losses.final_layer.rotation.as_ref().expect("rotation term");
     let want = weight * criterion.config.w_rot * floats(rotation)[0];
@@ -98,9 +97,7 @@ fn on_its_own_boxes_the_head_repeats_the_last_layer_and_the_term_is_the_weighted
     );
 
     // On the real boxes it reads other pixels, and a weight of 0 turns it off.
-    let real = rotation_on_truth_loss(&model, &criterion, &output, &targets, &losses)
-        .expect("term")
-        .expect("on");
+    let real = rotation_on_truth_loss(&model, &criterion, &output, &targets, &losses).expect("on");
     assert!(
         (floats(&real)[0] - got).abs() > 1e-6,
         "other boxes, other samples"
@@ -112,9 +109,5 @@ fn on_its_own_boxes_the_head_repeats_the_last_layer_and_the_term_is_the_weighted
         },
         MatcherConfig::default(),
     );
-    assert!(
-        rotation_on_truth_loss(&model, &off, &output, &targets, &losses)
-            .expect("no error")
-            .is_none()
-    );
+    assert!(rotation_on_truth_loss(&model, &off, &output, &targets, &losses).is_none());
 }

@@ -956,7 +956,7 @@ fn replica_step(
         Some(whole) => criterion.forward_part(&output, targets, whole)?,
     };
     let mut total = losses.total.clone();
-    if let Some(term) = rotation_on_truth_loss(model, criterion, &output, targets, &losses)? {
+    if let Some(term) = rotation_on_truth_loss(model, criterion, &output, targets, &losses) {
         total = total + term;
     }
     let mut denoising = 0.0;

@@ -887,17 +887,9 @@ impl Criterion {
             let giou = (giou.neg() + 1.0).sum() / num_boxes;
             // With the polarity head the rotation head learns the axis only: every class flips.
             let axis_only = layer.polarity.is_some();
-            let rotation = layer.rotation.map(|r| {
-                let src = pick(r, 2);
-                let tgt = target(&gathered.rotation, 2);
-                let flips: Vec<bool> = gathered.flip.iter().map(|&f| f || axis_only).collect();
-                let flip = Tensor::<2, Bool>::from_data(TensorData::new(flips, [n, 1]), &device);
-                let direct = huber(src.clone() - tgt.clone(), 1.0).sum_dim(1); // [n, 1]
-                let opposite = huber(src + tgt, 1.0).sum_dim(1); // [n, 1]
-                let per_object = direct.clone().mask_where(flip, direct.min_pair(opposite));
-                let weight = target(&gathered.rotation_weight, 1);
-                (per_object * weight).sum() / num_boxes
-            });
+            let rotation = layer
+                .rotation
+                .map(|r| rotation_term(pick(r, 2), &gathered, axis_only, num_boxes));
             let polarity = match (layer.polarity, layer.rotation) {
                 (Some(l), Some(r)) => {
                     let logit = pick(l, 1); // [n, 1]
@@ -934,6 +926,36 @@ impl Criterion {
             }
         };
         Ok(losses)
+    }
+
+    /// The rotation term alone for `rotation` `[batch, queries, 2]` and given matches, as
+    /// [`LayerLosses::rotation`] of a layer with those vectors (`axis_only`: the model has the
+    /// polarity head, so every class flips); divisor `num_boxes`. For predictions of the rotation
+    /// head made apart from a layer ([`crate::loss::rotation_on_truth`]); matches as the criterion
+    /// made them for that layer.
+    pub fn rotation_loss_for_matches(
+        &self,
+        rotation: &Tensor<3>,
+        axis_only: bool,
+        targets: &[ImageTargets],
+        matches: &[Vec<(usize, usize)>],
+        num_boxes: f32,
+    ) -> Tensor<1> {
+        let [batch, queries, _] = rotation.dims();
+        let gathered = gather(matches, targets, queries, self.config.num_classes);
+        let n = gathered.query_index.len();
+        if n == 0 {
+            return Tensor::<1>::zeros([1], &rotation.device());
+        }
+        let index = Tensor::<1, Int>::from_data(
+            TensorData::new(gathered.query_index.clone(), [n]),
+            &rotation.device(),
+        );
+        let src = rotation
+            .clone()
+            .reshape([batch * queries, 2])
+            .select(0, index);
+        rotation_term(src, &gathered, axis_only, num_boxes)
     }
 
     /// CE over all queries with class weights (1, .., 1, eos_coef):
@@ -1030,6 +1052,30 @@ fn matched_iou(boxes: &Tensor<3>, gathered: &Gathered) -> Vec<f32> {
 pub fn binary_cross_entropy_with_logits<const D: usize>(x: Tensor<D>, y: Tensor<D>) -> Tensor<D> {
     let softplus_neg_abs = (x.clone().abs().neg().exp() + 1.0).log();
     x.clone().clamp_min(0.0) - x * y + softplus_neg_abs
+}
+
+/// Huber loss of the matched queries' raw rotation vectors `src` `[n, 2]` against their objects'
+/// directions, the better of `r` and `-r` for flip-symmetric classes (every class when
+/// `axis_only`), undefined directions weighted 0, summed and divided by `num_boxes`.
+fn rotation_term(
+    src: Tensor<2>,
+    gathered: &Gathered,
+    axis_only: bool,
+    num_boxes: f32,
+) -> Tensor<1> {
+    let device = src.device();
+    let n = gathered.query_index.len();
+    let host = |values: &[f32], width: usize| {
+        Tensor::<2>::from_data(TensorData::new(values.to_vec(), [n, width]), &device)
+    };
+    let tgt = host(&gathered.rotation, 2);
+    let flips: Vec<bool> = gathered.flip.iter().map(|&f| f || axis_only).collect();
+    let flip = Tensor::<2, Bool>::from_data(TensorData::new(flips, [n, 1]), &device);
+    let direct = huber(src.clone() - tgt.clone(), 1.0).sum_dim(1); // [n, 1]
+    let opposite = huber(src + tgt, 1.0).sum_dim(1); // [n, 1]
+    let per_object = direct.clone().mask_where(flip, direct.min_pair(opposite));
+    let weight = host(&gathered.rotation_weight, 1);
+    (per_object * weight).sum() / num_boxes
 }
 
 /// The divisors of one layer's loss sums.

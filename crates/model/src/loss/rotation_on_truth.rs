@@ -19,49 +19,36 @@
 
 use burn::prelude::*;
 
-use crate::loss::criterion::{
-    Criterion, CriterionError, CriterionOutput, ImageTargets, LayerPredictions,
-};
+use crate::loss::criterion::{Criterion, CriterionOutput, ImageTargets};
 use crate::nn::detr::{DetrPose, DetrPoseOutput};
 
 /// The weighted term for `output`'s last layer and the matches `losses` made for it, `[1]` in the
 /// autodiff graph; `None` when the weight is 0, without the rotation head on pixels, or when the
-/// output carries no rotation inputs.
+/// output carries no rotation inputs. The matches are the criterion's own, so they need no check.
 pub fn rotation_on_truth_loss(
     model: &DetrPose,
     criterion: &Criterion,
     output: &DetrPoseOutput,
     targets: &[ImageTargets],
     losses: &CriterionOutput,
-) -> Result<Option<Tensor<1>>, CriterionError> {
+) -> Option<Tensor<1>> {
     let weight = criterion.config.w_rot_truth;
-    let Some(inputs) = output.rotation_inputs.as_ref() else {
-        return Ok(None);
-    };
-    if weight == 0.0 {
-        return Ok(None);
-    }
-    let boxes = truth_boxes(&output.boxes.dims(), targets, &losses.matches);
+    let inputs = output.rotation_inputs.as_ref().filter(|_| weight != 0.0)?;
+    let dims = output.boxes.dims();
     let boxes = Tensor::<3>::from_data(
-        TensorData::new(boxes, output.boxes.dims()),
+        TensorData::new(truth_boxes(&dims, targets, &losses.matches), dims),
         &output.boxes.device(),
     );
-    let Some(rotation) = model.rotation_on_boxes(inputs, &boxes) else {
-        return Ok(None);
-    };
-    let layer = LayerPredictions {
-        logits: &output.logits,
-        boxes: &output.boxes,
-        rotation: Some(&rotation),
-        visibility: None,
-        // With the polarity head the rotation head learns the axis only; the criterion reads that
-        // from the layer's polarity logits.
-        polarity: output.polarity.as_ref(),
-    };
-    let terms = criterion.losses_for_matches(layer, targets, &losses.matches, losses.num_boxes)?;
-    Ok(terms
-        .rotation
-        .map(|r| r * (weight * criterion.config.w_rot)))
+    let rotation = model.rotation_on_boxes(inputs, &boxes)?;
+    // With the polarity head the rotation head learns the axis only.
+    let term = criterion.rotation_loss_for_matches(
+        &rotation,
+        output.polarity.is_some(),
+        targets,
+        &losses.matches,
+        losses.num_boxes,
+    );
+    Some(term * (weight * criterion.config.w_rot))
 }
 
 /// `[batch, queries, 4]` boxes, row-major: each matched query's object's ground-truth box, the

@@ -78,19 +78,12 @@ impl LayerOutput {
 
     /// Every tensor cast to f32 (unchanged when it already is).
     fn into_f32(self) -> Self {
-        let f32 = |t: Tensor<3>| {
-            if t.dtype() == DType::F32 {
-                t
-            } else {
-                t.cast(FloatDType::F32)
-            }
-        };
         Self {
-            logits: f32(self.logits),
-            boxes: f32(self.boxes),
-            rotation: self.rotation.map(f32),
-            visibility: self.visibility.map(f32),
-            polarity: self.polarity.map(f32),
+            logits: tensor_f32(self.logits),
+            boxes: tensor_f32(self.boxes),
+            rotation: self.rotation.map(tensor_f32),
+            visibility: self.visibility.map(tensor_f32),
+            polarity: self.polarity.map(tensor_f32),
         }
     }
 }
@@ -127,6 +120,15 @@ pub struct RotationInputs {
     /// The last layer's normalised decoder output `[batch, queries, d_model]` (selected queries
     /// only: denoising slots are left out).
     pub hidden: Tensor<3>,
+}
+
+/// `t` in f32 (unchanged when it already is).
+fn tensor_f32(t: Tensor<3>) -> Tensor<3> {
+    if t.dtype() == DType::F32 {
+        t
+    } else {
+        t.cast(FloatDType::F32)
+    }
 }
 
 /// What the refining decoder returns.
@@ -524,7 +526,7 @@ impl DetrPose {
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
             let logits = self.class_embed.forward(hidden.clone());
-            last_hidden = Some(hidden.clone().slice([0..batch, 0..kept, 0..d_model]));
+            last_hidden = Some(hidden.clone());
             let output = self
                 .layer_output(logits, box_logits, hidden, roi)
                 .into_f32();
@@ -541,7 +543,12 @@ impl DetrPose {
             selected,
             encoder,
             denoising,
-            last_hidden: last_hidden.expect("at least one decoder layer"),
+            // The selected queries only (the denoising slots follow them).
+            last_hidden: last_hidden.expect("at least one decoder layer").slice([
+                0..batch,
+                0..kept,
+                0..d_model,
+            ]),
         }
     }
 
@@ -596,12 +603,11 @@ impl DetrPose {
         boxes: &Tensor<3>,
     ) -> Option<Tensor<3>> {
         let head = self.rotation_roi.as_ref()?;
-        let rotation = head.forward(&inputs.roi, boxes, inputs.hidden.clone());
-        Some(if rotation.dtype() == DType::F32 {
-            rotation
-        } else {
-            rotation.cast(FloatDType::F32)
-        })
+        Some(tensor_f32(head.forward(
+            &inputs.roi,
+            boxes,
+            inputs.hidden.clone(),
+        )))
     }
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
