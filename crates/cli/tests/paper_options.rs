@@ -43,6 +43,13 @@ fn generate(dir: &Path, name: &str, images: &str, seed: &str, extra: &[&str]) {
     assert!(out.status.success(), "{}", stderr(&out));
 }
 
+/// `args` run in `dir` and refused: the error message.
+fn refused(dir: &Path, args: &[&str]) -> String {
+    let out = detr_pose(args, dir);
+    assert!(!out.status.success(), "{args:?} was not refused");
+    stderr(&out)
+}
+
 /// A one-epoch tiny run (batch 2, short side 64) from `train` to `val` into `out`, then `extra`.
 fn train_args<'a>(train: &'a str, val: &'a str, out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     let mut args = tiny_train(
@@ -97,41 +104,29 @@ fn coco_head_and_unnormalised_visibility_train_and_evaluate() {
         assert!(stderr(&out).contains(known), "{}", stderr(&out));
     }
     // COCO's ids with a fresh head of our 4 indices: refused, naming the file and the flag.
-    let out = detr_pose(&train_args("train", "val", "refused", &[]), d);
-    assert!(!out.status.success());
-    let message = stderr(&out);
+    let message = refused(d, &train_args("train", "val", "refused", &[]));
     assert!(
         message.contains("category 44 (bottle)") && message.contains("--class-head coco"),
         "{message}"
     );
     assert!(message.contains("train"), "{message}");
     // The same in the validation set alone: its flag is named.
-    let out = detr_pose(&train_args("own", "val", "refused-val", &[]), d);
-    assert!(!out.status.success());
-    let message = stderr(&out);
+    let message = refused(d, &train_args("own", "val", "refused-val", &[]));
     assert!(
         message.contains("invalid --val") && message.contains("category 44 (bottle)"),
         "{message}"
     );
     // Our ids with COCO's head: bottle 1 would be COCO's person; refused, naming the generate flag.
-    let out = detr_pose(
-        &train_args("own", "own", "refused-own", &["--class-head", "coco"]),
-        d,
-    );
-    assert!(!out.status.success());
-    let message = stderr(&out);
+    let args = train_args("own", "own", "refused-own", &["--class-head", "coco"]);
+    let message = refused(d, &args);
     assert!(
         message.contains("category 1 (bottle)") && message.contains("--category-ids coco"),
         "{message}"
     );
     assert!(!d.join("refused-own/last.safetensors").exists());
     // The ground-truth-box rotation term trains the rotation head on pixels, which tiny has not.
-    let out = detr_pose(
-        &train_args("own", "own", "refused-truth", &["--rotation-on-truth", "1"]),
-        d,
-    );
-    assert!(!out.status.success());
-    let message = stderr(&out);
+    let args = train_args("own", "own", "refused-truth", &["--rotation-on-truth", "1"]);
+    let message = refused(d, &args);
     assert!(
         message.contains("--rotation-on-truth 1") && message.contains("--rotation-roi-grid 0"),
         "{message}"
