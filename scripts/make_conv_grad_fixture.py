@@ -7,7 +7,7 @@ y = conv2d(x, W, b) and L = sum(y * G), and stores y, dL/dW, dL/dx and dL/db (y 
 patched forward of strided depthwise and narrow convolutions, src/ops/conv.rs). The cases cover the
 shapes the project's networks have (a narrow ResNet stem, EfficientNet's depthwise layers with
 stride 1 and 2, 1x1 projections) and the options around them (channel multipliers, groups,
-dilation, padding on one side only), kept small so the file stays a few tens of kB.
+dilation, padding on one side only, TensorFlow's one-sided "same" padding at stride 2), kept small so the file stays a few tens of kB.
 
 Writes crates/model/tests/data/conv_grad_reference.json.
 
@@ -38,6 +38,11 @@ CASES = [
     ("depthwise_long_rows", [1, 2, 5, 70], [2, 1, 3, 3], 1, (1, 1, 1, 1), 1, 2),
     ("depthwise_long_rows_stride2", [1, 2, 5, 75], [2, 1, 5, 5], 2, (2, 2, 2, 2), 1, 2),
     ("wide_stride3", [1, 10, 9, 11], [12, 10, 3, 3], 3, (1, 1, 1, 1), 1, 1),
+    # TensorFlow's "same" padding at stride 2, one-sided on an even side, as EfficientNet-Lite's
+    # stage starts have it: Flex's depthwise path pads these by bounds (appended last, so the
+    # earlier cases draw the same numbers)
+    ("depthwise_same_stride2", [2, 6, 10, 9], [6, 1, 3, 3], 2, (0, 1, 1, 1), 1, 6),
+    ("depthwise_same_5x5_stride2", [1, 4, 12, 11], [4, 1, 5, 5], 2, (1, 2, 2, 2), 1, 4),
 ]
 
 

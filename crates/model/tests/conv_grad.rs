@@ -7,7 +7,9 @@
 //! checked against its definition in f64 on the layouts EfficientNet uses (TensorFlow's "same"
 //! padding, one-sided at stride 2) and a few more. The cases (tests/data/conv_grad_reference.json, made by
 //! scripts/make_conv_grad_fixture.py) cover a narrow stem, depthwise layers at stride 1 and 2,
-//! channel multipliers, groups, dilation, 1x1 projections and padding on one side only.
+//! channel multipliers, groups, dilation, 1x1 projections and padding on one side only. The
+//! depthwise forward pads by bounds, asymmetric padding included, where the other paths pad a copy
+//! of the input: the last test holds the two to the bit.
 
 use burn::prelude::*;
 use burn::tensor::module::conv2d;
@@ -53,7 +55,7 @@ fn convolution_gradients_match_pytorch() {
         .expect("fixture is JSON");
     let device = Device::flex().autodiff();
     let cases = doc["cases"].as_array().expect("cases");
-    assert_eq!(cases.len(), 12);
+    assert_eq!(cases.len(), 14);
     for case in cases {
         let name = case["name"].as_str().expect("name");
         let x_shape = dims::<4>(&case["x_shape"]);
@@ -212,4 +214,112 @@ fn depthwise_input_gradient_matches_its_definition() {
         println!("{label}: input gradient, relative error {err:.2e}");
         assert!(err < 1e-6, "{label}: off by {err} (relative)");
     }
+}
+
+fn values(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32")
+}
+
+/// One depthwise convolution run twice on the Flex backend: with its padding passed to the
+/// convolution (the depthwise path pads by bounds, vendor/README.md) and on an explicitly padded
+/// copy of the input with no padding of its own (what the EfficientNet backbone did before).
+/// Returns (output, dL/dx, dL/dW) of each.
+fn both_ways(
+    x: &[f32],
+    w: &[f32],
+    [batch, c, h, wd]: [usize; 4],
+    [k_h, k_w]: [usize; 2],
+    stride: [usize; 2],
+    [top, bottom, left, right]: [usize; 4],
+) -> [[Vec<f32>; 3]; 2] {
+    let device = Device::flex().autodiff();
+    let run = |padded_copy: bool| -> [Vec<f32>; 3] {
+        let xt = Tensor::<4>::from_data(TensorData::new(x.to_vec(), [batch, c, h, wd]), &device)
+            .require_grad();
+        let wt = Tensor::<4>::from_data(TensorData::new(w.to_vec(), [c, 1, k_h, k_w]), &device)
+            .require_grad();
+        let y = if padded_copy {
+            let options = ConvOptions::new(stride, [0, 0], [1, 1], c);
+            conv2d(
+                xt.clone().pad((left, right, top, bottom), 0.0),
+                wt.clone(),
+                None,
+                options,
+            )
+        } else {
+            let options =
+                ConvOptions::new_with_padding(stride, [(top, bottom), (left, right)], [1, 1], c);
+            conv2d(xt.clone(), wt.clone(), None, options)
+        };
+        let [_, _, out_h, out_w] = y.dims();
+        let g: Vec<f32> = (0..batch * c * out_h * out_w)
+            .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
+            .collect();
+        let upstream =
+            Tensor::<4>::from_data(TensorData::new(g, [batch, c, out_h, out_w]), &device);
+        let output = values(y.clone());
+        let grads = (y * upstream).sum().backward();
+        [
+            output,
+            values(xt.grad(&grads).expect("dx")),
+            values(wt.grad(&grads).expect("dw")),
+        ]
+    };
+    [run(false), run(true)]
+}
+
+#[test]
+fn depthwise_padding_by_bounds_equals_a_padded_copy() {
+    // (channels, input h x w, kernel, stride, padding (top, bottom, left, right)): EfficientNet-Lite0's
+    // layers at TensorFlow "same" padding (one-sided on an even side at stride 2), sizes above and
+    // below the depthwise kernel's 16 lanes, and a plane larger than its 8192-element switch.
+    let cases = [
+        (8, [10, 12], [3, 3], [2, 2], [0, 1, 0, 1]),
+        (5, [11, 9], [5, 5], [2, 2], [1, 2, 1, 2]),
+        (6, [28, 40], [5, 5], [2, 2], [1, 2, 1, 2]),
+        (4, [9, 40], [3, 3], [1, 1], [1, 1, 1, 1]),
+        (3, [13, 21], [5, 5], [1, 1], [2, 2, 2, 2]),
+        (2, [100, 107], [3, 3], [1, 1], [1, 1, 1, 1]),
+        (2, [160, 213], [3, 3], [2, 2], [0, 1, 1, 1]),
+    ];
+    for (c, [h, wd], [k_h, k_w], stride, pad) in cases {
+        let batch = 2;
+        let x: Vec<f32> = (0..batch * c * h * wd)
+            .map(|i| ((i * 29 % 17) as f32 - 8.0) / 5.0)
+            .collect();
+        let w: Vec<f32> = (0..c * k_h * k_w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let [bounds, copy] = both_ways(&x, &w, [batch, c, h, wd], [k_h, k_w], stride, pad);
+        let label = format!("{c} {h}x{wd} k{k_h} s{stride:?} p{pad:?}");
+        for (what, got, want) in [
+            ("output", &bounds[0], &copy[0]),
+            ("input gradient", &bounds[1], &copy[1]),
+            ("weight gradient", &bounds[2], &copy[2]),
+        ] {
+            assert_eq!(got.len(), want.len(), "{label}: {what} size");
+            let same = got
+                .iter()
+                .zip(want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{label}: {what} differs from the padded copy's");
+        }
+    }
+
+    // A non-finite weight meets the skipped padding as 0 * inf = NaN, the end padding alone too.
+    let (c, h, wd) = (2, 6, 6);
+    let x = vec![1.0f32; c * h * wd];
+    let mut w = vec![0.5f32; c * 9];
+    w[8] = f32::INFINITY; // the bottom-right tap of channel 0 reads the end padding
+    let [bounds, copy] = both_ways(&x, &w, [1, c, h, wd], [3, 3], [2, 2], [0, 1, 0, 1]);
+    let nan = |v: &[f32]| v.iter().map(|x| x.is_nan()).collect::<Vec<_>>();
+    assert!(
+        nan(&copy[0]).iter().any(|&n| n),
+        "the padded copy has NaN outputs"
+    );
+    assert_eq!(
+        nan(&bounds[0]),
+        nan(&copy[0]),
+        "NaN outputs where the padded copy has them"
+    );
 }

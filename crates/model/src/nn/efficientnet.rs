@@ -17,6 +17,8 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
 
 use crate::config::{EfficientNetLiteConfig, MbConvConfig};
 use crate::nn::backbone::{FrozenBatchNorm2d, fold, maybe_bn};
@@ -36,18 +38,24 @@ pub fn same_padding(size: usize, kernel: usize, stride: usize) -> (usize, usize)
     (total / 2, total - total / 2)
 }
 
-/// `conv` applied with SAME padding (the convolution itself pads nothing).
+/// `conv` applied with SAME padding, passed to the convolution per side (the module's own padding
+/// is none). Flex's depthwise convolutions pad by bounds, without a zero-filled copy of the input
+/// (vendor/README.md, "Asymmetric padding without a copy"); other convolutions and backends copy
+/// into a padded input as before.
 fn same_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
     let [_, _, kh, kw] = conv.weight.dims();
-    let (top, bottom) = same_padding(h, kh, conv.stride[0]);
-    let (left, right) = same_padding(w, kw, conv.stride[1]);
-    let x = if top + bottom + left + right > 0 {
-        x.pad((left, right, top, bottom), 0.0)
-    } else {
-        x
-    };
-    conv.forward(x)
+    let padding = [
+        same_padding(h, kh, conv.stride[0]),
+        same_padding(w, kw, conv.stride[1]),
+    ];
+    let options = ConvOptions::new_with_padding(conv.stride, padding, conv.dilation, conv.groups);
+    conv2d(
+        x,
+        conv.weight.val(),
+        conv.bias.as_ref().map(|bias| bias.val()),
+        options,
+    )
 }
 
 /// A bias-free convolution without padding of its own (see [`same_conv`]).
