@@ -6,8 +6,17 @@ on the same batch shape as `cargo run --release -p detr-pose-train --example ben
 Prints figures; asserts nothing. Run in .venv-ref (scripts/requirements-ref.txt).
 
     .venv-ref/bin/python scripts/bench_train_step.py [r50|lite|tiny] [batch] [height] [width] [steps]
+    PROFILE=1 .venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 5
+
+With PROFILE=1 the steps after the first run under torch.profiler, and the script prints where the
+step's time went: each ATen op's self time on the calling thread, grouped (convolutions, matrix
+products, elementwise, reductions, copies and allocation, the optimizer, the rest), the share of the
+step outside any op (Python, the Hungarian matcher's SciPy, the autograd engine), and the top ops.
+The figures for docs/benchmarks.md's breakdown beside Flex's `perf` profile.
 """
 import math
+import os
+import re
 import statistics
 import sys
 import time
@@ -53,8 +62,38 @@ for b in range(batch):
     labels.append({"class_labels": torch.tensor([1 + k % 2 for k in range(n)]), "boxes": boxes})
 
 print(f"device cpu ({torch.get_num_threads()} threads); HF DETR {preset}; batch {batch} at {height}x{width}")
+profile = os.environ.get("PROFILE") == "1"
+profiler = None
+# (group, pattern over the op name); the first that matches names the group
+GROUPS = [
+    ("convolution (forward and backward)", r"conv|mkldnn_convolution|slow_conv|thnn_conv"),
+    ("matrix products (linear, attention)", r"addmm|\bmm\b|aten::mm|bmm|matmul|linear|baddbmm"),
+    ("optimizer and clipping", r"_foreach|adamw|lerp|clip_grad|linalg_vector_norm|^norm$"),
+    ("softmax, reductions", r"softmax|^sum$|^mean$|^(max|min|amax|amin|argmax|argmin)$|topk|cumsum|^prod$|^var|^std"),
+    ("copies, layout, allocation", r"copy|contiguous|clone|empty|zeros|ones|fill|cat|stack|index|gather|"
+                                    r"scatter|select|slice|view|reshape|permute|transpose|expand|"
+                                    r"pad|narrow|split|chunk|unbind|as_strided|_to_copy|^to$|resize|"
+                                    r"masked|where|nonzero|repeat|flip|^t$"),
+    ("elementwise (activations, arithmetic, dropout, batch norm)", r"add|sub|mul|div|relu|hardtanh|clamp|"
+                                    r"sigmoid|exp|log|sqrt|pow|neg|abs|dropout|bernoulli|rand|"
+                                    r"batch_norm|layer_norm|native_layer_norm|gelu|threshold|sign|"
+                                    r"^(ge|gt|le|lt|eq|ne)$|rsub|reciprocal|tanh|erf|atan|cos|sin"),
+]
+
+
+def group_of(name):
+    short = name.removeprefix("aten::")
+    for group, pattern in GROUPS:
+        if re.search(pattern, short):
+            return group
+    return "other ops"
+
+
 times = []
 for i in range(steps):
+    if profile and i == 1:
+        profiler = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+        profiler.__enter__()
     started = time.perf_counter()
     out = model(pixel_values=pixels, pixel_mask=mask, labels=labels)
     optimizer.zero_grad()
@@ -67,3 +106,20 @@ for i in range(steps):
         times.append(seconds)
 median = statistics.median(times) if times else math.nan
 print(f"RESULT pytorch {preset} train step median {median:.3f} s ({median / batch:.3f} s per image)")
+if profiler is not None:
+    profiler.__exit__(None, None, None)
+    wall_us = sum(times) * 1e6
+    events = [e for e in profiler.key_averages() if e.key.startswith("aten::")]
+    by_group = {}
+    for e in events:
+        by_group[group_of(e.key)] = by_group.get(group_of(e.key), 0.0) + e.self_cpu_time_total
+    in_ops = sum(by_group.values())
+    print(f"PROFILE {len(times)} steps, {wall_us / 1e6:.3f} s of wall time; self time of ATen ops on the "
+          f"calling thread {in_ops / 1e6:.3f} s")
+    for group, us in sorted(by_group.items(), key=lambda kv: -kv[1]):
+        print(f"PROFILE {us / wall_us * 100:5.1f} %  {group}")
+    print(f"PROFILE {max(wall_us - in_ops, 0.0) / wall_us * 100:5.1f} %  outside ATen ops (Python, the matcher's "
+          f"SciPy, the autograd engine, the profiler)")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:15]:
+        print(f"PROFILE top {e.self_cpu_time_total / wall_us * 100:5.1f} %  {e.key} ({e.count // len(times)} "
+              f"calls a step) [{group_of(e.key)}]")
