@@ -112,7 +112,8 @@ if profiler is not None:
     events = [e for e in profiler.key_averages() if e.key.startswith("aten::")]
     by_group = {}
     for e in events:
-        by_group[group_of(e.key)] = by_group.get(group_of(e.key), 0.0) + e.self_cpu_time_total
+        group = group_of(e.key)
+        by_group[group] = by_group.get(group, 0.0) + e.self_cpu_time_total
     in_ops = sum(by_group.values())
     print(f"PROFILE {len(times)} steps, {wall_us / 1e6:.3f} s of wall time; self time of ATen ops on the "
           f"calling thread {in_ops / 1e6:.3f} s")

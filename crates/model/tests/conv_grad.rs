@@ -16,6 +16,11 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use serde_json::Value;
 
+/// A tensor's values, read back to the host.
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32")
+}
+
 fn floats(v: &Value) -> Vec<f32> {
     v.as_array()
         .expect("array")
@@ -84,26 +89,14 @@ fn convolution_gradients_match_pytorch() {
         );
         let y = conv2d(x.clone(), w.clone(), Some(b.clone()), options);
         assert_eq!(y.dims(), out_shape, "{name}: output shape");
-        let output: Vec<f32> = y.clone().into_data().try_into_vec::<f32>().expect("f32");
+        let output = values(y.clone());
         let err = relative_error(&output, &floats(&case["output"]));
         println!("{name}: output, relative error {err:.2e}");
         assert!(err < 1e-5, "{name}: output off by {err} (relative)");
         let grads = (y * upstream).sum().backward();
-        let grad = |t: Tensor<4>| -> Vec<f32> {
-            t.grad(&grads)
-                .expect("gradient")
-                .into_data()
-                .try_into_vec::<f32>()
-                .expect("f32")
-        };
-        let got_w = grad(w);
-        let got_x = grad(x);
-        let got_b: Vec<f32> = b
-            .grad(&grads)
-            .expect("gradient")
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32");
+        let got_w = values(w.grad(&grads).expect("gradient"));
+        let got_x = values(x.grad(&grads).expect("gradient"));
+        let got_b = values(b.grad(&grads).expect("gradient"));
         for (what, got, want) in [
             ("weight", &got_w, &case["grad_weight"]),
             ("input", &got_x, &case["grad_x"]),
@@ -192,12 +185,7 @@ fn depthwise_input_gradient_matches_its_definition() {
             &device,
         );
         let grads = (y * upstream).sum().backward();
-        let got: Vec<f32> = xt
-            .grad(&grads)
-            .expect("gradient")
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32");
+        let got = values(xt.grad(&grads).expect("gradient"));
         let want = depthwise_input_grad_definition(
             &w,
             &g,
@@ -214,10 +202,6 @@ fn depthwise_input_gradient_matches_its_definition() {
         println!("{label}: input gradient, relative error {err:.2e}");
         assert!(err < 1e-6, "{label}: off by {err} (relative)");
     }
-}
-
-fn values(t: Tensor<4>) -> Vec<f32> {
-    t.into_data().try_into_vec::<f32>().expect("f32")
 }
 
 /// One depthwise convolution run twice on the Flex backend: with its padding passed to the
