@@ -132,6 +132,14 @@ fn coco_head_and_unnormalised_visibility_train_and_evaluate() {
         "{message}"
     );
     assert!(!d.join("refused-truth/last.safetensors").exists());
+    // Dense encoder supervision needs query selection's proposals, which tiny has not.
+    let args = train_args("own", "own", "refused-dense", &["--dense-encoder", "4"]);
+    let message = refused(d, &args);
+    assert!(
+        message.contains("--dense-encoder 4") && message.contains("query selection"),
+        "{message}"
+    );
+    assert!(!d.join("refused-dense/last.safetensors").exists());
 
     // The paper's choices train and evaluate.
     let flags = [

@@ -3,14 +3,15 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder]`
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
 //! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
 //! sets the object query count (0: the preset's; `--queries`); `polarity` 1 adds the polarity head
 //! (`lite` only, `--polarity-head`); `iou-aware` 1 the IoU-aware class targets (`--iou-aware`);
-//! `one-to-many` K the one-to-many earlier layers (`--one-to-many K`). The levers of the lite
-//! ablation, one step each, side by side.
+//! `one-to-many` K the one-to-many earlier layers (`--one-to-many K`); `dense-encoder` K every
+//! encoder token's proposal scored one-to-many (`lite` only, `--dense-encoder K`). The levers of the
+//! lite ablation, one step each, side by side.
 
 use std::time::Instant;
 
@@ -63,6 +64,7 @@ fn main() {
             num_classes: config.num_classes,
             iou_aware: number(10, 0) == 1,
             one_to_many: number(11, 0),
+            dense_encoder: number(12, 0),
             ..CriterionConfig::default()
         },
         Preset::S5.config(),

@@ -944,13 +944,8 @@ fn replica_step(
             first_image,
         )
     });
-    let (output, rebuilt) = match &plan {
-        Some(plan) => {
-            let (output, rebuilt) = model.forward_denoising(pixels, mask, plan);
-            (output, Some(rebuilt))
-        }
-        None => (model.forward(pixels, mask), None),
-    };
+    let dense = criterion.config.dense_encoder > 0;
+    let (output, rebuilt) = model.forward_training(pixels, mask, plan.as_ref(), dense);
     let losses = match whole {
         None => criterion.forward(&output, targets)?,
         Some(whole) => criterion.forward_part(&output, targets, whole)?,

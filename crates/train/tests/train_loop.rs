@@ -350,20 +350,23 @@ fn flat_gradients(
 /// Data parallelism: the batch cut into 2 or 3 parts on as many threads gives the whole batch's loss
 /// and gradient (no dropout, so the masks cannot differ), to float rounding; with query denoising
 /// too (each image's noise follows it into its part, and the parts' denoising divisors are the
-/// whole batch's).
+/// whole batch's); and with every encoder token scored one-to-many (`--dense-encoder`, whose pair
+/// counts per image depend on that image's objects only).
 #[test]
 fn replicas_sum_to_the_whole_batch_gradient() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("temporary folder");
     write_bar_dataset(&dir.path().join("train"), 5, 64, 48, 3);
-    for denoising in [
-        DenoisingConfig::default(),
-        DenoisingConfig::with_queries(12),
+    for (denoising, dense_encoder) in [
+        (DenoisingConfig::default(), 0),
+        (DenoisingConfig::with_queries(12), 0),
+        (DenoisingConfig::default(), 3),
     ] {
         let mut config = small_config(1);
         config.model.dropout = 0.0;
-        config.model.query_selection = !denoising.is_off();
+        config.model.query_selection = !denoising.is_off() || dense_encoder > 0;
         config.model.denoising = denoising;
+        config.criterion.dense_encoder = dense_encoder;
         let device = Device::flex().autodiff();
         device.seed(5);
         let model = freeze_untrained(config.model.init(&device), config.optimizer.lr_backbone);

@@ -107,6 +107,11 @@ pub struct Args {
     /// hybrid layers; crates/model/src/loss/criterion.rs).
     #[arg(long, value_name = "K", default_value_t = 0)]
     pub one_to_many: usize,
+    /// One-to-many supervision of every encoder token's proposal, kept by query selection or not
+    /// (Co-DETR's and H-DETR's idea; 0 = off): each object is matched to K tokens of the map
+    /// (crates/model/src/loss/criterion.rs). Needs query selection (`lite`); inference is unchanged.
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    pub dense_encoder: usize,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
     /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
     /// without, the file's count stands.
@@ -294,6 +299,14 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         bail!("invalid --one-to-many 1: 0 (off) or at least 2 queries per object");
     }
     criterion.one_to_many = args.one_to_many;
+    if args.dense_encoder > 0 && !model.query_selection {
+        bail!(
+            "invalid --dense-encoder {}: it supervises query selection's proposals, and this model \
+             has none (the lite model has)",
+            args.dense_encoder
+        );
+    }
+    criterion.dense_encoder = args.dense_encoder;
     let augment = (!args.no_augment).then(|| {
         AugmentConfig::for_short_side(model.image_short_side as u32, model.image_long_side as u32)
     });

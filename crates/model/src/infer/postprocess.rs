@@ -484,6 +484,7 @@ mod tests {
             )),
             aux: Vec::new(),
             encoder: None,
+            encoder_dense: None,
             rotation_inputs: None,
         };
         let raws = RawPredictions::from_output(&output);

@@ -30,6 +30,14 @@
 //! trained towards a value with a sigmoid BCE). The score then estimates how well the box is placed,
 //! which is what ranks a pick list and what query selection keeps; unmatched queries are unchanged.
 //!
+//! With `dense_encoder` K >= 1 (query selection only) every encoder token's proposal, kept or not, is
+//! scored too, one-to-many: each object is matched to K tokens (its targets repeated K times and
+//! matched one-to-one by the class, box and GIoU costs, as H-DETR's hybrid branch), with the terms
+//! above (ce over every token, the rest over the pairs, N = the pairs). The kept proposals alone
+//! teach query selection nothing about the tokens it failed to keep; this term does, on the whole
+//! map, as Co-DETR's one-to-many heads on the encoder do. Padded tokens take part as no-object
+//! tokens (an image batch of one size has none).
+//!
 //! Differences from DETR: the loss terms are named struct fields rather than string keys; the
 //! cardinality and class-error logging terms are left out (they carry no gradient); the rotation and
 //! visibility terms are new. The rotation loss compares the raw (not normalised) predicted vector
@@ -102,6 +110,10 @@ pub struct CriterionConfig {
     /// Weight, relative to `w_rot`, of the rotation loss of the head on pixels run again on each
     /// matched object's ground-truth box (0: off; [`crate::loss::rotation_on_truth`]).
     pub w_rot_truth: f32,
+    /// One-to-many supervision of every encoder token's proposal (0: off): each object gets K
+    /// tokens (see the module doc). Needs query selection and the model's dense proposals
+    /// ([`crate::nn::detr::DetrPose::forward_training`]).
+    pub dense_encoder: usize,
 }
 
 impl Default for CriterionConfig {
@@ -119,6 +131,7 @@ impl Default for CriterionConfig {
             iou_aware: false,
             one_to_many: 0,
             w_rot_truth: 0.0,
+            dense_encoder: 0,
         }
     }
 }
@@ -170,6 +183,12 @@ pub enum CriterionError {
         /// Targets of the image.
         targets: usize,
     },
+    /// `dense_encoder` is on but the output holds no dense proposals.
+    #[error(
+        "dense encoder supervision needs every token's proposal: a model with query selection run \
+         by DetrPose::forward_training with dense proposals"
+    )]
+    NoDenseProposals,
     /// Matching failed (a NaN prediction, usually).
     #[error("matching: {0}")]
     Match(#[from] MatchError),
@@ -382,6 +401,8 @@ pub struct CriterionOutput {
     /// The earlier layers' terms, first to last-but-one, then the encoder proposals' when the model
     /// has query selection (empty when `aux` is off).
     pub aux: Vec<LayerLosses>,
+    /// Every encoder token's terms, one-to-many, with [`CriterionConfig::dense_encoder`].
+    pub dense_encoder: Option<LayerLosses>,
     /// The final layer's matches, per image: `(query, target)` sorted by query.
     pub matches: Matches,
     /// N: target boxes in the batch, clamped >= 1 (the box, rotation and visibility divisor).
@@ -524,7 +545,30 @@ impl Criterion {
     ) -> Result<CriterionOutput, CriterionError> {
         let aux = self.aux_layers(output);
         let decoder = aux.len().min(output.aux.len());
-        self.forward_with(LayerPredictions::from(output), &aux, decoder, targets, None)
+        let dense = self.dense_layer(output)?;
+        self.forward_with(
+            LayerPredictions::from(output),
+            &aux,
+            decoder,
+            dense,
+            targets,
+            None,
+        )
+    }
+
+    /// Every token's proposals when [`CriterionConfig::dense_encoder`] asks for them.
+    fn dense_layer<'a>(
+        &self,
+        output: &'a DetrPoseOutput,
+    ) -> Result<Option<LayerPredictions<'a>>, CriterionError> {
+        if self.config.dense_encoder == 0 {
+            return Ok(None);
+        }
+        output
+            .encoder_dense
+            .as_ref()
+            .map(|layer| Some(LayerPredictions::from(layer)))
+            .ok_or(CriterionError::NoDenseProposals)
     }
 
     /// The layers scored besides the final one: every earlier decoder layer, then query selection's
@@ -560,10 +604,12 @@ impl Criterion {
         }
         let aux = self.aux_layers(output);
         let decoder = aux.len().min(output.aux.len());
+        let dense = self.dense_layer(output)?;
         self.forward_with(
             LayerPredictions::from(output),
             &aux,
             decoder,
+            dense,
             targets,
             Some(whole_batch),
         )
@@ -577,17 +623,19 @@ impl Criterion {
         aux: &[LayerPredictions<'_>],
         targets: &[ImageTargets],
     ) -> Result<CriterionOutput, CriterionError> {
-        self.forward_with(final_layer, aux, aux.len(), targets, None)
+        self.forward_with(final_layer, aux, aux.len(), None, targets, None)
     }
 
     /// The losses with the divisors of `whole_batch` (target counts per image) when given, else of
     /// `targets`. The first `decoder` of `aux` are earlier decoder layers (matched one-to-many
-    /// when [`CriterionConfig::one_to_many`] asks), the rest encoder proposals.
+    /// when [`CriterionConfig::one_to_many`] asks), the rest encoder proposals; `dense` is every
+    /// token's proposal, scored one-to-many ([`CriterionConfig::dense_encoder`]).
     fn forward_with(
         &self,
         final_layer: LayerPredictions<'_>,
         aux: &[LayerPredictions<'_>],
         decoder: usize,
+        dense: Option<LayerPredictions<'_>>,
         targets: &[ImageTargets],
         whole_batch: Option<&[usize]>,
     ) -> Result<CriterionOutput, CriterionError> {
@@ -622,7 +670,8 @@ impl Criterion {
         for (index, layer) in aux.iter().enumerate() {
             let (layer_matches, layer_divisors) = if index < decoder && copies >= 2 {
                 let queries = layer.logits.dims()[1];
-                let matches = self.match_layer_one_to_many(*layer, targets, copies)?;
+                let matches =
+                    self.match_layer_one_to_many(&self.matcher, *layer, targets, copies)?;
                 (
                     matches,
                     self.one_to_many_divisors(queries, counts, copies, whole_batch.is_some()),
@@ -635,10 +684,29 @@ impl Criterion {
             total = total + losses.weighted(&self.config);
             aux_losses.push(losses);
         }
+        let dense_losses = match dense {
+            Some(layer) => {
+                let k = self.config.dense_encoder;
+                // Its proposals carry no rotation or visibility: DETR's three costs only.
+                let matcher = MatcherConfig {
+                    cost_rot: 0.0,
+                    cost_vis: 0.0,
+                    ..self.matcher
+                };
+                let matches = self.match_layer_one_to_many(&matcher, layer, targets, k)?;
+                let tokens = layer.logits.dims()[1];
+                let divisors = self.one_to_many_divisors(tokens, counts, k, whole_batch.is_some());
+                let losses = self.layer_losses(layer, targets, &matches, divisors, None)?;
+                total = total + losses.weighted(&self.config);
+                Some(losses)
+            }
+            None => None,
+        };
         Ok(CriterionOutput {
             total,
             final_layer: final_losses,
             aux: aux_losses,
+            dense_encoder: dense_losses,
             matches,
             num_boxes,
             class_error_pct: stats.class_error_pct,
@@ -646,9 +714,10 @@ impl Criterion {
         })
     }
 
-    /// One-to-many matching of one layer: each image's targets repeated `copies` times.
+    /// One-to-many matching of one layer by `matcher`: each image's targets repeated `copies` times.
     fn match_layer_one_to_many(
         &self,
+        matcher: &MatcherConfig,
         layer: LayerPredictions<'_>,
         targets: &[ImageTargets],
         copies: usize,
@@ -660,7 +729,7 @@ impl Criterion {
             .map(|(prediction, t)| {
                 // Sorted by query, as the one-to-one matches are.
                 Ok(match_one_to_many(
-                    &self.matcher,
+                    matcher,
                     prediction,
                     &t.as_match_targets(),
                     copies,
@@ -1156,6 +1225,7 @@ mod tests {
             visibility: Some(tensor3(visibility, [1, q, 1], device)),
             aux: Vec::new(),
             encoder: None,
+            encoder_dense: None,
             rotation_inputs: None,
         }
     }
@@ -1652,6 +1722,162 @@ mod tests {
         assert!((one_to_one.aux[0].values().ce - whole.aux[0].values().ce).abs() > 1e-4);
     }
 
+    /// Every encoder token scored one-to-many: the K best tokens of each object are its positives,
+    /// CE runs over every token, the box terms divide by the pairs, and the total gains the layer.
+    #[test]
+    fn dense_encoder_tokens_by_hand() {
+        let device = Device::flex();
+        // The final layer: one query on the target (as `one_to_many_earlier_layers_by_hand`).
+        let final_layer = output(
+            &[0.0, 2.0, 0.0, 0.0, 0.0],
+            &[0.5, 0.5, 0.2, 0.2],
+            &[1.0, 0.0],
+            &[0.75],
+            &device,
+        );
+        // Four tokens: 0 on the target, 1 near it (L1 0.15 off), 2 and 3 far away; 0-2 say
+        // bottle with logit 2, 3 says no object with logit 1.
+        let logits = [
+            0.0, 2.0, 0.0, 0.0, 0.0, //
+            0.0, 2.0, 0.0, 0.0, 0.0, //
+            0.0, 2.0, 0.0, 0.0, 0.0, //
+            0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let boxes = [
+            0.5, 0.5, 0.2, 0.2, //
+            0.55, 0.45, 0.25, 0.2, //
+            0.1, 0.9, 0.05, 0.05, //
+            0.9, 0.1, 0.05, 0.05,
+        ];
+        let dense = LayerOutput {
+            logits: tensor3(&logits, [1, 4, 5], &device),
+            boxes: tensor3(&boxes, [1, 4, 4], &device),
+            rotation: None,
+            visibility: None,
+            polarity: None,
+        };
+        let out = DetrPoseOutput {
+            encoder_dense: Some(dense),
+            ..final_layer.clone()
+        };
+        let target = one_target(1, [0.5, 0.5, 0.2, 0.2], [1.0, 0.0], 0.75);
+        let config = CriterionConfig {
+            dense_encoder: 2,
+            ..CriterionConfig::default()
+        };
+        // The training matcher s5 has rotation and visibility costs; the dense layer has neither
+        // and is matched on DETR's three.
+        let got = Criterion::new(config, Preset::S5.config())
+            .forward(&out, std::slice::from_ref(&target))
+            .expect("valid");
+        let terms = got.dense_encoder.as_ref().expect("scored").values();
+        let e = 1f32.exp();
+        let e2 = 2f32.exp();
+        let nll_bottle = -(e2 / (e2 + 4.0)).ln();
+        let nll_bottle_as_empty = (e2 + 4.0).ln();
+        let nll_empty = -(e / (e + 4.0)).ln();
+        // Tokens 0 and 1 are the positives (weights 1, 1), 2 and 3 no object (0.1 each).
+        let ce = (2.0 * nll_bottle + 0.1 * nll_bottle_as_empty + 0.1 * nll_empty) / 2.2;
+        assert!((terms.ce - ce).abs() < 1e-6, "{} vs {ce}", terms.ce);
+        assert!((terms.bbox - 0.15 / 2.0).abs() < 1e-6, "{}", terms.bbox);
+        assert_eq!((terms.rotation, terms.visibility), (0.0, 0.0));
+        // The total is the plain one plus this layer's weighted terms.
+        let plain = Criterion::new(CriterionConfig::default(), Preset::S5.config())
+            .forward(&out, std::slice::from_ref(&target))
+            .expect("valid");
+        assert!(plain.dense_encoder.is_none());
+        let weighted = value(&got.dense_encoder.expect("scored").weighted(&config));
+        assert!((value(&got.total) - value(&plain.total) - weighted).abs() < 1e-5);
+        // K 1: the best token alone.
+        let one = Criterion::new(
+            CriterionConfig {
+                dense_encoder: 1,
+                ..config
+            },
+            Preset::S5.config(),
+        )
+        .forward(&out, std::slice::from_ref(&target))
+        .expect("valid");
+        let one = one.dense_encoder.expect("scored").values();
+        assert!(one.bbox.abs() < 1e-7, "{}", one.bbox);
+        // Asked for without the model's dense proposals: an error, not a silent skip.
+        let err = Criterion::new(config, Preset::S5.config())
+            .forward(&final_layer, &[target])
+            .expect_err("no dense proposals");
+        assert_eq!(err, CriterionError::NoDenseProposals);
+    }
+
+    /// With dense encoder supervision, the parts of a batch still add up to the whole.
+    #[test]
+    fn dense_encoder_parts_add_up_to_the_whole() {
+        let (doc, config, targets) = reference_fixture();
+        let config = CriterionConfig {
+            dense_encoder: 3,
+            ..config
+        };
+        let device = Device::flex();
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let classes = config.num_classes + 1;
+        let layers = doc["layers"].as_array().expect("array");
+        let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
+        let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+        // The earlier layer's class logits and boxes stand for the token map.
+        let tokens = LayerOutput {
+            rotation: None,
+            visibility: None,
+            polarity: None,
+            ..aux.clone()
+        };
+        let with_dense =
+            |last: LayerOutput, aux: LayerOutput, tokens: LayerOutput| DetrPoseOutput {
+                encoder_dense: Some(tokens),
+                ..two_layer_output(&last, aux)
+            };
+        let criterion = Criterion::new(config, Preset::S5.config());
+        let whole = criterion
+            .forward(
+                &with_dense(last.clone(), aux.clone(), tokens.clone()),
+                &targets,
+            )
+            .expect("valid");
+        let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
+        let slice = |layer: &LayerOutput, images: std::ops::Range<usize>| {
+            let part = |t: &Tensor<3>| t.clone().slice([images.clone(), 0..queries]);
+            LayerOutput {
+                logits: part(&layer.logits),
+                boxes: part(&layer.boxes),
+                rotation: layer.rotation.as_ref().map(part),
+                polarity: None,
+                visibility: layer.visibility.as_ref().map(part),
+            }
+        };
+        let (mut total, mut dense_ce, mut dense_bbox) = (0.0, 0.0, 0.0);
+        for images in [0..1, 1..batch] {
+            let output = with_dense(
+                slice(&last, images.clone()),
+                slice(&aux, images.clone()),
+                slice(&tokens, images.clone()),
+            );
+            let got = criterion
+                .forward_part(&output, &targets[images], &counts)
+                .expect("valid");
+            total += value(&got.total);
+            let terms = got.dense_encoder.expect("scored").values();
+            dense_ce += terms.ce;
+            dense_bbox += terms.bbox;
+        }
+        let whole_dense = whole.dense_encoder.as_ref().expect("scored").values();
+        assert!(
+            (total - value(&whole.total)).abs() < 1e-5,
+            "{total} vs {}",
+            value(&whole.total)
+        );
+        assert!((dense_ce - whole_dense.ce).abs() < 1e-6);
+        assert!((dense_bbox - whole_dense.bbox).abs() < 1e-6);
+        assert!(whole_dense.bbox > 0.0);
+    }
+
     #[test]
     fn given_matches_by_hand() {
         let device = Device::flex();
@@ -1814,6 +2040,7 @@ mod tests {
             visibility: last.visibility.clone(),
             aux: vec![aux],
             encoder: None,
+            encoder_dense: None,
             rotation_inputs: None,
         }
     }
@@ -1840,6 +2067,7 @@ mod tests {
             iou_aware: false,
             one_to_many: 0,
             w_rot_truth: 0.0,
+            dense_encoder: 0,
         };
         let targets: Vec<ImageTargets> = doc["targets"]
             .as_array()

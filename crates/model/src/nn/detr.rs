@@ -106,6 +106,9 @@ pub struct DetrPoseOutput {
     /// With query selection, the kept encoder proposals (trained with the same matched losses as a
     /// decoder layer); `None` otherwise.
     pub encoder: Option<LayerOutput>,
+    /// Every encoder token's proposal, kept or not (class logits and boxes only, `[batch, h * w,
+    /// ..]`), when training asked for them ([`DetrPose::forward_training`]); `None` otherwise.
+    pub encoder_dense: Option<LayerOutput>,
     /// What the rotation head on pixels read for the last layer, so that training can run it again
     /// on other boxes ([`DetrPose::rotation_on_boxes`]); `None` without that head.
     pub rotation_inputs: Option<RotationInputs>,
@@ -137,6 +140,8 @@ struct Decoded {
     selected: Vec<LayerOutput>,
     /// The kept encoder proposals' predictions.
     encoder: LayerOutput,
+    /// Every token's proposal, when asked for.
+    encoder_dense: Option<LayerOutput>,
     /// With a denoising plan, every layer's predictions for its slots, first to last.
     denoising: Option<Vec<LayerOutput>>,
     /// The last layer's normalised decoder output for the selected queries.
@@ -308,7 +313,21 @@ impl DetrPose {
     /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR), in f32
     ///   whatever the device's float type (a device configured for bf16 / f16 computes in it).
     pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
-        self.forward_with(images, padding_mask, None).0
+        self.forward_with(images, padding_mask, None, false).0
+    }
+
+    /// [`DetrPose::forward`] for training: with the denoising queries of `plan` when given (their
+    /// predictions come back as [`DetrPose::forward_denoising`]'s), and with `dense_proposals`
+    /// every encoder token's proposal in [`DetrPoseOutput::encoder_dense`] (query selection only;
+    /// the other outputs are unchanged by it).
+    pub fn forward_training(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+        plan: Option<&DenoisingPlan>,
+        dense_proposals: bool,
+    ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
+        self.forward_with(images, padding_mask, plan, dense_proposals)
     }
 
     /// [`DetrPose::forward`] with the denoising queries of `plan` beside the selected ones
@@ -325,7 +344,7 @@ impl DetrPose {
         padding_mask: Tensor<3, Bool>,
         plan: &DenoisingPlan,
     ) -> (DetrPoseOutput, Vec<LayerOutput>) {
-        let (output, denoising) = self.forward_with(images, padding_mask, Some(plan));
+        let (output, denoising) = self.forward_with(images, padding_mask, Some(plan), false);
         (output, denoising.expect("a plan gives denoising outputs"))
     }
 
@@ -334,6 +353,7 @@ impl DetrPose {
         images: Tensor<4>,
         padding_mask: Tensor<3, Bool>,
         plan: Option<&DenoisingPlan>,
+        dense_proposals: bool,
     ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
         let [batch, channels, height, width] = images.dims();
         assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
@@ -349,40 +369,43 @@ impl DetrPose {
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
         let padding = mask.clone().reshape([batch, h * w]);
-        let (mut layers, encoder, denoising, last_hidden) = match &self.query_selection {
-            None => {
-                assert!(plan.is_none(), "query denoising needs query selection");
-                let hidden = self.transformer.forward(
-                    tokens(src),
-                    tokens(pos),
-                    padding,
-                    self.query_embed.weight.val(),
-                );
-                let last_hidden = hidden.last().cloned();
-                let layers: Vec<LayerOutput> = hidden
-                    .into_iter()
-                    .map(|x| self.heads(x, roi).into_f32())
-                    .collect();
-                (layers, None, None, last_hidden)
-            }
-            Some(selection) => {
-                let decoded = self.decode_selected(
-                    selection,
-                    tokens(src),
-                    tokens(pos),
-                    &mask,
-                    padding,
-                    roi,
-                    plan,
-                );
-                (
-                    decoded.selected,
-                    Some(decoded.encoder),
-                    decoded.denoising,
-                    Some(decoded.last_hidden),
-                )
-            }
-        };
+        let (mut layers, encoder, encoder_dense, denoising, last_hidden) =
+            match &self.query_selection {
+                None => {
+                    assert!(plan.is_none(), "query denoising needs query selection");
+                    let hidden = self.transformer.forward(
+                        tokens(src),
+                        tokens(pos),
+                        padding,
+                        self.query_embed.weight.val(),
+                    );
+                    let last_hidden = hidden.last().cloned();
+                    let layers: Vec<LayerOutput> = hidden
+                        .into_iter()
+                        .map(|x| self.heads(x, roi).into_f32())
+                        .collect();
+                    (layers, None, None, None, last_hidden)
+                }
+                Some(selection) => {
+                    let decoded = self.decode_selected(
+                        selection,
+                        tokens(src),
+                        tokens(pos),
+                        &mask,
+                        padding,
+                        roi,
+                        plan,
+                        dense_proposals,
+                    );
+                    (
+                        decoded.selected,
+                        Some(decoded.encoder),
+                        decoded.encoder_dense,
+                        decoded.denoising,
+                        Some(decoded.last_hidden),
+                    )
+                }
+            };
         let rotation_inputs = match (&self.rotation_roi, roi, last_hidden) {
             (Some(_), Some(roi), Some(hidden)) => Some(RotationInputs {
                 roi: roi.clone(),
@@ -399,6 +422,7 @@ impl DetrPose {
             polarity: last.polarity,
             aux: layers,
             encoder,
+            encoder_dense,
             rotation_inputs,
         };
         (output, denoising)
@@ -462,13 +486,24 @@ impl DetrPose {
         padding: Tensor<2, Bool>,
         roi: Option<&RoiMap>,
         plan: Option<&DenoisingPlan>,
+        dense_proposals: bool,
     ) -> Decoded {
         let [batch, _, d_model] = src.dims();
         let device = src.device();
         let memory = self.transformer.encode(src, pos.clone(), padding.clone());
         let queries = self.query_embed.weight.dims()[0];
-        let proposals = selection.propose(memory.clone(), mask, queries);
+        let proposals = selection.propose(memory.clone(), mask, queries, dense_proposals);
         let kept = proposals.box_logits.dims()[1];
+        let encoder_dense = proposals.dense.map(|dense| {
+            LayerOutput {
+                logits: dense.logits,
+                boxes: sigmoid(dense.box_logits),
+                rotation: None,
+                visibility: None,
+                polarity: None,
+            }
+            .into_f32()
+        });
         let encoder = self
             .layer_output(
                 proposals.logits,
@@ -542,6 +577,7 @@ impl DetrPose {
         Decoded {
             selected,
             encoder,
+            encoder_dense,
             denoising,
             // The selected queries only (the denoising slots follow them).
             last_hidden: last_hidden.expect("at least one decoder layer").slice([
@@ -806,6 +842,39 @@ mod tests {
             assert!(
                 b[0] <= 0.9 + 1e-5 && b[1] <= 0.875 + 1e-5,
                 "a padded token was kept: {b:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn training_forward_adds_every_tokens_proposal_and_changes_nothing_else() {
+        let device = Device::flex();
+        device.seed(22);
+        let config = small_selecting_config();
+        let model = config.init(&device);
+        // 70 x 100 -> stride 16: 5 x 7 = 35 tokens.
+        let images = Tensor::<4>::random([2, 3, 70, 100], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 70 * 100], [2, 70, 100]),
+            &device,
+        );
+        let read = |t: &Tensor<3>| -> Vec<f32> { t.clone().into_data().try_to_vec().expect("f32") };
+        let plain = model.forward(images.clone(), mask.clone());
+        assert!(plain.encoder_dense.is_none());
+        let (out, denoising) = model.forward_training(images, mask, None, true);
+        assert!(denoising.is_none());
+        let dense = out.encoder_dense.as_ref().expect("asked for");
+        assert_eq!(dense.logits.dims(), [2, 35, config.num_classes + 1]);
+        assert_eq!(dense.boxes.dims(), [2, 35, 4]);
+        assert!(dense.rotation.is_none() && dense.visibility.is_none());
+        assert_eq!(read(&out.boxes), read(&plain.boxes));
+        assert_eq!(read(&out.logits), read(&plain.logits));
+        // The kept proposals are among the dense ones (fresh: every box is its token's anchor).
+        let all = read(&dense.boxes);
+        for kept in read(&out.encoder.expect("kept").boxes).chunks(4) {
+            assert!(
+                all.chunks(4).any(|b| b == kept),
+                "kept proposal {kept:?} is no token's"
             );
         }
     }

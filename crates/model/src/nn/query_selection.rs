@@ -19,6 +19,11 @@
 //!
 //! The last layers of `enc_bbox_embed` and of the decoder's `bbox_embed` start at zero, so at
 //! initialisation every proposal is its anchor and every decoder layer keeps its reference box.
+//!
+//! Asked for (training with `--dense-encoder`), [`QuerySelection::propose`] also returns every
+//! token's proposal, kept or not ([`DenseProposals`]), so that the criterion can supervise the
+//! whole map one-to-many (Co-DETR's and H-DETR's idea; [`crate::loss::criterion`]): with the kept
+//! proposals alone, a token that should have been kept never learns that it should have been.
 
 use burn::module::Param;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -105,17 +110,37 @@ pub struct Proposals {
     pub box_logits: Tensor<3>,
     /// The kept tokens' `m_t` `[batch, kept, d_model]` (input of the rotation and visibility heads).
     pub features: Tensor<3>,
+    /// Every token's proposal, when asked for ([`QuerySelection::propose`]'s `dense`).
+    pub dense: Option<DenseProposals>,
+}
+
+/// Every token's proposal, kept or not (training only).
+#[derive(Clone, Debug)]
+pub struct DenseProposals {
+    /// Class logits `[batch, h * w, num_classes + 1]`, row-major tokens.
+    pub logits: Tensor<3>,
+    /// Boxes in logit space `[batch, h * w, 4]`, each relative to its own token's anchor (padded
+    /// tokens' anchors clamped to the image edge, as [`anchor_logits`]).
+    pub box_logits: Tensor<3>,
 }
 
 impl QuerySelection {
     /// Scores every token and keeps the best `queries` of each image (fewer when the map has fewer
     /// tokens); padded tokens come last whatever their score, ties go to the lower token index.
+    /// With `dense`, every token's proposal comes back too ([`Proposals::dense`]); the kept ones
+    /// are computed as without it.
     ///
     /// # Shapes
     /// - `memory`: `[batch, h * w, d_model]` (row-major tokens); `mask`: `[batch, h, w]`, true =
     ///   padding (bottom and right, as the image batch pads).
     /// - returns [`Proposals`] with `kept = min(queries, h * w)`.
-    pub fn propose(&self, memory: Tensor<3>, mask: &Tensor<3, Bool>, queries: usize) -> Proposals {
+    pub fn propose(
+        &self,
+        memory: Tensor<3>,
+        mask: &Tensor<3, Bool>,
+        queries: usize,
+        dense: bool,
+    ) -> Proposals {
         let [batch, tokens, _] = memory.dims();
         let [_, h, w] = mask.dims();
         assert_eq!(tokens, h * w, "memory and mask disagree on the token count");
@@ -147,12 +172,24 @@ impl QuerySelection {
                 .select(0, index.clone())
                 .reshape([batch, kept, c])
         };
+        let dense = dense.then(|| {
+            let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
+            let anchors = Tensor::<3>::from_data(
+                TensorData::new(anchor_logits(&padded, h, w, &every), [batch, tokens, 4]),
+                &device,
+            );
+            DenseProposals {
+                logits: logits.clone(),
+                box_logits: self.enc_bbox_embed.forward(features.clone()) + anchors,
+            }
+        });
         let features = gather(features);
         let box_logits = self.enc_bbox_embed.forward(features.clone()) + anchors;
         Proposals {
             logits: gather(logits),
             box_logits,
             features,
+            dense,
         }
     }
 
@@ -316,7 +353,8 @@ mod tests {
         let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         let mask =
             Tensor::<3, Bool>::from_data(TensorData::new(vec![false; 12], [2, 2, 3]), &device);
-        let p = selection.propose(memory.clone(), &mask, 4);
+        let p = selection.propose(memory.clone(), &mask, 4, false);
+        assert!(p.dense.is_none());
         assert_eq!(p.logits.dims(), [2, 4, 3]);
         assert_eq!(p.box_logits.dims(), [2, 4, 4]);
         assert_eq!(p.features.dims(), [2, 4, 16]);
@@ -349,5 +387,59 @@ mod tests {
                 .dims(),
             [2, 4, 16]
         );
+    }
+
+    #[test]
+    fn dense_proposals_hold_every_token_and_agree_with_the_kept_ones() {
+        let device = Device::flex();
+        device.seed(6);
+        let mut selection = QuerySelectionConfig {
+            d_model: 16,
+            num_classes: 2,
+        }
+        .init(&device);
+        // One image of 2 x 3 tokens, its last column padded; one more, unpadded.
+        let mut padding = vec![false, false, true, false, false, true];
+        padding.extend([false; 6]);
+        let mask =
+            Tensor::<3, Bool>::from_data(TensorData::new(padding.clone(), [2, 2, 3]), &device);
+        let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
+        // Fresh: every token's box is its own anchor, padded ones included.
+        let fresh = selection.propose(memory.clone(), &mask, 3, true);
+        let dense = fresh.dense.expect("asked for");
+        assert_eq!(dense.logits.dims(), [2, 6, 3]);
+        let every: Vec<i64> = (0..12).collect();
+        assert_eq!(
+            read_f32(dense.box_logits),
+            anchor_logits(&padding, 2, 3, &every)
+        );
+        // Trained (a non-zero box delta): the kept proposals are the dense ones at the kept tokens.
+        let last = selection
+            .enc_bbox_embed
+            .layers
+            .last_mut()
+            .expect("3 layers");
+        last.weight = Param::from_tensor(Tensor::random(
+            last.weight.dims(),
+            Distribution::Normal(0.0, 0.5),
+            &device,
+        ));
+        let p = selection.propose(memory, &mask, 3, true);
+        let dense = p.dense.expect("asked for");
+        let (all_logits, all_boxes) = (read_f32(dense.logits), read_f32(dense.box_logits));
+        let (kept_logits, kept_boxes) = (read_f32(p.logits), read_f32(p.box_logits));
+        for slot in 0..6 {
+            let (b, logits) = (slot / 3, &kept_logits[slot * 3..slot * 3 + 3]);
+            let t = (0..6)
+                .find(|&t| &all_logits[(b * 6 + t) * 3..(b * 6 + t + 1) * 3] == logits)
+                .expect("kept logits come from a token");
+            for c in 0..4 {
+                let (kept, all) = (kept_boxes[slot * 4 + c], all_boxes[(b * 6 + t) * 4 + c]);
+                assert!(
+                    (kept - all).abs() < 1e-5,
+                    "slot {slot} coord {c}: {kept} vs {all}"
+                );
+            }
+        }
     }
 }
