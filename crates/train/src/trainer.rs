@@ -1194,7 +1194,9 @@ fn validate(
     for batch in Loader::start(val_set.clone(), plan) {
         let batch = batch?;
         let (images, mask) = batch_tensors(&batch.images, &device);
-        let output = model.forward(images, mask);
+        // The same terms as the training loss, the dense encoder term included when it is on.
+        let dense = criterion.config.dense_encoder > 0;
+        let (output, _) = model.forward_training(images, mask, None, dense);
         let losses = criterion
             .forward(&output, &batch.targets)
             .map_err(|e| TrainError::Loss {

@@ -16,7 +16,7 @@ use detr_pose_train::optim::{
     GroupedGradients, ModelPart, clip_global_norm, freeze_untrained, step, train_only,
 };
 use detr_pose_train::trainer::{
-    EpochStats, RunPaths, Start, TrainEvent, files, forward_backward, train,
+    EpochStats, RunPaths, Start, TrainConfig, TrainEvent, files, forward_backward, train,
 };
 
 use common::{differing_tensors, same_weights, small_config, write_bar_dataset};
@@ -508,6 +508,49 @@ fn two_replica_runs_are_deterministic_and_resume_exactly() {
         // The library names the setting; the binary names the flag (crates/cli/tests/demo.rs).
         assert!(err.to_string().contains("invalid replicas"), "{err}");
     }
+}
+
+/// With every encoder token supervised (`--dense-encoder`), a run trains, validates with the same
+/// terms (the dense proposals are asked for there too) and resumes exactly; its validation loss is
+/// above the same run's without the term, which it includes.
+#[test]
+fn a_dense_encoder_run_validates_and_resumes_exactly() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let device = Device::flex();
+    let never = AtomicBool::new(false);
+    let config = |epochs, dense_encoder| {
+        let mut c = small_config(epochs);
+        c.model.query_selection = true;
+        c.criterion.dense_encoder = dense_encoder;
+        c
+    };
+    let run = |name: &str, c: &TrainConfig, start| {
+        let p = paths(dir.path(), name);
+        train(c, &p, start, &device, &never, |_| {}).expect("trains");
+        p
+    };
+    let straight = run("straight", &config(2, 3), Start::Scratch);
+    let resumed = run("resumed", &config(1, 3), Start::Scratch);
+    run("resumed", &config(2, 3), Start::Resume);
+    assert!(same_weights(
+        &straight.run.join(files::LAST),
+        &resumed.run.join(files::LAST)
+    ));
+    let plain = run("plain", &config(1, 0), Start::Scratch);
+    let (dense, plain) = (metrics_lines(&straight), metrics_lines(&plain));
+    assert!(
+        dense
+            .iter()
+            .all(|s| s.loss.is_finite() && s.val_loss.is_finite())
+    );
+    assert!(
+        dense[0].val_loss > plain[0].val_loss,
+        "{} vs {}",
+        dense[0].val_loss,
+        plain[0].val_loss
+    );
 }
 
 #[test]
