@@ -49,6 +49,13 @@ enum Command {
 }
 
 fn main() {
+    // Before any thread starts: glibc keeps freed tensor buffers for reuse
+    // (crates/model/src/allocator.rs).
+    if let detr_pose_model::allocator::Tuning::Refused(setting) =
+        detr_pose_model::allocator::tune_for_tensors()
+    {
+        eprintln!("warning: the C allocator refused {setting}; running with its defaults");
+    }
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Generate(args) => commands::generate::run(args),

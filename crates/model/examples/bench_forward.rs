@@ -16,6 +16,9 @@ use detr_pose_model::config::DetrPoseConfig;
 use detr_pose_model::io::import::{LoadRequest, load_model};
 
 fn main() {
+    // As the detr-pose binary does (DETR_POSE_MALLOC=system measures glibc's defaults).
+    let tuning = detr_pose_model::allocator::tune_for_tensors();
+    eprintln!("allocator: {tuning:?}");
     let args: Vec<String> = std::env::args().skip(1).collect();
     let value = |flag: &str| {
         args.iter()

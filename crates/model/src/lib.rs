@@ -15,9 +15,11 @@
 //! - [`io`]: weights. [`io::import`] reads the official DETR `.pth`, Hugging Face DETR and our own
 //!   checkpoints; [`io::checkpoint`] writes ours.
 //! - At the top: [`config`], [`box_ops`] (box formats, IoU, GIoU), [`input`] (tensors from image
-//!   batches), [`device`] (`--device` names to burn devices) and [`error`].
+//!   batches), [`device`] (`--device` names to burn devices), [`allocator`] (glibc's allocator tuned
+//!   for tensor work, called first by every binary) and [`error`].
 #![warn(missing_docs)]
 
+pub mod allocator;
 pub mod box_ops;
 pub mod config;
 pub mod device;

@@ -11,7 +11,8 @@
 //! (`lite` only, `--polarity-head`); `iou-aware` 1 the IoU-aware class targets (`--iou-aware`);
 //! `one-to-many` K the one-to-many earlier layers (`--one-to-many K`); `dense-encoder` K every
 //! encoder token's proposal scored one-to-many (`lite` only, `--dense-encoder K`). The levers of the
-//! lite ablation, one step each, side by side.
+//! lite ablation, one step each, side by side. `DETR_POSE_MALLOC=system` keeps glibc's allocator
+//! defaults (crates/model/src/allocator.rs), to measure its tuning in one binary.
 
 use std::time::Instant;
 
@@ -25,6 +26,9 @@ use detr_pose_train::synthetic::synthetic_batch;
 use detr_pose_train::trainer::{StepGradients, forward_backward};
 
 fn main() {
+    // As the detr-pose binary does (DETR_POSE_MALLOC=system measures glibc's defaults).
+    let tuning = detr_pose_model::allocator::tune_for_tensors();
+    eprintln!("allocator: {tuning:?}");
     let args: Vec<String> = std::env::args().collect();
     let preset = args.get(1).map_or("tiny", String::as_str);
     let number =
