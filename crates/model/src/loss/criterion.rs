@@ -1671,32 +1671,18 @@ mod tests {
             one_to_many: 3,
             ..config
         };
-        let device = Device::flex();
-        let batch = doc["batch"].as_u64().expect("int") as usize;
-        let queries = doc["queries"].as_u64().expect("int") as usize;
-        let classes = config.num_classes + 1;
-        let layers = doc["layers"].as_array().expect("array");
-        let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
-        let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+        let (batch, aux, last) = fixture_layers(&doc, &config);
         let criterion = Criterion::new(config, Preset::S5.config());
         let whole = criterion
             .forward(&two_layer_output(&last, aux.clone()), &targets)
             .expect("valid");
         let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
-        let slice = |layer: &LayerOutput, images: std::ops::Range<usize>| {
-            let part = |t: &Tensor<3>| t.clone().slice([images.clone(), 0..queries]);
-            LayerOutput {
-                logits: part(&layer.logits),
-                boxes: part(&layer.boxes),
-                rotation: layer.rotation.as_ref().map(part),
-                polarity: None,
-                visibility: layer.visibility.as_ref().map(part),
-            }
-        };
         let (mut total, mut aux_ce) = (0.0, 0.0);
         for images in [0..1, 1..batch] {
-            let output =
-                two_layer_output(&slice(&last, images.clone()), slice(&aux, images.clone()));
+            let output = two_layer_output(
+                &slice_images(&last, images.clone()),
+                slice_images(&aux, images.clone()),
+            );
             let got = criterion
                 .forward_part(&output, &targets[images], &counts)
                 .expect("valid");
@@ -1815,13 +1801,7 @@ mod tests {
             dense_encoder: 3,
             ..config
         };
-        let device = Device::flex();
-        let batch = doc["batch"].as_u64().expect("int") as usize;
-        let queries = doc["queries"].as_u64().expect("int") as usize;
-        let classes = config.num_classes + 1;
-        let layers = doc["layers"].as_array().expect("array");
-        let aux = layer_from_json(&layers[0], batch, queries, classes, &device, false);
-        let last = layer_from_json(&layers[1], batch, queries, classes, &device, false);
+        let (batch, aux, last) = fixture_layers(&doc, &config);
         // The earlier layer's class logits and boxes stand for the token map.
         let tokens = LayerOutput {
             rotation: None,
@@ -1842,22 +1822,12 @@ mod tests {
             )
             .expect("valid");
         let counts: Vec<usize> = targets.iter().map(ImageTargets::len).collect();
-        let slice = |layer: &LayerOutput, images: std::ops::Range<usize>| {
-            let part = |t: &Tensor<3>| t.clone().slice([images.clone(), 0..queries]);
-            LayerOutput {
-                logits: part(&layer.logits),
-                boxes: part(&layer.boxes),
-                rotation: layer.rotation.as_ref().map(part),
-                polarity: None,
-                visibility: layer.visibility.as_ref().map(part),
-            }
-        };
         let (mut total, mut dense_ce, mut dense_bbox) = (0.0, 0.0, 0.0);
         for images in [0..1, 1..batch] {
             let output = with_dense(
-                slice(&last, images.clone()),
-                slice(&aux, images.clone()),
-                slice(&tokens, images.clone()),
+                slice_images(&last, images.clone()),
+                slice_images(&aux, images.clone()),
+                slice_images(&tokens, images.clone()),
             );
             let got = criterion
                 .forward_part(&output, &targets[images], &counts)
@@ -2097,6 +2067,32 @@ mod tests {
 
     /// Against PyTorch: DETR's matcher and SetCriterion plus the rotation and visibility terms:
     /// matches, every term of both layers, the total and its gradients to the final layer's inputs.
+    /// The reference fixture's batch size and its two layers (earlier, last), on Flex.
+    fn fixture_layers(doc: &Value, config: &CriterionConfig) -> (usize, LayerOutput, LayerOutput) {
+        let device = Device::flex();
+        let batch = doc["batch"].as_u64().expect("int") as usize;
+        let queries = doc["queries"].as_u64().expect("int") as usize;
+        let classes = config.num_classes + 1;
+        let layers = doc["layers"].as_array().expect("array");
+        let layer = |i: usize| layer_from_json(&layers[i], batch, queries, classes, &device, false);
+        (batch, layer(0), layer(1))
+    }
+
+    /// The images `images` of every tensor of a layer (a part of a batch).
+    fn slice_images(layer: &LayerOutput, images: std::ops::Range<usize>) -> LayerOutput {
+        let part = |t: &Tensor<3>| {
+            let [_, queries, _] = t.dims();
+            t.clone().slice([images.clone(), 0..queries])
+        };
+        LayerOutput {
+            logits: part(&layer.logits),
+            boxes: part(&layer.boxes),
+            rotation: layer.rotation.as_ref().map(part),
+            polarity: layer.polarity.as_ref().map(part),
+            visibility: layer.visibility.as_ref().map(part),
+        }
+    }
+
     #[test]
     fn equals_pytorch_reference() {
         let (doc, config, targets) = reference_fixture();

@@ -313,21 +313,7 @@ impl DetrPose {
     /// - returns [`DetrPoseOutput`] (boxes normalised by each image's unpadded size, as DETR), in f32
     ///   whatever the device's float type (a device configured for bf16 / f16 computes in it).
     pub fn forward(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
-        self.forward_with(images, padding_mask, None, false).0
-    }
-
-    /// [`DetrPose::forward`] for training: with the denoising queries of `plan` when given (their
-    /// predictions come back as [`DetrPose::forward_denoising`]'s), and with `dense_proposals`
-    /// every encoder token's proposal in [`DetrPoseOutput::encoder_dense`] (query selection only;
-    /// the other outputs are unchanged by it).
-    pub fn forward_training(
-        &self,
-        images: Tensor<4>,
-        padding_mask: Tensor<3, Bool>,
-        plan: Option<&DenoisingPlan>,
-        dense_proposals: bool,
-    ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
-        self.forward_with(images, padding_mask, plan, dense_proposals)
+        self.forward_training(images, padding_mask, None, false).0
     }
 
     /// [`DetrPose::forward`] with the denoising queries of `plan` beside the selected ones
@@ -344,11 +330,15 @@ impl DetrPose {
         padding_mask: Tensor<3, Bool>,
         plan: &DenoisingPlan,
     ) -> (DetrPoseOutput, Vec<LayerOutput>) {
-        let (output, denoising) = self.forward_with(images, padding_mask, Some(plan), false);
+        let (output, denoising) = self.forward_training(images, padding_mask, Some(plan), false);
         (output, denoising.expect("a plan gives denoising outputs"))
     }
 
-    fn forward_with(
+    /// [`DetrPose::forward`] for training: with the denoising queries of `plan` when given (their
+    /// predictions come back as [`DetrPose::forward_denoising`]'s), and with `dense_proposals`
+    /// every encoder token's proposal in [`DetrPoseOutput::encoder_dense`] (query selection only;
+    /// the other outputs are unchanged by it).
+    pub fn forward_training(
         &self,
         images: Tensor<4>,
         padding_mask: Tensor<3, Bool>,
