@@ -6,7 +6,7 @@
 #   - with glibc's defaults (DETR_POSE_MALLOC=system),
 #   - with the tuning every detr-pose binary applies at start (crates/model/src/allocator.rs),
 #   - with that tuning and transparent huge pages for the heap (GLIBC_TUNABLES=glibc.malloc.hugetlb=1,
-#     which the training scripts and the container image set);
+#     read at process start; measured, not set anywhere);
 # with each run's minor page faults (GNU time), and PyTorch's steps (2 threads) as the anchor when
 # scripts/setup_tch.sh's .venv-ref is there.
 #

@@ -9,9 +9,9 @@
 //! docs/benchmarks.md ("The allocator keeps freed buffers", issue 21), it removes most page faults
 //! of a training step and shortens it.
 //!
-//! Transparent huge pages for the heap cannot be asked for at run time; they are a glibc tunable
-//! read at process start, which the training scripts and the container image set
-//! (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`).
+//! Transparent huge pages for the heap cannot be asked for at run time: they are a glibc tunable read
+//! at process start (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`). Measured on top of this tuning they
+//! remove nearly every remaining fault but no more time, so nothing here sets them.
 //!
 //! A no-op off glibc (musl, macOS, Windows), and when the environment variable
 //! [`OPT_OUT_ENV`] is `system` (glibc's defaults, for measuring the difference).

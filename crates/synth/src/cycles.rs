@@ -333,9 +333,8 @@ pub fn render_cycles(
             );
             let reason = log
                 .lines()
-                .filter(|l| l.contains("DETR_POSE_ERROR") || l.contains("Error"))
+                .rfind(|l| l.contains("DETR_POSE_ERROR") || l.contains("Error"))
                 .map(|l| l.replace("DETR_POSE_ERROR: ", ""))
-                .last()
                 .unwrap_or_else(|| format!("Blender exited with {}", output.status));
             return Err(SynthError::InvalidConfig {
                 what: "renderer",

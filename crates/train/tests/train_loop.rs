@@ -216,8 +216,7 @@ fn resuming_with_settings_that_shape_training_changed_is_refused_naming_them() {
     changed.criterion.w_rot = 10.0;
     changed.model.image_short_side = 40;
     let message = train(&changed, &run, Start::Resume, &device, &never, |_| {})
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     for part in [
         "config.json",
@@ -693,7 +692,7 @@ fn train_only_trains_the_named_part_and_freezes_the_rest() {
         values(run(&full).boxes),
         "the untouched model has dropout on (the check above could fail)"
     );
-    let criterion = Criterion::new(config.criterion.clone(), config.matcher.clone());
+    let criterion = Criterion::new(config.criterion, config.matcher);
     let losses = criterion
         .forward(&run(&model), &batch.targets)
         .expect("loss");
@@ -751,8 +750,7 @@ fn train_only_trains_the_named_part_and_freezes_the_rest() {
         &never,
         |_| {},
     )
-    .err()
-    .expect("a part the model lacks is refused")
+    .expect_err("a part the model lacks is refused")
     .to_string();
     assert!(error.contains("polarity"), "{error}");
 }

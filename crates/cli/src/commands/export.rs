@@ -138,7 +138,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     // Written so that a NaN difference fails the bound too.
     if let Some(bound) = args.max_diff
-        && !(diff.largest() <= bound)
+        && !matches!(
+            diff.largest().partial_cmp(&bound),
+            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+        )
     {
         let _ = std::fs::remove_file(&args.out);
         bail!(

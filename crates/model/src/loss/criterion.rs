@@ -1289,7 +1289,7 @@ mod tests {
         assert!((value(&losses.final_layer.bbox) - l1 / 6.0).abs() < 1e-5);
         // CE by hand: positives (weight 1) their label, negatives (0.1) no object, padding left out.
         let mut nll_sum = 0.0;
-        for b in 0..2 {
+        for (b, image_targets) in targets.iter().enumerate().take(2) {
             for slot in 0..slots {
                 let flat = b * slots + slot;
                 if plan.padding[flat] {
@@ -1299,7 +1299,7 @@ mod tests {
                 let lse = row.iter().map(|v| v.exp()).sum::<f32>().ln();
                 let positive = plan.matches[b].iter().find(|&&(s, _)| s == slot);
                 let (class, weight) = match positive {
-                    Some(&(_, j)) => (targets[b].labels[j], 1.0),
+                    Some(&(_, j)) => (image_targets.labels[j], 1.0),
                     None => (4, 0.1),
                 };
                 nll_sum += weight * (lse - row[class]);

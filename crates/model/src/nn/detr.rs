@@ -1220,8 +1220,7 @@ mod tests {
             ..LoadRequest::default()
         };
         let message = load_model(&plain, &request, &device)
-            .err()
-            .expect("refused")
+            .expect_err("refused")
             .to_string();
         assert!(
             message.contains("detr.safetensors") && message.contains("query selection"),
