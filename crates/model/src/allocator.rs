@@ -3,11 +3,12 @@
 //! Every op of a training step writes a fresh output buffer, and one step of `lite` frees and refills
 //! hundreds of megabytes. glibc's defaults return large freed blocks to the system (`munmap` above the
 //! mmap threshold, heap trimming above the trim threshold), so the next step's buffers arrive as fresh
-//! pages, each faulted in and zeroed by the kernel on first touch; in a virtual machine each fault
-//! also costs the host. [`tune_for_tensors`] raises both thresholds with `mallopt` so that blocks up
-//! to [`MMAP_THRESHOLD_BYTES`] come from the heap and freed memory is kept for reuse: measured in
-//! docs/benchmarks.md ("The allocator keeps freed buffers", issue 21), it removes most page faults
-//! of a training step and shortens it.
+//! pages, each faulted in and zeroed by the kernel on first touch (in a virtual machine a first
+//! touch can fault on the host too). [`tune_for_tensors`] raises both thresholds with `mallopt` so
+//! that blocks up to [`MMAP_THRESHOLD_BYTES`] come from the heap and freed memory is kept for
+//! reuse: measured in docs/benchmarks.md ("The allocator keeps freed buffers", issue 21), it removes
+//! three quarters of the page faults of a training step and shortens a one-replica step by a
+//! quarter.
 //!
 //! Transparent huge pages for the heap cannot be asked for at run time: they are a glibc tunable read
 //! at process start (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`). Measured on top of this tuning they
