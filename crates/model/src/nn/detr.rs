@@ -337,7 +337,7 @@ impl DetrPose {
     /// [`DetrPose::forward`] for training: with the denoising queries of `plan` when given (their
     /// predictions come back as [`DetrPose::forward_denoising`]'s), and with `dense_proposals`
     /// every encoder token's proposal in [`DetrPoseOutput::encoder_dense`] (query selection only;
-    /// the other outputs are unchanged by it).
+    /// the other outputs are unchanged by it, to rounding).
     pub fn forward_training(
         &self,
         images: Tensor<4>,

@@ -127,8 +127,9 @@ pub struct DenseProposals {
 impl QuerySelection {
     /// Scores every token and keeps the best `queries` of each image (fewer when the map has fewer
     /// tokens); padded tokens come last whatever their score, ties go to the lower token index.
-    /// With `dense`, every token's proposal comes back too ([`Proposals::dense`]); the kept ones
-    /// are computed as without it.
+    /// With `dense`, every token's proposal comes back too ([`Proposals::dense`]), and the kept
+    /// proposals are its rows at the kept tokens (without it, to rounding: the box head then runs
+    /// on the kept tokens alone).
     ///
     /// # Shapes
     /// - `memory`: `[batch, h * w, d_model]` (row-major tokens); `mask`: `[batch, h, w]`, true =
@@ -161,10 +162,14 @@ impl QuerySelection {
             .expect("a bool mask reads as bool");
         let kept = queries.min(tokens);
         let index = select_tokens(&object_prob, &padded, batch, tokens, kept);
-        let anchors = Tensor::<3>::from_data(
-            TensorData::new(anchor_logits(&padded, h, w, &index), [batch, kept, 4]),
-            &device,
-        );
+        // Anchors of the tokens at flat indices `flat`, `[batch, n, 4]` in logit space.
+        let anchors = |flat: &[i64], n: usize| {
+            Tensor::<3>::from_data(
+                TensorData::new(anchor_logits(&padded, h, w, flat), [batch, n, 4]),
+                &device,
+            )
+        };
+        let kept_anchors = (!dense).then(|| anchors(&index, kept));
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [batch * kept]), &device);
         let gather = |x: Tensor<3>| {
             let [_, _, c] = x.dims();
@@ -172,23 +177,31 @@ impl QuerySelection {
                 .select(0, index.clone())
                 .reshape([batch, kept, c])
         };
-        let dense = dense.then(|| {
-            let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
-            let anchors = Tensor::<3>::from_data(
-                TensorData::new(anchor_logits(&padded, h, w, &every), [batch, tokens, 4]),
-                &device,
-            );
-            DenseProposals {
-                logits: logits.clone(),
-                box_logits: self.enc_bbox_embed.forward(features.clone()) + anchors,
+        let kept_features = gather(features.clone());
+        let (box_logits, dense) = match kept_anchors {
+            // The box head on the kept tokens only.
+            Some(kept_anchors) => (
+                self.enc_bbox_embed.forward(kept_features.clone()) + kept_anchors,
+                None,
+            ),
+            // Every token's proposal asked for: the box head runs once, on every token, and the
+            // kept proposals are its rows at the kept tokens.
+            None => {
+                let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
+                let all = self.enc_bbox_embed.forward(features) + anchors(&every, tokens);
+                (
+                    gather(all.clone()),
+                    Some(DenseProposals {
+                        logits: logits.clone(),
+                        box_logits: all,
+                    }),
+                )
             }
-        });
-        let features = gather(features);
-        let box_logits = self.enc_bbox_embed.forward(features.clone()) + anchors;
+        };
         Proposals {
             logits: gather(logits),
             box_logits,
-            features,
+            features: kept_features,
             dense,
         }
     }
