@@ -944,8 +944,12 @@ fn replica_step(
             first_image,
         )
     });
-    let dense = criterion.config.dense_encoder > 0;
-    let (output, rebuilt) = model.forward_training(pixels, mask, plan.as_ref(), dense);
+    let (output, rebuilt) = model.forward_training(
+        pixels,
+        mask,
+        plan.as_ref(),
+        criterion.wants_dense_proposals(),
+    );
     let losses = match whole {
         None => criterion.forward(&output, targets)?,
         Some(whole) => criterion.forward_part(&output, targets, whole)?,
@@ -1195,7 +1199,7 @@ fn validate(
         let batch = batch?;
         let (images, mask) = batch_tensors(&batch.images, &device);
         // The same terms as the training loss, the dense encoder term included when it is on.
-        let dense = criterion.config.dense_encoder > 0;
+        let dense = criterion.wants_dense_proposals();
         let (output, _) = model.forward_training(images, mask, None, dense);
         let losses = criterion
             .forward(&output, &batch.targets)

@@ -556,12 +556,18 @@ impl Criterion {
         )
     }
 
+    /// Whether this criterion scores every encoder token's proposal, so the model must return them
+    /// ([`crate::nn::detr::DetrPose::forward_training`]'s `dense_proposals`).
+    pub fn wants_dense_proposals(&self) -> bool {
+        self.config.dense_encoder > 0
+    }
+
     /// Every token's proposals when [`CriterionConfig::dense_encoder`] asks for them.
     fn dense_layer<'a>(
         &self,
         output: &'a DetrPoseOutput,
     ) -> Result<Option<LayerPredictions<'a>>, CriterionError> {
-        if self.config.dense_encoder == 0 {
+        if !self.wants_dense_proposals() {
             return Ok(None);
         }
         output
