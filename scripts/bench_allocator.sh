@@ -25,11 +25,18 @@ read -r -a replica_counts <<<"${REPLICAS:-1 2}"
 torch=0
 [[ -x .venv-ref/bin/python ]] && torch=1
 
-# Runs "$@" under allocator setting $1; prints "<seconds> <faults>": the RESULT line's median (a step's
-# seconds, or an image's for inference) and GNU time's minor page faults.
-run() {
-  local setting="$1"
-  shift
+# The seconds of the last RESULT line on stdin: its median (a step's seconds, or an image's for
+# inference).
+result_seconds() {
+  grep '^RESULT' | tail -n 1 | sed -E 's/.*(median |s_per_img=)([0-9.]+).*/\2/'
+}
+
+declare -A seconds faults
+# Runs "$@" under allocator setting $2 and appends its seconds and GNU time's minor page faults to
+# the row "$1 $2".
+record() {
+  local work="$1" setting="$2"
+  shift 2
   local env=(env -u GLIBC_TUNABLES -u DETR_POSE_MALLOC)
   case "$setting" in
     system) env+=(DETR_POSE_MALLOC=system) ;;
@@ -37,43 +44,30 @@ run() {
   esac
   local out
   out=$("${env[@]}" /usr/bin/time -f "FAULTS %R" "$@" 2>&1)
-  local seconds faults
-  seconds=$(grep '^RESULT' <<<"$out" | tail -n 1 | sed -E 's/.*(median |s_per_img=)([0-9.]+).*/\2/')
-  faults=$(grep '^FAULTS' <<<"$out" | awk '{print $2}')
-  echo "$seconds $faults"
+  seconds["$work $setting"]+="$(result_seconds <<<"$out") "
+  faults["$work $setting"]+="$(grep '^FAULTS' <<<"$out" | awk '{print $2}') "
 }
 
-declare -A seconds faults
 for round in $(seq 1 "$rounds"); do
   for setting in "${settings[@]}"; do
     for replicas in "${replica_counts[@]}"; do
-      read -r s f < <(run "$setting" "$step" lite 4 320 427 "$steps" "$replicas")
-      seconds["step$replicas $setting"]+="$s "
-      faults["step$replicas $setting"]+="$f "
+      record "step$replicas" "$setting" "$step" lite 4 320 427 "$steps" "$replicas"
     done
     if [[ "${INFER:-1}" == 1 ]]; then
-      read -r s f < <(run "$setting" "$forward" --weights "$lite" --sizes 320x427 --iters 40)
-      seconds["infer $setting"]+="$s "
-      faults["infer $setting"]+="$f "
+      record infer "$setting" "$forward" --weights "$lite" --sizes 320x427 --iters 40
     fi
     if [[ "${R50:-0}" == 1 ]]; then
-      read -r s f < <(run "$setting" "$step" r50 1 480 640 3 1)
-      seconds["r50step $setting"]+="$s "
-      faults["r50step $setting"]+="$f "
-      read -r s f < <(run "$setting" "$forward" --sizes 480x640 --iters 3)
-      seconds["r50infer $setting"]+="$s "
-      faults["r50infer $setting"]+="$f "
+      record r50step "$setting" "$step" r50 1 480 640 3 1
+      record r50infer "$setting" "$forward" --sizes 480x640 --iters 3
     fi
   done
   # PyTorch in the same round (2 threads, its own allocator): the anchor.
   if [[ "$torch" == 1 ]]; then
-    s=$(.venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 "$steps" | grep '^RESULT' |
-      sed -E 's/.*median ([0-9.]+) s.*/\1/')
-    seconds["torchlite"]+="$s "
+    seconds["torchlite"]+="$(.venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 "$steps" |
+      result_seconds) "
     if [[ "${R50:-0}" == 1 ]]; then
-      s=$(.venv-ref/bin/python scripts/bench_train_step.py r50 1 480 640 3 | grep '^RESULT' |
-        sed -E 's/.*median ([0-9.]+) s.*/\1/')
-      seconds["torchr50"]+="$s "
+      seconds["torchr50"]+="$(.venv-ref/bin/python scripts/bench_train_step.py r50 1 480 640 3 |
+        result_seconds) "
     fi
   fi
   echo "round $round of $rounds done" >&2
