@@ -21,6 +21,7 @@ pub mod plot;
 pub mod predictions;
 pub mod report;
 pub mod stage2;
+pub mod threshold;
 pub mod training_curve;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
@@ -32,3 +33,4 @@ pub use report::{
     EvalSettings, MatcherSource, Metrics, ReportFiles, evaluate, evaluate_to_report, read_metrics,
     write_report,
 };
+pub use threshold::{OperatingPoint, OperatingPoints, operating_points};

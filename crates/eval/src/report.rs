@@ -19,6 +19,7 @@ use crate::paper::{
 };
 use crate::plot::{Curve, Figure, write_figure};
 use crate::predictions::{Detection, validate_against_dataset, write_atomic, write_predictions};
+use crate::threshold::{OperatingPoints, operating_points};
 
 /// The angle thresholds of orientation AP, degrees.
 pub const ORIENTATION_THRESHOLDS_DEG: [u32; 3] = [5, 10, 20];
@@ -60,6 +61,16 @@ pub struct EvalSettings {
     pub axis_px_min: f64,
     /// Detections under this score are not candidates for `pick` (default 0.5).
     pub pick_score_min: f64,
+    /// The pick list's score threshold: the model's own (its checkpoint's `score_threshold`, from
+    /// `detr-pose calibrate`) or `predict`'s default 0.7. The duplicate share counts the
+    /// detections at least this score, and the operating point is taken here (reports written
+    /// before the field read 0.7).
+    #[serde(default = "default_score_threshold")]
+    pub score_threshold: f64,
+}
+
+fn default_score_threshold() -> f64 {
+    DUPLICATE_SCORE_MIN
 }
 
 impl Default for EvalSettings {
@@ -69,6 +80,7 @@ impl Default for EvalSettings {
             matcher_from: MatcherSource::Default,
             axis_px_min: 10.0,
             pick_score_min: 0.5,
+            score_threshold: DUPLICATE_SCORE_MIN,
         }
     }
 }
@@ -105,6 +117,10 @@ pub struct Metrics {
     /// from reports written before it).
     #[serde(default)]
     pub breakdown: Breakdown,
+    /// Precision, recall and F1 of the pick list at the score threshold in force, at the
+    /// F1-maximising one and on a grid (absent from reports written before it).
+    #[serde(default)]
+    pub operating_points: OperatingPoints,
     /// Table 1's angle means again with every predicted vector scaled to unit length before matching;
     /// present only when the matcher has a rotation cost (s2-s5) and some vector's length is not 1 (a
     /// model's raw rotation output). The angles themselves do not depend on the length, but the
@@ -121,7 +137,8 @@ pub struct Metrics {
     pub n_detections: usize,
 }
 
-/// The duplicate share counts detections with at least this score: `predict`'s default threshold.
+/// `predict`'s default score threshold, where a model records none of its own: the duplicate
+/// share counts detections with at least this score.
 pub const DUPLICATE_SCORE_MIN: f64 = 0.7;
 /// Boxes overlapping more than this are duplicates: `predict`'s default `--duplicate-iou`.
 pub const DUPLICATE_IOU: f64 = 0.7;
@@ -206,11 +223,17 @@ pub fn evaluate(
             detections,
             &claims,
             &BreakdownSettings {
-                score_min: DUPLICATE_SCORE_MIN,
+                score_min: settings.score_threshold,
                 pick_score_min: settings.pick_score_min,
                 duplicate_iou: DUPLICATE_IOU,
                 axis_px_min: settings.axis_px_min,
             },
+        ),
+        operating_points: operating_points(
+            dataset,
+            detections,
+            settings.score_threshold,
+            DUPLICATE_IOU,
         ),
         angle_error_deg_unit_vectors,
         settings: *settings,
@@ -557,6 +580,7 @@ fn markdown(all: &[&Metrics]) -> String {
         );
     }
     breakdown_markdown(&mut md, all);
+    operating_points_markdown(&mut md, all);
     let _ = writeln!(md, "\n## Figures\n");
     let _ = writeln!(md, "![Fig. 5](fig5.png)\n\n![Fig. 6](fig6.png)");
     md
@@ -603,22 +627,23 @@ fn breakdown_markdown(md: &mut String, all: &[&Metrics]) {
     let _ = writeln!(md, "\n## Duplicates and pick lists\n");
     let _ = writeln!(
         md,
-        "Duplicates: detections with score >= {DUPLICATE_SCORE_MIN} whose box overlaps a higher-scored \
-         one's above IoU {DUPLICATE_IOU}, before any suppression. A pick list is spoiled when its first \
-         1 (or 3) entries by predicted visibility hold a ghost (claims no object at IoU 0.5) or a \
-         duplicate.\n"
+        "Duplicates: detections scored at least the model's threshold (its own, else `predict`'s \
+         {DUPLICATE_SCORE_MIN}) whose box overlaps a higher-scored one's above IoU {DUPLICATE_IOU}, \
+         before any suppression. A pick list is spoiled when its first 1 (or 3) entries by predicted \
+         visibility hold a ghost (claims no object at IoU 0.5) or a duplicate.\n"
     );
     let _ = writeln!(
         md,
-        "| model | recall, visibility >= 0.5 (%) | duplicates (%) | spoiled top-1 (%) | spoiled top-3 (%) |"
+        "| model | threshold | recall, visibility >= 0.5 (%) | duplicates (%) | spoiled top-1 (%) | spoiled top-3 (%) |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
     for m in all {
         let b = &m.breakdown;
         let _ = writeln!(
             md,
-            "| {} | {} | {} ({} of {}) | {} | {} |",
+            "| {} | {} | {} | {} ({} of {}) | {} | {} |",
             m.label,
+            m.settings.score_threshold,
             pct(b.recall_visible_half),
             pct(b.duplicates.share),
             b.duplicates.duplicates,
@@ -626,6 +651,39 @@ fn breakdown_markdown(md: &mut String, all: &[&Metrics]) {
             pct(b.pick_lists.top1),
             pct(b.pick_lists.top3)
         );
+    }
+}
+
+/// report.md's section on [`OperatingPoints`]: the pick list at the threshold in force and at the
+/// best F1 (`calibrate`'s choice).
+fn operating_points_markdown(md: &mut String, all: &[&Metrics]) {
+    let _ = writeln!(md, "\n## The pick list's score threshold\n");
+    let _ = writeln!(
+        md,
+        "Detections scored above the threshold, duplicates above IoU {DUPLICATE_IOU} dropped as \
+         `predict` drops them; found = claims an object at IoU 0.5. The best F1's threshold is what \
+         `detr-pose calibrate` writes into a checkpoint (choose it on a validation split).\n"
+    );
+    let _ = writeln!(
+        md,
+        "| model | at | threshold | kept | found | precision | recall | F1 |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
+    for m in all {
+        let o = &m.operating_points;
+        for (at, p) in [("in force", &o.at_threshold), ("best F1", &o.best_f1)] {
+            let _ = writeln!(
+                md,
+                "| {} | {at} | {:.3} | {} | {} | {} | {} | {} |",
+                m.label,
+                p.threshold,
+                p.detections,
+                p.found,
+                cell(p.precision, 3),
+                cell(p.recall, 3),
+                cell(p.f1, 3)
+            );
+        }
     }
 }
 
