@@ -16,9 +16,12 @@
 #      a rotation cost lets each object pick the query that already points its way, so the rotation
 #      head would not learn to read the image: docs/training.md, "The lite model"), seed 42, short
 #      side SHORT_SIDE (384), QUERIES (128) queries, `--iou-aware`;
-#   4. score its last checkpoint (after the lr drop) on the test split (200 images, seed 3) and the
-#      off-mix bins (42 images of 8/25/40 objects, seed 4), sets never used for training or for
-#      choosing a checkpoint, beside the shipped model on the same images (`--compare`).
+#   4. choose the pick list's score threshold of its last checkpoint (after the lr drop) on the
+#      validation split (`detr-pose calibrate`: the F1-maximising one; IoU-aware scores sit on an
+#      IoU scale, where predict's 0.7 keeps a fraction of the objects) into RUN/lite-4h.safetensors;
+#   5. score that on the test split (200 images, seed 3) and the off-mix bins (42 images of 8/25/40
+#      objects, seed 4), sets never used for training or for choosing a checkpoint or threshold,
+#      beside the shipped model on the same images (`--compare`).
 # Every stage prints the seconds since the script started, so the log is the recipe's wall time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -54,13 +57,16 @@ stamp "training lite from the ImageNet backbone: $epochs epochs at short side $s
     --short-side "$short_side" --queries "$queries" --iou-aware \
     --batch-size "$batch" --replicas "$replicas" --workers 2
 
+stamp "choosing the score threshold on the validation split"
+"$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/lite-4h.safetensors"
+
 "$bin" generate --out "$run/test" --images 200 --seed 3 --threads "$threads"
 "$bin" generate --out "$run/offmix" --images 42 --objects 8,25,40 --seed 4 --threads "$threads"
 stamp "evaluating on the test split and the off-mix bins, beside the shipped model"
 for set in test offmix; do
     "$bin" eval --weights models/lite/detr-pose-lite.safetensors --data "$run/$set" --matcher s5 \
         --out "$run/report-shipped-$set" --label shipped
-    "$bin" eval --weights "$out/last.safetensors" --data "$run/$set" --matcher s5 \
+    "$bin" eval --weights "$run/lite-4h.safetensors" --data "$run/$set" --matcher s5 \
         --out "$run/report-$set" --label lite-4h --compare "$run/report-shipped-$set"
 done
 stamp "done: $run/report-{test,offmix} (Table 1, Fig. 5/6, COCO AP, recall, breakdown), $out/loss_curve.png"

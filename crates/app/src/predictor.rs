@@ -86,8 +86,15 @@ pub struct PredictorConfig {
     pub device: String,
     /// The float type the model computes in.
     pub precision: Precision,
-    /// Score threshold and duplicate rule of the pick list.
+    /// Score threshold and duplicate rule of the pick list. Its score threshold gives way to the
+    /// checkpoint's own when `model_threshold` is set and the checkpoint records one;
+    /// [`Predictor::config`] reports the threshold in force.
     pub postprocess: PostProcessConfig,
+    /// Whether a checkpoint's own score threshold (`DetrPoseConfig::score_threshold`, chosen on a
+    /// validation split by `detr-pose calibrate`) replaces `postprocess.score_threshold`. On by
+    /// default, as the command line has it when `--threshold` is not given; off, the threshold
+    /// in `postprocess` holds for every model.
+    pub model_threshold: bool,
     /// Test-time mirrors.
     pub tta: TestTimeAugmentation,
     /// Stage 2's settings, for [`Predictor::lift`].
@@ -95,8 +102,8 @@ pub struct PredictorConfig {
 }
 
 impl Default for PredictorConfig {
-    /// The shipped model on `flex` in f32, score above 0.7, duplicates above IoU 0.7 dropped, no
-    /// test-time mirrors, stage 2's defaults.
+    /// The shipped model on `flex` in f32, score above the model's own threshold (0.7 for a model
+    /// without one), duplicates above IoU 0.7 dropped, no test-time mirrors, stage 2's defaults.
     fn default() -> Self {
         Self {
             weights: Weights::Shipped,
@@ -106,6 +113,7 @@ impl Default for PredictorConfig {
                 duplicate_iou: Some(PICK_DUPLICATE_IOU),
                 ..PostProcessConfig::default()
             },
+            model_threshold: true,
             tta: TestTimeAugmentation::None,
             pose3d: Pose3dConfig::default(),
         }
@@ -188,11 +196,26 @@ impl Predictor {
 
     /// Loads the weights of a checked `config` onto an opened device.
     fn load(
-        config: PredictorConfig,
+        mut config: PredictorConfig,
         device: Device,
         device_choice: DeviceChoice,
     ) -> Result<Self, AppError> {
         let (model, model_config, load_report) = config.weights.load_for_inference(&device)?;
+        if config.model_threshold
+            && let Some(threshold) = model_config.score_threshold
+        {
+            if !(0.0..=1.0).contains(&threshold) {
+                return Err(AppError::Setting {
+                    setting: "score threshold",
+                    value: format!(
+                        "{threshold} (the checkpoint's own, {})",
+                        config.weights.path().display()
+                    ),
+                    expected: "must be in [0, 1]",
+                });
+            }
+            config.postprocess.score_threshold = threshold;
+        }
         if config.postprocess.min_visibility.is_some() && !model_config.with_visibility {
             return Err(AppError::Setting {
                 setting: "minimum visibility",
@@ -221,7 +244,8 @@ impl Predictor {
         })
     }
 
-    /// The settings it was built with.
+    /// The settings it was built with, the score threshold in force included (the checkpoint's
+    /// own when [`PredictorConfig::model_threshold`] took it).
     pub fn config(&self) -> &PredictorConfig {
         &self.config
     }

@@ -56,22 +56,25 @@ impl Weights {
     /// The SHA-256 of the checkpoint's bytes, lower-case hex: the file, a folder's
     /// `model.safetensors`, or the embedded model. What a service reports as its model id.
     pub fn sha256(&self) -> Result<String, ModelError> {
-        let digest = match self {
-            Self::Shipped => Sha256::digest(SHIPPED),
+        let digest = Sha256::digest(self.bytes()?);
+        Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
+    }
+
+    /// The file's bytes (a Hugging Face folder's `model.safetensors`), or the embedded model's.
+    pub fn bytes(&self) -> Result<std::borrow::Cow<'static, [u8]>, ModelError> {
+        match self {
+            Self::Shipped => Ok(std::borrow::Cow::Borrowed(SHIPPED)),
             Self::File(path) => {
                 let file = if path.is_dir() {
                     path.join("model.safetensors")
                 } else {
                     path.clone()
                 };
-                let bytes = std::fs::read(&file).map_err(|error| ModelError::Io {
-                    path: file.clone(),
-                    error,
-                })?;
-                Sha256::digest(&bytes)
+                std::fs::read(&file)
+                    .map(std::borrow::Cow::Owned)
+                    .map_err(|error| ModelError::Io { path: file, error })
             }
-        };
-        Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
+        }
     }
 
     /// Loads the weights onto `device` as they are (batch norms unfolded, f32): for training and

@@ -104,3 +104,75 @@ fn pick_list_agrees_with_every_query_and_lifts() {
         .count();
     assert!(ok * 2 >= posed.len(), "{ok} of {} posed", posed.len());
 }
+
+/// The shipped model written again with its own score `threshold` (what `detr-pose calibrate`
+/// writes), into `dir`.
+fn shipped_with_threshold(dir: &std::path::Path, threshold: f32) -> std::path::PathBuf {
+    use detr_pose_model::io::checkpoint::{read_checkpoint_bytes, with_config};
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/lite/detr-pose-lite.safetensors");
+    let bytes = std::fs::read(&shipped).expect("the shipped checkpoint");
+    let (_, mut config) = read_checkpoint_bytes(&bytes, &shipped).expect("ours");
+    config.score_threshold = Some(threshold);
+    let path = dir.join(format!("calibrated-{threshold}.safetensors"));
+    std::fs::write(
+        &path,
+        with_config(&bytes, &shipped, &config).expect("rewritten"),
+    )
+    .expect("write");
+    path
+}
+
+#[test]
+fn a_checkpoint_with_its_own_threshold_sets_the_pick_lists_unless_told_otherwise() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = dir.path().join("data");
+    let config = GenerateConfig {
+        scene: SceneConfig {
+            object_counts: vec![20],
+            ..SceneConfig::default()
+        },
+        seed: 78,
+        images: 1,
+        ..GenerateConfig::default()
+    };
+    generate(&config, &data, |_, _| {}).expect("generate");
+    let dataset = load_dataset(&data).expect("dataset");
+    let rgb = load_rgb(&dataset.image_path(&dataset.images()[0])).expect("image");
+    let calibrated = shipped_with_threshold(dir.path(), 0.9);
+    let with = |model_threshold: bool| {
+        Predictor::new(PredictorConfig {
+            weights: detr_pose_app::Weights::File(calibrated.clone()),
+            model_threshold,
+            ..PredictorConfig::default()
+        })
+        .expect("loads")
+    };
+    let own = with(true);
+    assert_eq!(own.config().postprocess.score_threshold, 0.9);
+    let fixed = with(false);
+    assert_eq!(fixed.config().postprocess.score_threshold, 0.7);
+    let (high, low) = (
+        own.detect(&rgb).expect("own"),
+        fixed.detect(&rgb).expect("fixed"),
+    );
+    assert!(high.iter().all(|d| d.score > 0.9));
+    assert!(
+        low.iter().any(|d| d.score <= 0.9),
+        "some picks score 0.7-0.9"
+    );
+    assert!(!high.is_empty() && high.len() < low.len());
+    // The pick list file says which threshold held.
+    let list = own.pick_list("bin.png".into(), [640, 480], &high);
+    assert!((list.score_threshold - 0.9).abs() < 1e-6);
+    // A checkpoint whose own threshold is out of range is refused, naming the file.
+    let broken = shipped_with_threshold(dir.path(), 1.5);
+    let Err(AppError::Setting { setting, value, .. }) = Predictor::new(PredictorConfig {
+        weights: detr_pose_app::Weights::File(broken.clone()),
+        ..PredictorConfig::default()
+    }) else {
+        panic!("a threshold of 1.5 was accepted");
+    };
+    assert_eq!(setting, "score threshold");
+    assert!(value.contains(&broken.display().to_string()), "{value}");
+}

@@ -137,9 +137,10 @@ pub fn duplicate_iou(iou: f32) -> anyhow::Result<Option<f32>> {
 /// The pick list's filters of `predict` and `pose3d`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct PickArgs {
-    /// Keep detections whose class probability is above this, in [0, 1].
-    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
-    pub threshold: f32,
+    /// Keep detections whose class probability is above this, in [0, 1]. Default: the model's own
+    /// (recorded by `detr-pose calibrate`), else 0.7.
+    #[arg(long, value_name = "T")]
+    pub threshold: Option<f32>,
     /// Drop a detection whose box overlaps a higher-scored one's by more than this IoU, whatever
     /// their classes (the model still yields duplicates; real objects in a bin rarely overlap this
     /// much); 1 keeps every detection.
@@ -155,7 +156,7 @@ pub struct PickArgs {
 }
 
 /// `--threshold` and `--duplicate-iou` as the pick list's post-processing, checked (`serve`'s flags).
-pub fn pick_list(threshold: f32, iou: f32) -> anyhow::Result<PostProcessConfig> {
+pub fn pick_list(threshold: Option<f32>, iou: f32) -> anyhow::Result<PostProcessConfig> {
     PickArgs {
         threshold,
         duplicate_iou: iou,
@@ -178,8 +179,11 @@ impl PickArgs {
                 min_visibility: Some(FIG7_THRESHOLD),
             });
         }
-        if !(0.0..=1.0).contains(&self.threshold) {
-            bail!("--threshold {}: must be in [0, 1]", self.threshold);
+        let threshold = self
+            .threshold
+            .unwrap_or(PostProcessConfig::default().score_threshold);
+        if !(0.0..=1.0).contains(&threshold) {
+            bail!("--threshold {threshold}: must be in [0, 1]");
         }
         if let Some(min) = self.min_visibility
             && !(0.0..=1.0).contains(&min)
@@ -187,11 +191,18 @@ impl PickArgs {
             bail!("--min-visibility {min}: must be in [0, 1]");
         }
         Ok(PostProcessConfig {
-            score_threshold: self.threshold,
+            score_threshold: threshold,
             duplicate_iou: duplicate_iou(self.duplicate_iou)?,
             min_visibility: self.min_visibility,
         })
     }
+}
+
+/// Whether the model's own score threshold may replace the post-processing's:
+/// [`PredictorConfig::model_threshold`] for a command whose `--threshold` is `threshold` (and
+/// `--fig7` is `fig7`, which sets its own).
+pub fn model_threshold(threshold: Option<f32>, fig7: bool) -> bool {
+    threshold.is_none() && !fig7
 }
 
 /// The default `--duplicate-iou`.
@@ -203,6 +214,7 @@ pub fn predictor_config(
     weights: Weights,
     device: &DeviceArg,
     postprocess: PostProcessConfig,
+    model_threshold: bool,
     tta: TtaArg,
     pose3d: Pose3dConfig,
 ) -> PredictorConfig {
@@ -211,6 +223,7 @@ pub fn predictor_config(
         device: device.name(),
         precision: device.precision.into(),
         postprocess,
+        model_threshold,
         tta: tta.into(),
         pose3d,
     }

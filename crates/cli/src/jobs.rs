@@ -5,7 +5,12 @@ use detr_pose_synth::error::SynthError;
 use detr_pose_synth::generate::{GenerateConfig, GenerateReport, generate};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::args::with_flag;
+use detr_pose_app::{Detection, Predictor, Weights};
+use detr_pose_dataset::coco::Dataset;
+use detr_pose_model::infer::postprocess::{PostProcessConfig, widen};
+use detr_pose_pose3d::Pose3dConfig;
+
+use crate::args::{DeviceArg, TtaArg, announced, predictor_config, with_flag};
 
 /// Runs a generate job with a progress bar in a pool of `threads` (None = all cores).
 pub fn generate_with_progress(
@@ -70,4 +75,32 @@ pub fn bar(label: &str, total: usize) -> ProgressBar {
         .expect("valid progress template"),
     );
     bar
+}
+
+/// Every query of every image of the dataset as detections (what `eval` scores and `calibrate`
+/// chooses on), from the model of `weights`, and the pick list's score threshold in force for it
+/// (its own, else `predict`'s default); `label` names the progress bar.
+pub fn every_query(
+    label: &str,
+    dataset: &Dataset,
+    weights: Weights,
+    tta: TtaArg,
+    device: &DeviceArg,
+) -> anyhow::Result<(Vec<Detection>, f64)> {
+    let (opened, choice) = device.resolve()?;
+    let config = predictor_config(
+        weights,
+        device,
+        PostProcessConfig::default(),
+        true,
+        tta,
+        Pose3dConfig::default(),
+    );
+    let predictor = announced(Predictor::on_device(config, opened, choice)?);
+    let bar = bar(label, dataset.images().len());
+    let detections =
+        predictor.every_query_of_dataset(dataset, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let threshold = widen(predictor.config().postprocess.score_threshold);
+    Ok((detections, threshold))
 }

@@ -29,6 +29,8 @@ enum Command {
     Train(commands::train::Args),
     /// Score predictions against a dataset: Table 1, Fig. 5/6, COCO AP, orientation AP, report.
     Eval(commands::eval::Args),
+    /// Choose a checkpoint's pick-list score threshold on a validation split and record it in a copy.
+    Calibrate(commands::calibrate::Args),
     /// Convert a checkpoint to this project's format, optionally f16, measuring the output change.
     Export(commands::export::Args),
     /// Write a classical baseline's prediction file (PCA of image edges inside ground-truth boxes).
@@ -63,6 +65,7 @@ fn main() {
         Command::Demo(args) => commands::demo::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Export(args) => commands::export::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Forward(args) => commands::forward::run(args),

@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use std::process::Command;
 
 /// The subcommands, as typed (the baseline's method included).
-const COMMANDS: [&str; 13] = [
+const COMMANDS: [&str; 14] = [
     "generate",
     "merge",
     "sheet",
@@ -14,6 +14,7 @@ const COMMANDS: [&str; 13] = [
     "train",
     "eval",
     "export",
+    "calibrate",
     "baseline pca",
     "forward",
     "predict",

@@ -231,6 +231,14 @@ pub struct DetrPoseConfig {
     /// (`detr_pose_dataset::classes::BUILTIN_CLASSES`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub categories: Vec<detr_pose_dataset::coco::Category>,
+    /// The pick list's score threshold this model was calibrated with: the one that maximises F1
+    /// (IoU 0.5, duplicates dropped as `predict` drops them) on a validation split, written by
+    /// `detr-pose calibrate` (crates/eval/src/threshold.rs). A model trained with IoU-aware
+    /// classification scores on an IoU scale, where DETR's 0.7 keeps a fraction of the objects.
+    /// `None` (every checkpoint written before the field, and every training checkpoint: training
+    /// moves the scores) leaves `predict`'s default, 0.7.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_threshold: Option<f32>,
 }
 
 /// The visibility head's output activation ([`DetrPoseConfig::visibility_activation`]).
@@ -335,6 +343,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
+            score_threshold: None,
         }
     }
 
@@ -367,6 +376,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
+            score_threshold: None,
         }
     }
 
@@ -397,6 +407,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
+            score_threshold: None,
         }
     }
 

@@ -7,14 +7,14 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use detr_pose_app::{Detection, Predictor, Weights};
-use detr_pose_dataset::coco::{Dataset, load_dataset};
+use detr_pose_app::Weights;
+use detr_pose_dataset::coco::load_dataset;
+use detr_pose_eval::report::DUPLICATE_SCORE_MIN;
 use detr_pose_eval::{EvalSettings, MatcherSource, Metrics, evaluate_to_report, read_predictions};
-use detr_pose_model::infer::postprocess::PostProcessConfig;
+use detr_pose_model::infer::postprocess::widen;
 use detr_pose_model::loss::matcher::{MatcherConfig, Preset};
-use detr_pose_pose3d::Pose3dConfig;
 
-use crate::args::{DeviceArg, TtaArg, announced, predictor_config};
+use crate::args::{DeviceArg, TtaArg};
 use crate::jobs;
 
 /// Arguments of `detr-pose eval`.
@@ -49,35 +49,17 @@ pub struct Args {
     /// Detections under this score are not candidates for the `pick` metric.
     #[arg(long, value_name = "SCORE", default_value_t = EvalSettings::default().pick_score_min)]
     pub pick_score_min: f64,
+    /// The pick list's score threshold the duplicate share and the operating point are taken at.
+    /// Default: with --weights (or the shipped model) the model's own (recorded by `detr-pose
+    /// calibrate`), else 0.7, `predict`'s default.
+    #[arg(long, value_name = "T", value_parser = unit_interval)]
+    pub threshold: Option<f32>,
     /// With --weights (or the shipped model): test-time augmentation, none, flip (the image and its
     /// mirror, averaged; 2x the time) or flip4 (also the top-bottom mirror and both; 4-5x).
     #[arg(long, value_enum, default_value_t = TtaArg::None, conflicts_with = "predictions")]
     pub tta: TtaArg,
     #[command(flatten)]
     pub device: DeviceArg,
-}
-
-/// Every query of every image of the dataset as detections, from the model of `weights`.
-fn run_model(
-    dataset: &Dataset,
-    weights: Weights,
-    tta: TtaArg,
-    device: &DeviceArg,
-) -> anyhow::Result<Vec<Detection>> {
-    let (opened, choice) = device.resolve()?;
-    let config = predictor_config(
-        weights,
-        device,
-        PostProcessConfig::default(),
-        tta,
-        Pose3dConfig::default(),
-    );
-    let predictor = announced(Predictor::on_device(config, opened, choice)?);
-    let bar = jobs::bar("eval", dataset.images().len());
-    let detections =
-        predictor.every_query_of_dataset(dataset, |done, _| bar.set_position(done as u64))?;
-    bar.finish_and_clear();
-    Ok(detections)
 }
 
 /// The matcher scenario of the training run that wrote `weights`: the preset whose costs equal the
@@ -113,15 +95,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         _ => (Preset::S5, MatcherSource::Default),
     };
-    let (detections, source) = match &args.predictions {
-        Some(file) => (read_predictions(file)?, file.clone()),
+    let (detections, source, model_threshold) = match &args.predictions {
+        Some(file) => (read_predictions(file)?, file.clone(), None),
         None => {
             let weights = Weights::or_shipped(args.weights.as_deref());
             let source = weights.path();
-            (
-                run_model(&dataset, weights, args.tta, &args.device)?,
-                source,
-            )
+            let (detections, threshold) =
+                jobs::every_query("eval", &dataset, weights, args.tta, &args.device)?;
+            (detections, source, Some(threshold))
         }
     };
     let label = args.label.clone().unwrap_or_else(|| {
@@ -135,6 +116,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         matcher_from,
         axis_px_min: args.axis_px_min,
         pick_score_min: args.pick_score_min,
+        score_threshold: args
+            .threshold
+            .map(widen)
+            .or(model_threshold)
+            .unwrap_or(DUPLICATE_SCORE_MIN),
     };
     let metrics = evaluate_to_report(
         &dataset,
@@ -147,6 +133,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     )?;
     print_summary(&metrics, &args.out);
     Ok(())
+}
+
+/// A `--threshold` value: a number in [0, 1].
+fn unit_interval(text: &str) -> Result<f32, String> {
+    let value: f32 = text.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=1.0).contains(&value) {
+        Ok(value)
+    } else {
+        Err(format!("{value} must be in [0, 1]"))
+    }
 }
 
 /// The headline numbers on stdout.
@@ -243,6 +239,23 @@ fn print_summary(m: &Metrics, out: &Path) {
         b.duplicates.detections,
         pct(b.pick_lists.top1),
         pct(b.pick_lists.top3)
+    );
+    let o = &m.operating_points;
+    let point = |p: &detr_pose_eval::OperatingPoint| {
+        format!(
+            "above {:.3}: {} kept, {} found, precision {}, recall {}, F1 {}",
+            p.threshold,
+            p.detections,
+            p.found,
+            show(p.precision),
+            show(p.recall),
+            show(p.f1)
+        )
+    };
+    println!(
+        "pick list {}; best F1 {}",
+        point(&o.at_threshold),
+        point(&o.best_f1)
     );
     println!("report: {}", out.join("report.md").display());
 }

@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod baseline;
+pub mod calibrate;
 pub mod demo;
 pub mod eval;
 pub mod export;

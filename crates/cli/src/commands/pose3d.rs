@@ -12,7 +12,9 @@ use detr_pose_dataset::classes::{builtin_categories, class_name};
 use detr_pose_dataset::image::load_rgb;
 use detr_pose_pose3d::{Camera, DepthImage, PoseStatus};
 
-use crate::args::{DeviceArg, FitArgs, PickArgs, TtaArg, announced, predictor_config};
+use crate::args::{
+    DeviceArg, FitArgs, PickArgs, TtaArg, announced, model_threshold, predictor_config,
+};
 
 /// Arguments of `detr-pose pose3d`.
 #[derive(clap::Args, Debug)]
@@ -100,6 +102,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Weights::or_shipped(args.weights.as_deref()),
                 &args.device,
                 postprocess,
+                model_threshold(args.pick.threshold, args.pick.fig7),
                 args.tta,
                 fit,
             );

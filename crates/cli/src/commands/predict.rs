@@ -12,7 +12,7 @@ use detr_pose_app::{Predictor, Weights};
 use detr_pose_dataset::image::load_rgb;
 use detr_pose_pose3d::Pose3dConfig;
 
-use crate::args::{DeviceArg, PickArgs, TtaArg, announced, predictor_config};
+use crate::args::{DeviceArg, PickArgs, TtaArg, announced, model_threshold, predictor_config};
 
 /// Arguments of `detr-pose predict`.
 #[derive(clap::Args, Debug)]
@@ -78,6 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Weights::or_shipped(args.weights.as_deref()),
         &args.device,
         postprocess,
+        model_threshold(args.pick.threshold, args.pick.fig7),
         args.tta,
         Pose3dConfig::default(),
     );

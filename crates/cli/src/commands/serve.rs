@@ -9,10 +9,11 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use detr_pose_app::Weights;
-use detr_pose_model::infer::postprocess::PostProcessConfig;
 use detr_pose_serve::{ServeConfig, Service, shutdown_signal};
 
-use crate::args::{DEFAULT_DUPLICATE_IOU, DeviceArg, FitArgs, TtaArg, pick_list, predictor_config};
+use crate::args::{
+    DEFAULT_DUPLICATE_IOU, DeviceArg, FitArgs, TtaArg, model_threshold, pick_list, predictor_config,
+};
 
 /// Arguments of `detr-pose serve`.
 #[derive(clap::Args, Debug)]
@@ -26,9 +27,10 @@ pub struct Args {
     pub bind: SocketAddr,
     #[command(flatten)]
     pub device: DeviceArg,
-    /// Default score threshold (a request's `threshold` overrides it), in [0, 1].
-    #[arg(long, value_name = "T", default_value_t = PostProcessConfig::default().score_threshold)]
-    pub threshold: f32,
+    /// Default score threshold (a request's `threshold` overrides it), in [0, 1]. Default: the
+    /// model's own (recorded by `detr-pose calibrate`), else 0.7.
+    #[arg(long, value_name = "T")]
+    pub threshold: Option<f32>,
     /// Default duplicate rule (a request's `duplicate_iou` overrides it); 1 keeps every detection.
     #[arg(long, value_name = "IOU", default_value_t = DEFAULT_DUPLICATE_IOU)]
     pub duplicate_iou: f32,
@@ -136,6 +138,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Weights::or_shipped(args.weights.as_deref()),
         &args.device,
         postprocess,
+        model_threshold(args.threshold, false),
         args.tta,
         fit,
     );

@@ -119,6 +119,68 @@ pub fn save_checkpoint_as(
     })
 }
 
+/// The checkpoint `bytes` (read from `src`, which names it in errors) with its config replaced by
+/// `config`: the tensors' bytes are kept unchanged (the data section is not touched, only the
+/// header's metadata), so the weights load back bit for bit.
+///
+/// # Errors
+/// [`ModelError::NotACheckpoint`] when `bytes` is not one of ours (`format` marker),
+/// [`ModelError::Architecture`] when `config` describes another network than the file's (only the
+/// score threshold may change).
+pub fn with_config(
+    bytes: &[u8],
+    src: &Path,
+    config: &DetrPoseConfig,
+) -> Result<Vec<u8>, ModelError> {
+    let (_, old) = read_checkpoint_bytes(bytes, src)?;
+    let same_network = |c: &DetrPoseConfig| DetrPoseConfig {
+        score_threshold: None,
+        ..c.clone()
+    };
+    if same_network(&old) != same_network(config) {
+        return Err(ModelError::Architecture {
+            path: src.to_path_buf(),
+            reason: "the new config describes another network than the file's; only the score \
+                     threshold may change"
+                .to_string(),
+        });
+    }
+    let json = serde_json::to_string(config).map_err(|source| ModelError::Config {
+        path: src.to_path_buf(),
+        error: source,
+    })?;
+    replace_metadata(bytes.to_vec(), CONFIG_KEY, json).map_err(|reason| {
+        ModelError::NotACheckpoint {
+            path: src.to_path_buf(),
+            reason,
+        }
+    })
+}
+
+/// `bytes` (a safetensors file) with the metadata entry `key` set to `value`, the header written
+/// again in canonical form ([`canonical_header`]) and the data section unchanged.
+fn replace_metadata(mut bytes: Vec<u8>, key: &str, value: String) -> Result<Vec<u8>, String> {
+    let length = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")) as usize)
+        .ok_or("no header length")?;
+    let header = bytes.get(8..8 + length).ok_or("header past the end")?;
+    let mut value_json: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    value_json
+        .get_mut("__metadata__")
+        .and_then(serde_json::Value::as_object_mut)
+        .ok_or("no metadata in the header")?
+        .insert(key.to_string(), serde_json::Value::String(value));
+    let json = serde_json::to_vec(&value_json).map_err(|e| format!("header: {e}"))?;
+    let data = bytes.split_off(8 + length);
+    let mut out = Vec::with_capacity(8 + json.len() + data.len());
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&data);
+    canonical_header(out)
+}
+
 /// A serialised safetensors file with its JSON header's keys sorted (the tensors' entries and the
 /// metadata's): `safetensors::serialize` takes the metadata as a `HashMap`, whose order changes
 /// from one process to the next, so the same weights gave different bytes. The header is padded
