@@ -45,24 +45,30 @@ fn config_of(checkpoint: &Path) -> Value {
     serde_json::from_str(header["__metadata__"]["config"].as_str().expect("config")).expect("json")
 }
 
+/// `images` generated bins of `objects` objects each (seed `seed`) in `dir/val`.
+fn generate(dir: &Path, images: u32, objects: u32, seed: u64) -> std::path::PathBuf {
+    let data = dir.join("val");
+    let (images, objects, seed) = (images.to_string(), objects.to_string(), seed.to_string());
+    let args = [
+        "generate",
+        "--out",
+        s(&data),
+        "--images",
+        &images,
+        "--objects",
+        &objects,
+    ];
+    ok(
+        detr_pose(&[&args[..], &["--seed", &seed]].concat()),
+        "generate",
+    );
+    data
+}
+
 #[test]
 fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
     let dir = tempfile::tempdir().expect("temporary folder");
-    let data = dir.path().join("val");
-    ok(
-        detr_pose(&[
-            "generate",
-            "--out",
-            s(&data),
-            "--images",
-            "2",
-            "--objects",
-            "20",
-            "--seed",
-            "91",
-        ]),
-        "generate",
-    );
+    let data = generate(dir.path(), 2, 20, 91);
     let calibrated = dir.path().join("calibrated.safetensors");
     let stdout = ok(
         detr_pose(&["calibrate", "--data", s(&data), "--out", s(&calibrated)]),
@@ -145,21 +151,7 @@ fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
 #[test]
 fn bad_input_is_one_line_naming_the_file_and_writes_nothing() {
     let dir = tempfile::tempdir().expect("temporary folder");
-    let data = dir.path().join("val");
-    ok(
-        detr_pose(&[
-            "generate",
-            "--out",
-            s(&data),
-            "--images",
-            "1",
-            "--objects",
-            "5",
-            "--seed",
-            "92",
-        ]),
-        "generate",
-    );
+    let data = generate(dir.path(), 1, 5, 92);
     let out = dir.path().join("out.safetensors");
     let image = data.join("images").join("000000.png");
     let missing = dir.path().join("missing");

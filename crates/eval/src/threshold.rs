@@ -80,8 +80,9 @@ pub fn operating_points(
         let found = ranked[..prefix].iter().filter(|r| r.1).count();
         point(t, prefix, found, n_objects)
     };
-    // Every prefix that a threshold can keep: one that ends where the score changes.
-    let mut best = at(f64::INFINITY);
+    // Every prefix that a threshold can keep: one that ends where the score changes. Keeping
+    // nothing (above every score, and above 1: a threshold JSON can hold) is the start.
+    let mut best = at(ranked.first().map_or(1.0, |r| r.0.max(1.0)));
     let mut found = 0;
     for (i, &(score, is_found)) in ranked.iter().enumerate() {
         found += usize::from(is_found);
@@ -252,5 +253,19 @@ mod tests {
         assert_eq!(points.best_f1.threshold, 0.0);
         assert_eq!(points.at_threshold.detections, 0);
         assert_eq!(points.at_threshold.f1, Some(0.0));
+    }
+
+    /// With no object found at any threshold the best keeps nothing, at a finite threshold (a
+    /// report's JSON cannot hold an infinite one).
+    #[test]
+    fn nothing_found_keeps_nothing_at_a_finite_threshold() {
+        let (_dir, data) = three_bottles();
+        let dets = vec![detection(&data, 2, [60.0, 60.0, 20.0, 20.0], 0.5)];
+        let points = operating_points(&data, &dets, 0.7, 0.7);
+        assert_eq!(points.best_f1.threshold, 1.0);
+        assert_eq!((points.best_f1.detections, points.best_f1.found), (0, 0));
+        let json = serde_json::to_string(&points).expect("serialise");
+        let back: OperatingPoints = serde_json::from_str(&json).expect("reads back");
+        assert_eq!(back, points);
     }
 }
