@@ -17,6 +17,7 @@
 //!   (the most a score threshold and duplicate rule could keep);
 //! - **final, one each, its class**: the same where a box serves only an object of the class its
 //!   query names (the most class-aware matching, as recall is counted, could find).
+//!
 //! The gap from one line to the next is what that stage loses: proposals that sit on no object,
 //! selection that drops the token of an object, or a decoder that moves its query off it.
 
@@ -44,14 +45,18 @@ const STAGES: [&str; 5] = [
     "final, one each, its class",
 ];
 
-/// `[n, 4]` (cx, cy, w, h) boxes normalised by the image, as pixel (x0, y0, x1, y1).
-fn pixel_boxes(tensor: &Tensor<3>, width: f32, height: f32) -> Vec<[f32; 4]> {
-    let values = tensor
+/// A tensor's values on the host, as f32.
+fn host(tensor: &Tensor<3>) -> Vec<f32> {
+    tensor
         .to_data()
         .convert::<f32>()
         .try_into_vec::<f32>()
-        .expect("f32 boxes");
-    values
+        .expect("a float tensor converts to f32")
+}
+
+/// `[n, 4]` (cx, cy, w, h) boxes normalised by the image, as pixel (x0, y0, x1, y1).
+fn pixel_boxes(tensor: &Tensor<3>, width: f32, height: f32) -> Vec<[f32; 4]> {
+    host(tensor)
         .chunks_exact(4)
         .map(|b| {
             let [x0, y0, x1, y1] = cxcywh_to_xyxy([b[0], b[1], b[2], b[3]]);
@@ -63,12 +68,7 @@ fn pixel_boxes(tensor: &Tensor<3>, width: f32, height: f32) -> Vec<[f32; 4]> {
 /// The most probable class of each query (the no-object column excluded), from `[1, n, c + 1]`.
 fn labels(logits: &Tensor<3>) -> Vec<u64> {
     let [_, _, columns] = logits.dims();
-    let values = logits
-        .to_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 logits");
-    values
+    host(logits)
         .chunks_exact(columns)
         .map(|row| {
             let (best, _) =
