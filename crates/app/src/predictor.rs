@@ -124,13 +124,7 @@ impl PredictorConfig {
     /// Checks the ranges: score threshold in [0, 1], duplicate IoU in (0, 1].
     pub fn validate(&self) -> Result<(), AppError> {
         let threshold = self.postprocess.score_threshold;
-        if !(0.0..=1.0).contains(&threshold) {
-            return Err(AppError::Setting {
-                setting: "score threshold",
-                value: threshold.to_string(),
-                expected: "must be in [0, 1]",
-            });
-        }
+        check_score_threshold(threshold, || threshold.to_string())?;
         if let Some(iou) = self.postprocess.duplicate_iou
             && !(iou > 0.0 && iou <= 1.0)
         {
@@ -150,6 +144,19 @@ impl PredictorConfig {
             });
         }
         Ok(())
+    }
+}
+
+/// Refuses a score threshold outside [0, 1]; `shown` says what it was, for the error.
+fn check_score_threshold(threshold: f32, shown: impl FnOnce() -> String) -> Result<(), AppError> {
+    if (0.0..=1.0).contains(&threshold) {
+        Ok(())
+    } else {
+        Err(AppError::Setting {
+            setting: "score threshold",
+            value: shown(),
+            expected: "must be in [0, 1]",
+        })
     }
 }
 
@@ -204,16 +211,12 @@ impl Predictor {
         if config.model_threshold
             && let Some(threshold) = model_config.score_threshold
         {
-            if !(0.0..=1.0).contains(&threshold) {
-                return Err(AppError::Setting {
-                    setting: "score threshold",
-                    value: format!(
-                        "{threshold} (the checkpoint's own, {})",
-                        config.weights.path().display()
-                    ),
-                    expected: "must be in [0, 1]",
-                });
-            }
+            check_score_threshold(threshold, || {
+                format!(
+                    "{threshold} (the checkpoint's own, {})",
+                    config.weights.path().display()
+                )
+            })?;
             config.postprocess.score_threshold = threshold;
         }
         if config.postprocess.min_visibility.is_some() && !model_config.with_visibility {

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use detr_pose_app::Weights;
 use detr_pose_dataset::coco::load_dataset;
 use detr_pose_eval::{OperatingPoint, operating_points};
-use detr_pose_model::io::checkpoint::{read_checkpoint_bytes, with_config};
+use detr_pose_model::io::checkpoint::{read_checkpoint_config, with_config};
 
 use crate::args::{DEFAULT_DUPLICATE_IOU, DeviceArg, TtaArg, duplicate_iou};
 use crate::jobs;
@@ -43,7 +43,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let source = weights.path();
     // Before the (slow) model runs: the file must be one of ours, and the data must load.
     let bytes = weights.bytes()?;
-    let (_, mut config) = read_checkpoint_bytes(&bytes, &source).with_context(|| {
+    let mut config = read_checkpoint_config(&bytes, &source).with_context(|| {
         "calibrate writes the threshold into this project's checkpoints; convert others with \
          `detr-pose export` first"
     })?;

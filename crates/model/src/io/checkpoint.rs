@@ -132,7 +132,7 @@ pub fn with_config(
     src: &Path,
     config: &DetrPoseConfig,
 ) -> Result<Vec<u8>, ModelError> {
-    let (_, old) = read_checkpoint_bytes(bytes, src)?;
+    let old = read_checkpoint_config(bytes, src)?;
     let same_network = |c: &DetrPoseConfig| DetrPoseConfig {
         score_threshold: None,
         ..c.clone()
@@ -149,57 +149,48 @@ pub fn with_config(
         path: src.to_path_buf(),
         error: source,
     })?;
-    replace_metadata(bytes.to_vec(), CONFIG_KEY, json).map_err(|reason| {
-        ModelError::NotACheckpoint {
-            path: src.to_path_buf(),
-            reason,
-        }
-    })
-}
-
-/// `bytes` (a safetensors file) with the metadata entry `key` set to `value`, the header written
-/// again in canonical form ([`canonical_header`]) and the data section unchanged.
-fn replace_metadata(mut bytes: Vec<u8>, key: &str, value: String) -> Result<Vec<u8>, String> {
-    let length = bytes
-        .get(..8)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")) as usize)
-        .ok_or("no header length")?;
-    let header = bytes.get(8..8 + length).ok_or("header past the end")?;
-    let mut value_json: serde_json::Value =
-        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
-    value_json
+    let not_ours = |reason| ModelError::NotACheckpoint {
+        path: src.to_path_buf(),
+        reason,
+    };
+    let (mut header, data) = split_header(bytes).map_err(not_ours)?;
+    header
         .get_mut("__metadata__")
         .and_then(serde_json::Value::as_object_mut)
-        .ok_or("no metadata in the header")?
-        .insert(key.to_string(), serde_json::Value::String(value));
-    let json = serde_json::to_vec(&value_json).map_err(|e| format!("header: {e}"))?;
-    let data = bytes.split_off(8 + length);
-    let mut out = Vec::with_capacity(8 + json.len() + data.len());
-    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
-    out.extend_from_slice(&json);
-    out.extend_from_slice(&data);
-    canonical_header(out)
+        .ok_or_else(|| not_ours("no metadata in the header".to_string()))?
+        .insert(CONFIG_KEY.to_string(), serde_json::Value::String(json));
+    with_header(header, data).map_err(not_ours)
 }
 
 /// A serialised safetensors file with its JSON header's keys sorted (the tensors' entries and the
 /// metadata's): `safetensors::serialize` takes the metadata as a `HashMap`, whose order changes
-/// from one process to the next, so the same weights gave different bytes. The header is padded
-/// with spaces to a multiple of 8 bytes, as the format recommends; the data section is unchanged
-/// (its offsets are relative to it).
+/// from one process to the next, so the same weights gave different bytes.
 fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    let (header, data) = split_header(&bytes)?;
+    with_header(header, data)
+}
+
+/// A safetensors file's JSON header and its data section.
+fn split_header(bytes: &[u8]) -> Result<(serde_json::Value, &[u8]), String> {
     let length = bytes
         .get(..8)
         .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")) as usize)
         .ok_or("no header length")?;
     let header = bytes.get(8..8 + length).ok_or("header past the end")?;
-    let value: serde_json::Value =
-        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
-    let mut json = serde_json::to_vec(&sorted(value)).map_err(|e| format!("header: {e}"))?;
+    let value = serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    Ok((value, &bytes[8 + length..]))
+}
+
+/// A safetensors file of `header` (its keys sorted at every depth, padded with spaces to a multiple
+/// of 8 bytes, as the format recommends) and the data section `data` (unchanged: its offsets are
+/// relative to it).
+fn with_header(header: serde_json::Value, data: &[u8]) -> Result<Vec<u8>, String> {
+    let mut json = serde_json::to_vec(&sorted(header)).map_err(|e| format!("header: {e}"))?;
     json.resize(json.len().next_multiple_of(8), b' ');
-    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - length);
+    let mut out = Vec::with_capacity(8 + json.len() + data.len());
     out.extend_from_slice(&(json.len() as u64).to_le_bytes());
     out.extend_from_slice(&json);
-    out.extend_from_slice(&bytes[8 + length..]);
+    out.extend_from_slice(data);
     Ok(out)
 }
 
@@ -264,6 +255,26 @@ pub fn read_checkpoint_bytes(
     path: &Path,
 ) -> Result<(Source, DetrPoseConfig), ModelError> {
     let (source, metadata) = parse_safetensors(bytes, path)?;
+    Ok((source, config_from_metadata(&metadata, path)?))
+}
+
+/// The config of the checkpoint `bytes` (`path` names it in errors), from the header alone: the
+/// tensors are neither read nor checked.
+pub fn read_checkpoint_config(bytes: &[u8], path: &Path) -> Result<DetrPoseConfig, ModelError> {
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("bad safetensors header: {e}"),
+        })?;
+    config_from_metadata(&header.metadata().clone().unwrap_or_default(), path)
+}
+
+/// Our checkpoint's config from a safetensors file's metadata: the `format` marker, then the
+/// config JSON.
+fn config_from_metadata(
+    metadata: &HashMap<String, String>,
+    path: &Path,
+) -> Result<DetrPoseConfig, ModelError> {
     if metadata.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
         return Err(ModelError::NotACheckpoint {
             path: path.to_path_buf(),
@@ -276,10 +287,8 @@ pub fn read_checkpoint_bytes(
             path: path.to_path_buf(),
             reason: "no config in the metadata".to_string(),
         })?;
-    let config: DetrPoseConfig =
-        serde_json::from_str(json).map_err(|source| ModelError::Config {
-            path: path.to_path_buf(),
-            error: source,
-        })?;
-    Ok((source, config))
+    serde_json::from_str(json).map_err(|source| ModelError::Config {
+        path: path.to_path_buf(),
+        error: source,
+    })
 }
