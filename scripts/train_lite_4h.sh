@@ -49,12 +49,13 @@ stamp "generating $train_images training and $val_images validation images"
 weights="$(bash scripts/get_efficientnet_lite0.sh | tail -n 1)"
 
 out="$run/model"
-start=(--backbone-weights "$weights")
+# A fresh run names the query count; a resumed one takes it (and every other shape) from state.json.
+start=(--backbone-weights "$weights" --queries "$queries")
 [[ -f "$out/state.json" ]] && start=(--resume)
 stamp "training lite from the ImageNet backbone: $epochs epochs at short side $short_side, $queries queries"
 "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
     --epochs "$epochs" --lr-drop "$lr_drop" --lr 2e-4 --lr-backbone 2e-5 --matcher s1 --seed 42 \
-    --short-side "$short_side" --queries "$queries" --iou-aware \
+    --short-side "$short_side" --iou-aware \
     --batch-size "$batch" --replicas "$replicas" --workers 2
 
 stamp "choosing the score threshold on the validation split"

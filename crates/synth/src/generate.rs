@@ -652,11 +652,28 @@ fn prepare_output(out: &Path, job: &JobFile) -> Result<bool, SynthError> {
                 "this folder was generated with other settings; use another --out or the same flags",
             ));
         }
-    } else if !created && fs::read_dir(out).map_err(io_error(out))?.next().is_some() {
-        return Err(SynthError::invalid_file(
-            out,
-            "folder is not empty and holds no generate.json; use an empty or new folder",
-        ));
+    } else if !created {
+        // A run killed while it wrote its first generate.json leaves only that file's temporary:
+        // the folder holds nothing of a dataset yet, so it is taken as empty (and the leftover
+        // removed) rather than refused, or that one kill would make the folder unusable.
+        let leftover = detr_pose_fsio::temporary_path(&job_path);
+        let mut others = false;
+        for entry in fs::read_dir(out).map_err(io_error(out))? {
+            let path = entry.map_err(io_error(out))?.path();
+            if path != leftover || !path.is_file() {
+                others = true;
+                break;
+            }
+        }
+        if others {
+            return Err(SynthError::invalid_file(
+                out,
+                "folder is not empty and holds no generate.json; use an empty or new folder",
+            ));
+        }
+        if leftover.exists() {
+            fs::remove_file(&leftover).map_err(io_error(&leftover))?;
+        }
     }
     Ok(created)
 }

@@ -409,6 +409,33 @@ fn read_rgb(path: &Path) -> Vec<u8> {
 }
 
 #[test]
+fn a_folder_left_with_only_a_partial_generate_json_resumes_and_any_other_file_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = small_config(3, 0, 2);
+    let whole = dir.path().join("whole");
+    run(&config, &whole, 1);
+    // A run killed between creating generate.json's temporary and renaming it leaves just that.
+    let killed = dir.path().join("killed");
+    std::fs::create_dir(&killed).expect("folder");
+    std::fs::write(killed.join(".generate.json.tmp"), b"{\"version\": 1, \"see").expect("partial");
+    run(&config, &killed, 1);
+    assert_eq!(
+        tree(&whole),
+        tree(&killed),
+        "the leftover is gone, the dataset whole"
+    );
+    // Anything else in a folder without generate.json is someone's data: refused, left as it was.
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir(&foreign).expect("folder");
+    std::fs::write(foreign.join(".generate.json.tmp"), b"{").expect("partial");
+    std::fs::write(foreign.join("notes.txt"), b"mine").expect("file");
+    let err = generate(&config, &foreign, |_, _| {}).expect_err("not empty");
+    assert!(err.to_string().contains("not empty"), "{err}");
+    assert!(err.to_string().contains("foreign"), "{err}");
+    assert_eq!(tree(&foreign).len(), 2, "nothing written or removed");
+}
+
+#[test]
 fn bad_settings_write_nothing() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("never");
