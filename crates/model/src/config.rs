@@ -218,6 +218,12 @@ pub struct DetrPoseConfig {
     /// written before this field.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub polarity_head: bool,
+    /// The class head's second opinion from the object's pixels (needs the rotation head on pixels
+    /// and query selection): a correction to every decoder layer's class logits read from the
+    /// stride-8 samples in the layer's box that the rotation head takes. See
+    /// [`crate::nn::roi_class`]. Off for checkpoints written before this field.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub class_on_pixels: bool,
     /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
     /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
     /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
@@ -341,6 +347,7 @@ impl DetrPoseConfig {
             query_selection: false,
             rotation_roi_grid: 0,
             polarity_head: false,
+            class_on_pixels: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -374,6 +381,7 @@ impl DetrPoseConfig {
             query_selection: false,
             rotation_roi_grid: 0,
             polarity_head: false,
+            class_on_pixels: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -405,6 +413,7 @@ impl DetrPoseConfig {
             query_selection: true,
             rotation_roi_grid: 7,
             polarity_head: false,
+            class_on_pixels: false,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -492,6 +501,13 @@ impl DetrPoseConfig {
                     self.rotation_roi_grid
                 ));
             }
+        }
+        if self.class_on_pixels && (self.rotation_roi_grid == 0 || !self.query_selection) {
+            return Err(
+                "the class head on pixels needs the rotation head on pixels (rotation_roi_grid > 0) \
+                 and query selection"
+                    .to_string(),
+            );
         }
         if self.polarity_head && self.rotation_roi_grid == 0 {
             return Err(

@@ -43,7 +43,7 @@ pub enum ModelPart {
     /// The input projections, the query content and selection, the encoder and decoder, and the
     /// denoising label embedding: everything between the backbone and the heads.
     Transformer,
-    /// The class head of the decoder output.
+    /// The class head of the decoder output (with the class head on pixels, when the config has it).
     Class,
     /// The box head of the decoder output.
     Box,
@@ -159,6 +159,7 @@ pub fn train_only(model: DetrPose, parts: &[ModelPart]) -> Result<DetrPose, Stri
     }
     if frozen(ModelPart::Class) {
         m.class_embed = m.class_embed.freeze();
+        m.class_roi = m.class_roi.map(Module::freeze);
     }
     if frozen(ModelPart::Box) {
         m.bbox_embed = m.bbox_embed.freeze();

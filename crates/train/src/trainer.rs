@@ -528,6 +528,9 @@ pub fn train(
                         // Asked for: a file without the head gets a fresh one; not asked for:
                         // as the file (a trained head is kept).
                         polarity_head: config.model.polarity_head.then_some(true),
+                        // The same for the class head on pixels (a file without it gets a
+                        // zero correction: the file's predictions, to start from).
+                        class_on_pixels: config.model.class_on_pixels.then_some(true),
                         // Likewise: asked for `none`, the paper's raw output; else as the file.
                         visibility_activation: (!config.model.visibility_activation.is_sigmoid())
                             .then_some(config.model.visibility_activation),

@@ -755,6 +755,106 @@ fn train_only_trains_the_named_part_and_freezes_the_rest() {
     assert!(error.contains("polarity"), "{error}");
 }
 
+/// A small `lite`-shaped model (EfficientNet-Lite blocks, stride-16 tokens, query selection, the
+/// rotation head on pixels) for the runs that need its heads.
+fn small_lite_config(epochs: usize) -> TrainConfig {
+    use detr_pose_model::config::{BackboneConfig, EfficientNetLiteConfig, MbConvConfig};
+    let block = |channels_in, channels_out, stride| MbConvConfig {
+        channels_in,
+        channels_out,
+        expand_ratio: 2,
+        kernel: 3,
+        stride,
+    };
+    let mut c = small_config(epochs);
+    c.model.backbone = BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
+        stem_width: 8,
+        blocks: vec![
+            block(8, 8, 2),
+            block(8, 12, 2),
+            block(12, 16, 2),
+            block(16, 16, 1),
+            block(16, 24, 2),
+        ],
+        head_width: None,
+        classes: None,
+    });
+    c.model.d_model = 32;
+    c.model.heads = 4;
+    c.model.token_stride = 16;
+    c.model.query_selection = true;
+    c.model.rotation_roi_grid = 3;
+    c.model.validate().expect("a valid small lite layout");
+    c
+}
+
+/// `--init CKPT --class-on-pixels --train-only class`: the file's model gets a fresh class head on
+/// pixels, the phase trains it and the class head and changes no other tensor of the file, and the
+/// checkpoint it writes records the head in its config.
+#[test]
+fn a_class_head_on_pixels_trained_alone_changes_only_the_class_heads() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let never = AtomicBool::new(false);
+    let device = Device::flex();
+    let base = paths(dir.path(), "base");
+    train(
+        &small_lite_config(1),
+        &base,
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect("base run");
+    let mut phase_config = small_lite_config(1);
+    phase_config.model.class_on_pixels = true;
+    phase_config.optimizer.train_only = vec![ModelPart::Class];
+    let phase = paths(dir.path(), "phase");
+    let start = Start::Init {
+        path: base.run.join(files::LAST),
+        queries: None,
+    };
+    train(&phase_config, &phase, start, &device, &never, |_| {}).expect("phase run");
+    let read = |p: &Path| std::fs::read(p).expect("checkpoint readable");
+    let (before, after) = (
+        read(&base.run.join(files::LAST)),
+        read(&phase.run.join(files::LAST)),
+    );
+    let before = safetensors::SafeTensors::deserialize(&before).expect("safetensors");
+    let after = safetensors::SafeTensors::deserialize(&after).expect("safetensors");
+    let mut changed = Vec::new();
+    for name in before.names() {
+        let new = after.tensor(name).expect("the file's tensors are all kept");
+        if new.data() != before.tensor(name).expect("tensor").data() {
+            changed.push(name.to_string());
+        }
+    }
+    assert!(
+        changed.iter().all(|n| n.starts_with("class_embed.")),
+        "only the class heads change: {changed:?}"
+    );
+    let added: Vec<&str> = after
+        .names()
+        .into_iter()
+        .filter(|n| before.tensor(n).is_err())
+        .collect();
+    assert!(
+        !added.is_empty() && added.iter().all(|n| n.starts_with("class_roi.")),
+        "the new tensors are the head's: {added:?}"
+    );
+    let out = after.tensor("class_roi.out.weight").expect("output layer");
+    assert!(
+        out.data().iter().any(|&b| b != 0),
+        "the head moved off its zero start"
+    );
+    let last = phase.run.join(files::LAST);
+    let config = detr_pose_model::io::checkpoint::read_checkpoint_config(&read(&last), &last)
+        .expect("config");
+    assert!(config.class_on_pixels);
+}
+
 /// Float tensors of a module.
 fn parameter_count<M: burn::module::Module>(module: &M) -> usize {
     struct Count(usize);

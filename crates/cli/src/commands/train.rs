@@ -79,6 +79,12 @@ pub struct Args {
     /// the head gets a fresh one.
     #[arg(long)]
     pub polarity_head: bool,
+    /// The class head's second opinion from the object's pixels (`lite` layouts, with the rotation
+    /// head on pixels): a correction to each decoder layer's class logits read from the stride-8
+    /// samples in its box (crates/model/src/nn/roi_class.rs). With --init, a file without the head
+    /// gets a fresh one that starts as a zero correction.
+    #[arg(long)]
+    pub class_on_pixels: bool,
     /// The class head: own (a fresh head for the dataset's classes, ids 1..3) or coco (DETR's 92-way
     /// head, fine-tuned from --init where the file has it, as the paper keeps it; needs data made
     /// with `generate --category-ids coco`).
@@ -222,6 +228,12 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--polarity-head: {reason}"))?;
+    }
+    if args.class_on_pixels {
+        model.class_on_pixels = true;
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--class-on-pixels: {reason}"))?;
     }
     model.visibility_activation = args.visibility_activation;
     if args.class_head == ClassHead::Coco {

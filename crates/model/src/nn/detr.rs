@@ -21,6 +21,7 @@ use crate::nn::heads::{MlpHead, MlpHeadConfig};
 use crate::nn::polarity::{PolarityConfig, PolarityHead, signed_axis};
 use crate::nn::position_encoding::sine_position_encoding;
 use crate::nn::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
+use crate::nn::roi_class::{RoiClassConfig, RoiClassHead};
 use crate::nn::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
 use crate::nn::transformer::{Transformer, TransformerConfig};
 
@@ -182,6 +183,9 @@ pub struct DetrPose {
     pub rotation_roi: Option<RoiRotationHead>,
     /// Which end of the axis is the head (config `polarity_head`; [`crate::nn::polarity`]).
     pub polarity_head: Option<PolarityHead>,
+    /// The class head's correction from the object's pixels (config `class_on_pixels`;
+    /// [`crate::nn::roi_class`]), added to every decoder layer's class logits.
+    pub class_roi: Option<RoiClassHead>,
     /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward` unless
     /// `visibility_raw`.
     pub visibility_head: Option<MlpHead>,
@@ -263,6 +267,20 @@ impl DetrPoseConfig {
                         channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
                         d_model: d,
                         d_hidden: d,
+                    }
+                    .init(device),
+                ),
+                _ => None,
+            },
+            class_roi: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.class_on_pixels => Some(
+                    RoiClassConfig {
+                        d_sampled: self.rotation_roi_grid
+                            * self.rotation_roi_grid
+                            * net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                        d_model: d,
+                        d_hidden: 2 * d,
+                        d_output: self.num_classes + 1,
                     }
                     .init(device),
                 ),
@@ -500,6 +518,7 @@ impl DetrPose {
                 proposals.box_logits.clone(),
                 proposals.features,
                 roi,
+                false,
             )
             .into_f32();
         let mut reference = proposals.box_logits.detach(); // [batch, kept, 4], logit space
@@ -553,7 +572,7 @@ impl DetrPose {
             let logits = self.class_embed.forward(hidden.clone());
             last_hidden = Some(hidden.clone());
             let output = self
-                .layer_output(logits, box_logits, hidden, roi)
+                .layer_output(logits, box_logits, hidden, roi, true)
                 .into_f32();
             match denoising.as_mut() {
                 None => selected.push(output),
@@ -587,13 +606,28 @@ impl DetrPose {
         box_logits: Tensor<3>,
         hidden: Tensor<3>,
         roi: Option<&RoiMap>,
+        decoder_layer: bool,
     ) -> LayerOutput {
         let boxes = sigmoid(box_logits);
-        let rotation = match (&self.rotation_head, &self.rotation_roi, roi) {
+        // The stride-8 samples in each box, taken once for the rotation and class heads on pixels.
+        let sampled = match (&self.rotation_roi, roi) {
+            (Some(head), Some(map)) => Some(head.sample(map, &boxes)),
+            (Some(_), None) => unreachable!("token_map samples the map for rotation_roi"),
+            (None, _) => None,
+        };
+        let rotation = match (&self.rotation_head, &self.rotation_roi, &sampled) {
             (Some(head), _, _) => Some(head.forward(hidden.clone())),
-            (None, Some(head), Some(map)) => Some(head.forward(map, &boxes, hidden.clone())),
-            (None, Some(_), None) => unreachable!("token_map samples the map for rotation_roi"),
-            (None, None, _) => None,
+            (None, Some(head), Some(sampled)) => {
+                Some(head.forward_sampled(sampled.clone(), hidden.clone()))
+            }
+            (None, _, _) => None,
+        };
+        // Decoder layers only: the encoder's proposal scores chose the queries and stay its own.
+        let logits = match (&self.class_roi, sampled) {
+            (Some(head), Some(sampled)) if decoder_layer => {
+                logits + head.forward(sampled, hidden.clone())
+            }
+            _ => logits,
         };
         let (rotation, polarity) = match (rotation, &self.polarity_head, roi) {
             (Some(axis), Some(head), Some(map)) => {
@@ -641,7 +675,7 @@ impl DetrPose {
     fn heads(&self, hidden: Tensor<3>, roi: Option<&RoiMap>) -> LayerOutput {
         let logits = self.class_embed.forward(hidden.clone());
         let box_logits = self.bbox_embed.forward(hidden.clone());
-        self.layer_output(logits, box_logits, hidden, roi)
+        self.layer_output(logits, box_logits, hidden, roi, true)
     }
 
     /// Every parameter cast to `dtype` (inference in bf16 / f16 on a device configured for it; the
@@ -1312,6 +1346,109 @@ mod tests {
             ..small_selecting_config()
         };
         assert!(refused.validate().unwrap_err().contains("polarity"));
+    }
+
+    #[test]
+    fn a_class_head_on_pixels_added_to_a_checkpoint_moves_only_the_decoder_logits() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(43);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..small_selecting_config()
+        };
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("plain.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            class_on_pixels: Some(true),
+            ..LoadRequest::default()
+        };
+        let (mut grown, grown_config, report) =
+            load_model(&path, &request, &device).expect("loads");
+        assert!(grown_config.class_on_pixels && grown.class_roi.is_some());
+        assert!(
+            !report.initialised.is_empty()
+                && report
+                    .initialised
+                    .iter()
+                    .all(|p| p.starts_with("class_roi.")),
+            "only the new head is fresh: {:?}",
+            report.initialised
+        );
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
+            &device,
+        );
+        let plain = model.forward(images.clone(), mask.clone());
+        // A fresh head is a zero correction: the file's predictions, bit for bit.
+        let fresh = grown.forward(images.clone(), mask.clone());
+        assert_eq!(fresh.logits.to_data(), plain.logits.to_data());
+        // As training would leave it: the output layer drawn at random.
+        let classes = config.num_classes + 1;
+        grown.class_roi.as_mut().expect("head").out =
+            LinearConfig::new(2 * config.d_model, classes).init(&device);
+        let out = grown.forward(images, mask);
+        let differs = |a: &Tensor<3>, b: &Tensor<3>| {
+            (a.clone() - b.clone()).abs().max().into_scalar::<f32>() > 1e-4
+        };
+        assert!(
+            differs(&out.logits, &plain.logits),
+            "the last layer's logits move"
+        );
+        assert!(
+            out.aux
+                .iter()
+                .zip(&plain.aux)
+                .all(|(a, p)| differs(&a.logits, &p.logits)),
+            "every decoder layer's logits move"
+        );
+        // Boxes, headings and the encoder's proposal scores (which chose the queries) do not.
+        assert_eq!(out.boxes.to_data(), plain.boxes.to_data());
+        assert_eq!(
+            out.rotation.as_ref().expect("rotation").to_data(),
+            plain.rotation.as_ref().expect("rotation").to_data()
+        );
+        let encoder = |o: &DetrPoseOutput| o.encoder.as_ref().expect("encoder").logits.to_data();
+        assert_eq!(encoder(&out), encoder(&plain));
+        // Saved and loaded as the file: the head is kept, trained values included.
+        let again = dir.path().join("grown.safetensors");
+        save_checkpoint(&grown, &grown_config, &again).expect("saved");
+        let (kept, kept_config, report) =
+            load_model(&again, &LoadRequest::default(), &device).expect("loads");
+        assert!(kept_config.class_on_pixels && report.initialised.is_empty());
+        assert_eq!(
+            kept.class_roi.expect("head").out.weight.val().to_data(),
+            grown
+                .class_roi
+                .as_ref()
+                .expect("head")
+                .out
+                .weight
+                .val()
+                .to_data()
+        );
+        // Without the rotation head on pixels, or without query selection, the config is refused.
+        for refused in [
+            DetrPoseConfig {
+                class_on_pixels: true,
+                ..small_selecting_config()
+            },
+            DetrPoseConfig {
+                class_on_pixels: true,
+                ..DetrPoseConfig::tiny()
+            },
+        ] {
+            assert!(
+                refused
+                    .validate()
+                    .unwrap_err()
+                    .contains("class head on pixels")
+            );
+        }
     }
 
     #[test]

@@ -11,5 +11,6 @@ pub mod polarity;
 pub mod position_encoding;
 pub mod query_selection;
 pub mod resnet;
+pub mod roi_class;
 pub mod roi_rotation;
 pub mod transformer;

@@ -224,7 +224,12 @@ impl RoiRotationHead {
     /// Raw rotation vectors `[batch, queries, 2]` for boxes `[batch, queries, 4]` (cx, cy, w, h in
     /// [0, 1], detached here) and the decoder output `hidden` `[batch, queries, d_model]`.
     pub fn forward(&self, map: &RoiMap, boxes: &Tensor<3>, hidden: Tensor<3>) -> Tensor<3> {
-        let sampled = self.sample(map, boxes);
+        self.forward_sampled(self.sample(map, boxes), hidden)
+    }
+
+    /// [`RoiRotationHead::forward`] on samples already taken ([`RoiRotationHead::sample`]), so
+    /// that the class head on pixels ([`crate::nn::roi_class`]) reads the same ones.
+    pub fn forward_sampled(&self, sampled: Tensor<3>, hidden: Tensor<3>) -> Tensor<3> {
         let x = relu(self.roi_proj.forward(sampled) + self.query_proj.forward(hidden));
         self.mlp.forward(x)
     }

@@ -66,6 +66,10 @@ pub struct LoadRequest {
     /// The polarity head (`DetrPoseConfig::polarity_head`; fresh when the file lacks it), applied to
     /// models with the rotation head on pixels only; `None`: as the file.
     pub polarity_head: Option<bool>,
+    /// The class head on pixels (`DetrPoseConfig::class_on_pixels`; fresh, a zero correction, when
+    /// the file lacks it), applied to models with the rotation head on pixels and query selection
+    /// only; `None`: as the file.
+    pub class_on_pixels: Option<bool>,
     /// The visibility head's activation (`DetrPoseConfig::visibility_activation`; no parameter
     /// changes, only what the output goes through); `None`: as the file.
     pub visibility_activation: Option<crate::config::VisibilityActivation>,
@@ -338,6 +342,9 @@ fn build(
     if let Some(polarity) = request.polarity_head {
         config.polarity_head = polarity && config.rotation_roi_grid > 0;
     }
+    if let Some(on) = request.class_on_pixels {
+        config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
+    }
     if let Some(activation) = request.visibility_activation {
         config.visibility_activation = activation;
     }
@@ -504,13 +511,14 @@ pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Parts a file may lack, initialised afresh: the pose heads (the polarity head included) and the
-/// denoising label embedding (a file trained without denoising).
+/// Parts a file may lack, initialised afresh: the pose heads (the polarity head included), the class
+/// head on pixels and the denoising label embedding (a file trained without denoising).
 fn may_start_fresh(path: &str) -> bool {
     path.starts_with("rotation_head.")
         || path.starts_with("rotation_roi.")
         || path.starts_with("visibility_head.")
         || path.starts_with("polarity_head.")
+        || path.starts_with("class_roi.")
         || path.starts_with("denoising_labels.")
 }
 
@@ -530,7 +538,8 @@ pub fn apply_source(
     for target in model.collect(None, None, true) {
         let path = target.name.clone();
         let shape = target.shape.as_slice().to_vec();
-        if fresh_class_head && path.starts_with("class_embed.") {
+        if fresh_class_head && (path.starts_with("class_embed.") || path.starts_with("class_roi."))
+        {
             report.initialised.push(path);
             continue;
         }
