@@ -131,3 +131,42 @@ fn a_second_writer_is_refused_while_a_run_trains() {
     let args = train_args("run", &["--resume", "--epochs", "2"]);
     assert_success(&detr_pose(&args, dir.path()));
 }
+
+/// One command starts and resumes a run: `--resume` with the flags the run was started with
+/// (`--queries` included) goes on; a `--queries` the run does not have is refused, naming the run's
+/// config, before anything is written.
+#[test]
+fn resume_takes_the_starting_flags_and_refuses_another_query_count() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    datasets(dir.path());
+    let started = detr_pose(
+        &train_args("run", &["--epochs", "1", "--queries", "6"]),
+        dir.path(),
+    );
+    assert_success(&started);
+    let metrics = dir.path().join("run/metrics.jsonl");
+    let lines = || {
+        std::fs::read_to_string(&metrics)
+            .expect("metrics")
+            .lines()
+            .count()
+    };
+    assert_eq!(lines(), 1);
+    let other = detr_pose(
+        &train_args("run", &["--epochs", "2", "--queries", "7", "--resume"]),
+        dir.path(),
+    );
+    assert!(!other.status.success(), "another query count resumed");
+    let message = String::from_utf8_lossy(&other.stderr);
+    assert!(
+        message.contains("config.json") && message.contains("6 queries"),
+        "{message}"
+    );
+    assert_eq!(lines(), 1, "nothing trained");
+    let same = detr_pose(
+        &train_args("run", &["--epochs", "2", "--queries", "6", "--resume"]),
+        dir.path(),
+    );
+    assert_success(&same);
+    assert_eq!(lines(), 2);
+}

@@ -121,7 +121,7 @@ pub struct Args {
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
     /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
     /// without, the file's count stands.
-    #[arg(long, value_name = "N", conflicts_with = "resume")]
+    #[arg(long, value_name = "N")]
     pub queries: Option<usize>,
     /// Contrastive query denoising (DINO's CDN; `lite` layouts only): this many noised copies of
     /// the ground truth per image join the decoder in training and must be rebuilt (DINO: 100;
@@ -377,6 +377,28 @@ fn flag_advice(error: TrainError) -> anyhow::Error {
 /// Steps between progress lines when stderr is not a terminal.
 const LOG_EVERY_STEPS: usize = 25;
 
+/// `--resume` takes the run's own flags, so that one command starts and resumes a run; the model's
+/// shape comes from the run, and a `--queries` that disagrees with it is refused, naming the file.
+fn check_resumed_queries(args: &Args) -> anyhow::Result<()> {
+    let Some(queries) = args.queries else {
+        return Ok(());
+    };
+    let path = args.out.join(files::CONFIG);
+    // A missing or unreadable run folder is the trainer's to report, as for any resume.
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let saved: TrainConfig = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not a run's config: {e}", path.display()))?;
+    anyhow::ensure!(
+        saved.model.queries == queries,
+        "{}: the run has {} queries, not --queries {queries}; resume with its flags",
+        path.display(),
+        saved.model.queries
+    );
+    Ok(())
+}
+
 /// Runs `detr-pose train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = config_from_args(&args)?;
@@ -387,7 +409,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let (device, _) = args.device.resolve()?;
     let start = match (&args.init, args.resume) {
-        (_, true) => Start::Resume,
+        (_, true) => {
+            check_resumed_queries(&args)?;
+            Start::Resume
+        }
         (Some(path), false) => Start::Init {
             path: path.clone(),
             queries: args.queries,
