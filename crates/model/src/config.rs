@@ -224,6 +224,12 @@ pub struct DetrPoseConfig {
     /// [`crate::nn::roi_class`]. Off for checkpoints written before this field.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub class_on_pixels: bool,
+    /// How many of the `queries` query selection takes from the backbone's stride-8 map instead of
+    /// the stride-16 tokens (0: none; needs query selection and the rotation head on pixels, whose
+    /// map it reads). See [`crate::nn::query_selection`]. 0 for checkpoints written before this
+    /// field.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub fine_queries: usize,
     /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
     /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
     /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
@@ -348,6 +354,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 0,
             polarity_head: false,
             class_on_pixels: false,
+            fine_queries: 0,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -382,6 +389,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 0,
             polarity_head: false,
             class_on_pixels: false,
+            fine_queries: 0,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -414,6 +422,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 7,
             polarity_head: false,
             class_on_pixels: false,
+            fine_queries: 0,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -502,6 +511,21 @@ impl DetrPoseConfig {
                 ));
             }
         }
+        if self.fine_queries > 0 {
+            if self.rotation_roi_grid == 0 || !self.query_selection {
+                return Err(
+                    "stride-8 proposals (fine_queries) need query selection and the rotation head \
+                     on pixels (rotation_roi_grid > 0)"
+                        .to_string(),
+                );
+            }
+            if self.fine_queries >= self.queries {
+                return Err(format!(
+                    "fine_queries {} must be fewer than the {} queries (the tokens keep the rest)",
+                    self.fine_queries, self.queries
+                ));
+            }
+        }
         if self.class_on_pixels && (self.rotation_roi_grid == 0 || !self.query_selection) {
             return Err(
                 "the class head on pixels needs the rotation head on pixels (rotation_roi_grid > 0) \
@@ -538,6 +562,11 @@ impl DetrPoseConfig {
         }
         Ok(())
     }
+}
+
+/// serde's `skip_serializing_if` for counts that are off at 0.
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 #[cfg(test)]

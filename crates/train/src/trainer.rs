@@ -531,6 +531,10 @@ pub fn train(
                         // The same for the class head on pixels (a file without it gets a
                         // zero correction: the file's predictions, to start from).
                         class_on_pixels: config.model.class_on_pixels.then_some(true),
+                        // Asked for: that many stride-8 proposals (a file without them gets a
+                        // zero projection); not asked for: as the file.
+                        fine_queries: (config.model.fine_queries > 0)
+                            .then_some(config.model.fine_queries),
                         // Likewise: asked for `none`, the paper's raw output; else as the file.
                         visibility_activation: (!config.model.visibility_activation.is_sigmoid())
                             .then_some(config.model.visibility_activation),

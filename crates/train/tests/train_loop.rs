@@ -855,6 +855,42 @@ fn a_class_head_on_pixels_trained_alone_changes_only_the_class_heads() {
     assert!(config.class_on_pixels);
 }
 
+/// A run with stride-8 proposals (`--fine-queries`) trains its projection and resumes exactly.
+#[test]
+fn a_run_with_stride8_proposals_trains_them_and_resumes_exactly() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let never = AtomicBool::new(false);
+    let device = Device::flex();
+    let config = |epochs| {
+        let mut c = small_lite_config(epochs);
+        c.model.fine_queries = 3;
+        c
+    };
+    let run = |name: &str, c: &TrainConfig, start| {
+        let p = paths(dir.path(), name);
+        train(c, &p, start, &device, &never, |_| {}).expect("trains");
+        p
+    };
+    let straight = run("straight", &config(2), Start::Scratch);
+    let resumed = run("resumed", &config(1), Start::Scratch);
+    run("resumed", &config(2), Start::Resume);
+    assert!(same_weights(
+        &straight.run.join(files::LAST),
+        &resumed.run.join(files::LAST)
+    ));
+    let bytes = std::fs::read(straight.run.join(files::LAST)).expect("checkpoint");
+    let file = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let proj = file
+        .tensor("query_selection.fine_proj.weight")
+        .expect("the projection is saved");
+    assert!(
+        proj.data().iter().any(|&b| b != 0),
+        "the projection moved off its zero start"
+    );
+}
+
 /// Float tensors of a module.
 fn parameter_count<M: burn::module::Module>(module: &M) -> usize {
     struct Count(usize);

@@ -85,6 +85,12 @@ pub struct Args {
     /// gets a fresh one that starts as a zero correction.
     #[arg(long)]
     pub class_on_pixels: bool,
+    /// Of the --queries, how many query selection takes from the stride-8 map instead of the
+    /// stride-16 tokens (`lite` layouts; 0 = none): four cells to a token, for the objects whose
+    /// centres share a token with a neighbour's (crates/model/src/nn/query_selection.rs). With
+    /// --init, a file without them gets a projection that starts at zero.
+    #[arg(long, value_name = "N")]
+    pub fine_queries: Option<usize>,
     /// The class head: own (a fresh head for the dataset's classes, ids 1..3) or coco (DETR's 92-way
     /// head, fine-tuned from --init where the file has it, as the paper keeps it; needs data made
     /// with `generate --category-ids coco`).
@@ -242,6 +248,15 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     if let Some(queries) = args.queries {
         anyhow::ensure!(queries > 0, "--queries must be at least 1");
         model.queries = queries;
+    }
+    if let Some(fine) = args.fine_queries {
+        model.fine_queries = fine;
+        // With --init the count of queries is the file's: the loader checks it there.
+        if args.init.is_none() {
+            model
+                .validate()
+                .map_err(|reason| anyhow::anyhow!("--fine-queries {fine}: {reason}"))?;
+        }
     }
     if let Some(grid) = args.rotation_roi_grid {
         model.rotation_roi_grid = grid;

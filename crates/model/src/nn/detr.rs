@@ -20,7 +20,9 @@ use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 use crate::nn::polarity::{PolarityConfig, PolarityHead, signed_axis};
 use crate::nn::position_encoding::sine_position_encoding;
-use crate::nn::query_selection::{QuerySelection, QuerySelectionConfig, zero_last_layer};
+use crate::nn::query_selection::{
+    FineSelectionConfig, QuerySelection, QuerySelectionConfig, zero_last_layer,
+};
 use crate::nn::roi_class::{RoiClassConfig, RoiClassHead};
 use crate::nn::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
 use crate::nn::transformer::{Transformer, TransformerConfig};
@@ -241,6 +243,15 @@ impl DetrPoseConfig {
                 QuerySelectionConfig {
                     d_model: d,
                     num_classes: self.num_classes,
+                    fine: match &self.backbone {
+                        BackboneConfig::EfficientNetLite(net) if self.fine_queries > 0 => {
+                            Some(FineSelectionConfig {
+                                channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                                queries: self.fine_queries,
+                            })
+                        }
+                        _ => None,
+                    },
                 }
                 .init(device)
             }),
@@ -296,6 +307,17 @@ impl DetrPoseConfig {
     }
 }
 
+/// The source index that nearest-neighbour resizing from `input` to `output` samples for output
+/// index `i`, as PyTorch's `F.interpolate(mode="nearest")`: `min(floor(i * (input / output)), input -
+/// 1)` with the scale in f32 (the identity for equal sizes).
+pub fn nearest_source(i: usize, input: usize, output: usize) -> usize {
+    if input == output {
+        i
+    } else {
+        ((i as f32 * (input as f32 / output as f32)).floor() as usize).min(input - 1)
+    }
+}
+
 /// Nearest-neighbour resize of a padding mask, as PyTorch's `F.interpolate(mode="nearest")` picks
 /// source indices: `min(floor(i * (in / out)), in - 1)` with the scale in f32.
 ///
@@ -304,15 +326,8 @@ pub fn downsample_mask(mask: Tensor<3, Bool>, h: usize, w: usize) -> Tensor<3, B
     let [_, in_h, in_w] = mask.dims();
     let device = mask.device();
     let indices = |input: usize, output: usize| -> Tensor<1, Int> {
-        let scale = input as f32 / output as f32;
         let idx: Vec<i64> = (0..output)
-            .map(|i| {
-                if input == output {
-                    i as i64
-                } else {
-                    ((i as f32 * scale).floor() as i64).min(input as i64 - 1)
-                }
-            })
+            .map(|i| nearest_source(i, input, output) as i64)
             .collect();
         Tensor::from_data(TensorData::new(idx, [output]), &device)
     };
@@ -500,7 +515,7 @@ impl DetrPose {
         let device = src.device();
         let memory = self.transformer.encode(src, pos.clone(), padding.clone());
         let queries = self.query_embed.weight.dims()[0];
-        let proposals = selection.propose(memory.clone(), mask, queries, dense_proposals);
+        let proposals = selection.propose(memory.clone(), mask, queries, dense_proposals, roi);
         let kept = proposals.box_logits.dims()[1];
         let encoder_dense = proposals.dense.map(|dense| {
             LayerOutput {
@@ -1448,6 +1463,93 @@ mod tests {
                     .unwrap_err()
                     .contains("class head on pixels")
             );
+        }
+    }
+
+    #[test]
+    fn stride8_proposals_added_to_a_checkpoint_start_from_its_tokens_and_learn() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(44);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..small_selecting_config()
+        };
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("plain.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            fine_queries: Some(4),
+            ..LoadRequest::default()
+        };
+        let (grown, grown_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert_eq!(grown_config.fine_queries, 4);
+        assert!(
+            !report.initialised.is_empty()
+                && report
+                    .initialised
+                    .iter()
+                    .all(|p| p.starts_with("query_selection.fine_proj.")),
+            "only the projection is fresh: {:?}",
+            report.initialised
+        );
+        // 96 x 128: 6 x 8 tokens, 12 x 16 stride-8 cells; 10 queries, the last 4 from the cells.
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        let mask = Tensor::<3, Bool>::from_data(
+            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
+            &device,
+        );
+        let out = grown.forward(images.clone(), mask.clone());
+        assert_eq!(
+            out.logits.dims(),
+            [2, config.queries, config.num_classes + 1]
+        );
+        // The first 6 queries are the tokens' 6 best, as in a model without the cells: their
+        // proposals (the encoder output) are the file's model's first 6.
+        let plain = model.forward(images.clone(), mask.clone());
+        let first = |o: &DetrPoseOutput, n: usize| -> Vec<f32> {
+            o.encoder
+                .as_ref()
+                .expect("encoder output")
+                .boxes
+                .clone()
+                .slice([0..2, 0..n, 0..4])
+                .into_data()
+                .try_to_vec()
+                .expect("f32")
+        };
+        assert_eq!(first(&out, 6), first(&plain, 6));
+        // Trained, the projection gets a gradient at once (it starts at zero, its inputs do not)
+        // through the proposals' loss (the decoder reads their boxes detached).
+        let autodiff = device.clone().autodiff();
+        let (trainable, _, _) = load_model(&path, &request, &autodiff).expect("loads");
+        let out = trainable.forward(images, mask);
+        let grads = out.encoder.expect("encoder output").logits.sum().backward();
+        let proj = trainable
+            .query_selection
+            .as_ref()
+            .and_then(|s| s.fine_proj.as_ref())
+            .expect("projection");
+        let norm = proj
+            .weight
+            .grad(&grads)
+            .map(|g| g.abs().sum().into_scalar::<f32>())
+            .unwrap_or(0.0);
+        assert!(norm > 0.0, "the stride-8 projection learns");
+        // Too many, or without the rotation head's map, is refused.
+        for refused in [
+            DetrPoseConfig {
+                fine_queries: 10,
+                ..config.clone()
+            },
+            DetrPoseConfig {
+                fine_queries: 2,
+                ..small_selecting_config()
+            },
+        ] {
+            assert!(refused.validate().unwrap_err().contains("fine_queries"));
         }
     }
 

@@ -20,6 +20,20 @@
 //! The last layers of `enc_bbox_embed` and of the decoder's `bbox_embed` start at zero, so at
 //! initialisation every proposal is its anchor and every decoder layer keeps its reference box.
 //!
+//! With `fine_queries` > 0 (config; `train --fine-queries N`), that many of the queries come from the
+//! backbone's stride-8 map instead, four cells to each token: a stride-16 cell holds one proposal,
+//! and in a full bin two or three objects' centres share one, so some objects get no proposal at all
+//! (docs/training.md, "Where the objects are lost": 11 % of the test objects, a ceiling no decoder
+//! passes). A stride-8 cell's features are its parent token's encoder memory plus a projection of
+//! the map there, `m_c = LayerNorm(Linear(memory_parent(c) + fine_proj(map_8[c])))` with the same
+//! `enc_output`, class and box heads as the tokens (one head for both levels, as RT-DETR's), and its
+//! anchor is centred on its own cell. `fine_proj` starts at zero, so a fresh stride-8 cell scores as
+//! its parent token and proposes its parent's box offset to its own centre; the stride-16 tokens keep
+//! their `queries - fine_queries` best and the cells add their `fine_queries` best, so the cells are
+//! always kept and trained (the one-to-one loss over all kept proposals teaches a cell that repeats
+//! a token's object to score lower, and one on an object no token took to score higher). The dense
+//! proposals (below) stay the tokens'.
+//!
 //! Asked for (training with `--dense-encoder`), [`QuerySelection::propose`] also returns every
 //! token's proposal, kept or not ([`DenseProposals`]), so that the criterion can supervise the
 //! whole map one-to-many (Co-DETR's and H-DETR's idea; [`crate::loss::criterion`]): with the kept
@@ -33,6 +47,7 @@ use burn::tensor::activation::softmax;
 use crate::input::unpadded_sizes;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 use crate::nn::position_encoding::{SCALE, TEMPERATURE};
+use crate::nn::roi_rotation::RoiMap;
 
 /// Side of every anchor box as a fraction of the unpadded image (both width and height): about the
 /// size of a can or a bottle seen from above in a 640x480 bin image (median box 75 px, 0.12).
@@ -48,6 +63,18 @@ pub struct QuerySelectionConfig {
     pub d_model: usize,
     /// Real classes (the class head has one more, no object).
     pub num_classes: usize,
+    /// Proposals from the stride-8 map: its channels and how many of the queries it gives (`None`:
+    /// every query from the stride-16 tokens).
+    pub fine: Option<FineSelectionConfig>,
+}
+
+/// The stride-8 part of a [`QuerySelectionConfig`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FineSelectionConfig {
+    /// Channels of the stride-8 map (EfficientNet-Lite0: 40).
+    pub channels: usize,
+    /// Queries taken from its cells (the rest from the tokens).
+    pub queries: usize,
 }
 
 impl QuerySelectionConfig {
@@ -68,6 +95,16 @@ impl QuerySelectionConfig {
                 num_layers: 2,
             }
             .init(device),
+            fine_proj: self.fine.map(|fine| {
+                let mut proj = LinearConfig::new(fine.channels, d).init(device);
+                proj.weight = Param::from_tensor(proj.weight.val().zeros_like());
+                proj.bias = proj
+                    .bias
+                    .as_ref()
+                    .map(|b| Param::from_tensor(b.val().zeros_like()));
+                proj
+            }),
+            fine_queries: self.fine.map_or(0, |fine| fine.queries),
         }
     }
 }
@@ -98,6 +135,10 @@ pub struct QuerySelection {
     pub enc_bbox_embed: MlpHead,
     /// Query position from a reference box: `sine(box) [d_model] -> d_model -> d_model` (2 layers).
     pub ref_point_head: MlpHead,
+    /// With proposals from the stride-8 map: `channels -> d_model` on each cell, zero when new.
+    pub fine_proj: Option<Linear>,
+    /// How many of the queries the stride-8 cells give (0 without `fine_proj`).
+    pub fine_queries: usize,
 }
 
 /// The kept proposals of a batch.
@@ -129,43 +170,113 @@ impl QuerySelection {
     /// tokens); padded tokens come last whatever their score, ties go to the lower token index.
     /// With `dense`, every token's proposal comes back too ([`Proposals::dense`]), and the kept
     /// proposals are its rows at the kept tokens (without it, to rounding: the box head then runs
-    /// on the kept tokens alone).
+    /// on the kept tokens alone). With stride-8 proposals (`fine_queries` > 0, `fine` the map the
+    /// rotation head samples), the tokens keep their `queries - fine_queries` best and the map's
+    /// cells add their `fine_queries` best after them (see the module doc).
     ///
     /// # Shapes
     /// - `memory`: `[batch, h * w, d_model]` (row-major tokens); `mask`: `[batch, h, w]`, true =
     ///   padding (bottom and right, as the image batch pads).
-    /// - returns [`Proposals`] with `kept = min(queries, h * w)`.
+    /// - returns [`Proposals`] with `kept = min(queries - fine_queries, h * w) + fine_queries`.
     pub fn propose(
         &self,
         memory: Tensor<3>,
         mask: &Tensor<3, Bool>,
         queries: usize,
         dense: bool,
+        fine: Option<&RoiMap>,
     ) -> Proposals {
-        let [batch, tokens, _] = memory.dims();
+        let [batch, tokens, d_model] = memory.dims();
         let [_, h, w] = mask.dims();
         assert_eq!(tokens, h * w, "memory and mask disagree on the token count");
-        let device = memory.device();
+        let padded: Vec<bool> = mask
+            .clone()
+            .into_data()
+            .try_into_vec()
+            .expect("a bool mask reads as bool");
+        // Without the map (or the projection), every query comes from the tokens.
+        let fine_kept = match (&self.fine_proj, fine) {
+            (Some(_), Some(_)) => self.fine_queries,
+            _ => 0,
+        };
+        assert!(
+            fine_kept < queries,
+            "fine_queries must leave tokens some queries"
+        );
         let features = self
             .enc_output_norm
-            .forward(self.enc_output.forward(memory));
+            .forward(self.enc_output.forward(memory.clone()));
+        let coarse = self.keep(
+            features,
+            Grid {
+                padded: &padded,
+                h,
+                w,
+            },
+            queries - fine_kept,
+            dense,
+        );
+        let (Some(map), Some(proj)) = (fine.filter(|_| fine_kept > 0), &self.fine_proj) else {
+            return coarse;
+        };
+        // Each stride-8 cell reads its parent token: cell (y, x) lies in token (y / 2, x / 2).
+        let cells = map.h * map.w;
+        let parent: Vec<i64> = (0..batch)
+            .flat_map(|b| {
+                (0..cells).map(move |c| {
+                    let (y, x) = ((c / map.w / 2).min(h - 1), (c % map.w / 2).min(w - 1));
+                    (b * tokens + y * w + x) as i64
+                })
+            })
+            .collect();
+        let device = memory.device();
+        let parent = Tensor::<1, Int>::from_data(TensorData::new(parent, [batch * cells]), &device);
+        let up = memory
+            .reshape([batch * tokens, d_model])
+            .select(0, parent)
+            .reshape([batch, cells, d_model]);
+        let detail = proj
+            .forward(map.rows.clone())
+            .reshape([batch, cells, d_model]);
+        let fine_features = self
+            .enc_output_norm
+            .forward(self.enc_output.forward(up + detail));
+        let cells_kept = self.keep(
+            fine_features,
+            Grid {
+                padded: &map.padded,
+                h: map.h,
+                w: map.w,
+            },
+            fine_kept,
+            false,
+        );
+        Proposals {
+            logits: Tensor::cat(vec![coarse.logits, cells_kept.logits], 1),
+            box_logits: Tensor::cat(vec![coarse.box_logits, cells_kept.box_logits], 1),
+            features: Tensor::cat(vec![coarse.features, cells_kept.features], 1),
+            dense: coarse.dense,
+        }
+    }
+
+    /// The proposals of one grid's features `[batch, h * w, d_model]` (after `enc_output`): the
+    /// best `queries` of each image kept, as [`QuerySelection::propose`] describes.
+    fn keep(&self, features: Tensor<3>, grid: Grid<'_>, queries: usize, dense: bool) -> Proposals {
+        let [batch, tokens, _] = features.dims();
+        let Grid { padded, h, w } = grid;
+        let device = features.device();
         let logits = self.enc_class_embed.forward(features.clone()); // [batch, tokens, C + 1]
         let classes = logits.dims()[2];
         let object_prob = softmax(logits.clone().detach(), 2)
             .slice([0..batch, 0..tokens, 0..classes - 1])
             .max_dim(2); // [batch, tokens, 1]
         let object_prob = read_f32(object_prob);
-        let padded: Vec<bool> = mask
-            .clone()
-            .into_data()
-            .try_into_vec()
-            .expect("a bool mask reads as bool");
         let kept = queries.min(tokens);
-        let index = select_tokens(&object_prob, &padded, batch, tokens, kept);
+        let index = select_tokens(&object_prob, padded, batch, tokens, kept);
         // Anchors of the tokens at flat indices `flat`, `[batch, n, 4]` in logit space.
         let anchors = |flat: &[i64], n: usize| {
             Tensor::<3>::from_data(
-                TensorData::new(anchor_logits(&padded, h, w, flat), [batch, n, 4]),
+                TensorData::new(anchor_logits(padded, h, w, flat), [batch, n, 4]),
                 &device,
             )
         };
@@ -213,6 +324,14 @@ impl QuerySelection {
         self.ref_point_head
             .forward(sine_box_embedding(boxes, d_model))
     }
+}
+
+/// A grid of proposals: its padding flags `[batch * h * w]` (true = padding) and its size.
+#[derive(Clone, Copy)]
+struct Grid<'a> {
+    padded: &'a [bool],
+    h: usize,
+    w: usize,
 }
 
 /// A float tensor's values as f32, whatever the device's float type.
@@ -361,12 +480,13 @@ mod tests {
         let selection = QuerySelectionConfig {
             d_model: 16,
             num_classes: 2,
+            fine: None,
         }
         .init(&device);
         let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         let mask =
             Tensor::<3, Bool>::from_data(TensorData::new(vec![false; 12], [2, 2, 3]), &device);
-        let p = selection.propose(memory.clone(), &mask, 4, false);
+        let p = selection.propose(memory.clone(), &mask, 4, false, None);
         assert!(p.dense.is_none());
         assert_eq!(p.logits.dims(), [2, 4, 3]);
         assert_eq!(p.box_logits.dims(), [2, 4, 4]);
@@ -402,6 +522,115 @@ mod tests {
         );
     }
 
+    /// A selection with stride-8 proposals (`fine` of the queries) and a 4 x 6 stride-8 map of an
+    /// input of 32 x 48 pixels (2 x 3 tokens at stride 16), its last `padded_columns` pixel columns
+    /// padding.
+    fn fine_setup(
+        device: &Device,
+        fine: usize,
+        padded_columns: usize,
+    ) -> (QuerySelection, Tensor<3>, Tensor<3, Bool>, RoiMap) {
+        let selection = QuerySelectionConfig {
+            d_model: 16,
+            num_classes: 2,
+            fine: Some(FineSelectionConfig {
+                channels: 3,
+                queries: fine,
+            }),
+        }
+        .init(device);
+        let memory = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), device);
+        let pixels: Vec<bool> = (0..32 * 48)
+            .map(|i| i % 48 >= 48 - padded_columns)
+            .collect();
+        let full = Tensor::<3, Bool>::from_data(TensorData::new(pixels, [1, 32, 48]), device);
+        let tokens = crate::nn::detr::downsample_mask(full.clone(), 2, 3);
+        let map = Tensor::<4>::random([1, 3, 4, 6], Distribution::Normal(0.0, 1.0), device);
+        let map = RoiMap::new(map, &full, 8);
+        (selection, memory, tokens, map)
+    }
+
+    #[test]
+    fn fresh_stride8_cells_score_as_their_token_and_start_on_their_own_anchors() {
+        let device = Device::flex();
+        device.seed(7);
+        let (selection, memory, mask, map) = fine_setup(&device, 2, 0);
+        let p = selection.propose(memory.clone(), &mask, 5, false, Some(&map));
+        assert_eq!(p.logits.dims(), [1, 5, 3]);
+        assert_eq!(p.features.dims(), [1, 5, 16]);
+        // The tokens' part is what selection without the map keeps (3 of the 5 queries).
+        let plain = selection.propose(memory.clone(), &mask, 3, false, None);
+        let (logits, plain_logits) = (read_f32(p.logits), read_f32(plain.logits));
+        assert_eq!(logits[..9], plain_logits[..]);
+        // A fresh projection is zero: every cell scores as its parent token (to the rounding of
+        // a matrix product of another size), so the two cells kept are two of the best token's
+        // four, each on its own cell's anchor.
+        let token_logits = read_f32(
+            selection.enc_class_embed.forward(
+                selection
+                    .enc_output_norm
+                    .forward(selection.enc_output.forward(memory)),
+            ),
+        );
+        let best = plain_logits[..3].to_vec();
+        let t = (0..6)
+            .find(|&t| token_logits[3 * t..3 * t + 3] == best[..])
+            .expect("the best kept token");
+        let (y, x) = (t / 3, t % 3);
+        let children: Vec<i64> = [(0, 0), (0, 1), (1, 0), (1, 1)]
+            .map(|(dy, dx)| ((2 * y + dy) * 6 + 2 * x + dx) as i64)
+            .to_vec();
+        let anchors = anchor_logits(&map.padded, 4, 6, &children);
+        let boxes = read_f32(p.box_logits);
+        let mut kept_children = Vec::new();
+        for slot in 3..5 {
+            for c in 0..3 {
+                assert!((logits[3 * slot + c] - best[c]).abs() < 1e-5, "slot {slot}");
+            }
+            let child = (0..4)
+                .find(|&k| boxes[4 * slot..4 * slot + 4] == anchors[4 * k..4 * k + 4])
+                .expect("a cell of the best token, on its own anchor");
+            kept_children.push(child);
+        }
+        assert_ne!(kept_children[0], kept_children[1], "two different cells");
+    }
+
+    #[test]
+    fn the_stride8_detail_moves_only_the_cells_and_padded_cells_come_last() {
+        let device = Device::flex();
+        device.seed(8);
+        // The right 16 pixel columns are padding: 2 of the map's 6 columns, 1 of the 3 tokens'.
+        let (mut selection, memory, mask, map) = fine_setup(&device, 20, 16);
+        assert_eq!(map.padded.iter().filter(|&&p| p).count(), 8);
+        let fresh = selection.propose(memory.clone(), &mask, 22, false, Some(&map));
+        let proj = selection.fine_proj.as_mut().expect("stride-8 projection");
+        proj.weight = Param::from_tensor(Tensor::random(
+            proj.weight.dims(),
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        ));
+        let trained = selection.propose(memory, &mask, 22, false, Some(&map));
+        // The tokens keep 22 - 20 = 2, the cells 20.
+        assert_eq!(trained.logits.dims(), [1, 22, 3]);
+        let (a, b) = (read_f32(fresh.logits), read_f32(trained.logits));
+        assert_eq!(a[..6], b[..6], "the tokens' proposals do not change");
+        assert_ne!(a[6..], b[6..], "the cells' do");
+        // 16 real cells and 20 kept: the last 4 are padded cells, whose anchors sit at the edge
+        // (centre x clamped to the image, beyond the 4 valid columns).
+        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
+        let boxes = read_f32(trained.box_logits);
+        let slot_cx = |slot: usize| sig(boxes[4 * slot]);
+        for slot in 2..18 {
+            assert!(slot_cx(slot) < 1.0, "slot {slot}: a real cell first");
+        }
+        for slot in 18..22 {
+            assert!(
+                slot_cx(slot) > 1.0 - 1e-3,
+                "slot {slot}: a padded cell last"
+            );
+        }
+    }
+
     #[test]
     fn dense_proposals_hold_every_token_and_agree_with_the_kept_ones() {
         let device = Device::flex();
@@ -409,6 +638,7 @@ mod tests {
         let mut selection = QuerySelectionConfig {
             d_model: 16,
             num_classes: 2,
+            fine: None,
         }
         .init(&device);
         // One image of 2 x 3 tokens, its last column padded; one more, unpadded.
@@ -418,7 +648,7 @@ mod tests {
             Tensor::<3, Bool>::from_data(TensorData::new(padding.clone(), [2, 2, 3]), &device);
         let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         // Fresh: every token's box is its own anchor, padded ones included.
-        let fresh = selection.propose(memory.clone(), &mask, 3, true);
+        let fresh = selection.propose(memory.clone(), &mask, 3, true, None);
         let dense = fresh.dense.expect("asked for");
         assert_eq!(dense.logits.dims(), [2, 6, 3]);
         let every: Vec<i64> = (0..12).collect();
@@ -437,7 +667,7 @@ mod tests {
             Distribution::Normal(0.0, 0.5),
             &device,
         ));
-        let p = selection.propose(memory, &mask, 3, true);
+        let p = selection.propose(memory, &mask, 3, true, None);
         let dense = p.dense.expect("asked for");
         let (all_logits, all_boxes) = (read_f32(dense.logits), read_f32(dense.box_logits));
         let (kept_logits, kept_boxes) = (read_f32(p.logits), read_f32(p.box_logits));

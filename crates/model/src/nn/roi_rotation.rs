@@ -24,6 +24,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use crate::input::unpadded_sizes;
+use crate::nn::detr::nearest_source;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 
 /// Sizes of a [`RoiRotationHead`].
@@ -85,6 +86,9 @@ pub struct RoiMap {
     pub stride: f32,
     /// Each image's unpadded (width, height) in input pixels.
     pub valid_px: Vec<(f32, f32)>,
+    /// Which cells are padding, `[batch * h * w]` row-major (the input mask brought to the map as
+    /// [`crate::nn::detr::downsample_mask`] brings it to the tokens).
+    pub padded: Vec<bool>,
 }
 
 impl RoiMap {
@@ -106,12 +110,21 @@ impl RoiMap {
             .swap_dims(1, 2)
             .swap_dims(2, 3)
             .reshape([batch * h * w, channels]);
+        // `downsample_mask`'s rule, on the host copy already read.
+        let padded_cells = (0..batch * h * w)
+            .map(|flat| {
+                let (b, y, x) = (flat / (h * w), flat / w % h, flat % w);
+                let (sy, sx) = (nearest_source(y, height, h), nearest_source(x, width, w));
+                padded[(b * height + sy) * width + sx]
+            })
+            .collect();
         Self {
             rows,
             h,
             w,
             stride: stride as f32,
             valid_px,
+            padded: padded_cells,
         }
     }
 }

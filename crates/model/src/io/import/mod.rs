@@ -70,6 +70,10 @@ pub struct LoadRequest {
     /// the file lacks it), applied to models with the rotation head on pixels and query selection
     /// only; `None`: as the file.
     pub class_on_pixels: Option<bool>,
+    /// Queries taken from the stride-8 map (`DetrPoseConfig::fine_queries`; a file without its
+    /// projection gets a fresh one, zero, so its cells start as their parent tokens); `None`: as the
+    /// file.
+    pub fine_queries: Option<usize>,
     /// The visibility head's activation (`DetrPoseConfig::visibility_activation`; no parameter
     /// changes, only what the output goes through); `None`: as the file.
     pub visibility_activation: Option<crate::config::VisibilityActivation>,
@@ -342,6 +346,9 @@ fn build(
     if let Some(polarity) = request.polarity_head {
         config.polarity_head = polarity && config.rotation_roi_grid > 0;
     }
+    if let Some(fine) = request.fine_queries {
+        config.fine_queries = fine;
+    }
     if let Some(on) = request.class_on_pixels {
         config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
     }
@@ -512,13 +519,15 @@ pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
 }
 
 /// Parts a file may lack, initialised afresh: the pose heads (the polarity head included), the class
-/// head on pixels and the denoising label embedding (a file trained without denoising).
+/// head on pixels, the stride-8 proposals' projection and the denoising label embedding (a file
+/// trained without denoising).
 fn may_start_fresh(path: &str) -> bool {
     path.starts_with("rotation_head.")
         || path.starts_with("rotation_roi.")
         || path.starts_with("visibility_head.")
         || path.starts_with("polarity_head.")
         || path.starts_with("class_roi.")
+        || path.starts_with("query_selection.fine_proj.")
         || path.starts_with("denoising_labels.")
 }
 
