@@ -7,7 +7,8 @@
 //!
 //! For every image, class-agnostic, at IoU 0.5 with the object's annotated box:
 //! - **any token**: objects that some encoder token's proposal box covers (each of the `h x w`
-//!   tokens proposes one box; a token may cover several objects);
+//!   tokens proposes one box; a token may cover several objects; with stride-8 proposals,
+//!   `train --fine-queries`, the map's cells count as tokens too);
 //! - **tokens, one each**: the most objects the tokens can cover when each token serves one object
 //!   (a maximum bipartite matching), which is what one-to-one decoding from these proposals
 //!   could reach at most;

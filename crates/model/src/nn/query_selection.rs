@@ -32,7 +32,7 @@
 //! their `queries - fine_queries` best and the cells add their `fine_queries` best, so the cells are
 //! always kept and trained (the one-to-one loss over all kept proposals teaches a cell that repeats
 //! a token's object to score lower, and one on an object no token took to score higher). The dense
-//! proposals (below) stay the tokens'.
+//! proposals (below) then hold every cell's after every token's.
 //!
 //! Asked for (training with `--dense-encoder`), [`QuerySelection::propose`] also returns every
 //! token's proposal, kept or not ([`DenseProposals`]), so that the criterion can supervise the
@@ -155,7 +155,8 @@ pub struct Proposals {
     pub dense: Option<DenseProposals>,
 }
 
-/// Every token's proposal, kept or not (training only).
+/// Every token's proposal, kept or not (training only); with stride-8 proposals, every cell's
+/// after them (`[batch, h * w + h8 * w8, ..]`).
 #[derive(Clone, Debug)]
 pub struct DenseProposals {
     /// Class logits `[batch, h * w, num_classes + 1]`, row-major tokens.
@@ -249,13 +250,20 @@ impl QuerySelection {
                 w: map.w,
             },
             fine_kept,
-            false,
+            dense,
         );
+        let dense = match (coarse.dense, cells_kept.dense) {
+            (Some(tokens), Some(cells)) => Some(DenseProposals {
+                logits: Tensor::cat(vec![tokens.logits, cells.logits], 1),
+                box_logits: Tensor::cat(vec![tokens.box_logits, cells.box_logits], 1),
+            }),
+            _ => None,
+        };
         Proposals {
             logits: Tensor::cat(vec![coarse.logits, cells_kept.logits], 1),
             box_logits: Tensor::cat(vec![coarse.box_logits, cells_kept.box_logits], 1),
             features: Tensor::cat(vec![coarse.features, cells_kept.features], 1),
-            dense: coarse.dense,
+            dense,
         }
     }
 
@@ -609,7 +617,7 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         ));
-        let trained = selection.propose(memory, &mask, 22, false, Some(&map));
+        let trained = selection.propose(memory.clone(), &mask, 22, false, Some(&map));
         // The tokens keep 22 - 20 = 2, the cells 20.
         assert_eq!(trained.logits.dims(), [1, 22, 3]);
         let (a, b) = (read_f32(fresh.logits), read_f32(trained.logits));
@@ -627,6 +635,19 @@ mod tests {
             assert!(
                 slot_cx(slot) > 1.0 - 1e-3,
                 "slot {slot}: a padded cell last"
+            );
+        }
+        // Every proposal asked for: the 6 tokens' and then the 24 cells', the kept ones among them.
+        let p = selection.propose(memory, &mask, 22, true, Some(&map));
+        let every = p.dense.expect("asked for");
+        assert_eq!(every.logits.dims(), [1, 30, 3]);
+        let (all, kept) = (read_f32(every.logits), read_f32(p.logits));
+        for slot in 0..22 {
+            let row = &kept[3 * slot..3 * slot + 3];
+            let mut from = if slot < 2 { 0..6 } else { 6..30 };
+            assert!(
+                from.any(|t| &all[3 * t..3 * t + 3] == row),
+                "slot {slot} is a row of its own level"
             );
         }
     }
