@@ -396,6 +396,39 @@ impl DetrPoseConfig {
         }
     }
 
+    /// A small model of the `lite` layout for tests: five MBConv blocks (widths 8-24, expansion 2)
+    /// to stride 32, tokens at stride 16, query selection, d 32, 4 heads, 10 queries, the rest as
+    /// [`DetrPoseConfig::tiny`] (no rotation head on pixels: set `rotation_roi_grid` for it).
+    pub fn tiny_lite() -> Self {
+        let block = |channels_in, channels_out, stride| MbConvConfig {
+            channels_in,
+            channels_out,
+            expand_ratio: 2,
+            kernel: 3,
+            stride,
+        };
+        Self {
+            backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
+                stem_width: 8,
+                blocks: vec![
+                    block(8, 8, 2),
+                    block(8, 12, 2),
+                    block(12, 16, 2),
+                    block(16, 16, 1),
+                    block(16, 24, 2),
+                ],
+                head_width: None,
+                classes: None,
+            }),
+            d_model: 32,
+            heads: 4,
+            token_stride: 16,
+            query_selection: true,
+            queries: 10,
+            ..Self::tiny()
+        }
+    }
+
     /// The CPU-trainable model: ImageNet EfficientNet-Lite0 (no head) feeding tokens at stride 16
     /// (its 112-channel stride-16 map plus the 320-channel stride-32 map), two-stage query selection
     /// with box refinement, and a narrow transformer sized by measurement on 2 cores (docs/training.md, "The

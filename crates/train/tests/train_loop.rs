@@ -758,32 +758,14 @@ fn train_only_trains_the_named_part_and_freezes_the_rest() {
 /// A small `lite`-shaped model (EfficientNet-Lite blocks, stride-16 tokens, query selection, the
 /// rotation head on pixels) for the runs that need its heads.
 fn small_lite_config(epochs: usize) -> TrainConfig {
-    use detr_pose_model::config::{BackboneConfig, EfficientNetLiteConfig, MbConvConfig};
-    let block = |channels_in, channels_out, stride| MbConvConfig {
-        channels_in,
-        channels_out,
-        expand_ratio: 2,
-        kernel: 3,
-        stride,
-    };
     let mut c = small_config(epochs);
-    c.model.backbone = BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
-        stem_width: 8,
-        blocks: vec![
-            block(8, 8, 2),
-            block(8, 12, 2),
-            block(12, 16, 2),
-            block(16, 16, 1),
-            block(16, 24, 2),
-        ],
-        head_width: None,
-        classes: None,
-    });
-    c.model.d_model = 32;
-    c.model.heads = 4;
-    c.model.token_stride = 16;
-    c.model.query_selection = true;
-    c.model.rotation_roi_grid = 3;
+    c.model = detr_pose_model::config::DetrPoseConfig {
+        queries: c.model.queries,
+        image_short_side: c.model.image_short_side,
+        image_long_side: c.model.image_long_side,
+        rotation_roi_grid: 3,
+        ..detr_pose_model::config::DetrPoseConfig::tiny_lite()
+    };
     c.model.validate().expect("a valid small lite layout");
     c
 }

@@ -798,34 +798,7 @@ mod tests {
     /// A small EfficientNet-Lite (stride 32 in four stride-2 blocks) with query selection at token
     /// stride 16.
     fn small_selecting_config() -> DetrPoseConfig {
-        use crate::config::{EfficientNetLiteConfig, MbConvConfig};
-        let block = |channels_in, channels_out, stride| MbConvConfig {
-            channels_in,
-            channels_out,
-            expand_ratio: 2,
-            kernel: 3,
-            stride,
-        };
-        DetrPoseConfig {
-            backbone: BackboneConfig::EfficientNetLite(EfficientNetLiteConfig {
-                stem_width: 8,
-                blocks: vec![
-                    block(8, 8, 2),
-                    block(8, 12, 2),
-                    block(12, 16, 2),
-                    block(16, 16, 1),
-                    block(16, 24, 2),
-                ],
-                head_width: None,
-                classes: None,
-            }),
-            d_model: 32,
-            heads: 4,
-            token_stride: 16,
-            query_selection: true,
-            queries: 10,
-            ..DetrPoseConfig::tiny()
-        }
+        DetrPoseConfig::tiny_lite()
     }
 
     #[test]
@@ -1277,41 +1250,68 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_polarity_head_added_to_a_checkpoint_only_signs_its_rotation_axis() {
+    /// A small selecting model with the rotation head on pixels (seeded), saved, and loaded again
+    /// with `request`: (the file's model, its config, the loaded model, its config, the file).
+    /// Asserts that the parts the load initialised afresh are exactly those under `fresh_prefix`.
+    fn grown_checkpoint(
+        device: &Device,
+        seed: u64,
+        request: &crate::io::import::LoadRequest,
+        fresh_prefix: &str,
+    ) -> (
+        DetrPose,
+        DetrPoseConfig,
+        DetrPose,
+        DetrPoseConfig,
+        tempfile::TempDir,
+    ) {
         use crate::io::checkpoint::save_checkpoint;
-        use crate::io::import::{LoadRequest, load_model};
-        let device = Device::flex();
-        device.seed(41);
+        use crate::io::import::load_model;
+        device.seed(seed);
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
             ..small_selecting_config()
         };
-        let model = config.init(&device);
+        let model = config.init(device);
         let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("axis.safetensors");
+        let path = dir.path().join("file.safetensors");
         save_checkpoint(&model, &config, &path).expect("saved");
-        let request = LoadRequest {
-            polarity_head: Some(true),
-            ..LoadRequest::default()
-        };
-        let (mut signed, signed_config, report) =
-            load_model(&path, &request, &device).expect("loads");
-        assert!(signed_config.polarity_head && signed.polarity_head.is_some());
+        let (grown, grown_config, report) = load_model(&path, request, device).expect("loads");
         assert!(
             !report.initialised.is_empty()
                 && report
                     .initialised
                     .iter()
-                    .all(|p| p.starts_with("polarity_head.")),
-            "only the new head is fresh: {:?}",
+                    .all(|p| p.starts_with(fresh_prefix)),
+            "only the new part is fresh: {:?}",
             report.initialised
         );
-        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
+        (model, config, grown, grown_config, dir)
+    }
+
+    /// Two random 96 x 128 images without padding (6 x 8 tokens at stride 16).
+    fn random_images(device: &Device) -> (Tensor<4>, Tensor<3, Bool>) {
+        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), device);
         let mask = Tensor::<3, Bool>::from_data(
             TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
-            &device,
+            device,
         );
+        (images, mask)
+    }
+
+    #[test]
+    fn a_polarity_head_added_to_a_checkpoint_only_signs_its_rotation_axis() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        let request = LoadRequest {
+            polarity_head: Some(true),
+            ..LoadRequest::default()
+        };
+        let (model, config, mut signed, signed_config, dir) =
+            grown_checkpoint(&device, 41, &request, "polarity_head.");
+        assert!(signed_config.polarity_head && signed.polarity_head.is_some());
+        let (images, mask) = random_images(&device);
         let plain = model.forward(images.clone(), mask.clone());
         // A fresh head starts at logit 0 (crate::nn::polarity): the file's directions as they were.
         let fresh = signed.forward(images.clone(), mask.clone());
@@ -1368,36 +1368,14 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(43);
-        let config = DetrPoseConfig {
-            rotation_roi_grid: 3,
-            ..small_selecting_config()
-        };
-        let model = config.init(&device);
-        let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("plain.safetensors");
-        save_checkpoint(&model, &config, &path).expect("saved");
         let request = LoadRequest {
             class_on_pixels: Some(true),
             ..LoadRequest::default()
         };
-        let (mut grown, grown_config, report) =
-            load_model(&path, &request, &device).expect("loads");
+        let (model, config, mut grown, grown_config, dir) =
+            grown_checkpoint(&device, 43, &request, "class_roi.");
         assert!(grown_config.class_on_pixels && grown.class_roi.is_some());
-        assert!(
-            !report.initialised.is_empty()
-                && report
-                    .initialised
-                    .iter()
-                    .all(|p| p.starts_with("class_roi.")),
-            "only the new head is fresh: {:?}",
-            report.initialised
-        );
-        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
-        let mask = Tensor::<3, Bool>::from_data(
-            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
-            &device,
-        );
+        let (images, mask) = random_images(&device);
         let plain = model.forward(images.clone(), mask.clone());
         // A fresh head is a zero correction: the file's predictions, bit for bit.
         let fresh = grown.forward(images.clone(), mask.clone());
@@ -1468,39 +1446,17 @@ mod tests {
 
     #[test]
     fn stride8_proposals_added_to_a_checkpoint_start_from_its_tokens_and_learn() {
-        use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(44);
-        let config = DetrPoseConfig {
-            rotation_roi_grid: 3,
-            ..small_selecting_config()
-        };
-        let model = config.init(&device);
-        let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("plain.safetensors");
-        save_checkpoint(&model, &config, &path).expect("saved");
         let request = LoadRequest {
             fine_queries: Some(4),
             ..LoadRequest::default()
         };
-        let (grown, grown_config, report) = load_model(&path, &request, &device).expect("loads");
+        let (model, config, grown, grown_config, dir) =
+            grown_checkpoint(&device, 44, &request, "query_selection.fine_proj.");
         assert_eq!(grown_config.fine_queries, 4);
-        assert!(
-            !report.initialised.is_empty()
-                && report
-                    .initialised
-                    .iter()
-                    .all(|p| p.starts_with("query_selection.fine_proj.")),
-            "only the projection is fresh: {:?}",
-            report.initialised
-        );
         // 96 x 128: 6 x 8 tokens, 12 x 16 stride-8 cells; 10 queries, the last 4 from the cells.
-        let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
-        let mask = Tensor::<3, Bool>::from_data(
-            TensorData::new(vec![false; 2 * 96 * 128], [2, 96, 128]),
-            &device,
-        );
+        let (images, mask) = random_images(&device);
         let out = grown.forward(images.clone(), mask.clone());
         assert_eq!(
             out.logits.dims(),
@@ -1524,6 +1480,7 @@ mod tests {
         // Trained, the projection gets a gradient at once (it starts at zero, its inputs do not)
         // through the proposals' loss (the decoder reads their boxes detached).
         let autodiff = device.clone().autodiff();
+        let path = dir.path().join("file.safetensors");
         let (trainable, _, _) = load_model(&path, &request, &autodiff).expect("loads");
         let out = trainable.forward(images, mask);
         let grads = out.encoder.expect("encoder output").logits.sum().backward();
