@@ -230,6 +230,12 @@ pub struct DetrPoseConfig {
     /// field.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub fine_queries: usize,
+    /// With stride-8 proposals: a cell is kept only if its proposal box overlaps no kept token's
+    /// and no kept cell's above this IoU (the region-proposal NMS of two-stage detectors), so the
+    /// cells' share goes to objects the tokens missed; cells are taken by score otherwise, and the
+    /// best suppressed ones fill the count when too few pass. `None`: by score alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fine_nms_iou: Option<f32>,
     /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
     /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
     /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
@@ -355,6 +361,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             fine_queries: 0,
+            fine_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -390,6 +397,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             fine_queries: 0,
+            fine_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -456,6 +464,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             fine_queries: 0,
+            fine_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -552,12 +561,20 @@ impl DetrPoseConfig {
                         .to_string(),
                 );
             }
+            if let Some(iou) = self.fine_nms_iou
+                && !(iou > 0.0 && iou <= 1.0)
+            {
+                return Err(format!("fine_nms_iou {iou} is not in (0, 1]"));
+            }
             if self.fine_queries >= self.queries {
                 return Err(format!(
                     "fine_queries {} must be fewer than the {} queries (the tokens keep the rest)",
                     self.fine_queries, self.queries
                 ));
             }
+        }
+        if self.fine_nms_iou.is_some() && self.fine_queries == 0 {
+            return Err("fine_nms_iou needs stride-8 proposals (fine_queries > 0)".to_string());
         }
         if self.class_on_pixels && (self.rotation_roi_grid == 0 || !self.query_selection) {
             return Err(

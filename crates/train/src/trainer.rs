@@ -535,6 +535,7 @@ pub fn train(
                         // zero projection); not asked for: as the file.
                         fine_queries: (config.model.fine_queries > 0)
                             .then_some(config.model.fine_queries),
+                        fine_nms_iou: config.model.fine_nms_iou,
                         // Likewise: asked for `none`, the paper's raw output; else as the file.
                         visibility_activation: (!config.model.visibility_activation.is_sigmoid())
                             .then_some(config.model.visibility_activation),

@@ -91,6 +91,11 @@ pub struct Args {
     /// --init, a file without them gets a projection that starts at zero.
     #[arg(long, value_name = "N")]
     pub fine_queries: Option<usize>,
+    /// With --fine-queries: a cell is kept only if its proposal box overlaps no kept token's and no
+    /// kept cell's above this IoU (proposal NMS, so the cells go to objects the tokens missed); the
+    /// best passed-over cells fill the count when too few pass. Default: by score alone.
+    #[arg(long, value_name = "IOU")]
+    pub fine_nms_iou: Option<f32>,
     /// The class head: own (a fresh head for the dataset's classes, ids 1..3) or coco (DETR's 92-way
     /// head, fine-tuned from --init where the file has it, as the paper keeps it; needs data made
     /// with `generate --category-ids coco`).
@@ -248,6 +253,13 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     if let Some(queries) = args.queries {
         anyhow::ensure!(queries > 0, "--queries must be at least 1");
         model.queries = queries;
+    }
+    if let Some(iou) = args.fine_nms_iou {
+        anyhow::ensure!(
+            args.fine_queries.is_some(),
+            "--fine-nms-iou needs --fine-queries"
+        );
+        model.fine_nms_iou = Some(iou);
     }
     if let Some(fine) = args.fine_queries {
         model.fine_queries = fine;

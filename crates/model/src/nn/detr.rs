@@ -248,6 +248,7 @@ impl DetrPoseConfig {
                             Some(FineSelectionConfig {
                                 channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
                                 queries: self.fine_queries,
+                                nms_iou: self.fine_nms_iou,
                             })
                         }
                         _ => None,
@@ -1505,9 +1506,25 @@ mod tests {
                 fine_queries: 2,
                 ..small_selecting_config()
             },
+            DetrPoseConfig {
+                fine_nms_iou: Some(0.5),
+                ..config.clone()
+            },
         ] {
             assert!(refused.validate().unwrap_err().contains("fine_queries"));
         }
+        let bad_iou = DetrPoseConfig {
+            fine_queries: 4,
+            fine_nms_iou: Some(1.5),
+            ..config.clone()
+        };
+        assert!(bad_iou.validate().unwrap_err().contains("fine_nms_iou 1.5"));
+        let good = DetrPoseConfig {
+            fine_queries: 4,
+            fine_nms_iou: Some(0.7),
+            ..config.clone()
+        };
+        good.validate().expect("valid");
     }
 
     #[test]

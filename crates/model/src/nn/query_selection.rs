@@ -57,7 +57,7 @@ pub const ANCHOR_SIDE: f32 = 0.1;
 const EPS: f32 = 1e-4;
 
 /// Sizes of a [`QuerySelection`].
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct QuerySelectionConfig {
     /// Transformer width.
     pub d_model: usize,
@@ -69,12 +69,15 @@ pub struct QuerySelectionConfig {
 }
 
 /// The stride-8 part of a [`QuerySelectionConfig`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FineSelectionConfig {
     /// Channels of the stride-8 map (EfficientNet-Lite0: 40).
     pub channels: usize,
     /// Queries taken from its cells (the rest from the tokens).
     pub queries: usize,
+    /// Cells whose proposal overlaps a kept token's or a kept cell's above this IoU are passed over
+    /// (`DetrPoseConfig::fine_nms_iou`); `None`: by score alone.
+    pub nms_iou: Option<f32>,
 }
 
 impl QuerySelectionConfig {
@@ -105,6 +108,7 @@ impl QuerySelectionConfig {
                 proj
             }),
             fine_queries: self.fine.map_or(0, |fine| fine.queries),
+            fine_nms_iou: self.fine.and_then(|fine| fine.nms_iou),
         }
     }
 }
@@ -139,6 +143,8 @@ pub struct QuerySelection {
     pub fine_proj: Option<Linear>,
     /// How many of the queries the stride-8 cells give (0 without `fine_proj`).
     pub fine_queries: usize,
+    /// The cells' suppression IoU against the kept proposals ([`FineSelectionConfig::nms_iou`]).
+    pub fine_nms_iou: Option<f32>,
 }
 
 /// The kept proposals of a batch.
@@ -216,6 +222,7 @@ impl QuerySelection {
             },
             queries - fine_kept,
             dense,
+            None,
         );
         let (Some(map), Some(proj)) = (fine.filter(|_| fine_kept > 0), &self.fine_proj) else {
             return coarse;
@@ -242,6 +249,9 @@ impl QuerySelection {
         let fine_features = self
             .enc_output_norm
             .forward(self.enc_output.forward(up + detail));
+        let kept_boxes = self
+            .fine_nms_iou
+            .map(|_| read_f32(burn::tensor::activation::sigmoid(coarse.box_logits.clone())));
         let cells_kept = self.keep(
             fine_features,
             Grid {
@@ -251,6 +261,10 @@ impl QuerySelection {
             },
             fine_kept,
             dense,
+            kept_boxes
+                .as_deref()
+                .zip(self.fine_nms_iou)
+                .map(|(boxes, iou)| Suppression { boxes, iou }),
         );
         let dense = match (coarse.dense, cells_kept.dense) {
             (Some(tokens), Some(cells)) => Some(DenseProposals {
@@ -268,8 +282,16 @@ impl QuerySelection {
     }
 
     /// The proposals of one grid's features `[batch, h * w, d_model]` (after `enc_output`): the
-    /// best `queries` of each image kept, as [`QuerySelection::propose`] describes.
-    fn keep(&self, features: Tensor<3>, grid: Grid<'_>, queries: usize, dense: bool) -> Proposals {
+    /// best `queries` of each image kept, as [`QuerySelection::propose`] describes; with
+    /// `suppress`, by [`select_suppressed`] against the boxes already kept.
+    fn keep(
+        &self,
+        features: Tensor<3>,
+        grid: Grid<'_>,
+        queries: usize,
+        dense: bool,
+        suppress: Option<Suppression<'_>>,
+    ) -> Proposals {
         let [batch, tokens, _] = features.dims();
         let Grid { padded, h, w } = grid;
         let device = features.device();
@@ -280,7 +302,6 @@ impl QuerySelection {
             .max_dim(2); // [batch, tokens, 1]
         let object_prob = read_f32(object_prob);
         let kept = queries.min(tokens);
-        let index = select_tokens(&object_prob, padded, batch, tokens, kept);
         // Anchors of the tokens at flat indices `flat`, `[batch, n, 4]` in logit space.
         let anchors = |flat: &[i64], n: usize| {
             Tensor::<3>::from_data(
@@ -288,6 +309,24 @@ impl QuerySelection {
                 &device,
             )
         };
+        // Suppression reads every proposal's box, so the box head then runs on every one.
+        let every_box = suppress.as_ref().map(|_| {
+            let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
+            self.enc_bbox_embed.forward(features.clone()) + anchors(&every, tokens)
+        });
+        let index = match (&suppress, &every_box) {
+            (Some(suppress), Some(all)) => select_suppressed(
+                &object_prob,
+                padded,
+                &read_f32(burn::tensor::activation::sigmoid(all.clone().detach())),
+                suppress,
+                batch,
+                tokens,
+                kept,
+            ),
+            _ => select_tokens(&object_prob, padded, batch, tokens, kept),
+        };
+        let dense = dense || every_box.is_some();
         let kept_anchors = (!dense).then(|| anchors(&index, kept));
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [batch * kept]), &device);
         let gather = |x: Tensor<3>| {
@@ -306,8 +345,10 @@ impl QuerySelection {
             // Every token's proposal asked for: the box head runs once, on every token, and the
             // kept proposals are its rows at the kept tokens.
             None => {
-                let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
-                let all = self.enc_bbox_embed.forward(features) + anchors(&every, tokens);
+                let all = every_box.unwrap_or_else(|| {
+                    let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
+                    self.enc_bbox_embed.forward(features) + anchors(&every, tokens)
+                });
                 (
                     gather(all.clone()),
                     Some(DenseProposals {
@@ -332,6 +373,60 @@ impl QuerySelection {
         self.ref_point_head
             .forward(sine_box_embedding(boxes, d_model))
     }
+}
+
+/// The boxes a grid's proposals must not repeat: (cx, cy, w, h) in [0, 1], `[batch, n, 4]` row-major,
+/// and the IoU above which a proposal repeats one.
+#[derive(Clone, Copy)]
+struct Suppression<'a> {
+    boxes: &'a [f32],
+    iou: f32,
+}
+
+/// Flat indices of `kept` proposals of each image, as [`select_tokens`] orders them (real before
+/// padded, then by falling probability, then by index), passing over any whose box
+/// (`boxes`, (cx, cy, w, h) `[batch * tokens * 4]`) overlaps one of `suppress.boxes` or an already
+/// kept one above `suppress.iou`; when too few pass, the best of those passed over fill the count,
+/// in the same order. Deterministic.
+fn select_suppressed(
+    object_prob: &[f32],
+    padded: &[bool],
+    boxes: &[f32],
+    suppress: &Suppression<'_>,
+    batch: usize,
+    tokens: usize,
+    kept: usize,
+) -> Vec<i64> {
+    let corners = |b: &[f32]| crate::box_ops::cxcywh_to_xyxy([b[0], b[1], b[2], b[3]]);
+    let fixed = suppress.boxes.len() / 4 / batch.max(1);
+    let order = select_tokens(object_prob, padded, batch, tokens, tokens);
+    let mut index = Vec::with_capacity(batch * kept);
+    for b in 0..batch {
+        let mut taken: Vec<[f32; 4]> = (0..fixed)
+            .map(|k| corners(&suppress.boxes[(b * fixed + k) * 4..(b * fixed + k + 1) * 4]))
+            .collect();
+        let (mut chosen, mut passed) = (Vec::with_capacity(kept), Vec::new());
+        for &flat in &order[b * tokens..(b + 1) * tokens] {
+            if chosen.len() == kept {
+                break;
+            }
+            let f = flat as usize;
+            let candidate = corners(&boxes[f * 4..f * 4 + 4]);
+            if taken
+                .iter()
+                .any(|t| crate::box_ops::iou_xyxy(*t, candidate) > suppress.iou)
+            {
+                passed.push(flat);
+            } else {
+                taken.push(candidate);
+                chosen.push(flat);
+            }
+        }
+        let missing = kept - chosen.len();
+        chosen.extend(passed.into_iter().take(missing));
+        index.extend(chosen);
+    }
+    index
 }
 
 /// A grid of proposals: its padding flags `[batch * h * w]` (true = padding) and its size.
@@ -537,6 +632,7 @@ mod tests {
         device: &Device,
         fine: usize,
         padded_columns: usize,
+        nms_iou: Option<f32>,
     ) -> (QuerySelection, Tensor<3>, Tensor<3, Bool>, RoiMap) {
         let selection = QuerySelectionConfig {
             d_model: 16,
@@ -544,6 +640,7 @@ mod tests {
             fine: Some(FineSelectionConfig {
                 channels: 3,
                 queries: fine,
+                nms_iou,
             }),
         }
         .init(device);
@@ -562,7 +659,7 @@ mod tests {
     fn fresh_stride8_cells_score_as_their_token_and_start_on_their_own_anchors() {
         let device = Device::flex();
         device.seed(7);
-        let (selection, memory, mask, map) = fine_setup(&device, 2, 0);
+        let (selection, memory, mask, map) = fine_setup(&device, 2, 0, None);
         let p = selection.propose(memory.clone(), &mask, 5, false, Some(&map));
         assert_eq!(p.logits.dims(), [1, 5, 3]);
         assert_eq!(p.features.dims(), [1, 5, 16]);
@@ -608,7 +705,7 @@ mod tests {
         let device = Device::flex();
         device.seed(8);
         // The right 16 pixel columns are padding: 2 of the map's 6 columns, 1 of the 3 tokens'.
-        let (mut selection, memory, mask, map) = fine_setup(&device, 20, 16);
+        let (mut selection, memory, mask, map) = fine_setup(&device, 20, 16, None);
         assert_eq!(map.padded.iter().filter(|&&p| p).count(), 8);
         let fresh = selection.propose(memory.clone(), &mask, 22, false, Some(&map));
         let proj = selection.fine_proj.as_mut().expect("stride-8 projection");
@@ -649,6 +746,64 @@ mod tests {
                 from.any(|t| &all[3 * t..3 * t + 3] == row),
                 "slot {slot} is a row of its own level"
             );
+        }
+    }
+
+    #[test]
+    fn suppression_passes_over_repeats_of_kept_boxes_and_fills_the_count() {
+        // One image, 4 proposals: two repeat the kept box (IoU 1 and about 0.8), one is elsewhere.
+        let boxes = [
+            0.5, 0.5, 0.2, 0.2, // 0: the kept box itself
+            0.51, 0.5, 0.2, 0.2, // 1: nearly it
+            0.1, 0.1, 0.1, 0.1, // 2: elsewhere
+            0.8, 0.8, 0.1, 0.1, // 3: elsewhere, the lowest score
+        ];
+        let prob = [0.9, 0.8, 0.3, 0.2];
+        let kept = [0.5, 0.5, 0.2, 0.2];
+        let suppress = Suppression {
+            boxes: &kept,
+            iou: 0.7,
+        };
+        let pick = |n| select_suppressed(&prob, &[false; 4], &boxes, &suppress, 1, 4, n);
+        assert_eq!(pick(2), vec![2, 3], "the repeats are passed over");
+        assert_eq!(
+            pick(3),
+            vec![2, 3, 0],
+            "then the best of them fill the count"
+        );
+        // Kept cells suppress each other too: 1 repeats 0 once 0 is taken.
+        let none = Suppression {
+            boxes: &[],
+            iou: 0.7,
+        };
+        assert_eq!(
+            select_suppressed(&prob, &[false; 4], &boxes, &none, 1, 4, 2),
+            vec![0, 2]
+        );
+        // Through `propose`: with suppression on, no kept cell overlaps a kept token's proposal
+        // above the IoU (24 cells leave enough free of the 2 kept tokens).
+        let device = Device::flex();
+        device.seed(9);
+        let (selection, memory, mask, map) = fine_setup(&device, 4, 0, Some(0.5));
+        let p = selection.propose(memory, &mask, 6, false, Some(&map));
+        let sig = burn::tensor::activation::sigmoid;
+        let boxes = read_f32(sig(p.box_logits));
+        let corners = |k: usize| {
+            crate::box_ops::cxcywh_to_xyxy([
+                boxes[4 * k],
+                boxes[4 * k + 1],
+                boxes[4 * k + 2],
+                boxes[4 * k + 3],
+            ])
+        };
+        for cell in 2..6 {
+            for token in 0..2 {
+                let iou = crate::box_ops::iou_xyxy(corners(token), corners(cell));
+                assert!(
+                    iou <= 0.5,
+                    "cell slot {cell} repeats token slot {token}: {iou}"
+                );
+            }
         }
     }
 

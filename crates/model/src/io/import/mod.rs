@@ -74,6 +74,9 @@ pub struct LoadRequest {
     /// projection gets a fresh one, zero, so its cells start as their parent tokens); `None`: as the
     /// file.
     pub fine_queries: Option<usize>,
+    /// The stride-8 cells' suppression IoU (`DetrPoseConfig::fine_nms_iou`; no tensors); `None`:
+    /// as the file.
+    pub fine_nms_iou: Option<f32>,
     /// The visibility head's activation (`DetrPoseConfig::visibility_activation`; no parameter
     /// changes, only what the output goes through); `None`: as the file.
     pub visibility_activation: Option<crate::config::VisibilityActivation>,
@@ -348,6 +351,9 @@ fn build(
     }
     if let Some(fine) = request.fine_queries {
         config.fine_queries = fine;
+    }
+    if let Some(iou) = request.fine_nms_iou {
+        config.fine_nms_iou = Some(iou);
     }
     if let Some(on) = request.class_on_pixels {
         config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
