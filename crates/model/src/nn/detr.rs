@@ -798,15 +798,12 @@ mod tests {
 
     /// A small EfficientNet-Lite (stride 32 in four stride-2 blocks) with query selection at token
     /// stride 16.
-    fn small_selecting_config() -> DetrPoseConfig {
-        DetrPoseConfig::tiny_lite()
-    }
 
     #[test]
     fn query_selection_refines_the_kept_proposals() {
         let device = Device::flex();
         device.seed(21);
-        let config = small_selecting_config();
+        let config = DetrPoseConfig::tiny_lite();
         config.validate().expect("valid");
         let model = config.init(&device);
         assert!(model.input_proj_stride16.is_some());
@@ -863,7 +860,7 @@ mod tests {
     fn training_forward_adds_every_tokens_proposal_and_changes_nothing_else() {
         let device = Device::flex();
         device.seed(22);
-        let config = small_selecting_config();
+        let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         // 70 x 100 -> stride 16: 5 x 7 = 35 tokens.
         let images = Tensor::<4>::random([2, 3, 70, 100], Distribution::Normal(0.0, 1.0), &device);
@@ -897,7 +894,7 @@ mod tests {
         use burn::optim::GradientsParams;
         let device = Device::flex().autodiff();
         device.seed(22);
-        let model = small_selecting_config().init(&device);
+        let model = DetrPoseConfig::tiny_lite().init(&device);
         let images = Tensor::<4>::random([1, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
         let mask = Tensor::<3, Bool>::from_data(
             TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
@@ -946,7 +943,7 @@ mod tests {
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
             denoising: DenoisingConfig::with_queries(8),
-            ..small_selecting_config()
+            ..DetrPoseConfig::tiny_lite()
         };
         config.validate().expect("valid");
         let model = config.init(&device);
@@ -1033,7 +1030,7 @@ mod tests {
         device.seed(26);
         let config = DetrPoseConfig {
             denoising: DenoisingConfig::with_queries(8),
-            ..small_selecting_config()
+            ..DetrPoseConfig::tiny_lite()
         };
         let model = config.init(&device);
         let images = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
@@ -1064,7 +1061,7 @@ mod tests {
         device.seed(23);
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
-            ..small_selecting_config()
+            ..DetrPoseConfig::tiny_lite()
         };
         config.validate().expect("valid");
         let model = config.init(&device);
@@ -1111,7 +1108,7 @@ mod tests {
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
         device.seed(24);
-        let config = small_selecting_config();
+        let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("mlp.safetensors");
@@ -1161,7 +1158,7 @@ mod tests {
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
         device.seed(5);
-        let config = small_selecting_config();
+        let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
         let first = dir.path().join("first.safetensors");
@@ -1193,7 +1190,7 @@ mod tests {
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
         device.seed(31);
-        let config = small_selecting_config();
+        let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("q.safetensors");
@@ -1271,7 +1268,7 @@ mod tests {
         device.seed(seed);
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
-            ..small_selecting_config()
+            ..DetrPoseConfig::tiny_lite()
         };
         let model = config.init(device);
         let dir = tempfile::tempdir().expect("tempdir");
@@ -1359,7 +1356,7 @@ mod tests {
         // Without the rotation head on pixels the config is refused.
         let refused = DetrPoseConfig {
             polarity_head: true,
-            ..small_selecting_config()
+            ..DetrPoseConfig::tiny_lite()
         };
         assert!(refused.validate().unwrap_err().contains("polarity"));
     }
@@ -1429,7 +1426,7 @@ mod tests {
         for refused in [
             DetrPoseConfig {
                 class_on_pixels: true,
-                ..small_selecting_config()
+                ..DetrPoseConfig::tiny_lite()
             },
             DetrPoseConfig {
                 class_on_pixels: true,
@@ -1504,7 +1501,7 @@ mod tests {
             },
             DetrPoseConfig {
                 fine_queries: 2,
-                ..small_selecting_config()
+                ..DetrPoseConfig::tiny_lite()
             },
             DetrPoseConfig {
                 fine_nms_iou: Some(0.5),

@@ -100,11 +100,7 @@ impl QuerySelectionConfig {
             .init(device),
             fine_proj: self.fine.map(|fine| {
                 let mut proj = LinearConfig::new(fine.channels, d).init(device);
-                proj.weight = Param::from_tensor(proj.weight.val().zeros_like());
-                proj.bias = proj
-                    .bias
-                    .as_ref()
-                    .map(|b| Param::from_tensor(b.val().zeros_like()));
+                zero_linear(&mut proj);
                 proj
             }),
             fine_queries: self.fine.map_or(0, |fine| fine.queries),
@@ -115,15 +111,20 @@ impl QuerySelectionConfig {
 
 /// Sets an MLP head's last Linear (weight and bias) to zero.
 pub fn zero_last_layer(head: &mut MlpHead) {
+    if let Some(last) = head.layers.last_mut() {
+        zero_linear(last);
+    }
+}
+
+/// Sets a Linear's weight and bias to zero: a new part that starts as a no-op.
+pub fn zero_linear(layer: &mut Linear) {
     // New parameters (fresh ids, trainable): mapping the old ones would drop their autodiff
     // tracking.
-    if let Some(last) = head.layers.last_mut() {
-        last.weight = Param::from_tensor(last.weight.val().zeros_like());
-        last.bias = last
-            .bias
-            .as_ref()
-            .map(|b| Param::from_tensor(b.val().zeros_like()));
-    }
+    layer.weight = Param::from_tensor(layer.weight.val().zeros_like());
+    layer.bias = layer
+        .bias
+        .as_ref()
+        .map(|b| Param::from_tensor(b.val().zeros_like()));
 }
 
 /// The proposal heads and the reference-box position head.
@@ -309,8 +310,9 @@ impl QuerySelection {
                 &device,
             )
         };
-        // Suppression reads every proposal's box, so the box head then runs on every one.
-        let every_box = suppress.as_ref().map(|_| {
+        // Every proposal's box, when the dense proposals or the suppression need them: the box
+        // head then runs once, on every token, and the kept boxes are its rows.
+        let every_box = (dense || suppress.is_some()).then(|| {
             let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
             self.enc_bbox_embed.forward(features.clone()) + anchors(&every, tokens)
         });
@@ -326,9 +328,11 @@ impl QuerySelection {
             ),
             _ => select_tokens(&object_prob, padded, batch, tokens, kept),
         };
-        let dense = dense || every_box.is_some();
-        let kept_anchors = (!dense).then(|| anchors(&index, kept));
-        let index = Tensor::<1, Int>::from_data(TensorData::new(index, [batch * kept]), &device);
+        let index_host = index;
+        let index = Tensor::<1, Int>::from_data(
+            TensorData::new(index_host.clone(), [batch * kept]),
+            &device,
+        );
         let gather = |x: Tensor<3>| {
             let [_, _, c] = x.dims();
             x.reshape([batch * tokens, c])
@@ -336,28 +340,15 @@ impl QuerySelection {
                 .reshape([batch, kept, c])
         };
         let kept_features = gather(features.clone());
-        let (box_logits, dense) = match kept_anchors {
+        let box_logits = match &every_box {
+            Some(all) => gather(all.clone()),
             // The box head on the kept tokens only.
-            Some(kept_anchors) => (
-                self.enc_bbox_embed.forward(kept_features.clone()) + kept_anchors,
-                None,
-            ),
-            // Every token's proposal asked for: the box head runs once, on every token, and the
-            // kept proposals are its rows at the kept tokens.
-            None => {
-                let all = every_box.unwrap_or_else(|| {
-                    let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
-                    self.enc_bbox_embed.forward(features) + anchors(&every, tokens)
-                });
-                (
-                    gather(all.clone()),
-                    Some(DenseProposals {
-                        logits: logits.clone(),
-                        box_logits: all,
-                    }),
-                )
-            }
+            None => self.enc_bbox_embed.forward(kept_features.clone()) + anchors(&index_host, kept),
         };
+        let dense = every_box.filter(|_| dense).map(|all| DenseProposals {
+            logits: logits.clone(),
+            box_logits: all,
+        });
         Proposals {
             logits: gather(logits),
             box_logits,

@@ -17,10 +17,11 @@
 //! detached as the rotation head's is. Query selection's proposal scores are left to the encoder's
 //! own head: they choose the queries before any box is refined.
 
-use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
+
+use crate::nn::query_selection::zero_linear;
 
 /// Sizes of a [`RoiClassHead`].
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -40,11 +41,7 @@ impl RoiClassConfig {
     /// Builds the head with burn's default Linear init and a zero output layer.
     pub fn init(&self, device: &Device) -> RoiClassHead {
         let mut out = LinearConfig::new(self.d_hidden, self.d_output).init(device);
-        out.weight = Param::from_tensor(out.weight.val().zeros_like());
-        out.bias = out
-            .bias
-            .as_ref()
-            .map(|b| Param::from_tensor(b.val().zeros_like()));
+        zero_linear(&mut out);
         RoiClassHead {
             roi_proj: LinearConfig::new(self.d_sampled, self.d_hidden).init(device),
             query_proj: LinearConfig::new(self.d_model, self.d_hidden).init(device),
@@ -78,6 +75,7 @@ impl RoiClassHead {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::module::Param;
     use burn::tensor::Distribution;
 
     fn config() -> RoiClassConfig {
