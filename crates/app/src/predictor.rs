@@ -322,8 +322,8 @@ impl Predictor {
     }
 
     /// The pick list of `image`: detections above the score threshold, duplicates dropped, in pixels
-    /// of `image`, unit directions, in pick order (score times predicted visibility, highest first:
-    /// [`Detection::pick_priority`]).
+    /// of `image`, unit directions, in pick order (score times predicted visibility times the heading
+    /// confidence, highest first: [`Detection::pick_priority`]).
     pub fn detect(&self, image: &RgbImage) -> Result<Vec<Detection>, AppError> {
         let raw = self.raw(image)?;
         let size = [image.height() as usize, image.width() as usize];
@@ -345,6 +345,7 @@ impl Predictor {
             boxes: &raw.boxes,
             rotation: raw.rotation.as_deref(),
             visibility: raw.visibility.as_deref(),
+            polarity: raw.polarity.as_deref(),
         };
         // Boxes are normalised by the unpadded input, which keeps the image's aspect: scale by its
         // size.

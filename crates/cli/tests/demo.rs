@@ -58,7 +58,7 @@ fn demo_writes_every_file_it_promises() {
     );
 
     // The shipped model ran: an overlay and a pick list per image, sorted by score times predicted
-    // visibility.
+    // visibility times the heading confidence (`polarity`, which every entry carries).
     let mut found = 0;
     for i in 0..4 {
         let pick = json(&demo.join(format!("predict/{i:06}.json")));
@@ -67,12 +67,16 @@ fn demo_writes_every_file_it_promises() {
         let priority: Vec<f64> = detections
             .iter()
             .map(|d| {
-                d["score"].as_f64().expect("score") * d["visibility"].as_f64().expect("visibility")
+                let polarity = d["polarity"].as_f64().expect("polarity");
+                assert!((0.5..=1.0).contains(&polarity), "{d}");
+                d["score"].as_f64().expect("score")
+                    * d["visibility"].as_f64().expect("visibility")
+                    * polarity
             })
             .collect();
         assert!(
             priority.windows(2).all(|w| w[0] >= w[1]),
-            "pick list sorted by score x visibility: {priority:?}"
+            "pick list sorted by score x visibility x heading confidence: {priority:?}"
         );
         assert_png(&demo.join(format!("predict/{i:06}.png")));
     }
@@ -111,6 +115,14 @@ fn demo_writes_every_file_it_promises() {
     assert!(
         found_angle < SHIPPED_FOUND_ANGLE_BOUND_DEG,
         "shipped model: angle error {found_angle:.2} deg of the objects found at IoU 0.5"
+    );
+    // The heading confidence means something: the bottles the model is sure of (>= 0.9) are
+    // reversed less often than all it found (measured: 0 of 7 against 10 of 28).
+    let sure = &model["localised"]["reversed_when_sure"]["bottle"];
+    let all = &model["localised"]["reversed"]["bottle"];
+    assert!(
+        sure.as_f64().expect("sure bottles") < all.as_f64().expect("found bottles"),
+        "reversed when sure {sure}, all {all}"
     );
     assert!(demo.join("pose3d-model/metrics.json").exists());
     assert!(demo.join("report-model/report.md").exists());

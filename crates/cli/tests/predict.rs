@@ -273,10 +273,13 @@ fn predict_writes_sorted_json_and_an_overlay() {
     let mut previous_priority = f64::INFINITY;
     for detection in detections {
         let visibility = detection["visibility"].as_f64().unwrap();
-        let priority = visibility * detection["score"].as_f64().unwrap();
+        // The heading's confidence from the raw vector's length, in every entry.
+        let polarity = detection["polarity"].as_f64().unwrap();
+        assert!((0.5..=1.0).contains(&polarity));
+        let priority = visibility * detection["score"].as_f64().unwrap() * polarity;
         assert!(
             priority <= previous_priority,
-            "sorted by score x visibility"
+            "sorted by score x visibility x heading confidence"
         );
         assert!((0.0..=1.0).contains(&visibility));
         previous_priority = priority;

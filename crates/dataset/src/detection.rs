@@ -74,13 +74,29 @@ impl Detection {
         self.rotation.map(|[dx, dy]| dy.atan2(dx).to_degrees())
     }
 
-    /// The pick priority, highest picked first: the score times the predicted visibility (the score
-    /// alone without one). The score is the chance that the detection is a real object, the visibility
-    /// how much of it is exposed, so the first pick is an object that is both surely there and free to
-    /// grasp: ranked by visibility alone, a confident-looking ghost or a duplicate query came first in
-    /// one image in five of the validation set (docs/training.md, "Pick order"). NaN ranks last.
+    /// The confidence, in [0.5, 1], that `rotation` points the object's way (a bottle's base -> neck)
+    /// rather than the opposite: `polarity` when the detection carries one (the polarity head's, or
+    /// the one `postprocess` writes into a pick list), otherwise [`heading_confidence_of_length`] of
+    /// the raw vector (a prediction file's; a unit vector gives 1). `None` without a direction.
+    pub fn heading_confidence(&self) -> Option<f64> {
+        if let Some(polarity) = self.polarity {
+            return Some(polarity);
+        }
+        let [dx, dy] = self.rotation?;
+        Some(heading_confidence_of_length(dx.hypot(dy)))
+    }
+
+    /// The pick priority, highest picked first: the score times the predicted visibility times the
+    /// heading confidence ([`Detection::heading_confidence`]; each factor 1 where the detection has
+    /// none). The score is the chance that the detection is a real object, the visibility how much
+    /// of it is exposed and the heading confidence the chance that it points the way it says, so the
+    /// first pick is an object that is surely there, free to grasp and surely oriented: ranked by
+    /// visibility alone, a confident-looking ghost or a duplicate query came first in one image in
+    /// five of the validation set; without the heading factor the first three picks held 14 reversed
+    /// bottles in its 200 pick lists, with it 4 (docs/training.md, "Pick order"). NaN ranks last.
     pub fn pick_priority(&self) -> f64 {
-        let priority = self.score * self.visibility.unwrap_or(1.0);
+        let heading = self.heading_confidence().unwrap_or(1.0);
+        let priority = self.score * self.visibility.unwrap_or(1.0) * heading;
         if priority.is_nan() {
             f64::NEG_INFINITY
         } else {
@@ -101,6 +117,16 @@ impl Detection {
         probs[num_classes] = 1.0 - self.score;
         probs
     }
+}
+
+/// The heading confidence of a single-vector rotation head from the length of its raw vector:
+/// `(1 + min(length, 1)) / 2`. The head regresses a vector onto the unit target, so where the
+/// network gives the object's way probability `c` and the opposite `1 - c` the squared-error optimum
+/// is `(2c - 1)` times the unit vector: its length is `2c - 1`. Measured on the validation split
+/// (docs/training.md, "How sure the heading is"), bottles found at IoU 0.5 point the right way about
+/// as often as this says.
+pub fn heading_confidence_of_length(length: f64) -> f64 {
+    (1.0 + length.clamp(0.0, 1.0)) / 2.0
 }
 
 #[cfg(test)]
@@ -152,5 +178,67 @@ mod tests {
             text,
             r#"{"image_id":4,"category_id":2,"bbox":[10.0,20.0,30.0,40.0],"score":0.8,"rotation":[0.0,1.0]}"#
         );
+    }
+
+    #[test]
+    fn heading_confidence_from_polarity_or_the_vector_length() {
+        // A unit vector is sure of its way; half a unit, 3 in 4; none, either way.
+        let d = detection();
+        assert_eq!(d.heading_confidence(), Some(1.0));
+        let half = Detection {
+            rotation: Some([0.3, -0.4]),
+            ..detection()
+        };
+        assert!((half.heading_confidence().expect("a direction") - 0.75).abs() < 1e-12);
+        let long = Detection {
+            rotation: Some([3.0, 4.0]),
+            ..detection()
+        };
+        assert_eq!(long.heading_confidence(), Some(1.0));
+        assert_eq!(heading_confidence_of_length(0.0), 0.5);
+        // The polarity head's confidence wins over the length.
+        let polar = Detection {
+            rotation: Some([0.3, -0.4]),
+            polarity: Some(0.9),
+            ..detection()
+        };
+        assert_eq!(polar.heading_confidence(), Some(0.9));
+        let none = Detection {
+            rotation: None,
+            ..detection()
+        };
+        assert_eq!(none.heading_confidence(), None);
+    }
+
+    #[test]
+    fn pick_priority_is_score_visibility_and_heading() {
+        let sure = Detection {
+            visibility: Some(0.5),
+            ..detection()
+        };
+        assert!((sure.pick_priority() - 0.8 * 0.5).abs() < 1e-12);
+        // Half a unit: heading confidence 0.75.
+        let unsure = Detection {
+            rotation: Some([0.5, 0.0]),
+            visibility: Some(1.0),
+            ..detection()
+        };
+        assert!((unsure.pick_priority() - 0.8 * 0.75).abs() < 1e-12);
+        // No direction at all: even odds.
+        let no_direction = Detection {
+            rotation: Some([0.0, 0.0]),
+            ..detection()
+        };
+        assert!((no_direction.pick_priority() - 0.8 * 0.5).abs() < 1e-12);
+        let nan = Detection {
+            score: f64::NAN,
+            ..detection()
+        };
+        assert_eq!(nan.pick_priority(), f64::NEG_INFINITY);
+        let without = Detection {
+            rotation: None,
+            ..detection()
+        };
+        assert!((without.pick_priority() - 0.8).abs() < 1e-12);
     }
 }

@@ -237,8 +237,9 @@ pub struct PickStats {
 /// metrics.json's `pick`: the first 1 and 3 predictions per image in pick order.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Pick {
-    /// What ranked the candidates: `score x visibility` (predicted visibility) or `score` (detections
-    /// without visibility).
+    /// What ranked the candidates: `score x visibility x heading confidence`
+    /// ([`Detection::pick_priority`]), `score x visibility` (detections without a direction) or
+    /// `score` (detections without visibility).
     pub ranked_by: String,
     /// The top prediction of each image.
     pub top1: PickStats,
@@ -270,10 +271,10 @@ pub(crate) fn ranked_by_image(
 }
 
 /// Each image's detections scored at least `score_min`, in pick order: by
-/// [`Detection::pick_priority`] (score times predicted visibility) when every detection has a
-/// visibility, else by score, highest first, ties by index (predict's order). Also says which ranked
-/// them (true: score times visibility). The pick metric and the breakdown's spoiled pick lists both
-/// rank so.
+/// [`Detection::pick_priority`] (score times predicted visibility times the heading confidence)
+/// when every detection has a visibility, else by score, highest first, ties by index (predict's
+/// order). Also says which ranked them (true: the pick priority). The pick metric and the
+/// breakdown's spoiled pick lists both rank so.
 pub(crate) fn pick_order(
     detections: &[Detection],
     score_min: f64,
@@ -319,11 +320,12 @@ pub fn pick(
             n_angle_excluded: angles.iter().filter(|a| a.is_none()).count(),
         }
     };
+    let with_heading = detections.iter().all(|d| d.heading_confidence().is_some());
     Pick {
-        ranked_by: if by_visibility {
-            "score x visibility"
-        } else {
-            "score"
+        ranked_by: match (by_visibility, with_heading) {
+            (true, true) => "score x visibility x heading confidence",
+            (true, false) => "score x visibility",
+            (false, _) => "score",
         }
         .to_string(),
         top1: stats(1),
@@ -362,6 +364,66 @@ pub struct Localised {
     /// (`min(e, 180 - e)`), what a parallel gripper needs.
     #[serde(default)]
     pub axis_error_deg: BTreeMap<String, Option<f64>>,
+    /// Per category without flip symmetry: its claimed objects with a defined angle binned by the
+    /// claiming detection's heading confidence ([`Detection::heading_confidence`]), each bin with the
+    /// share that points the right way: a calibrated confidence has `right` near `mean_confidence`.
+    #[serde(default)]
+    pub heading_reliability: BTreeMap<String, Vec<ReliabilityBin>>,
+    /// Per category without flip symmetry: the share of its claimed objects with a defined angle
+    /// whose heading confidence is at least [`SURE_HEADING`], and the share of those reversed (what
+    /// a cell that picks only sure headings would see).
+    #[serde(default)]
+    pub sure_share: BTreeMap<String, Option<f64>>,
+    /// See [`Localised::sure_share`].
+    #[serde(default)]
+    pub reversed_when_sure: BTreeMap<String, Option<f64>>,
+}
+
+/// The heading confidence from which [`Localised::reversed_when_sure`] counts a heading as sure.
+pub const SURE_HEADING: f64 = 0.9;
+
+/// Lower edges of the heading-confidence bins of [`Localised::heading_reliability`]; the last bin
+/// runs to 1 inclusive.
+pub const RELIABILITY_EDGES: [f64; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
+
+/// One bin of [`Localised::heading_reliability`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReliabilityBin {
+    /// Confidence range `[from, to)` (the last bin includes 1).
+    pub from: f64,
+    /// See `from`.
+    pub to: f64,
+    /// Claimed objects whose detection's confidence falls in the bin.
+    pub objects: usize,
+    /// Their mean heading confidence.
+    pub mean_confidence: f64,
+    /// The share of them pointing the right way (angle error at most 90 degrees).
+    pub right: f64,
+}
+
+/// [`Localised::heading_reliability`] of one class: `(confidence, error in degrees)` per object.
+fn reliability(sure: &[(f64, f64)]) -> Vec<ReliabilityBin> {
+    let mut bins = Vec::new();
+    for (i, &from) in RELIABILITY_EDGES.iter().enumerate() {
+        let to = RELIABILITY_EDGES.get(i + 1).copied().unwrap_or(1.0);
+        let last = i + 1 == RELIABILITY_EDGES.len();
+        let inside: Vec<&(f64, f64)> = sure
+            .iter()
+            .filter(|(c, _)| *c >= from && (*c < to || (last && *c <= to)))
+            .collect();
+        if inside.is_empty() {
+            continue;
+        }
+        let n = inside.len() as f64;
+        bins.push(ReliabilityBin {
+            from,
+            to,
+            objects: inside.len(),
+            mean_confidence: inside.iter().map(|(c, _)| c).sum::<f64>() / n,
+            right: inside.iter().filter(|(_, e)| *e <= 90.0).count() as f64 / n,
+        });
+    }
+    bins
 }
 
 /// The median of the values, `None` when there are none.
@@ -383,31 +445,59 @@ pub fn localised(
     claims: &[Option<usize>],
     axis_px_min: f64,
 ) -> Localised {
-    // (category id, angle error) of every claimed object.
-    let claimed: Vec<(u64, Option<f64>)> = claims
+    // (category id, angle error, heading confidence) of every claimed object.
+    let claimed: Vec<(u64, Option<f64>, Option<f64>)> = claims
         .iter()
         .enumerate()
         .filter_map(|(d, claim)| {
             let object = &dataset.file.annotations[(*claim)?];
             let angle = angle_error_deg(dataset, &detections[d], object, axis_px_min);
-            Some((object.category_id, angle))
+            Some((
+                object.category_id,
+                angle,
+                detections[d].heading_confidence(),
+            ))
         })
         .collect();
     // The defined angle errors of the claimed objects of one category, or of all with `None`.
     let defined_of = |id: Option<u64>| -> Vec<f64> {
         claimed
             .iter()
-            .filter(|(c, _)| id.is_none_or(|id| *c == id))
-            .filter_map(|(_, a)| *a)
+            .filter(|(c, _, _)| id.is_none_or(|id| *c == id))
+            .filter_map(|(_, a, _)| *a)
             .collect()
     };
     let mut angle_error_deg = BTreeMap::new();
     let mut median_angle_error_deg = BTreeMap::new();
     let mut reversed = BTreeMap::new();
     let mut axis_error_deg = BTreeMap::new();
+    let mut heading_reliability = BTreeMap::new();
+    let mut sure_share = BTreeMap::new();
+    let mut reversed_when_sure = BTreeMap::new();
     for c in dataset.categories() {
         let errors = defined_of(Some(c.id));
         if c.symmetry != Symmetry::Flip {
+            // (confidence, error) of the claimed objects with a defined angle and a direction.
+            let judged: Vec<(f64, f64)> = claimed
+                .iter()
+                .filter(|(id, _, _)| *id == c.id)
+                .filter_map(|(_, a, conf)| Some(((*conf)?, (*a)?)))
+                .collect();
+            heading_reliability.insert(c.name.clone(), reliability(&judged));
+            let sure: Vec<f64> = judged
+                .iter()
+                .filter(|(conf, _)| *conf >= SURE_HEADING)
+                .map(|(_, e)| *e)
+                .collect();
+            sure_share.insert(
+                c.name.clone(),
+                (!judged.is_empty()).then(|| sure.len() as f64 / judged.len() as f64),
+            );
+            reversed_when_sure.insert(
+                c.name.clone(),
+                (!sure.is_empty())
+                    .then(|| sure.iter().filter(|&&e| e > 90.0).count() as f64 / sure.len() as f64),
+            );
             let n = errors.len();
             let n_reversed = errors.iter().filter(|&&e| e > 90.0).count();
             reversed.insert(
@@ -428,10 +518,13 @@ pub fn localised(
         n_matched: claimed.len(),
         recall: (objects > 0).then(|| claimed.len() as f64 / objects as f64),
         angle_error_deg,
-        n_angle_excluded: claimed.iter().filter(|(_, a)| a.is_none()).count(),
+        n_angle_excluded: claimed.iter().filter(|(_, a, _)| a.is_none()).count(),
         median_angle_error_deg,
         reversed,
         axis_error_deg,
+        heading_reliability,
+        sure_share,
+        reversed_when_sure,
     }
 }
 
@@ -478,6 +571,44 @@ mod tests {
         let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
         assert_eq!((m.n_matched, m.recall), (1, Some(0.5)));
         assert!(m.angle_error_deg["can"].is_none());
+    }
+
+    #[test]
+    fn heading_reliability_bins_confidence_against_the_right_way() {
+        // Four bottles far apart, each found exactly: two sure headings (raw length 1), one right and
+        // one reversed, and two unsure ones (length 0.3, confidence 0.65), one right, one reversed.
+        let (_dir, data) = dataset_with(json!([
+            ann(1, 1, [5.0, 5.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(2, 1, [30.0, 5.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(3, 1, [55.0, 5.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+            ann(4, 1, [5.0, 50.0, 20.0, 40.0], [0.0, 1.0], 35.0, 0.9),
+        ]));
+        let mut dets: Vec<Detection> = data.file.annotations.iter().map(perfect).collect();
+        dets[1].rotation = Some([0.0, -1.0]);
+        dets[2].rotation = Some([0.0, 0.3]);
+        dets[3].rotation = Some([0.0, -0.3]);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
+        let bins = &m.heading_reliability["bottle"];
+        assert_eq!(bins.len(), 2, "{bins:?}");
+        assert_eq!((bins[0].from, bins[0].to, bins[0].objects), (0.6, 0.7, 2));
+        assert!((bins[0].mean_confidence - 0.65).abs() < 1e-12);
+        assert_eq!(bins[0].right, 0.5);
+        assert_eq!((bins[1].from, bins[1].to, bins[1].objects), (0.95, 1.0, 2));
+        assert_eq!((bins[1].mean_confidence, bins[1].right), (1.0, 0.5));
+        assert_eq!(m.sure_share["bottle"], Some(0.5));
+        assert_eq!(m.reversed_when_sure["bottle"], Some(0.5));
+        assert_eq!(m.reversed["bottle"], Some(0.5));
+        // Turned the right way, the sure ones are all right; the unsure reversed one stays.
+        dets[1].rotation = Some([0.0, 1.0]);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
+        assert_eq!(m.reversed_when_sure["bottle"], Some(0.0));
+        assert_eq!(m.reversed["bottle"], Some(0.25));
+        // The polarity head's confidence is used where a detection has one.
+        dets[0].polarity = Some(0.55);
+        let m = localised(&data, &dets, &greedy_match(&data, &dets, None, 10.0), 10.0);
+        assert_eq!(m.heading_reliability["bottle"][0].from, 0.5);
+        assert_eq!(m.sure_share["bottle"], Some(0.25));
+        assert!(!m.heading_reliability.contains_key("can"));
     }
 
     fn rotate(det: &mut Detection, deg: f64) {
@@ -575,12 +706,38 @@ mod tests {
         };
         let claims = greedy_match(&data, &dets, None, settings.axis_px_min);
         let p = pick(&data, &dets, &claims, &settings);
-        assert_eq!(p.ranked_by, "score x visibility");
+        assert_eq!(p.ranked_by, "score x visibility x heading confidence");
         assert_eq!((p.top1.n_picked, p.top1.n_matched), (1, 1));
         assert!((p.top1.true_visibility.expect("vis") - 0.3).abs() < 1e-12);
         assert!((p.top1.angle_error_deg.expect("angle") - 12.0).abs() < 1e-3);
         assert_eq!((p.top3.n_picked, p.top3.n_matched), (3, 3));
         assert!((p.top3.true_visibility.expect("vis") - 0.6).abs() < 1e-12);
         assert!((p.top3.angle_error_deg.expect("angle") - 4.0).abs() < 1e-3);
+        // The bottle's raw vector at a fifth of a unit (heading confidence 0.6: 0.95 x 0.6 = 0.57):
+        // the can (0.8) and the box (0.7) now come first, the bottle third, just above the ghost
+        // (0.55); at a tenth (0.55 x 0.95 = 0.52) the ghost passes it.
+        dets[0].rotation = dets[0].rotation.map(|v| v.map(|x| 0.2 * x));
+        let p = pick(&data, &dets, &claims, &settings);
+        assert!((p.top1.true_visibility.expect("vis") - 0.9).abs() < 1e-12);
+        assert_eq!(
+            (p.top3.n_picked, p.top3.n_matched),
+            (3, 3),
+            "the bottle is third"
+        );
+        dets[0].rotation = dets[0].rotation.map(|v| v.map(|x| 0.5 * x));
+        let p = pick(&data, &dets, &claims, &settings);
+        assert_eq!(
+            (p.top3.n_picked, p.top3.n_matched),
+            (3, 2),
+            "now the ghost is third"
+        );
+        // Detections without a direction rank by score x visibility.
+        for d in &mut dets {
+            d.rotation = None;
+        }
+        assert_eq!(
+            pick(&data, &dets, &claims, &settings).ranked_by,
+            "score x visibility"
+        );
     }
 }

@@ -215,13 +215,18 @@ pub struct RawOutputs<'a> {
     pub rotation: Option<&'a [f32]>,
     /// `[queries]` (or `[queries, 1]`) visibility in [0, 1], when the model has the head.
     pub visibility: Option<&'a [f32]>,
+    /// `[queries]` the polarity head's `|logit|` (the confidence of the direction's sign is its
+    /// sigmoid), when the model has the head.
+    pub polarity: Option<&'a [f32]>,
 }
 
 /// Every query of one image as a [`Detection`] (what `eval --weights` scores): `probs` = softmax of the
 /// logits, `category_id` = the most probable of `category_ids` (class index = category id, so DETR's
 /// unused index 0 and the no-object column never win),
 /// `score` = its probability, `bbox` = the box scaled to `width` x `height` pixels, `rotation` as given
-/// (`[1, 0]` without the head), `visibility` as given. Panics when the slices disagree on `queries`
+/// (`[1, 0]` without the head; its length is a single-vector head's heading confidence,
+/// [`Detection::heading_confidence`]), `visibility` as given, `polarity` the sigmoid of the polarity
+/// head's `|logit|`. Panics when the slices disagree on `queries`
 /// (the caller's shapes are the model's own).
 pub fn detections_from_raw(
     image_id: u64,
@@ -273,7 +278,7 @@ pub fn detections_from_raw(
                     [f64::from(r[q * 2]), f64::from(r[q * 2 + 1])]
                 })),
                 visibility: raw.visibility.map(|v| f64::from(v[q])),
-                polarity: None,
+                polarity: raw.polarity.map(|l| 1.0 / (1.0 + f64::from(-l[q]).exp())),
                 probs: Some(probs),
                 query: Some(q),
             }
@@ -377,6 +382,7 @@ mod tests {
             boxes: &boxes,
             rotation: Some(&rotation),
             visibility: Some(&visibility),
+            polarity: None,
         };
         let dets = detections_from_raw(5, 200, 100, &raw, &[1, 2, 3]);
         assert_eq!(dets.len(), 2);
@@ -396,5 +402,17 @@ mod tests {
             dets[1].category_id, 3,
             "argmax over categories, never no-object"
         );
+        // Without the polarity head the raw length is the heading's confidence; with it, the
+        // sigmoid of its |logit|.
+        assert_eq!(can.polarity, None);
+        assert_eq!(dets[1].heading_confidence(), Some(1.0));
+        let polarity = [0.0, 2.0];
+        let with_head = RawOutputs {
+            polarity: Some(&polarity),
+            ..raw
+        };
+        let dets = detections_from_raw(5, 200, 100, &with_head, &[1, 2, 3]);
+        assert_eq!(dets[0].polarity, Some(0.5));
+        assert!((dets[1].polarity.expect("the head's") - 0.880_797).abs() < 1e-6);
     }
 }

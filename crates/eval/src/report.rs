@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 use crate::breakdown::{Breakdown, BreakdownSettings, Bucket, breakdown};
 use crate::coco_ap::{CocoMetrics, coco_ap};
 use crate::error::EvalError;
-use crate::greedy::{Localised, Pick, PickSettings, greedy_match, localised, orientation_ap, pick};
+use crate::greedy::{
+    Localised, Pick, PickSettings, SURE_HEADING, greedy_match, localised, orientation_ap, pick,
+};
 use crate::paper::{
     PairMetrics, PairSettings, RankBy, RankPoint, match_pairs, pair_metrics, rank_curve,
 };
@@ -557,8 +559,9 @@ fn markdown(all: &[&Metrics]) -> String {
                 );
             }
         }
+        heading_markdown(&mut md, all, &directed);
     }
-    let _ = writeln!(md, "\n## Pick: the most visible predictions per image\n");
+    let _ = writeln!(md, "\n## Pick: the first predictions of each pick list\n");
     let _ = writeln!(
         md,
         "| model | ranked by | top-1 true visibility | top-1 angle (deg) | top-3 true visibility | top-3 angle (deg) | top-3 matched / picked |"
@@ -584,6 +587,61 @@ fn markdown(all: &[&Metrics]) -> String {
     let _ = writeln!(md, "\n## Figures\n");
     let _ = writeln!(md, "![Fig. 5](fig5.png)\n\n![Fig. 6](fig6.png)");
     md
+}
+
+/// report.md's table of how sure the heading is ([`Localised::heading_reliability`]) for the
+/// `directed` classes.
+fn heading_markdown(md: &mut String, all: &[&Metrics], directed: &[&String]) {
+    let _ = writeln!(
+        md,
+        "\nHow sure the heading is: the same objects binned by the heading confidence of the detection \
+         that found them (the polarity head's, or a single-vector head's (1 + min(|v|, 1)) / 2 of its raw \
+         vector), with the share of each bin pointing the right way (a calibrated confidence matches it), \
+         and the share whose heading is sure (confidence >= {SURE_HEADING}) with how many of those are reversed.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| model | class | confidence | objects | mean confidence | right (%) |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    for m in all {
+        for class in directed {
+            let Some(bins) = m.localised.heading_reliability.get(*class) else {
+                continue;
+            };
+            for b in bins {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {:.2}-{:.2} | {} | {:.3} | {:.1} |",
+                    m.label,
+                    class,
+                    b.from,
+                    b.to,
+                    b.objects,
+                    b.mean_confidence,
+                    100.0 * b.right
+                );
+            }
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\n| model | class | sure headings (%) | reversed among them (%) |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|");
+    for m in all {
+        for class in directed {
+            let get = |map: &BTreeMap<String, Option<f64>>| map.get(*class).copied().flatten();
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                m.label,
+                class,
+                cell(get(&m.localised.sure_share).map(|r| 100.0 * r), 1),
+                cell(get(&m.localised.reversed_when_sure).map(|r| 100.0 * r), 1)
+            );
+        }
+    }
 }
 
 /// report.md's sections on [`Breakdown`]: recall and angle by visibility and by object count,

@@ -5,10 +5,12 @@
 //! largest remaining probability and label = its index (the category id: class index = category id);
 //! box (cx, cy, w, h), normalised by the unpadded network input, scaled by the original image size to
 //! (x0, y0, x1, y1) and COCO (x, y, w, h) pixels (not clipped, as DETR); rotation normalised to a unit
-//! vector (as `F.normalize`, eps 1e-12: a zero vector stays zero); visibility as predicted. What DETR
-//! does not do: a score threshold, and the detections sorted in pick order (score times predicted
-//! visibility, highest first: [`Detection::pick_priority`]; by score when the model has no visibility
-//! head), and, when
+//! vector (as `F.normalize`, eps 1e-12: a zero vector stays zero); visibility as predicted; `polarity`
+//! the confidence of the direction's sign, from the polarity head or, for a single-vector head, from
+//! the raw vector's length before it is normalised
+//! ([`detr_pose_dataset::detection::heading_confidence_of_length`]). What DETR does not do: a score
+//! threshold, and the detections sorted in pick order (score times predicted visibility times the
+//! heading confidence, highest first: [`Detection::pick_priority`]), and, when
 //! asked, duplicates suppressed: a detection whose box overlaps a higher-scored one's by more than
 //! `duplicate_iou` is dropped, whatever the two classes (one physical object, two queries).
 
@@ -16,6 +18,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub use detr_pose_dataset::Detection;
+use detr_pose_dataset::detection::heading_confidence_of_length;
 
 use crate::box_ops::{cxcywh_to_xyxy, iou_xyxy};
 use crate::nn::detr::DetrPoseOutput;
@@ -172,8 +175,8 @@ pub fn box_to_pixels(box_cxcywh: [f32; 4], original_size: [usize; 2]) -> [f32; 4
     [x0 * width, y0 * height, x1 * width, y1 * height]
 }
 
-/// Turns one image's raw predictions into detections above `config.score_threshold`, sorted by
-/// visibility (highest first; by score without a visibility head; ties by score, then query).
+/// Turns one image's raw predictions into detections above `config.score_threshold`, in pick order
+/// ([`sort_by_pick_order`]).
 /// `original_size` is the image's `(height, width)` in pixels as read from its file.
 pub fn postprocess(
     raw: &RawPredictions,
@@ -197,10 +200,20 @@ pub fn postprocess(
         }
         let b = &raw.boxes[query * 4..query * 4 + 4];
         let [x0, y0, x1, y1] = box_to_pixels([b[0], b[1], b[2], b[3]], original_size);
-        let rotation = raw
+        let raw_rotation = raw
             .rotation
             .as_ref()
-            .map(|r| normalize_vector([r[query * 2], r[query * 2 + 1]]));
+            .map(|r| [r[query * 2], r[query * 2 + 1]]);
+        let rotation = raw_rotation.map(normalize_vector);
+        // The sign's confidence: the polarity head's, or (a single-vector head) the raw vector's
+        // length, which the unit vector of the pick list no longer carries.
+        let polarity = match (&raw.polarity, raw_rotation) {
+            (Some(p), _) => Some(1.0 / (1.0 + (-p[query]).exp())),
+            (None, Some([dx, dy])) => {
+                Some(heading_confidence_of_length(f64::from(dx.hypot(dy))) as f32)
+            }
+            (None, None) => None,
+        };
         // Computed in f32 as the network's outputs, stored in f64 as every stage after it.
         detections.push(Detection {
             image_id: 0,
@@ -209,10 +222,7 @@ pub fn postprocess(
             bbox: [x0, y0, x1 - x0, y1 - y0].map(widen),
             rotation: rotation.map(|v| v.map(widen)),
             visibility: raw.visibility.as_ref().map(|v| widen(v[query])),
-            polarity: raw
-                .polarity
-                .as_ref()
-                .map(|p| widen(1.0 / (1.0 + (-p[query]).exp()))),
+            polarity: polarity.map(widen),
             probs: None,
             query: Some(query),
         });
@@ -246,7 +256,7 @@ pub fn suppress_duplicates(mut detections: Vec<Detection>, iou_max: f32) -> Vec<
     kept
 }
 
-/// Sorts detections in pick order: [`Detection::pick_priority`] (score times visibility) highest
+/// Sorts detections in pick order: [`Detection::pick_priority`] (score, visibility, heading) highest
 /// first, then score highest first, then query index. NaNs sort after every number.
 pub fn sort_by_pick_order(detections: &mut [Detection]) {
     let score = |d: &Detection| {
@@ -353,6 +363,42 @@ mod tests {
         let order: Vec<usize> = detections.iter().filter_map(|d| d.query).collect();
         assert_eq!(order, vec![0, 2]);
         assert!(detections[0].visibility < detections[1].visibility);
+    }
+
+    #[test]
+    fn a_short_raw_vector_is_an_unsure_heading() {
+        // Query 2's raw vector is 0.1 of a unit: heading confidence 0.55, so 0.905 x 0.9 x 0.55 =
+        // 0.448 ranks it after query 0 (0.974 x 0.5 x 1 = 0.487), more visible as it is (with a unit
+        // vector it would be first, 0.81); its direction in the pick list is still a unit vector.
+        let mut raw = raw();
+        raw.visibility = Some(vec![0.5, 0.99, 0.9]);
+        let order = |raw: &RawPredictions| -> Vec<usize> {
+            postprocess(raw, [100, 200], &PostProcessConfig::default())
+                .iter()
+                .filter_map(|d| d.query)
+                .collect()
+        };
+        assert_eq!(order(&raw), vec![2, 0]);
+        raw.rotation = Some(vec![3.0, 4.0, 1.0, 0.0, 0.0, -0.1]);
+        assert_eq!(order(&raw), vec![0, 2]);
+        let detections = postprocess(&raw, [100, 200], &PostProcessConfig::default());
+        let (bottle, can) = (&detections[0], &detections[1]);
+        assert_eq!(bottle.polarity, Some(1.0), "a vector of length 5 is sure");
+        assert!((can.polarity.expect("from the length") - 0.55).abs() < 1e-6);
+        assert_eq!(can.rotation, Some([0.0, -1.0]));
+        assert!((can.heading_confidence().expect("a direction") - 0.55).abs() < 1e-6);
+        // With the polarity head its logit decides, not the length: sigmoid(|l|).
+        raw.polarity = Some(vec![2.0, 0.0, 0.0]);
+        let detections = postprocess(&raw, [100, 200], &PostProcessConfig::default());
+        let bottle = detections
+            .iter()
+            .find(|d| d.query == Some(0))
+            .expect("bottle");
+        let can = detections.iter().find(|d| d.query == Some(2)).expect("can");
+        assert!((bottle.polarity.expect("the head's") - 0.880_797).abs() < 1e-6);
+        assert_eq!(can.polarity, Some(0.5));
+        let even_odds = can.score * can.visibility.expect("visibility") * 0.5;
+        assert!((can.pick_priority() - even_odds).abs() < 1e-12);
     }
 
     #[test]
