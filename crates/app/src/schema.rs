@@ -114,7 +114,7 @@ pub struct PickList {
     pub min_visibility: Option<f64>,
     /// The test-time augmentation the detections came from (`none`, `flip`, `flip4`).
     pub tta: String,
-    /// In pick order: score times predicted visibility, highest first.
+    /// In pick order: score times predicted visibility times heading confidence, highest first.
     pub detections: Vec<PickEntry>,
 }
 

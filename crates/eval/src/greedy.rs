@@ -15,8 +15,9 @@
 //! = 180 degrees it is COCO's AP50.
 //!
 //! **Pick** (what a robot would grasp): per image, of the detections with score at least
-//! [`PickSettings::score_min`], the `k` first in pick order (score times predicted visibility, as
-//! `predict` sorts; score alone when the detections carry no visibility); each is matched to an object by the greedy matching above at IoU 0.5 without the
+//! [`PickSettings::score_min`], the `k` first in pick order (score times predicted visibility times
+//! heading confidence, as `predict` sorts; score alone when the detections carry no visibility);
+//! each is matched to an object by the greedy matching above at IoU 0.5 without the
 //! angle condition; over the picks that matched, the mean true visibility and the mean angle error.
 
 use std::collections::BTreeMap;

@@ -3,8 +3,8 @@
 //! 1. generates four bin images from a fixed seed (10, 20, 30 and 50 objects) and draws a contact sheet
 //!    with their annotations (visible masks tinted, amodal boxes, rotation arrows, class and visibility);
 //! 2. runs the model (the shipped `lite` one, or `--weights`): Fig.-7 overlays and pick lists sorted
-//!    by score times predicted visibility (`predict`), and its Table 1 metrics, Fig. 5/6, COCO AP and orientation
-//!    AP (`eval`);
+//!    by score times predicted visibility times heading confidence (`predict`), and its Table 1
+//!    metrics, Fig. 5/6, COCO AP and orientation AP (`eval`);
 //! 3. runs the classical PCA baseline and scores it the same way (the reference a model must beat);
 //! 4. recovers the 6DoF pose of every object from depth (`pose3d-eval` with ground-truth boxes and
 //!    directions, and with the model's or the baseline's);

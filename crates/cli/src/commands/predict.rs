@@ -1,5 +1,6 @@
 //! `detr-pose predict`: the pick list of each image (class, score, box in pixels, unit long-axis
-//! vector and angle, visibility; sorted by score times predicted visibility, the order to pick in) as
+//! vector and angle, visibility, heading confidence; sorted by score times predicted visibility times
+//! heading confidence, the order to pick in) as
 //! `OUT/<stem>.json` (schema `detr-pose/pick-list/v1`), and an overlay `OUT/<stem>.png` like the
 //! paper's Fig. 7. `--json` also prints every image's pick list to stdout as one JSON array.
 

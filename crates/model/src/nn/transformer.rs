@@ -6,13 +6,16 @@
 //! auxiliary-loss outputs). There is no encoder final norm (post-norm). Dropout (DETR 0.1) on attention
 //! weights, after each residual branch and inside the feed-forward acts only on an autodiff device
 //! ([`crate::nn::dropout`]), so inference pays nothing for it. Attention is burn's `MultiHeadAttention`
-//! layer run by [`attend`], so that its weights' dropout draws its masks the same way.
+//! layer run by [`attend`], so that its weights' dropout draws its masks the same way; inference on
+//! Flex runs the same attention as one fused op.
 //! Tensors are batch-first `[batch, tokens, d]`.
 
 use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::{quiet_softmax, relu, softmax};
+use burn::tensor::module::attention as fused_attention_op;
+use burn::tensor::ops::AttentionModuleOptions;
 
 use crate::nn::dropout::dropout;
 
@@ -84,6 +87,13 @@ pub fn attend(
     let q = split_heads(query, &mha.query, queries);
     let k = split_heads(key, &mha.key, keys);
     let v = split_heads(value, &mha.value, keys);
+    let device = q.device();
+    if !device.is_autodiff() && !mha.quiet_softmax && device == Device::flex() && fused_enabled() {
+        let context = fused_attention(q, k, v, padding, blocked, mha.n_heads)
+            .swap_dims(1, 2)
+            .reshape([batch, queries, d_model]);
+        return mha.output.forward(context);
+    }
     let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
     if let Some(padding) = padding {
         scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
@@ -101,6 +111,48 @@ pub fn attend(
         .swap_dims(1, 2)
         .reshape([batch, queries, d_model]);
     mha.output.forward(context)
+}
+
+/// Environment variable that turns [`fused_attention`] off (`0`): inference then runs attention step
+/// by step, as training does; read once. For measuring the two side by side with one binary.
+pub const FUSED_ATTENTION_ENV: &str = "DETR_POSE_FUSED_ATTENTION";
+
+/// Whether inference on Flex takes [`fused_attention`] (unless [`FUSED_ATTENTION_ENV`] is `0`).
+fn fused_enabled() -> bool {
+    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENABLED.get_or_init(|| std::env::var(FUSED_ATTENTION_ENV).map_or(true, |v| v != "0"))
+}
+
+/// Inference on Flex: the same attention through burn's fused `attention` op, which Flex runs per
+/// (image, head) without writing the scaled, masked and normalised scores as separate tensors
+/// (vendor/burn-flex/src/ops/attention.rs: one score matrix per head when it is small, else tiles
+/// with an online softmax). No dropout (there is none off the autodiff device) and masked keys at
+/// -inf instead of `min_float`: the same weights unless every key of a query is masked, which
+/// padding never does (the blocked mask exists only in training). Scale 1 / sqrt(d_k), as
+/// [`attend`]'s division.
+///
+/// # Shapes
+/// - `q`: `[batch, heads, queries, d_k]`; `k`, `v`: `[batch, heads, keys, d_k]`.
+/// - `padding`, `blocked`: as [`attend`]'s.
+/// - returns `[batch, heads, queries, d_k]`.
+fn fused_attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    padding: Option<Tensor<2, Bool>>,
+    blocked: Option<Tensor<4, Bool>>,
+    heads: usize,
+) -> Tensor<4> {
+    let [batch, _, queries, _] = q.dims();
+    let [_, _, keys, _] = k.dims();
+    let shape = [batch, heads, queries, keys];
+    let padding = padding.map(|p| p.reshape([batch, 1, 1, keys]).expand(shape));
+    let blocked = blocked.map(|b| b.expand(shape));
+    let mask = match (padding, blocked) {
+        (Some(p), Some(b)) => Some(p.bool_or(b)),
+        (p, b) => p.or(b),
+    };
+    fused_attention_op(q, k, v, mask, None, AttentionModuleOptions::default())
 }
 
 /// One encoder layer (DETR's `TransformerEncoderLayer.forward_post`).
@@ -327,6 +379,54 @@ mod tests {
             decoder_layers: 3,
             ffn: 32,
             dropout: 0.1,
+        }
+    }
+
+    #[test]
+    fn fused_inference_attention_matches_the_step_by_step_one() {
+        // The same weights and inputs on Flex (the fused op) and on Flex's autodiff device (the
+        // score, mask, softmax and product as separate ops; dropout off), with padded keys and a
+        // blocked pair.
+        let device = Device::flex();
+        device.seed(5);
+        let mha = MultiHeadAttentionConfig::new(16, 4)
+            .with_dropout(0.0)
+            .with_min_float(-1.0e9)
+            .init(&device);
+        let query = Tensor::<3>::random([2, 5, 16], Distribution::Normal(0.0, 1.0), &device);
+        let key = Tensor::<3>::random([2, 7, 16], Distribution::Normal(0.0, 1.0), &device);
+        let value = Tensor::<3>::random([2, 7, 16], Distribution::Normal(0.0, 1.0), &device);
+        let mut pad = vec![false; 14];
+        pad[5] = true;
+        pad[6] = true;
+        pad[13] = true;
+        let padding = Tensor::<2, Bool>::from_data(TensorData::new(pad, [2, 7]), &device);
+        let mut block = vec![false; 2 * 5 * 7];
+        block[2 * 7 + 1] = true;
+        let blocked = Tensor::<4, Bool>::from_data(TensorData::new(block, [2, 1, 5, 7]), &device);
+        let ad = device.clone().autodiff();
+        let on = |t: &Tensor<3>| Tensor::<3>::from_data(t.to_data(), &ad);
+        let mha_ad = mha.clone().fork(&ad);
+        for blocked in [None, Some(blocked)] {
+            let fused = attend(
+                &mha,
+                query.clone(),
+                key.clone(),
+                value.clone(),
+                Some(padding.clone()),
+                blocked.clone(),
+            );
+            let stepwise = attend(
+                &mha_ad,
+                on(&query),
+                on(&key),
+                on(&value),
+                Some(Tensor::from_data(padding.to_data(), &ad)),
+                blocked.map(|b| Tensor::from_data(b.to_data(), &ad)),
+            );
+            let stepwise = Tensor::<3>::from_data(stepwise.to_data(), &device);
+            let diff: f32 = (fused - stepwise).abs().max().into_scalar();
+            assert!(diff < 1e-5, "fused against step by step: {diff}");
         }
     }
 
