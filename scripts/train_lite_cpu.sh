@@ -7,7 +7,7 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in seven parts, batch 4, lr 2e-4 (backbone 2e-5) but for the last:
+#   3. train `--model lite` in eight parts, batch 4, lr 2e-4 (backbone 2e-5) but for (g):
 #      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
 #         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
@@ -25,19 +25,26 @@
 #      g. EPOCHS_LOW (5) more epochs from (f)'s at (f)'s low rate, lr 2e-5 (backbone 2e-6), 10x lower
 #         again in the last (seed 48): each part's one low-rate epoch gave most of its gain, and the
 #         restarts at 2e-4 undid part of it;
+#      h. 2 more epochs from (g)'s last checkpoint on 4000 training images (seed 1; their first 2000
+#         are the set above), in the layout the lever ablation found best (docs/training.md): 192
+#         queries, 64 of them proposals from the stride-8 map (`--fine-queries 64`), the class head
+#         reading the object's pixels (`--class-on-pixels`), IoU-aware classification
+#         (`--iou-aware`); lr 2e-4 then 2e-5, seed 52; then `detr-pose calibrate` writes the score
+#         threshold with the best F1 on the validation set into the shipped checkpoint;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
 #      shipped parts (a)-(d) were trained with one replica, (e)-(g) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (g)'s last.safetensors (after the lr drop) on a test split (200 images, seed 3) and on
+#   4. score (h)'s calibrated checkpoint on a test split (200 images, seed 3) and on
 #      off-mix bins (42 images of 8/25/40 objects, seed 4), sets never used for training or for
 #      choosing a checkpoint (Table 1 s5, the angle of the objects found at IoU 0.5, Fig. 5/6, COCO
 #      AP, orientation AP, the breakdown by visibility and object count) beside the PCA baseline on
 #      the same images, then the test split again with `--tta flip4` (the image and its three
 #      mirrors averaged, 4-5x the inference time).
-# Override the sizes with TRAIN_IMAGES, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI, EPOCHS_ROI2, EPOCHS_ROI3,
-# EPOCHS_ROI4, EPOCHS_LOW, BATCH, REPLICAS (the figures in models/lite/README.md are for the defaults).
+# Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
+# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, BATCH, REPLICAS (the figures in
+# models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -50,6 +57,8 @@ epochs_roi2="${EPOCHS_ROI2:-4}"
 epochs_roi3="${EPOCHS_ROI3:-4}"
 epochs_roi4="${EPOCHS_ROI4:-4}"
 epochs_low="${EPOCHS_LOW:-5}"
+epochs_last="${EPOCHS_LAST:-2}"
+train_images_last="${TRAIN_IMAGES_LAST:-4000}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
@@ -110,6 +119,21 @@ pixel_part model-roi4 model-roi3 "$epochs_roi4" 47
 stamp "training lite: $epochs_low more epochs at the low rate"
 pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6
 
+stage_last() {
+    stamp "training lite: $epochs_last more epochs on $train_images_last images, 192 queries (64 from the stride-8 map), class on pixels, IoU-aware"
+    "$bin" generate --out "$run/train-last" --images "$train_images_last" --seed 1 --threads "$threads"
+    local out="$run/model-last" start=(--init "$run/model-low/last.safetensors" --queries 192)
+    [[ -f "$out/state.json" ]] && start=(--resume)
+    "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
+        --epochs "$epochs_last" --lr-drop $(( epochs_last > 1 ? epochs_last - 1 : 1 )) --matcher s1 --seed 52 \
+        --lr 2e-4 --lr-backbone 2e-5 --fine-queries 64 --class-on-pixels --iou-aware \
+        --batch-size "$batch" --replicas "$replicas" --workers 2
+    stamp "choosing the score threshold on the validation set"
+    "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/detr-pose-lite.safetensors"
+}
+stage_last
+shipped="$run/detr-pose-lite.safetensors"
+
 # Reported figures come from sets never used for training or for choosing a checkpoint: the test
 # split (seed 3, the training mix) and off-mix bins (seed 4, 8/25/40 objects). The validation set
 # (seed 2) only watches the training.
@@ -120,10 +144,10 @@ for set in test offmix; do
     "$bin" baseline pca --data "$run/$set" --out "$run/pca-$set.json"
     "$bin" eval --predictions "$run/pca-$set.json" --data "$run/$set" --out "$run/report-pca-$set" \
         --label pca
-    "$bin" eval --weights "$run/model-low/last.safetensors" --data "$run/$set" --matcher s5 \
+    "$bin" eval --weights "$shipped" --data "$run/$set" --matcher s5 \
         --out "$run/report-lite-$set" --label lite --compare "$run/report-pca-$set"
 done
-"$bin" eval --weights "$run/model-low/last.safetensors" --tta flip4 --data "$run/test" --matcher s5 \
+"$bin" eval --weights "$shipped" --tta flip4 --data "$run/test" --matcher s5 \
     --out "$run/report-lite-flip4-test" --label "lite, flip4" \
     --compare "$run/report-lite-test" "$run/report-pca-test"
 stamp "done: $run/report-lite-{test,offmix} and $run/report-lite-flip4-test (Table 1, Fig. 5/6, COCO AP, \

@@ -56,15 +56,17 @@ fn pick_list_agrees_with_every_query_and_lifts() {
         !picks.is_empty(),
         "the shipped model finds objects in a bin of 12"
     );
-    // Pick order: score times visibility, highest first; every direction unit length; scores
-    // above 0.7.
+    // Pick order: score times visibility times heading confidence, highest first; every direction
+    // unit length; scores above the threshold the shipped checkpoint carries (calibrate's).
+    let threshold = predictor.config().postprocess.score_threshold;
+    assert_eq!(Some(threshold), predictor.model_config().score_threshold);
     for pair in picks.windows(2) {
         assert!(pair[0].pick_priority() >= pair[1].pick_priority());
     }
     for pick in &picks {
         let [dx, dy] = pick.rotation.expect("rotation head");
         assert!((dx.hypot(dy) - 1.0).abs() < 1e-6);
-        assert!(pick.score > 0.7);
+        assert!(pick.score > f64::from(threshold));
     }
     // The same queries through eval's path: same boxes, scores and visibilities.
     let ids: Vec<u64> = dataset.categories().iter().map(|c| c.id).collect();
@@ -139,7 +141,7 @@ fn a_checkpoint_with_its_own_threshold_sets_the_pick_lists_unless_told_otherwise
     generate(&config, &data, |_, _| {}).expect("generate");
     let dataset = load_dataset(&data).expect("dataset");
     let rgb = load_rgb(&dataset.image_path(&dataset.images()[0])).expect("image");
-    let calibrated = shipped_with_threshold(dir.path(), 0.9);
+    let calibrated = shipped_with_threshold(dir.path(), 0.55);
     let with = |model_threshold: bool| {
         Predictor::new(PredictorConfig {
             weights: detr_pose_app::Weights::File(calibrated.clone()),
@@ -149,22 +151,23 @@ fn a_checkpoint_with_its_own_threshold_sets_the_pick_lists_unless_told_otherwise
         .expect("loads")
     };
     let own = with(true);
-    assert_eq!(own.config().postprocess.score_threshold, 0.9);
+    assert_eq!(own.config().postprocess.score_threshold, 0.55);
     let fixed = with(false);
     assert_eq!(fixed.config().postprocess.score_threshold, 0.7);
-    let (high, low) = (
+    let (low, high) = (
         own.detect(&rgb).expect("own"),
         fixed.detect(&rgb).expect("fixed"),
     );
-    assert!(high.iter().all(|d| d.score > 0.9));
+    assert!(low.iter().all(|d| d.score > 0.55));
+    assert!(high.iter().all(|d| d.score > 0.7));
     assert!(
-        low.iter().any(|d| d.score <= 0.9),
-        "some picks score 0.7-0.9"
+        low.iter().any(|d| d.score <= 0.7),
+        "some picks score 0.55-0.7"
     );
-    assert!(!high.is_empty() && high.len() < low.len());
+    assert!(high.len() < low.len());
     // The pick list file says which threshold held.
-    let list = own.pick_list("bin.png".into(), [640, 480], &high);
-    assert!((list.score_threshold - 0.9).abs() < 1e-6);
+    let list = own.pick_list("bin.png".into(), [640, 480], &low);
+    assert!((list.score_threshold - 0.55).abs() < 1e-6);
     // A checkpoint whose own threshold is out of range is refused, naming the file.
     let broken = shipped_with_threshold(dir.path(), 1.5);
     let Err(AppError::Setting { setting, value, .. }) = Predictor::new(PredictorConfig {

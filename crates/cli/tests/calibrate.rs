@@ -99,8 +99,13 @@ fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
         ok(detr_pose(&args), "eval");
         json(&out.join("metrics.json"))
     };
+    // The shipped model holds the threshold calibrate chose on its validation split.
+    let shipped_threshold = config_of(&shipped)["score_threshold"]
+        .as_f64()
+        .expect("the shipped model's own threshold");
     let before = report(None, "shipped", &[]);
-    assert_eq!(before["settings"]["score_threshold"].as_f64(), Some(0.7));
+    let in_force_before = before["settings"]["score_threshold"].as_f64().expect("t");
+    assert!((in_force_before - shipped_threshold).abs() < 1e-6);
     let best = &before["operating_points"]["best_f1"];
     assert!((best["threshold"].as_f64().expect("best") - threshold).abs() < 1e-6);
     let after = report(Some(&calibrated), "calibrated", &[]);
@@ -109,8 +114,10 @@ fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
     for key in ["detections", "found", "f1"] {
         assert_eq!(in_force[key], best[key], "{key}");
     }
-    let forced = report(Some(&calibrated), "forced", &["--threshold", "0.7"]);
-    assert_eq!(forced["settings"]["score_threshold"].as_f64(), Some(0.7));
+    let shown = shipped_threshold.to_string();
+    let forced = report(Some(&calibrated), "forced", &["--threshold", &shown]);
+    let in_force_forced = forced["settings"]["score_threshold"].as_f64().expect("t");
+    assert!((in_force_forced - shipped_threshold).abs() < 1e-6);
     assert_eq!(
         forced["operating_points"]["at_threshold"],
         before["operating_points"]["at_threshold"]

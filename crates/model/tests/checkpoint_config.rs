@@ -24,10 +24,10 @@ fn data_section(bytes: &[u8]) -> &[u8] {
 fn the_threshold_changes_and_the_tensors_do_not() {
     let (path, bytes) = shipped();
     let (_, config) = read_checkpoint_bytes(&bytes, &path).expect("ours");
-    assert_eq!(
-        config.score_threshold, None,
-        "the shipped model records none"
-    );
+    let own = config
+        .score_threshold
+        .expect("the shipped model records the threshold calibrate chose");
+    assert!(own > 0.0 && own < 1.0, "{own}");
     let mut calibrated = config.clone();
     calibrated.score_threshold = Some(0.4625);
     let written = with_config(&bytes, &path, &calibrated).expect("rewritten");
