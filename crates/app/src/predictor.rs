@@ -143,6 +143,15 @@ impl PredictorConfig {
                 expected: "must be in [0, 1]",
             });
         }
+        if let Some(min) = self.postprocess.min_heading
+            && !(0.0..=1.0).contains(&min)
+        {
+            return Err(AppError::Setting {
+                setting: "minimum heading confidence",
+                value: min.to_string(),
+                expected: "must be in [0, 1]",
+            });
+        }
         Ok(())
     }
 }
@@ -228,6 +237,17 @@ impl Predictor {
                     config.weights.path().display()
                 ),
                 expected: "needs a model with a visibility head",
+            });
+        }
+        if config.postprocess.min_heading.is_some() && !model_config.with_rotation {
+            return Err(AppError::Setting {
+                setting: "minimum heading confidence",
+                value: format!(
+                    "{} ({})",
+                    config.postprocess.min_heading.unwrap_or(0.0),
+                    config.weights.path().display()
+                ),
+                expected: "needs a model with a rotation head",
             });
         }
         // The model's own class table when its checkpoint records one, else the generator's.

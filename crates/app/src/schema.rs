@@ -112,6 +112,9 @@ pub struct PickList {
     /// Detections predicted less visible than this were dropped; absent: none were for visibility.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_visibility: Option<f64>,
+    /// Detections whose heading confidence is under this were dropped; absent: none were for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_heading: Option<f64>,
     /// The test-time augmentation the detections came from (`none`, `flip`, `flip4`).
     pub tta: String,
     /// In pick order: score times predicted visibility times heading confidence, highest first.
@@ -139,6 +142,7 @@ impl PickList {
             score_threshold: widen(postprocess.score_threshold),
             duplicate_iou: postprocess.duplicate_iou.map(widen),
             min_visibility: postprocess.min_visibility.map(widen),
+            min_heading: postprocess.min_heading.map(widen),
             tta: tta.name().to_string(),
             detections: detections
                 .iter()

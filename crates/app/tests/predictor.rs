@@ -22,6 +22,7 @@ fn out_of_range_settings_are_refused_before_loading() {
                 score_threshold: threshold,
                 duplicate_iou: iou,
                 min_visibility: None,
+                min_heading: None,
             },
             ..PredictorConfig::default()
         };

@@ -149,9 +149,14 @@ pub struct PickArgs {
     /// Keep detections predicted at least this visible, in [0, 1] (needs a visibility head).
     #[arg(long, value_name = "V")]
     pub min_visibility: Option<f32>,
+    /// Keep detections whose heading confidence (the pick list's `polarity`: the chance that the
+    /// direction is not reversed) is at least this, in [0, 1] (needs a rotation head; 0.9 keeps the
+    /// headings a cell can act on, docs/training.md "How sure the heading is").
+    #[arg(long, value_name = "C")]
+    pub min_heading: Option<f32>,
     /// The paper's Fig. 7 setting: class score and visibility both above 0.99, no duplicate
     /// suppression.
-    #[arg(long, conflicts_with_all = ["threshold", "duplicate_iou", "min_visibility"])]
+    #[arg(long, conflicts_with_all = ["threshold", "duplicate_iou", "min_visibility", "min_heading"])]
     pub fig7: bool,
 }
 
@@ -161,6 +166,7 @@ pub fn pick_list(threshold: Option<f32>, iou: f32) -> anyhow::Result<PostProcess
         threshold,
         duplicate_iou: iou,
         min_visibility: None,
+        min_heading: None,
         fig7: false,
     }
     .postprocess()
@@ -177,6 +183,7 @@ impl PickArgs {
                 score_threshold: FIG7_THRESHOLD,
                 duplicate_iou: None,
                 min_visibility: Some(FIG7_THRESHOLD),
+                min_heading: None,
             });
         }
         let threshold = self
@@ -190,10 +197,16 @@ impl PickArgs {
         {
             bail!("--min-visibility {min}: must be in [0, 1]");
         }
+        if let Some(min) = self.min_heading
+            && !(0.0..=1.0).contains(&min)
+        {
+            bail!("--min-heading {min}: must be in [0, 1]");
+        }
         Ok(PostProcessConfig {
             score_threshold: threshold,
             duplicate_iou: duplicate_iou(self.duplicate_iou)?,
             min_visibility: self.min_visibility,
+            min_heading: self.min_heading,
         })
     }
 }

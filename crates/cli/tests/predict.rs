@@ -508,10 +508,11 @@ fn predict_above_every_score_draws_nothing() {
     assert_eq!(overlay, input);
 }
 
-/// `--min-visibility` keeps the detections predicted at least that visible and says so in the pick
-/// list; `--fig7` is the paper's setting (0.99 and 0.99, no suppression) and excludes the others.
+/// `--min-visibility` keeps the detections predicted at least that visible and `--min-heading` those
+/// at least that sure of their heading, and each says so in the pick list; `--fig7` is the paper's
+/// setting (0.99 and 0.99, no suppression) and excludes the others.
 #[test]
-fn min_visibility_and_fig7_filter_the_pick_list() {
+fn min_visibility_min_heading_and_fig7_filter_the_pick_list() {
     let dir = tempfile::tempdir().unwrap();
     let weights = tiny_checkpoint(dir.path());
     let image = fixtures().join("input.png");
@@ -581,9 +582,48 @@ fn min_visibility_and_fig7_filter_the_pick_list() {
     assert_eq!(list["score_threshold"], serde_json::json!(0.99));
     assert_eq!(list["min_visibility"], serde_json::json!(0.99));
     assert_eq!(list["duplicate_iou"], serde_json::Value::Null);
+    // --min-heading alike, on the heading confidence every entry carries as `polarity`.
+    let headings = |list: &serde_json::Value| -> Vec<f64> {
+        list["detections"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d["polarity"].as_f64().unwrap())
+            .collect()
+    };
+    let every = headings(&read("all"));
+    let mut sorted = every.clone();
+    sorted.sort_by(f64::total_cmp);
+    let bound = (sorted[sorted.len() / 2] + sorted[sorted.len() / 2 - 1]) / 2.0;
+    let bound_text = format!("{bound}");
+    let sure = run(
+        &[
+            "--threshold",
+            "0",
+            "--duplicate-iou",
+            "1",
+            "--min-heading",
+            &bound_text,
+        ],
+        "sure",
+    );
+    assert!(sure.status.success(), "{sure:?}");
+    let kept = headings(&read("sure"));
+    assert_eq!(
+        kept.len(),
+        every.iter().filter(|&&c| c as f32 >= bound as f32).count()
+    );
+    assert!(
+        !kept.is_empty() && kept.len() < every.len(),
+        "{kept:?} of {every:?}"
+    );
+    assert!((read("sure")["min_heading"].as_f64().unwrap() - bound).abs() < 1e-6);
+    assert!(read("all").get("min_heading").is_none());
     // Refused: a bound outside [0, 1], and --fig7 beside a threshold of its own.
     for (extra, expected) in [
         (vec!["--min-visibility", "2"], "--min-visibility 2"),
+        (vec!["--min-heading", "1.5"], "--min-heading 1.5"),
+        (vec!["--fig7", "--min-heading", "0.9"], "--fig7"),
         (vec!["--fig7", "--threshold", "0.5"], "--fig7"),
     ] {
         let out = run(&extra, "refused");

@@ -273,6 +273,7 @@ const SERVICE_ONLY: &[&str] = &[
     "model_sha256",
     "timings_ms",
     "min_visibility",
+    "min_heading",
     "max_detections",
     "image",
     "depth",
@@ -367,6 +368,35 @@ fn detect_and_pose_answer_what_predict_and_pose3d_write() {
         assert!(detection["score"].as_f64().unwrap() > 0.3);
         assert!(detection["visibility"].as_f64().unwrap() >= 0.5);
     }
+    // Only the sure headings: a subset of the same list, each at least that sure.
+    let sure = json(
+        client
+            .post(server.url("/v1/detect?threshold=0.3&min_heading=0.9"))
+            .multipart(form("bin.png"))
+            .send()
+            .unwrap(),
+    );
+    assert_eq!(sure["min_heading"], 0.9);
+    let all_low = json(
+        client
+            .post(server.url("/v1/detect?threshold=0.3"))
+            .multipart(form("bin.png"))
+            .send()
+            .unwrap(),
+    );
+    let sure_list = sure["detections"].as_array().unwrap();
+    let expected = all_low["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["polarity"].as_f64().unwrap() >= 0.9)
+        .count();
+    assert_eq!(sure_list.len(), expected);
+    assert!(
+        sure_list
+            .iter()
+            .all(|d| d["polarity"].as_f64().unwrap() >= 0.9)
+    );
 
     let form = multipart::Form::new()
         .part(
@@ -429,7 +459,7 @@ fn detect_and_pose_answer_what_predict_and_pose3d_write() {
         .text()
         .unwrap();
     assert!(
-        metrics.contains(r#"detr_pose_http_requests_total{route="/v1/detect",status="200"} 3"#),
+        metrics.contains(r#"detr_pose_http_requests_total{route="/v1/detect",status="200"} 5"#),
         "{metrics}"
     );
     assert!(metrics.contains("detr_pose_ready 1"), "{metrics}");
@@ -789,6 +819,7 @@ fn hostile_requests_get_4xx_and_the_service_stays_up_with_bounded_memory() {
         "max_detections=0",
         "max_detections=-1",
         "min_visibility=-0.5",
+        "min_heading=1.5",
         "duplicate_iou=0",
         "unknown=1",
         "threshold=0.5&threshold=0.6",
@@ -1057,6 +1088,13 @@ fn sigterm_lets_the_requests_in_flight_finish_and_exits_0() {
                     .body(bytes)
                     .send()
                 {
+                    // A request still being read when the signal came is refused as the service
+                    // drains: 503 shutting_down, with Retry-After.
+                    Ok(response) if response.status().as_u16() == 503 => {
+                        let body = response.text().unwrap_or_default();
+                        assert!(body.contains("shutting_down"), "{body}");
+                        Ok(503)
+                    }
                     Ok(response) => Ok(response.status().as_u16()),
                     // Sent after the listener closed: refused, which is what shutdown means; or
                     // connected into the kernel's backlog just before it closed and reset there
@@ -1092,7 +1130,9 @@ fn sigterm_lets_the_requests_in_flight_finish_and_exits_0() {
     let outcomes: Vec<Result<u16, ()>> = threads.into_iter().map(|t| t.join().unwrap()).collect();
     let answered = outcomes.iter().filter(|o| **o == Ok(200)).count();
     assert!(
-        outcomes.iter().all(|o| matches!(o, Ok(200) | Err(()))),
+        outcomes
+            .iter()
+            .all(|o| matches!(o, Ok(200) | Ok(503) | Err(()))),
         "{outcomes:?}: {}",
         server.log()
     );

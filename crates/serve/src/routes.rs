@@ -10,8 +10,8 @@
 //! | `GET /metrics` | [`crate::metrics`] |
 //! | `GET /openapi.json` | the OpenAPI 3.1 description |
 //!
-//! Both `/v1/detect` and `/v1/pose` take the query `threshold`, `min_visibility`, `tta`,
-//! `max_detections` and `duplicate_iou`, and add to their list the settings and `timings_ms`. The
+//! Both `/v1/detect` and `/v1/pose` take the query `threshold`, `min_visibility`, `min_heading`,
+//! `tta`, `max_detections` and `duplicate_iou`, and add to their list the settings and `timings_ms`. The
 //! handlers read the whole body first (crate::body), decode on tokio's blocking pool and wait for the worker; none computes on the async
 //! threads.
 
@@ -101,6 +101,8 @@ pub struct DetectQuery {
     pub threshold: Option<f32>,
     /// Drop detections predicted less visible than this, in [0, 1].
     pub min_visibility: Option<f32>,
+    /// Drop detections whose heading confidence (`polarity`) is under this, in [0, 1].
+    pub min_heading: Option<f32>,
     /// `none`, `flip` or `flip4`.
     pub tta: Option<String>,
     /// Keep at most this many detections (the first in pick order), at least 1.
@@ -115,6 +117,7 @@ struct Settings {
     postprocess: PostProcessConfig,
     tta: TestTimeAugmentation,
     min_visibility: Option<f32>,
+    min_heading: Option<f32>,
     max_detections: Option<usize>,
 }
 
@@ -129,6 +132,7 @@ impl DetectQuery {
         };
         in_unit("threshold", self.threshold)?;
         in_unit("min_visibility", self.min_visibility)?;
+        in_unit("min_heading", self.min_heading)?;
         if let Some(iou) = self.duplicate_iou
             && !(iou > 0.0 && iou <= 1.0)
         {
@@ -162,9 +166,11 @@ impl DetectQuery {
                 // The query's `min_visibility` is applied in `pick` below, which keeps the
                 // detections of a model without a visibility head (post-processing drops them).
                 min_visibility: None,
+                min_heading: None,
             },
             tta,
             min_visibility: self.min_visibility,
+            min_heading: self.min_heading,
             max_detections: self.max_detections,
         })
     }
@@ -198,6 +204,9 @@ pub struct Served<T> {
     /// Detections predicted less visible than this were dropped.
     #[serde(default)]
     pub min_visibility: Option<f64>,
+    /// Detections whose heading confidence is under this were dropped.
+    #[serde(default)]
+    pub min_heading: Option<f64>,
     /// At most this many detections were kept.
     #[serde(default)]
     pub max_detections: Option<usize>,
@@ -301,6 +310,9 @@ fn pick(inference: &Inference, [width, height]: [u32; 2], settings: &Settings) -
     );
     if let Some(min) = settings.min_visibility {
         detections.retain(|d| d.visibility.is_none_or(|v| v >= f64::from(min)));
+    }
+    if let Some(min) = settings.min_heading {
+        detections.retain(|d| d.heading_confidence().is_none_or(|c| c >= f64::from(min)));
     }
     if let Some(max) = settings.max_detections {
         detections.truncate(max);
@@ -497,6 +509,7 @@ fn served<T>(
     Served {
         list,
         min_visibility: settings.min_visibility.map(widen),
+        min_heading: settings.min_heading.map(widen),
         max_detections: settings.max_detections,
         model_sha256: model.sha256.clone(),
         timings_ms: Timings {

@@ -39,6 +39,11 @@ pub struct PostProcessConfig {
     /// 0.99 and above); `None` keeps every one. A detection without a visibility does not pass.
     #[serde(default)]
     pub min_visibility: Option<f32>,
+    /// Drop a detection whose heading confidence ([`Detection::heading_confidence`], the pick
+    /// list's `polarity`) is under this; `None` keeps every one. A detection without a direction
+    /// does not pass.
+    #[serde(default)]
+    pub min_heading: Option<f32>,
 }
 
 impl Default for PostProcessConfig {
@@ -48,6 +53,7 @@ impl Default for PostProcessConfig {
             score_threshold: 0.7,
             duplicate_iou: None,
             min_visibility: None,
+            min_heading: None,
         }
     }
 }
@@ -235,6 +241,9 @@ pub fn postprocess(
     if let Some(min) = config.min_visibility {
         detections.retain(|d| d.visibility.is_some_and(|v| v as f32 >= min));
     }
+    if let Some(min) = config.min_heading {
+        detections.retain(|d| d.heading_confidence().is_some_and(|c| c as f32 >= min));
+    }
     sort_by_pick_order(&mut detections);
     detections
 }
@@ -399,6 +408,19 @@ mod tests {
         assert_eq!(can.polarity, Some(0.5));
         let even_odds = can.score * can.visibility.expect("visibility") * 0.5;
         assert!((can.pick_priority() - even_odds).abs() < 1e-12);
+        // A minimum heading confidence keeps the sure one only; without a direction none passes.
+        let sure_only = PostProcessConfig {
+            min_heading: Some(0.8),
+            ..PostProcessConfig::default()
+        };
+        let kept: Vec<usize> = postprocess(&raw, [100, 200], &sure_only)
+            .iter()
+            .filter_map(|d| d.query)
+            .collect();
+        assert_eq!(kept, vec![0]);
+        raw.polarity = None;
+        raw.rotation = None;
+        assert!(postprocess(&raw, [100, 200], &sure_only).is_empty());
     }
 
     #[test]
