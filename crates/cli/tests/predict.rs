@@ -532,49 +532,57 @@ fn min_visibility_min_heading_and_fig7_filter_the_pick_list() {
         let text = std::fs::read_to_string(dir.path().join(out).join("input.json")).unwrap();
         serde_json::from_str(&text).unwrap()
     };
-    let visibilities = |list: &serde_json::Value| -> Vec<f64> {
+    // Each entry's `field` in a pick list.
+    let values = |list: &serde_json::Value, field: &str| -> Vec<f64> {
         list["detections"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|d| d["visibility"].as_f64().unwrap())
+            .map(|d| d[field].as_f64().unwrap())
             .collect()
     };
     let all = run(&["--threshold", "0", "--duplicate-iou", "1"], "all");
     assert!(all.status.success(), "{all:?}");
-    let every = visibilities(&read("all"));
-    let mut sorted = every.clone();
-    sorted.sort_by(f64::total_cmp);
-    // A bound between the random model's visibilities keeps exactly those at or above it.
-    let bound = (sorted[sorted.len() / 2] + sorted[sorted.len() / 2 - 1]) / 2.0;
-    let bound_text = format!("{bound}");
-    let some = run(
-        &[
-            "--threshold",
-            "0",
-            "--duplicate-iou",
-            "1",
-            "--min-visibility",
-            &bound_text,
-        ],
-        "some",
-    );
-    assert!(some.status.success(), "{some:?}");
-    let kept = visibilities(&read("some"));
-    assert_eq!(
-        kept.len(),
-        every.iter().filter(|&&v| v as f32 >= bound as f32).count()
-    );
-    assert!(
-        !kept.is_empty() && kept.len() < every.len(),
-        "{kept:?} of {every:?}"
-    );
-    assert!(
-        kept.iter().all(|&v| v as f32 >= bound as f32),
-        "compared in f32"
-    );
-    assert!(read("some")["min_visibility"].as_f64().is_some());
-    assert!(read("all").get("min_visibility").is_none());
+    // `flag` at a bound between the random model's values of `field` keeps exactly those at or
+    // above it (compared in f32) and records the bound as `key`.
+    let filters = |flag: &str, field: &str, key: &str| {
+        let every = values(&read("all"), field);
+        let mut sorted = every.clone();
+        sorted.sort_by(f64::total_cmp);
+        let bound = (sorted[sorted.len() / 2] + sorted[sorted.len() / 2 - 1]) / 2.0;
+        let bound_text = format!("{bound}");
+        let out = format!("kept-{key}");
+        let some = run(
+            &[
+                "--threshold",
+                "0",
+                "--duplicate-iou",
+                "1",
+                flag,
+                &bound_text,
+            ],
+            &out,
+        );
+        assert!(some.status.success(), "{some:?}");
+        let kept = values(&read(&out), field);
+        assert_eq!(
+            kept.len(),
+            every.iter().filter(|&&v| v as f32 >= bound as f32).count()
+        );
+        assert!(
+            !kept.is_empty() && kept.len() < every.len(),
+            "{flag}: {kept:?} of {every:?}"
+        );
+        assert!(kept.iter().all(|&v| v as f32 >= bound as f32), "{flag}");
+        assert!(
+            (read(&out)[key].as_f64().unwrap() - bound).abs() < 1e-6,
+            "{key}"
+        );
+        assert!(read("all").get(key).is_none(), "{key}");
+    };
+    filters("--min-visibility", "visibility", "min_visibility");
+    // On the heading confidence every entry carries as `polarity`.
+    filters("--min-heading", "polarity", "min_heading");
     // Fig. 7's setting, recorded in the list.
     let fig7 = run(&["--fig7"], "fig7");
     assert!(fig7.status.success(), "{fig7:?}");
@@ -582,43 +590,6 @@ fn min_visibility_min_heading_and_fig7_filter_the_pick_list() {
     assert_eq!(list["score_threshold"], serde_json::json!(0.99));
     assert_eq!(list["min_visibility"], serde_json::json!(0.99));
     assert_eq!(list["duplicate_iou"], serde_json::Value::Null);
-    // --min-heading alike, on the heading confidence every entry carries as `polarity`.
-    let headings = |list: &serde_json::Value| -> Vec<f64> {
-        list["detections"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|d| d["polarity"].as_f64().unwrap())
-            .collect()
-    };
-    let every = headings(&read("all"));
-    let mut sorted = every.clone();
-    sorted.sort_by(f64::total_cmp);
-    let bound = (sorted[sorted.len() / 2] + sorted[sorted.len() / 2 - 1]) / 2.0;
-    let bound_text = format!("{bound}");
-    let sure = run(
-        &[
-            "--threshold",
-            "0",
-            "--duplicate-iou",
-            "1",
-            "--min-heading",
-            &bound_text,
-        ],
-        "sure",
-    );
-    assert!(sure.status.success(), "{sure:?}");
-    let kept = headings(&read("sure"));
-    assert_eq!(
-        kept.len(),
-        every.iter().filter(|&&c| c as f32 >= bound as f32).count()
-    );
-    assert!(
-        !kept.is_empty() && kept.len() < every.len(),
-        "{kept:?} of {every:?}"
-    );
-    assert!((read("sure")["min_heading"].as_f64().unwrap() - bound).abs() < 1e-6);
-    assert!(read("all").get("min_heading").is_none());
     // Refused: a bound outside [0, 1], and --fig7 beside a threshold of its own.
     for (extra, expected) in [
         (vec!["--min-visibility", "2"], "--min-visibility 2"),
