@@ -155,6 +155,51 @@ fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
     assert!(scores(&given).len() > scores(&own).len());
 }
 
+/// `--fine-nms-iou` on the shipped model (which has stride-8 proposals): recorded beside the
+/// threshold, the staged copy gone, and a value outside (0, 1] refused with nothing written.
+#[test]
+fn fine_nms_iou_is_written_with_the_threshold() {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let data = generate(dir.path(), 1, 10, 93);
+    let out = dir.path().join("nms.safetensors");
+    let stdout = ok(
+        detr_pose(&[
+            "calibrate",
+            "--data",
+            s(&data),
+            "--out",
+            s(&out),
+            "--fine-nms-iou",
+            "0.7",
+        ]),
+        "calibrate",
+    );
+    assert!(stdout.contains("stride-8 proposals"), "{stdout}");
+    let config = config_of(&out);
+    assert!((config["fine_nms_iou"].as_f64().expect("recorded") - 0.7).abs() < 1e-6);
+    assert!(config["score_threshold"].as_f64().is_some());
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .expect("folder")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("staged"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    let refused = dir.path().join("refused.safetensors");
+    let output = detr_pose(&[
+        "calibrate",
+        "--data",
+        s(&data),
+        "--out",
+        s(&refused),
+        "--fine-nms-iou",
+        "1.5",
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--fine-nms-iou 1.5"), "{stderr}");
+    assert!(!refused.exists());
+}
+
 #[test]
 fn bad_input_is_one_line_naming_the_file_and_writes_nothing() {
     let dir = tempfile::tempdir().expect("temporary folder");

@@ -2,10 +2,14 @@
 //! (the F1-maximising one, crates/eval/src/threshold.rs) and writes a copy of the checkpoint that
 //! records it (`DetrPoseConfig::score_threshold`), which `predict`, `pose3d`, `serve`, `demo` and
 //! `eval` then use when no `--threshold` is given. The weights are copied byte for byte.
+//!
+//! `--fine-nms-iou IOU` also sets, for a model with proposals from the stride-8 map, how those
+//! proposals are chosen at inference (`DetrPoseConfig::fine_nms_iou`): the threshold is then chosen
+//! with it in force, and both are written.
 
 use std::path::PathBuf;
 
-use anyhow::{Context, bail};
+use anyhow::{Context, anyhow, bail};
 use detr_pose_app::Weights;
 use detr_pose_dataset::coco::load_dataset;
 use detr_pose_eval::{OperatingPoint, operating_points};
@@ -32,6 +36,11 @@ pub struct Args {
     /// every detection.
     #[arg(long, value_name = "IOU", default_value_t = DEFAULT_DUPLICATE_IOU)]
     pub duplicate_iou: f32,
+    /// Keep a stride-8 proposal only where its box overlaps no kept token's or cell's above this
+    /// IoU (models trained with `--fine-queries`; the same rule as `train --fine-nms-iou`, here
+    /// set for inference): recorded in the calibrated checkpoint, the threshold chosen with it.
+    #[arg(long, value_name = "IOU")]
+    pub fine_nms_iou: Option<f32>,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -47,6 +56,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "calibrate writes the threshold into this project's checkpoints; convert others with \
          `detr-pose export` first"
     })?;
+    if let Some(iou) = args.fine_nms_iou {
+        config.fine_nms_iou = Some(iou);
+        config
+            .validate()
+            .map_err(|reason| anyhow!("--fine-nms-iou {iou}: {reason} ({})", source.display()))?;
+    }
     let dataset = load_dataset(&args.data)?;
     if dataset.file.annotations.is_empty() {
         bail!(
@@ -54,8 +69,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.data.display()
         );
     }
+    // With a new proposal rule the model runs as the calibrated file will: from a staged copy
+    // beside the output, removed whatever happens.
+    let staged = args.fine_nms_iou.map(|_| Staged(staged_path(&args.out)));
+    let run_on = match &staged {
+        Some(Staged(path)) => {
+            detr_pose_fsio::write_atomic(path, &with_config(&bytes, &source, &config)?)
+                .with_context(|| format!("{}: could not write the staged copy", path.display()))?;
+            Weights::File(path.clone())
+        }
+        None => weights,
+    };
     let (detections, in_force) =
-        jobs::every_query("calibrate", &dataset, weights, TtaArg::None, &args.device)?;
+        jobs::every_query("calibrate", &dataset, run_on, TtaArg::None, &args.device)?;
+    drop(staged);
     let points = operating_points(&dataset, &detections, in_force, duplicate);
     let best = points.best_f1;
     if best.found == 0 {
@@ -89,8 +116,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     println!("before ({before}) {}", show(&points.at_threshold));
     println!("calibrated      {}", show(&best));
+    let proposals = args.fine_nms_iou.map_or(String::new(), |iou| {
+        format!("; stride-8 proposals kept below IoU {iou} with the kept ones")
+    });
     println!(
-        "wrote {} (score threshold {}, chosen on {} images of {}; duplicates above IoU {} dropped)",
+        "wrote {} (score threshold {}, chosen on {} images of {}; duplicates above IoU {} \
+         dropped{proposals})",
         args.out.display(),
         best.threshold as f32,
         dataset.images().len(),
@@ -98,4 +129,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.duplicate_iou
     );
     Ok(())
+}
+
+/// Where the copy with the new proposal rule is staged: a hidden file beside `out`.
+fn staged_path(out: &std::path::Path) -> PathBuf {
+    let name = out
+        .file_name()
+        .map_or_else(|| "calibrated".into(), |n| n.to_string_lossy().into_owned());
+    out.with_file_name(format!(".{name}.staged"))
+}
+
+/// A staged file, removed when dropped.
+struct Staged(PathBuf);
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
 }
