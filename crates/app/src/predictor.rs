@@ -134,25 +134,27 @@ impl PredictorConfig {
                 expected: "must be in (0, 1]",
             });
         }
-        if let Some(min) = self.postprocess.min_visibility
-            && !(0.0..=1.0).contains(&min)
-        {
-            return Err(AppError::Setting {
-                setting: "minimum visibility",
-                value: min.to_string(),
-                expected: "must be in [0, 1]",
-            });
-        }
-        if let Some(min) = self.postprocess.min_heading
-            && !(0.0..=1.0).contains(&min)
-        {
-            return Err(AppError::Setting {
-                setting: "minimum heading confidence",
-                value: min.to_string(),
-                expected: "must be in [0, 1]",
-            });
+        for (setting, min) in self.minimum_filters() {
+            if let Some(min) = min
+                && !(0.0..=1.0).contains(&min)
+            {
+                return Err(AppError::Setting {
+                    setting,
+                    value: min.to_string(),
+                    expected: "must be in [0, 1]",
+                });
+            }
         }
         Ok(())
+    }
+
+    /// The post-processing's minimum filters, each with its name in errors: visibility, then the
+    /// heading confidence.
+    fn minimum_filters(&self) -> [(&'static str, Option<f32>); 2] {
+        [
+            ("minimum visibility", self.postprocess.min_visibility),
+            ("minimum heading confidence", self.postprocess.min_heading),
+        ]
     }
 }
 
@@ -228,27 +230,29 @@ impl Predictor {
             })?;
             config.postprocess.score_threshold = threshold;
         }
-        if config.postprocess.min_visibility.is_some() && !model_config.with_visibility {
-            return Err(AppError::Setting {
-                setting: "minimum visibility",
-                value: format!(
-                    "{} ({})",
-                    config.postprocess.min_visibility.unwrap_or(0.0),
-                    config.weights.path().display()
-                ),
-                expected: "needs a model with a visibility head",
-            });
-        }
-        if config.postprocess.min_heading.is_some() && !model_config.with_rotation {
-            return Err(AppError::Setting {
-                setting: "minimum heading confidence",
-                value: format!(
-                    "{} ({})",
-                    config.postprocess.min_heading.unwrap_or(0.0),
-                    config.weights.path().display()
-                ),
-                expected: "needs a model with a rotation head",
-            });
+        // Each filter needs the head whose output it reads.
+        let heads = [
+            (
+                model_config.with_visibility,
+                "needs a model with a visibility head",
+            ),
+            (
+                model_config.with_rotation,
+                "needs a model with a rotation head",
+            ),
+        ];
+        for ((setting, min), (has_head, expected)) in
+            config.minimum_filters().into_iter().zip(heads)
+        {
+            if let Some(min) = min
+                && !has_head
+            {
+                return Err(AppError::Setting {
+                    setting,
+                    value: format!("{min} ({})", config.weights.path().display()),
+                    expected,
+                });
+            }
         }
         // The model's own class table when its checkpoint records one, else the generator's.
         let categories = if model_config.categories.is_empty() {

@@ -189,18 +189,16 @@ impl PickArgs {
         let threshold = self
             .threshold
             .unwrap_or(PostProcessConfig::default().score_threshold);
-        if !(0.0..=1.0).contains(&threshold) {
-            bail!("--threshold {threshold}: must be in [0, 1]");
-        }
-        if let Some(min) = self.min_visibility
-            && !(0.0..=1.0).contains(&min)
-        {
-            bail!("--min-visibility {min}: must be in [0, 1]");
-        }
-        if let Some(min) = self.min_heading
-            && !(0.0..=1.0).contains(&min)
-        {
-            bail!("--min-heading {min}: must be in [0, 1]");
+        for (flag, value) in [
+            ("--threshold", Some(threshold)),
+            ("--min-visibility", self.min_visibility),
+            ("--min-heading", self.min_heading),
+        ] {
+            if let Some(value) = value
+                && !(0.0..=1.0).contains(&value)
+            {
+                bail!("{flag} {value}: must be in [0, 1]");
+            }
         }
         Ok(PostProcessConfig {
             score_threshold: threshold,

@@ -129,6 +129,12 @@ pub fn heading_confidence_of_length(length: f64) -> f64 {
     (1.0 + length.clamp(0.0, 1.0)) / 2.0
 }
 
+/// The heading confidence of the polarity head from its logit's magnitude `|l|`: `sigmoid(|l|)`,
+/// in [0.5, 1] (crates/model/src/nn/polarity.rs).
+pub fn heading_confidence_of_logit(abs_logit: f64) -> f64 {
+    1.0 / (1.0 + (-abs_logit).exp())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -196,6 +202,8 @@ mod tests {
         };
         assert_eq!(long.heading_confidence(), Some(1.0));
         assert_eq!(heading_confidence_of_length(0.0), 0.5);
+        assert_eq!(heading_confidence_of_logit(0.0), 0.5);
+        assert!((heading_confidence_of_logit(2.0) - 0.880_797).abs() < 1e-6);
         // The polarity head's confidence wins over the length.
         let polar = Detection {
             rotation: Some([0.3, -0.4]),

@@ -22,7 +22,7 @@ use detr_pose_dataset::coco::{Dataset, Symmetry};
 use serde::{Deserialize, Serialize};
 
 use crate::greedy::{iou_xywh, pick_order, ranked_by_image};
-use crate::paper::{angle_error_deg, mean};
+use crate::paper::{angle_error_deg, mean, reversed_share, share};
 use crate::predictions::Detection;
 
 /// The visibility buckets' upper bounds (the last includes 1).
@@ -154,10 +154,7 @@ pub fn breakdown(
             found: found.len(),
             recall: share(found.len(), members.len()),
             angle_error_deg: mean(angles.iter().map(|&(_, e)| e)),
-            reversed: share(
-                directed_errors.iter().filter(|&&e| e > 90.0).count(),
-                directed_errors.len(),
-            ),
+            reversed: reversed_share(&directed_errors),
         }
     };
     let by_visibility = VISIBILITY_EDGES
@@ -196,10 +193,6 @@ pub fn breakdown(
         duplicates: duplicates(detections, settings),
         pick_lists: pick_lists(detections, claims, settings),
     }
-}
-
-fn share(part: usize, whole: usize) -> Option<f64> {
-    (whole > 0).then(|| part as f64 / whole as f64)
 }
 
 /// Whether the detection at `rank` of `list` overlaps one ranked before it above `iou`.

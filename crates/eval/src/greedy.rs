@@ -25,7 +25,7 @@ use std::collections::BTreeMap;
 use detr_pose_dataset::coco::{Annotation, Dataset, Symmetry};
 use detr_pose_model::box_ops::iou_xyxy;
 
-use crate::paper::{angle_error_deg, mean};
+use crate::paper::{angle_error_deg, mean, reversed_share, share};
 use crate::predictions::Detection;
 
 /// Detections per image and class considered, as COCO's `maxDets` 100.
@@ -490,21 +490,9 @@ pub fn localised(
                 .filter(|(conf, _)| *conf >= SURE_HEADING)
                 .map(|(_, e)| *e)
                 .collect();
-            sure_share.insert(
-                c.name.clone(),
-                (!judged.is_empty()).then(|| sure.len() as f64 / judged.len() as f64),
-            );
-            reversed_when_sure.insert(
-                c.name.clone(),
-                (!sure.is_empty())
-                    .then(|| sure.iter().filter(|&&e| e > 90.0).count() as f64 / sure.len() as f64),
-            );
-            let n = errors.len();
-            let n_reversed = errors.iter().filter(|&&e| e > 90.0).count();
-            reversed.insert(
-                c.name.clone(),
-                (n > 0).then(|| n_reversed as f64 / n as f64),
-            );
+            sure_share.insert(c.name.clone(), share(sure.len(), judged.len()));
+            reversed_when_sure.insert(c.name.clone(), reversed_share(&sure));
+            reversed.insert(c.name.clone(), reversed_share(&errors));
             let axis = errors.iter().map(|&e| e.min(180.0 - e));
             axis_error_deg.insert(c.name.clone(), mean(axis));
         }

@@ -282,6 +282,17 @@ pub(crate) fn mean(values: impl IntoIterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| sum / n as f64)
 }
 
+/// `part` over `whole`, `None` when `whole` is 0.
+pub(crate) fn share(part: usize, whole: usize) -> Option<f64> {
+    (whole > 0).then(|| part as f64 / whole as f64)
+}
+
+/// The share of angle errors (degrees) over 90: directions reversed, a bottle's neck for its base.
+/// `None` without errors.
+pub(crate) fn reversed_share(errors: &[f64]) -> Option<f64> {
+    share(errors.iter().filter(|&&e| e > 90.0).count(), errors.len())
+}
+
 /// Table 1's means over the pairs; every category of the dataset gets an `angle_error_deg` entry.
 pub fn pair_metrics(dataset: &Dataset, pairs: &[MatchedPair]) -> PairMetrics {
     let angle_error_deg = per_category_means(dataset, pairs, |p| p.angle_error_deg);

@@ -25,6 +25,7 @@
 use std::path::Path;
 
 use detr_pose_dataset::coco::Dataset;
+use detr_pose_dataset::detection::heading_confidence_of_logit;
 use serde::Deserialize;
 
 use crate::error::EvalError;
@@ -278,7 +279,9 @@ pub fn detections_from_raw(
                     [f64::from(r[q * 2]), f64::from(r[q * 2 + 1])]
                 })),
                 visibility: raw.visibility.map(|v| f64::from(v[q])),
-                polarity: raw.polarity.map(|l| 1.0 / (1.0 + f64::from(-l[q]).exp())),
+                polarity: raw
+                    .polarity
+                    .map(|l| heading_confidence_of_logit(f64::from(l[q]))),
                 probs: Some(probs),
                 query: Some(q),
             }

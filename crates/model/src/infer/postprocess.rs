@@ -18,7 +18,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub use detr_pose_dataset::Detection;
-use detr_pose_dataset::detection::heading_confidence_of_length;
+use detr_pose_dataset::detection::{heading_confidence_of_length, heading_confidence_of_logit};
 
 use crate::box_ops::{cxcywh_to_xyxy, iou_xyxy};
 use crate::nn::detr::DetrPoseOutput;
@@ -214,7 +214,7 @@ pub fn postprocess(
         // The sign's confidence: the polarity head's, or (a single-vector head) the raw vector's
         // length, which the unit vector of the pick list no longer carries.
         let polarity = match (&raw.polarity, raw_rotation) {
-            (Some(p), _) => Some(1.0 / (1.0 + (-p[query]).exp())),
+            (Some(p), _) => Some(heading_confidence_of_logit(f64::from(p[query])) as f32),
             (None, Some([dx, dy])) => {
                 Some(heading_confidence_of_length(f64::from(dx.hypot(dy))) as f32)
             }

@@ -316,7 +316,7 @@ impl QuerySelection {
             let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
             self.enc_bbox_embed.forward(features.clone()) + anchors(&every, tokens)
         });
-        let index = match (&suppress, &every_box) {
+        let index_host = match (&suppress, &every_box) {
             (Some(suppress), Some(all)) => select_suppressed(
                 &object_prob,
                 padded,
@@ -328,7 +328,6 @@ impl QuerySelection {
             ),
             _ => select_tokens(&object_prob, padded, batch, tokens, kept),
         };
-        let index_host = index;
         let index = Tensor::<1, Int>::from_data(
             TensorData::new(index_host.clone(), [batch * kept]),
             &device,
