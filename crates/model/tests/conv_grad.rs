@@ -307,3 +307,100 @@ fn depthwise_padding_by_bounds_equals_a_padded_copy() {
         "NaN outputs where the padded copy has them"
     );
 }
+
+/// Forward convolution on Flex (no autodiff) of `x` `[batch, c_in, h, w]`.
+fn conv_forward(
+    x: &[f32],
+    w: &[f32],
+    [batch, c_in, h, wd]: [usize; 4],
+    [c_out, k_h, k_w]: [usize; 3],
+    [top, bottom, left, right]: [usize; 4],
+    dilation: [usize; 2],
+    groups: usize,
+) -> (Vec<f32>, [usize; 4]) {
+    let device = Device::flex();
+    let xt = Tensor::<4>::from_data(TensorData::new(x.to_vec(), [batch, c_in, h, wd]), &device);
+    let wt = Tensor::<4>::from_data(
+        TensorData::new(w.to_vec(), [c_out, c_in / groups, k_h, k_w]),
+        &device,
+    );
+    let options =
+        ConvOptions::new_with_padding([1, 1], [(top, bottom), (left, right)], dilation, groups);
+    let y = conv2d(xt, wt, None, options);
+    let dims = y.dims();
+    (values(y), dims)
+}
+
+#[test]
+fn short_rows_at_stride_1_equal_the_row_loops_to_the_bit() {
+    // Planes under 64 output columns take the whole-plane loop (vendor/README.md, "Depthwise
+    // planes as one loop"); the same plane widened with zero columns to over 64 takes the row
+    // loops, and its first columns must hold the same bits: the zeros it reads stand where the
+    // narrow plane's end padding was skipped. Depthwise layers (EfficientNet's 3x3 and 5x5,
+    // one-sided padding, dilation 2) and the small-channel path (groups 1, 2 -> 3 channels).
+    let cases: [(usize, usize, [usize; 2], [usize; 2], [usize; 4], [usize; 2]); 6] = [
+        (6, 6, [20, 27], [3, 3], [1, 1, 1, 1], [1, 1]),
+        (5, 5, [10, 14], [5, 5], [2, 2, 2, 2], [1, 1]),
+        (4, 4, [13, 9], [5, 5], [1, 2, 1, 2], [1, 1]),
+        (3, 3, [12, 40], [3, 3], [0, 1, 0, 1], [2, 2]),
+        (2, 2, [7, 1], [3, 3], [1, 1, 1, 1], [1, 1]),
+        (2, 3, [11, 21], [3, 5], [1, 1, 2, 2], [1, 1]),
+    ];
+    for (c_in, c_out, [h, wd], [k_h, k_w], [top, bottom, left, right], dilation) in cases {
+        let groups = if c_in == c_out { c_in } else { 1 };
+        let batch = 2;
+        let x: Vec<f32> = (0..batch * c_in * h * wd)
+            .map(|i| ((i * 29 % 17) as f32 - 8.0) / 5.0 + 1e-3 * (i % 7) as f32)
+            .collect();
+        let w: Vec<f32> = (0..c_out * (c_in / groups) * k_h * k_w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let label = format!("{c_in}->{c_out} {h}x{wd} k{k_h}x{k_w} p{top},{bottom},{left},{right}");
+        let (narrow, [_, _, out_h, out_w]) = conv_forward(
+            &x,
+            &w,
+            [batch, c_in, h, wd],
+            [c_out, k_h, k_w],
+            [top, bottom, left, right],
+            dilation,
+            groups,
+        );
+        assert!(
+            out_w < 64,
+            "{label}: the narrow plane must take the whole-plane loop"
+        );
+        let wide_w = 80;
+        let mut wide_x = vec![0.0f32; batch * c_in * h * wide_w];
+        for (row, src) in x.chunks_exact(wd).enumerate() {
+            wide_x[row * wide_w..row * wide_w + wd].copy_from_slice(src);
+        }
+        let (wide, [_, _, wide_h, wide_out_w]) = conv_forward(
+            &wide_x,
+            &w,
+            [batch, c_in, h, wide_w],
+            [c_out, k_h, k_w],
+            [top, bottom, left, 0],
+            dilation,
+            groups,
+        );
+        assert_eq!(wide_h, out_h, "{label}");
+        assert!(
+            wide_out_w >= 64,
+            "{label}: the wide plane must take the row loops"
+        );
+        for (plane, rows) in narrow.chunks_exact(out_h * out_w).enumerate() {
+            for (oh, row) in rows.chunks_exact(out_w).enumerate() {
+                let start = (plane * wide_h + oh) * wide_out_w;
+                let want = &wide[start..start + out_w];
+                let same = row
+                    .iter()
+                    .zip(want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{label}: plane {plane} row {oh}: {row:?} against {want:?}"
+                );
+            }
+        }
+    }
+}
