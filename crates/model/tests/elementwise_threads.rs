@@ -88,7 +88,15 @@ fn elementwise_ops_split_across_threads_equal_the_serial_loops_to_the_bit() {
     let host = |f: &dyn Fn(usize) -> f32| -> Vec<u32> {
         (0..ROWS * COLS).map(|i| f(i).to_bits()).collect()
     };
-    assert_eq!(parallel[0], host(&|i| a[i].exp()), "exp");
+    // exp runs lanes at a time (vendor/burn-flex/src/simd/exp.rs), not as libm's expf: within
+    // a few ulp of the true value (tests/softmax_exp.rs), the same bits on any thread count.
+    let exp_close = parallel[0].iter().zip(&a).all(|(&bits, &x)| {
+        let want = (x as f64).exp();
+        ((f32::from_bits(bits) as f64 - want) / want).abs() < 4e-7
+    });
+    assert!(exp_close, "exp");
+    // An offset view takes the scalar loop, by the lanes' arithmetic: the same bits.
+    assert_eq!(parallel[2], parallel[0][COLS..], "exp of an offset view");
     assert_eq!(parallel[3], host(&|i| a[i] * 1.5 + 0.25), "scalar ops");
     assert_eq!(parallel[5], host(&|i| a[i] + b[i]), "sum");
     assert_eq!(

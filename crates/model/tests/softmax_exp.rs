@@ -195,3 +195,44 @@ fn fused_attention_matches_f64_on_both_paths() {
         );
     }
 }
+
+#[test]
+fn elementwise_exp_matches_f64_over_the_whole_range() {
+    // Flex's f32 `exp` (the decomposed softmax of a training graph takes it) runs lanes at a
+    // time: in place on an owned tensor, into a new buffer from a shared one, split over the pool
+    // above 64K elements. Arguments from below the flush bound (-87.34: 0, where libm gives a
+    // subnormal under 1.2e-38) to past ln(f32::MAX) (inf), the infinities and NaN.
+    let device = Device::flex();
+    for n in [1usize, 7, 8, 9, 33, 1000, 70_001] {
+        let mut values = spread(n, -104.0, 90.0, n as f64 * 0.01);
+        if n > 8 {
+            values[0] = f32::NEG_INFINITY;
+            values[1] = f32::INFINITY;
+            values[2] = f32::NAN;
+            values[3] = 0.0;
+            values[4] = 88.72;
+            values[5] = -87.3;
+        }
+        let owned = Tensor::<1>::from_data(TensorData::new(values.clone(), [n]), &device);
+        let shared = owned.clone();
+        let from_shared = shared.clone().exp(); // `owned` still holds the storage: a new buffer
+        drop(owned);
+        let in_place = shared.exp(); // now the only owner: in place
+        for (how, got) in [("shared", from_shared), ("in place", in_place)] {
+            let got = got.into_data().try_to_vec::<f32>().unwrap();
+            for (&x, &g) in values.iter().zip(&got) {
+                let want = (x as f64).exp();
+                let ok = if x.is_nan() {
+                    g.is_nan()
+                } else if want > f32::MAX as f64 {
+                    g == f32::INFINITY
+                } else if want < f32::MIN_POSITIVE as f64 {
+                    (g as f64 - want).abs() < 1.2e-38
+                } else {
+                    ((g as f64 - want) / want).abs() < 4e-7
+                };
+                assert!(ok, "{how}, {n} elements: exp({x}) = {g}, f64 says {want:e}");
+            }
+        }
+    }
+}
