@@ -57,20 +57,41 @@ pub fn dropout<const D: usize>(layer: &Dropout, input: Tensor<D>) -> Tensor<D> {
     input * mask
 }
 
+/// Mask elements per rayon task in [`scaled_bernoulli`].
+const MASK_CHUNK: usize = 1 << 16;
+
 /// `count` draws of Bernoulli(`keep`) from 32-bit uniforms (`u < keep * 2^32`), as 0 for a dropped
 /// element and `1 / keep` for a kept one (the inverted-dropout scale).
+///
+/// Element `i` takes the generator's `i`-th next word, exactly as `count` calls of `next_u32`
+/// would, and the generator ends where they would leave it; but the words are produced in
+/// chunks of [`MASK_CHUNK`], each from a copy of the generator moved to its own word position
+/// (ChaCha is seekable), filled in bulk and thresholded in a loop the compiler vectorises, the
+/// chunks split over the calling thread's rayon pool. The attention weights' masks of a `lite`
+/// step are some 30 million words; drawn one call at a time on one thread they were 4 % of the
+/// step's samples (`Vec::from_iter` and ChaCha's refill).
 fn scaled_bernoulli(rng: &mut ChaCha8Rng, count: usize, keep: f64) -> Vec<f32> {
+    use rayon::prelude::*;
     let threshold = (keep * 4_294_967_296.0).min(u32::MAX as f64) as u32;
     let scale = (1.0 / keep) as f32;
-    (0..count)
-        .map(|_| {
-            if rng.next_u32() < threshold {
-                scale
-            } else {
-                0.0
+    let start = rng.get_word_pos();
+    let (seed, stream) = (rng.get_seed(), rng.get_stream());
+    let mut mask = vec![0.0f32; count];
+    mask.par_chunks_mut(MASK_CHUNK)
+        .enumerate()
+        .for_each(|(chunk, out)| {
+            let mut words = ChaCha8Rng::from_seed(seed);
+            words.set_stream(stream);
+            words.set_word_pos(start + (chunk * MASK_CHUNK) as u128);
+            let mut bytes = vec![0u8; out.len() * 4];
+            words.fill_bytes(&mut bytes);
+            for (m, word) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                let u = u32::from_le_bytes([word[0], word[1], word[2], word[3]]);
+                *m = if u < threshold { scale } else { 0.0 };
             }
-        })
-        .collect()
+        });
+    rng.set_word_pos(start + count as u128);
+    mask
 }
 
 #[cfg(test)]
@@ -107,6 +128,46 @@ mod tests {
         let kept = a.iter().filter(|&&v| v != 0.0).count() as f64 / a.len() as f64;
         assert!((kept - 0.75).abs() < 0.02, "kept share {kept}");
         assert!(a.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.75).abs() < 1e-6));
+    }
+
+    #[test]
+    fn chunked_masks_are_the_word_by_word_masks() {
+        // The draws as they were made before the chunks: one next_u32 per element, in order.
+        let word_by_word = |rng: &mut ChaCha8Rng, count: usize, keep: f64| -> Vec<f32> {
+            let threshold = (keep * 4_294_967_296.0).min(u32::MAX as f64) as u32;
+            let scale = (1.0 / keep) as f32;
+            (0..count)
+                .map(|_| {
+                    if rng.next_u32() < threshold {
+                        scale
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        for (count, keep) in [(1, 0.9), (1000, 0.9), (2 * MASK_CHUNK + 37, 0.75)] {
+            let mut chunked = ChaCha8Rng::seed_from_u64(41);
+            let mut reference = ChaCha8Rng::seed_from_u64(41);
+            // Start off a block boundary, as a layer after another does.
+            chunked.next_u32();
+            reference.next_u32();
+            let got = scaled_bernoulli(&mut chunked, count, keep);
+            let want = word_by_word(&mut reference, count, keep);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{count} draws at keep {keep}"
+            );
+            assert_eq!(got.len(), want.len());
+            // And the generator is left where the word-by-word draws leave it.
+            assert_eq!(
+                chunked.next_u32(),
+                reference.next_u32(),
+                "{count}: the next word"
+            );
+        }
     }
 
     #[test]
