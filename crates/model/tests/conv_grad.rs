@@ -338,7 +338,9 @@ fn short_rows_at_stride_1_equal_the_row_loops_to_the_bit() {
     // loops, and its first columns must hold the same bits: the zeros it reads stand where the
     // narrow plane's end padding was skipped. Depthwise layers (EfficientNet's 3x3 and 5x5,
     // one-sided padding, dilation 2) and the small-channel path (groups 1, 2 -> 3 channels).
-    let cases: [(usize, usize, [usize; 2], [usize; 2], [usize; 4], [usize; 2]); 6] = [
+    // (input channels, output channels, input h x w, kernel, padding t/b/l/r, dilation)
+    type Case = (usize, usize, [usize; 2], [usize; 2], [usize; 4], [usize; 2]);
+    let cases: [Case; 6] = [
         (6, 6, [20, 27], [3, 3], [1, 1, 1, 1], [1, 1]),
         (5, 5, [10, 14], [5, 5], [2, 2, 2, 2], [1, 1]),
         (4, 4, [13, 9], [5, 5], [1, 2, 1, 2], [1, 1]),
