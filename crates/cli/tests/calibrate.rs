@@ -155,49 +155,55 @@ fn calibrate_writes_the_best_f1_threshold_that_eval_and_predict_then_use() {
     assert!(scores(&given).len() > scores(&own).len());
 }
 
-/// `--fine-nms-iou` on the shipped model (which has stride-8 proposals): recorded beside the
-/// threshold, the staged copy gone, and a value outside (0, 1] refused with nothing written.
+/// `--fine-nms-iou` and `--token-nms-iou` on the shipped model (which has stride-8 proposals and
+/// query selection): recorded beside the threshold, the staged copy gone, and a value outside
+/// (0, 1] refused with nothing written.
 #[test]
-fn fine_nms_iou_is_written_with_the_threshold() {
+fn proposal_nms_is_written_with_the_threshold() {
     let dir = tempfile::tempdir().expect("temporary folder");
     let data = generate(dir.path(), 1, 10, 93);
-    let out = dir.path().join("nms.safetensors");
-    let stdout = ok(
-        detr_pose(&[
+    for (flag, field, said) in [
+        ("--fine-nms-iou", "fine_nms_iou", "stride-8 proposals"),
+        ("--token-nms-iou", "token_nms_iou", "stride-16 tokens"),
+    ] {
+        let out = dir.path().join(format!("{field}.safetensors"));
+        let stdout = ok(
+            detr_pose(&[
+                "calibrate",
+                "--data",
+                s(&data),
+                "--out",
+                s(&out),
+                flag,
+                "0.7",
+            ]),
+            "calibrate",
+        );
+        assert!(stdout.contains(said), "{stdout}");
+        let config = config_of(&out);
+        assert!((config[field].as_f64().expect("recorded") - 0.7).abs() < 1e-6);
+        assert!(config["score_threshold"].as_f64().is_some());
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .expect("folder")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains("staged"))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+        let refused = dir.path().join("refused.safetensors");
+        let output = detr_pose(&[
             "calibrate",
             "--data",
             s(&data),
             "--out",
-            s(&out),
-            "--fine-nms-iou",
-            "0.7",
-        ]),
-        "calibrate",
-    );
-    assert!(stdout.contains("stride-8 proposals"), "{stdout}");
-    let config = config_of(&out);
-    assert!((config["fine_nms_iou"].as_f64().expect("recorded") - 0.7).abs() < 1e-6);
-    assert!(config["score_threshold"].as_f64().is_some());
-    let left: Vec<_> = std::fs::read_dir(dir.path())
-        .expect("folder")
-        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
-        .filter(|n| n.contains("staged"))
-        .collect();
-    assert!(left.is_empty(), "{left:?}");
-    let refused = dir.path().join("refused.safetensors");
-    let output = detr_pose(&[
-        "calibrate",
-        "--data",
-        s(&data),
-        "--out",
-        s(&refused),
-        "--fine-nms-iou",
-        "1.5",
-    ]);
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("--fine-nms-iou 1.5"), "{stderr}");
-    assert!(!refused.exists());
+            s(&refused),
+            flag,
+            "1.5",
+        ]);
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains(&format!("{flag} 1.5")), "{stderr}");
+        assert!(!refused.exists());
+    }
 }
 
 #[test]

@@ -236,6 +236,13 @@ pub struct DetrPoseConfig {
     /// best suppressed ones fill the count when too few pass. `None`: by score alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fine_nms_iou: Option<f32>,
+    /// With query selection: a stride-16 token is kept only if its proposal box overlaps no kept
+    /// token's above this IoU (the first-stage NMS of two-stage detectors, as DETA's), so that an
+    /// object covered by several tokens does not take several of the kept queries while a hidden
+    /// neighbour gets none; the best suppressed tokens fill the count when too few pass. No tensor
+    /// depends on it. `None`: by score alone (every checkpoint written before this field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token_nms_iou: Option<f32>,
     /// Contrastive query denoising while training (DN-DETR, DINO's CDN; off when `queries` is 0):
     /// noised ground-truth boxes and labels enter the decoder beside the selected queries and
     /// must be rebuilt. Needs query selection. Inference never uses it; a model trained with it
@@ -362,6 +369,7 @@ impl DetrPoseConfig {
             class_on_pixels: false,
             fine_queries: 0,
             fine_nms_iou: None,
+            token_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -398,6 +406,7 @@ impl DetrPoseConfig {
             class_on_pixels: false,
             fine_queries: 0,
             fine_nms_iou: None,
+            token_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -465,6 +474,7 @@ impl DetrPoseConfig {
             class_on_pixels: false,
             fine_queries: 0,
             fine_nms_iou: None,
+            token_nms_iou: None,
             denoising: DenoisingConfig::default(),
             categories: Vec::new(),
             score_threshold: None,
@@ -576,6 +586,14 @@ impl DetrPoseConfig {
         if self.fine_nms_iou.is_some() && self.fine_queries == 0 {
             return Err("fine_nms_iou needs stride-8 proposals (fine_queries > 0)".to_string());
         }
+        if let Some(iou) = self.token_nms_iou {
+            if !self.query_selection {
+                return Err("token_nms_iou needs query selection".to_string());
+            }
+            if !(iou > 0.0 && iou <= 1.0) {
+                return Err(format!("token_nms_iou {iou} is not in (0, 1]"));
+            }
+        }
         if self.class_on_pixels && (self.rotation_roi_grid == 0 || !self.query_selection) {
             return Err(
                 "the class head on pixels needs the rotation head on pixels (rotation_roi_grid > 0) \
@@ -653,5 +671,29 @@ mod tests {
         let mut config = DetrPoseConfig::tiny();
         config.heads = 7;
         assert!(config.validate().unwrap_err().contains("not divisible"));
+    }
+
+    #[test]
+    fn token_suppression_needs_query_selection_and_an_iou_in_range() {
+        let with = |base: DetrPoseConfig, iou| DetrPoseConfig {
+            token_nms_iou: Some(iou),
+            ..base
+        };
+        with(DetrPoseConfig::lite(), 0.7).validate().expect("valid");
+        with(DetrPoseConfig::lite(), 1.0)
+            .validate()
+            .expect("1 suppresses only exact repeats");
+        for bad in [0.0, 1.5, f32::NAN] {
+            let reason = with(DetrPoseConfig::lite(), bad).validate().unwrap_err();
+            assert!(reason.contains("token_nms_iou"), "{reason}");
+        }
+        let reason = with(DetrPoseConfig::r50(), 0.7).validate().unwrap_err();
+        assert!(reason.contains("needs query selection"), "{reason}");
+        // Written only when set: older files and their readers see the same JSON.
+        let plain = serde_json::to_string(&DetrPoseConfig::lite()).expect("serialises");
+        assert!(!plain.contains("token_nms_iou"));
+        let json = serde_json::to_string(&with(DetrPoseConfig::lite(), 0.6)).expect("serialises");
+        let back: DetrPoseConfig = serde_json::from_str(&json).expect("parses");
+        assert_eq!(back.token_nms_iou, Some(0.6));
     }
 }

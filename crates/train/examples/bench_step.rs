@@ -3,7 +3,7 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries] [token-nms-iou] [fine-nms-iou]`
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
 //! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
@@ -12,7 +12,9 @@
 //! `one-to-many` K the one-to-many earlier layers (`--one-to-many K`); `dense-encoder` K every
 //! encoder token's proposal scored one-to-many (`lite` only, `--dense-encoder K`); `class-on-pixels` 1
 //! the class head's correction from the object's pixels (`lite` only, `--class-on-pixels`); `fine-queries`
-//! N of the queries from the stride-8 map (`lite` only, `--fine-queries N`). The levers of the
+//! N of the queries from the stride-8 map (`lite` only, `--fine-queries N`); `token-nms-iou` and
+//! `fine-nms-iou` IOU (0: off) the tokens' and the cells' suppression in query selection
+//! (`--token-nms-iou`, `--fine-nms-iou`). The levers of the
 //! lite ablation, one step each, side by side. `DETR_POSE_MALLOC=system` keeps glibc's allocator
 //! defaults (crates/model/src/allocator.rs), to measure its tuning in one binary.
 
@@ -56,6 +58,13 @@ fn main() {
     config.polarity_head = number(9, 0) == 1;
     config.class_on_pixels = number(13, 0) == 1;
     config.fine_queries = number(14, 0);
+    let iou = |i: usize| {
+        args.get(i)
+            .and_then(|v| v.parse::<f32>().ok())
+            .filter(|&v| v > 0.0)
+    };
+    config.token_nms_iou = iou(15);
+    config.fine_nms_iou = iou(16);
     config
         .validate()
         .expect("a valid model for these arguments");
@@ -86,13 +95,15 @@ fn main() {
         indices: (0..batch).collect(),
     };
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}; class on pixels {}; {} stride-8 queries; IoU-aware {}; one-to-many {}",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}; class on pixels {}; {} stride-8 queries; token NMS {:?}; cell NMS {:?}; IoU-aware {}; one-to-many {}",
         rayon_threads(),
         denoising.queries,
         config.queries,
         if config.polarity_head { "on" } else { "off" },
         if config.class_on_pixels { "on" } else { "off" },
         config.fine_queries,
+        config.token_nms_iou,
+        config.fine_nms_iou,
         if criterion.config.iou_aware {
             "on"
         } else {

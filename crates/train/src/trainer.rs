@@ -536,6 +536,7 @@ pub fn train(
                         fine_queries: (config.model.fine_queries > 0)
                             .then_some(config.model.fine_queries),
                         fine_nms_iou: config.model.fine_nms_iou,
+                        token_nms_iou: config.model.token_nms_iou,
                         // Likewise: asked for `none`, the paper's raw output; else as the file.
                         visibility_activation: (!config.model.visibility_activation.is_sigmoid())
                             .then_some(config.model.visibility_activation),

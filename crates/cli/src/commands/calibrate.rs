@@ -4,8 +4,9 @@
 //! `eval` then use when no `--threshold` is given. The weights are copied byte for byte.
 //!
 //! `--fine-nms-iou IOU` also sets, for a model with proposals from the stride-8 map, how those
-//! proposals are chosen at inference (`DetrPoseConfig::fine_nms_iou`): the threshold is then chosen
-//! with it in force, and both are written.
+//! proposals are chosen at inference (`DetrPoseConfig::fine_nms_iou`), and `--token-nms-iou IOU` how
+//! the stride-16 tokens are (`DetrPoseConfig::token_nms_iou`): the threshold is then chosen with the
+//! rule in force, and both are written.
 
 use std::path::PathBuf;
 
@@ -41,6 +42,11 @@ pub struct Args {
     /// set for inference): recorded in the calibrated checkpoint, the threshold chosen with it.
     #[arg(long, value_name = "IOU")]
     pub fine_nms_iou: Option<f32>,
+    /// Keep a stride-16 token's proposal only where its box overlaps no kept token's above this
+    /// IoU (models with query selection; the same rule as `train --token-nms-iou`, here set for
+    /// inference): recorded in the calibrated checkpoint, the threshold chosen with it.
+    #[arg(long, value_name = "IOU")]
+    pub token_nms_iou: Option<f32>,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -56,11 +62,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "calibrate writes the threshold into this project's checkpoints; convert others with \
          `detr-pose export` first"
     })?;
+    let asked: Vec<String> = [
+        ("--fine-nms-iou", args.fine_nms_iou),
+        ("--token-nms-iou", args.token_nms_iou),
+    ]
+    .into_iter()
+    .filter_map(|(flag, iou)| iou.map(|iou| format!("{flag} {iou}")))
+    .collect();
     if let Some(iou) = args.fine_nms_iou {
         config.fine_nms_iou = Some(iou);
+    }
+    if let Some(iou) = args.token_nms_iou {
+        config.token_nms_iou = Some(iou);
+    }
+    if !asked.is_empty() {
         config
             .validate()
-            .map_err(|reason| anyhow!("--fine-nms-iou {iou}: {reason} ({})", source.display()))?;
+            .map_err(|reason| anyhow!("{}: {reason} ({})", asked.join(", "), source.display()))?;
     }
     let dataset = load_dataset(&args.data)?;
     if dataset.file.annotations.is_empty() {
@@ -71,7 +89,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     // With a new proposal rule the model runs as the calibrated file will: from a staged copy
     // beside the output, removed whatever happens.
-    let staged = args.fine_nms_iou.map(|_| Staged(staged_path(&args.out)));
+    let staged = (!asked.is_empty()).then(|| Staged(staged_path(&args.out)));
     let run_on = match &staged {
         Some(Staged(path)) => {
             detr_pose_fsio::write_atomic(path, &with_config(&bytes, &source, &config)?)
@@ -116,9 +134,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     println!("before ({before}) {}", show(&points.at_threshold));
     println!("calibrated      {}", show(&best));
-    let proposals = args.fine_nms_iou.map_or(String::new(), |iou| {
-        format!("; stride-8 proposals kept below IoU {iou} with the kept ones")
-    });
+    let mut proposals = String::new();
+    if let Some(iou) = args.token_nms_iou {
+        proposals += &format!("; stride-16 tokens kept below IoU {iou} with the kept ones");
+    }
+    if let Some(iou) = args.fine_nms_iou {
+        proposals += &format!("; stride-8 proposals kept below IoU {iou} with the kept ones");
+    }
     println!(
         "wrote {} (score threshold {}, chosen on {} images of {}; duplicates above IoU {} \
          dropped{proposals})",

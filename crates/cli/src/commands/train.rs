@@ -96,6 +96,12 @@ pub struct Args {
     /// best passed-over cells fill the count when too few pass. Default: by score alone.
     #[arg(long, value_name = "IOU")]
     pub fine_nms_iou: Option<f32>,
+    /// With query selection: a stride-16 token is kept only if its proposal box overlaps no kept
+    /// token's above this IoU (first-stage NMS, as DETA's: an object covered by several tokens
+    /// takes one query, the rest go to other objects); the best passed-over tokens fill the count
+    /// when too few pass. Default: by score alone.
+    #[arg(long, value_name = "IOU")]
+    pub token_nms_iou: Option<f32>,
     /// The class head: own (a fresh head for the dataset's classes, ids 1..3) or coco (DETR's 92-way
     /// head, fine-tuned from --init where the file has it, as the paper keeps it; needs data made
     /// with `generate --category-ids coco`).
@@ -260,6 +266,9 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
             "--fine-nms-iou needs --fine-queries"
         );
         model.fine_nms_iou = Some(iou);
+    }
+    if let Some(iou) = args.token_nms_iou {
+        model.token_nms_iou = Some(iou);
     }
     if let Some(fine) = args.fine_queries {
         model.fine_queries = fine;

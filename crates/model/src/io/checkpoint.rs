@@ -126,8 +126,8 @@ pub fn save_checkpoint_as(
 /// # Errors
 /// [`ModelError::NotACheckpoint`] when `bytes` is not one of ours (`format` marker),
 /// [`ModelError::Architecture`] when `config` describes another network than the file's (only the
-/// score threshold and the stride-8 proposals' suppression, `fine_nms_iou`, which no tensor
-/// depends on, may change).
+/// score threshold and the proposals' suppression, `fine_nms_iou` and `token_nms_iou`, which no
+/// tensor depends on, may change).
 pub fn with_config(
     bytes: &[u8],
     src: &Path,
@@ -137,13 +137,14 @@ pub fn with_config(
     let same_network = |c: &DetrPoseConfig| DetrPoseConfig {
         score_threshold: None,
         fine_nms_iou: None,
+        token_nms_iou: None,
         ..c.clone()
     };
     if same_network(&old) != same_network(config) {
         return Err(ModelError::Architecture {
             path: src.to_path_buf(),
             reason: "the new config describes another network than the file's; only the score \
-                     threshold and fine_nms_iou may change"
+                     threshold, fine_nms_iou and token_nms_iou may change"
                 .to_string(),
         });
     }

@@ -253,6 +253,7 @@ impl DetrPoseConfig {
                         }
                         _ => None,
                     },
+                    token_nms_iou: self.token_nms_iou,
                 }
                 .init(device)
             }),

@@ -66,6 +66,9 @@ pub struct QuerySelectionConfig {
     /// Proposals from the stride-8 map: its channels and how many of the queries it gives (`None`:
     /// every query from the stride-16 tokens).
     pub fine: Option<FineSelectionConfig>,
+    /// Tokens whose proposal overlaps an already kept token's above this IoU are passed over
+    /// (`DetrPoseConfig::token_nms_iou`); `None`: by score alone.
+    pub token_nms_iou: Option<f32>,
 }
 
 /// The stride-8 part of a [`QuerySelectionConfig`].
@@ -105,6 +108,7 @@ impl QuerySelectionConfig {
             }),
             fine_queries: self.fine.map_or(0, |fine| fine.queries),
             fine_nms_iou: self.fine.and_then(|fine| fine.nms_iou),
+            token_nms_iou: self.token_nms_iou,
         }
     }
 }
@@ -146,6 +150,8 @@ pub struct QuerySelection {
     pub fine_queries: usize,
     /// The cells' suppression IoU against the kept proposals ([`FineSelectionConfig::nms_iou`]).
     pub fine_nms_iou: Option<f32>,
+    /// The tokens' suppression IoU among themselves ([`QuerySelectionConfig::token_nms_iou`]).
+    pub token_nms_iou: Option<f32>,
 }
 
 /// The kept proposals of a batch.
@@ -223,7 +229,9 @@ impl QuerySelection {
             },
             queries - fine_kept,
             dense,
-            None,
+            // Against nothing fixed: each kept token suppresses the ones after it.
+            self.token_nms_iou
+                .map(|iou| Suppression { boxes: &[], iou }),
         );
         let (Some(map), Some(proj)) = (fine.filter(|_| fine_kept > 0), &self.fine_proj) else {
             return coarse;
@@ -310,23 +318,26 @@ impl QuerySelection {
                 &device,
             )
         };
-        // Every proposal's box, when the dense proposals or the suppression need them: the box
-        // head then runs once, on every token, and the kept boxes are its rows.
-        let every_box = (dense || suppress.is_some()).then(|| {
-            let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
-            self.enc_bbox_embed.forward(features.clone()) + anchors(&every, tokens)
-        });
-        let index_host = match (&suppress, &every_box) {
-            (Some(suppress), Some(all)) => select_suppressed(
-                &object_prob,
-                padded,
-                &read_f32(burn::tensor::activation::sigmoid(all.clone().detach())),
-                suppress,
-                batch,
-                tokens,
-                kept,
-            ),
-            _ => select_tokens(&object_prob, padded, batch, tokens, kept),
+        let every = || (0..(batch * tokens) as i64).collect::<Vec<_>>();
+        // Every proposal's box, when the dense proposals need them: the box head then runs once,
+        // on every token, and the kept boxes are its rows.
+        let every_box = dense
+            .then(|| self.enc_bbox_embed.forward(features.clone()) + anchors(&every(), tokens));
+        let index_host = match &suppress {
+            Some(suppress) => {
+                // The suppression reads every proposal's box but no gradient through it: without
+                // the dense boxes, the head runs on every token outside the graph (the kept ones
+                // run again below, in it), which spares training the backward of 2700 rows.
+                let all = match &every_box {
+                    Some(all) => all.clone().detach(),
+                    None => (self.enc_bbox_embed.forward(features.clone().detach())
+                        + anchors(&every(), tokens))
+                    .detach(),
+                };
+                let all = read_f32(burn::tensor::activation::sigmoid(all));
+                select_suppressed(&object_prob, padded, &all, suppress, batch, tokens, kept)
+            }
+            None => select_tokens(&object_prob, padded, batch, tokens, kept),
         };
         let index = Tensor::<1, Int>::from_data(
             TensorData::new(index_host.clone(), [batch * kept]),
@@ -344,7 +355,7 @@ impl QuerySelection {
             // The box head on the kept tokens only.
             None => self.enc_bbox_embed.forward(kept_features.clone()) + anchors(&index_host, kept),
         };
-        let dense = every_box.filter(|_| dense).map(|all| DenseProposals {
+        let dense = every_box.map(|all| DenseProposals {
             logits: logits.clone(),
             box_logits: all,
         });
@@ -574,6 +585,7 @@ mod tests {
             d_model: 16,
             num_classes: 2,
             fine: None,
+            token_nms_iou: None,
         }
         .init(&device);
         let memory = Tensor::<3>::random([2, 6, 16], Distribution::Normal(0.0, 1.0), &device);
@@ -632,6 +644,7 @@ mod tests {
                 queries: fine,
                 nms_iou,
             }),
+            token_nms_iou: None,
         }
         .init(device);
         let memory = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), device);
@@ -805,6 +818,7 @@ mod tests {
             d_model: 16,
             num_classes: 2,
             fine: None,
+            token_nms_iou: None,
         }
         .init(&device);
         // One image of 2 x 3 tokens, its last column padded; one more, unpadded.
@@ -850,5 +864,61 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn suppressed_tokens_spread_the_kept_queries_over_the_rows() {
+        // One image of 2 x 3 tokens whose proposals are boxes 0.98 wide and 0.1 high (centres at
+        // x = 1/6, 1/2, 5/6 and y = 1/4, 3/4): within a row the IoU is about 0.49 between
+        // neighbours and 0.19 between the ends, across the rows 0. The class head is zero, so
+        // every token scores alike and ties go to the lower index: no draw decides anything.
+        let device = Device::flex();
+        let memory = Tensor::<3>::ones([1, 6, 16], &device);
+        let mask =
+            Tensor::<3, Bool>::from_data(TensorData::new(vec![false; 6], [1, 2, 3]), &device);
+        let mut plain = QuerySelectionConfig {
+            d_model: 16,
+            num_classes: 2,
+            fine: None,
+            token_nms_iou: None,
+        }
+        .init(&device);
+        zero_linear(&mut plain.enc_class_embed);
+        let last = plain.enc_bbox_embed.layers.last_mut().expect("3 layers");
+        let logit = |p: f32| (p / (1.0 - p)).ln();
+        let bias = vec![0.0, 0.0, logit(0.98) - logit(ANCHOR_SIDE), 0.0];
+        last.bias = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(bias, [4]),
+            &device,
+        )));
+        let suppressing = QuerySelection {
+            token_nms_iou: Some(0.15),
+            ..plain.clone()
+        };
+        let centres = |p: Proposals| -> Vec<(f32, f32)> {
+            let boxes = read_f32(burn::tensor::activation::sigmoid(p.box_logits));
+            boxes.chunks(4).map(|b| (b[0], b[1])).collect()
+        };
+        let near = |got: &[(f32, f32)], want: &[(f32, f32)]| {
+            got.len() == want.len()
+                && got
+                    .iter()
+                    .zip(want)
+                    .all(|(g, w)| (g.0 - w.0).abs() < 1e-4 && (g.1 - w.1).abs() < 1e-4)
+        };
+        let (left, mid, right) = (1.0 / 6.0, 0.5, 5.0 / 6.0);
+        // By score alone: tokens 0 and 1, both of the top row.
+        let by_score = centres(plain.propose(memory.clone(), &mask, 2, false, None));
+        assert!(
+            near(&by_score, &[(left, 0.25), (mid, 0.25)]),
+            "{by_score:?}"
+        );
+        // Suppressed: token 0, then the first of the other row (1 and 2 repeat 0).
+        let spread = centres(suppressing.propose(memory.clone(), &mask, 2, false, None));
+        assert!(near(&spread, &[(left, 0.25), (left, 0.75)]), "{spread:?}");
+        // Asked for more than pass, the best passed-over tokens fill the count, in score order.
+        let filled = centres(suppressing.propose(memory, &mask, 4, false, None));
+        let want = [(left, 0.25), (left, 0.75), (mid, 0.25), (right, 0.25)];
+        assert!(near(&filled, &want), "{filled:?}");
     }
 }

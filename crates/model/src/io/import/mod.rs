@@ -77,6 +77,9 @@ pub struct LoadRequest {
     /// The stride-8 cells' suppression IoU (`DetrPoseConfig::fine_nms_iou`; no tensors); `None`:
     /// as the file.
     pub fine_nms_iou: Option<f32>,
+    /// The stride-16 tokens' suppression IoU among themselves (`DetrPoseConfig::token_nms_iou`;
+    /// no tensors); `None`: as the file.
+    pub token_nms_iou: Option<f32>,
     /// The visibility head's activation (`DetrPoseConfig::visibility_activation`; no parameter
     /// changes, only what the output goes through); `None`: as the file.
     pub visibility_activation: Option<crate::config::VisibilityActivation>,
@@ -354,6 +357,9 @@ fn build(
     }
     if let Some(iou) = request.fine_nms_iou {
         config.fine_nms_iou = Some(iou);
+    }
+    if let Some(iou) = request.token_nms_iou {
+        config.token_nms_iou = Some(iou);
     }
     if let Some(on) = request.class_on_pixels {
         config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
