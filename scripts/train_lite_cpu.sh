@@ -7,7 +7,7 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in eight parts, batch 4, lr 2e-4 (backbone 2e-5) but for (g):
+#   3. train `--model lite` in nine parts, batch 4, lr 2e-4 (backbone 2e-5) but for (g):
 #      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
 #         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
@@ -29,21 +29,25 @@
 #         are the set above), in the layout the lever ablation found best (docs/training.md): 192
 #         queries, 64 of them proposals from the stride-8 map (`--fine-queries 64`), the class head
 #         reading the object's pixels (`--class-on-pixels`), IoU-aware classification
-#         (`--iou-aware`); lr 2e-4 then 2e-5, seed 52; then `detr-pose calibrate` writes the score
-#         threshold with the best F1 on the validation set into the shipped checkpoint;
+#         (`--iou-aware`); lr 2e-4 then 2e-5, seed 52;
+#      i. EPOCHS_NMS (2) more epochs from (h)'s last checkpoint on the same 4000 images and schedule,
+#         with NMS on the proposals in query selection (`--token-nms-iou 0.6 --fine-nms-iou 0.7`,
+#         chosen on the validation set: docs/training.md, "The tokens' NMS in query selection"),
+#         seed 53; then `detr-pose calibrate` writes the score threshold with the best F1 on the
+#         validation set into the shipped checkpoint;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
 #      shipped parts (a)-(d) were trained with one replica, (e)-(g) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (h)'s calibrated checkpoint on a test split (200 images, seed 3) and on
+#   4. score (i)'s calibrated checkpoint on a test split (200 images, seed 3) and on
 #      off-mix bins (42 images of 8/25/40 objects, seed 4), sets never used for training or for
 #      choosing a checkpoint (Table 1 s5, the angle of the objects found at IoU 0.5, Fig. 5/6, COCO
 #      AP, orientation AP, the breakdown by visibility and object count) beside the PCA baseline on
 #      the same images, then the test split again with `--tta flip4` (the image and its three
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
-# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, BATCH, REPLICAS (the figures in
+# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, BATCH, REPLICAS (the figures in
 # models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -58,6 +62,7 @@ epochs_roi3="${EPOCHS_ROI3:-4}"
 epochs_roi4="${EPOCHS_ROI4:-4}"
 epochs_low="${EPOCHS_LOW:-5}"
 epochs_last="${EPOCHS_LAST:-2}"
+epochs_nms="${EPOCHS_NMS:-2}"
 train_images_last="${TRAIN_IMAGES_LAST:-4000}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
@@ -128,10 +133,20 @@ stage_last() {
         --epochs "$epochs_last" --lr-drop $(( epochs_last > 1 ? epochs_last - 1 : 1 )) --matcher s1 --seed 52 \
         --lr 2e-4 --lr-backbone 2e-5 --fine-queries 64 --class-on-pixels --iou-aware \
         --batch-size "$batch" --replicas "$replicas" --workers 2
+}
+stage_last
+
+stage_nms() {
+    stamp "training lite: $epochs_nms more epochs with NMS on the proposals in query selection"
+    local out="$run/model-nms" start=(--init "$run/model-last/last.safetensors" --token-nms-iou 0.6 --fine-nms-iou 0.7)
+    [[ -f "$out/state.json" ]] && start=(--resume)
+    "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
+        --epochs "$epochs_nms" --lr-drop $(( epochs_nms > 1 ? epochs_nms - 1 : 1 )) --matcher s1 --seed 53 \
+        --lr 2e-4 --lr-backbone 2e-5 --batch-size "$batch" --replicas "$replicas" --workers 2
     stamp "choosing the score threshold on the validation set"
     "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/detr-pose-lite.safetensors"
 }
-stage_last
+stage_nms
 shipped="$run/detr-pose-lite.safetensors"
 
 # Reported figures come from sets never used for training or for choosing a checkpoint: the test
