@@ -269,6 +269,9 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
     }
     if let Some(iou) = args.token_nms_iou {
         model.token_nms_iou = Some(iou);
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--token-nms-iou {iou}: {reason}"))?;
     }
     if let Some(fine) = args.fine_queries {
         model.fine_queries = fine;
@@ -627,3 +630,46 @@ impl StopSignals {
 const EXIT_SIGINT: i32 = 130;
 /// Exit code after SIGTERM (128 + 15).
 const EXIT_SIGTERM: i32 = 143;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    /// `train`'s flags alone, as the binary parses them.
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn config(extra: &[&str]) -> anyhow::Result<TrainConfig> {
+        let mut argv = vec!["train", "--train", "t", "--val", "v", "--out", "o"];
+        argv.extend_from_slice(extra);
+        config_from_args(&Cli::try_parse_from(argv).expect("flags parse").args)
+    }
+
+    #[test]
+    fn token_nms_iou_reaches_the_model_config_or_is_refused_naming_the_flag() {
+        let lite = config(&["--model", "lite", "--token-nms-iou", "0.6"]).expect("valid");
+        assert_eq!(lite.model.token_nms_iou, Some(0.6));
+        assert_eq!(
+            config(&["--model", "lite"])
+                .expect("valid")
+                .model
+                .token_nms_iou,
+            None
+        );
+        for (extra, said) in [
+            (
+                &["--model", "r50", "--token-nms-iou", "0.6"][..],
+                "query selection",
+            ),
+            (&["--model", "lite", "--token-nms-iou", "1.5"][..], "(0, 1]"),
+        ] {
+            let message = config(extra).expect_err("refused").to_string();
+            assert!(message.contains("--token-nms-iou"), "{message}");
+            assert!(message.contains(said), "{message}");
+        }
+    }
+}
