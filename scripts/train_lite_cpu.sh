@@ -142,7 +142,7 @@ stage_nms() {
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_nms" --lr-drop $(( epochs_nms > 1 ? epochs_nms - 1 : 1 )) --matcher s1 --seed 53 \
-        --lr 2e-4 --lr-backbone 2e-5 --batch-size "$batch" --replicas "$replicas" --workers 2
+        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2
     stamp "choosing the score threshold on the validation set"
     "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/detr-pose-lite.safetensors"
 }

@@ -136,8 +136,9 @@ pub struct Args {
     #[arg(long, value_name = "K", default_value_t = 0)]
     pub dense_encoder: usize,
     /// Object queries (the preset's: r50 100, tiny 20, lite 64). With --init, a count other than
-    /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut);
-    /// without, the file's count stands.
+    /// the file's resizes its learnt query content (rows in rank order, the last repeated, or cut;
+    /// the tokens' rows and the stride-8 cells' each on their own); without, the file's count
+    /// stands.
     #[arg(long, value_name = "N")]
     pub queries: Option<usize>,
     /// Contrastive query denoising (DINO's CDN; `lite` layouts only): this many noised copies of
@@ -260,18 +261,21 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         anyhow::ensure!(queries > 0, "--queries must be at least 1");
         model.queries = queries;
     }
-    if let Some(iou) = args.fine_nms_iou {
-        anyhow::ensure!(
-            args.fine_queries.is_some(),
-            "--fine-nms-iou needs --fine-queries"
-        );
-        model.fine_nms_iou = Some(iou);
-    }
+    // Before the stride-8 flags: the validation sees the preset's layout, which has query
+    // selection, and not a cells' rule whose cell count `--init` only settles at load time.
     if let Some(iou) = args.token_nms_iou {
         model.token_nms_iou = Some(iou);
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--token-nms-iou {iou}: {reason}"))?;
+    }
+    if let Some(iou) = args.fine_nms_iou {
+        // With --init the cells may be the file's: the loader checks that it has them.
+        anyhow::ensure!(
+            args.fine_queries.is_some() || args.init.is_some(),
+            "--fine-nms-iou needs --fine-queries (or --init from a file with stride-8 proposals)"
+        );
+        model.fine_nms_iou = Some(iou);
     }
     if let Some(fine) = args.fine_queries {
         model.fine_queries = fine;
@@ -671,5 +675,49 @@ mod tests {
             assert!(message.contains("--token-nms-iou"), "{message}");
             assert!(message.contains(said), "{message}");
         }
+    }
+
+    /// Recipe part (i)'s flags (scripts/train_lite_cpu.sh, stage `model-nms`): both rules beside
+    /// `--init` and the stride-8 cells. The token rule was once validated after the cells' IoU was
+    /// set and before their count was, and refused this line as "fine_nms_iou needs stride-8
+    /// proposals".
+    #[test]
+    fn both_proposal_rules_are_taken_beside_init_and_the_cells() {
+        let flags = [
+            "--model",
+            "lite",
+            "--init",
+            "part-h.safetensors",
+            "--queries",
+            "192",
+            "--fine-queries",
+            "64",
+            "--fine-nms-iou",
+            "0.7",
+            "--token-nms-iou",
+            "0.6",
+        ];
+        let model = config(&flags).expect("recipe part (i) is valid").model;
+        assert_eq!(model.token_nms_iou, Some(0.6));
+        assert_eq!(model.fine_nms_iou, Some(0.7));
+        assert_eq!((model.queries, model.fine_queries), (192, 64));
+        let without_init = [&flags[..2], &flags[4..]].concat();
+        let model = config(&without_init).expect("valid without --init").model;
+        assert_eq!(model.token_nms_iou, Some(0.6));
+        // The recipe's own line: the layout is the file's, only the rules are asked for.
+        let recipe = [&flags[..4], &flags[8..]].concat();
+        let model = config(&recipe).expect("the recipe's flags are valid").model;
+        assert_eq!(
+            (model.fine_nms_iou, model.token_nms_iou),
+            (Some(0.7), Some(0.6))
+        );
+        // Without --init nothing supplies the cells.
+        let message = config(&[&flags[..2], &flags[8..]].concat())
+            .expect_err("no cells")
+            .to_string();
+        assert!(
+            message.contains("--fine-nms-iou needs --fine-queries"),
+            "{message}"
+        );
     }
 }
