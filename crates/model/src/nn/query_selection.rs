@@ -318,26 +318,19 @@ impl QuerySelection {
                 &device,
             )
         };
-        let every = || (0..(batch * tokens) as i64).collect::<Vec<_>>();
-        // Every proposal's box, when the dense proposals need them: the box head then runs once,
-        // on every token, and the kept boxes are its rows.
-        let every_box = dense
-            .then(|| self.enc_bbox_embed.forward(features.clone()) + anchors(&every(), tokens));
-        let index_host = match &suppress {
-            Some(suppress) => {
-                // The suppression reads every proposal's box but no gradient through it: without
-                // the dense boxes, the head runs on every token outside the graph (the kept ones
-                // run again below, in it), which spares training the backward of 2700 rows.
-                let all = match &every_box {
-                    Some(all) => all.clone().detach(),
-                    None => (self.enc_bbox_embed.forward(features.clone().detach())
-                        + anchors(&every(), tokens))
-                    .detach(),
-                };
-                let all = read_f32(burn::tensor::activation::sigmoid(all));
+        // Every proposal's box, when the dense proposals or the suppression need them: the box
+        // head then runs once, on every token, and the kept boxes are its rows (the suppression
+        // reads them on the host, outside the graph).
+        let every_box = (dense || suppress.is_some()).then(|| {
+            let every: Vec<i64> = (0..(batch * tokens) as i64).collect();
+            self.enc_bbox_embed.forward(features.clone()) + anchors(&every, tokens)
+        });
+        let index_host = match (&suppress, &every_box) {
+            (Some(suppress), Some(all)) => {
+                let all = read_f32(burn::tensor::activation::sigmoid(all.clone().detach()));
                 select_suppressed(&object_prob, padded, &all, suppress, batch, tokens, kept)
             }
-            None => select_tokens(&object_prob, padded, batch, tokens, kept),
+            _ => select_tokens(&object_prob, padded, batch, tokens, kept),
         };
         let index = Tensor::<1, Int>::from_data(
             TensorData::new(index_host.clone(), [batch * kept]),
@@ -355,7 +348,7 @@ impl QuerySelection {
             // The box head on the kept tokens only.
             None => self.enc_bbox_embed.forward(kept_features.clone()) + anchors(&index_host, kept),
         };
-        let dense = every_box.map(|all| DenseProposals {
+        let dense = every_box.filter(|_| dense).map(|all| DenseProposals {
             logits: logits.clone(),
             box_logits: all,
         });
