@@ -1252,6 +1252,47 @@ mod tests {
     /// A small selecting model with the rotation head on pixels (seeded), saved, and loaded again
     /// with `request`: (the file's model, its config, the loaded model, its config, the file).
     /// Asserts that the parts the load initialised afresh are exactly those under `fresh_prefix`.
+    #[test]
+    fn more_queries_for_a_model_with_stride8_cells_keep_the_cells_content() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let device = Device::flex();
+        device.seed(32);
+        // 10 queries: 6 tokens', then 4 cells'.
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            fine_queries: 4,
+            ..DetrPoseConfig::tiny_lite()
+        };
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("cells.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            queries: Some(14),
+            ..LoadRequest::default()
+        };
+        let (grown, grown_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert_eq!((grown_config.queries, grown_config.fine_queries), (14, 4));
+        assert_eq!(report.resized, vec!["query_embed.weight".to_string()]);
+        let rows = |m: &DetrPose| -> Vec<Vec<f32>> {
+            let values: Vec<f32> = m
+                .query_embed
+                .weight
+                .val()
+                .into_data()
+                .try_to_vec()
+                .expect("f32");
+            values.chunks(config.d_model).map(<[f32]>::to_vec).collect()
+        };
+        let (file, got) = (rows(&model), rows(&grown));
+        // Tokens 0-5 as in the file, 6-9 the file's last token's; the cells 10-13 the file's 6-9.
+        let source = [0, 1, 2, 3, 4, 5, 5, 5, 5, 5, 6, 7, 8, 9];
+        for (q, &s) in source.iter().enumerate() {
+            assert_eq!(got[q], file[s], "query {q}");
+        }
+    }
+
     fn grown_checkpoint(
         device: &Device,
         seed: u64,

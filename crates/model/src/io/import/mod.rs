@@ -333,6 +333,7 @@ fn build(
         heads_in_file,
     } = file;
     source.check_finite()?;
+    let file_queries = QueryLayout::of(&config);
     if let Some(classes) = request.num_classes {
         config.num_classes = classes;
     }
@@ -390,7 +391,8 @@ fn build(
     device.seed(request.seed);
     let mut model = config.init(device);
     let fresh_class_head = config.num_classes != file_classes;
-    let resize_queries = request.queries.is_some() && config.query_selection;
+    let resize_queries = (request.queries.is_some() && config.query_selection)
+        .then(|| (file_queries, QueryLayout::of(&config)));
     let mut report = apply_source(
         &mut model,
         &source,
@@ -530,6 +532,49 @@ pub fn resize_rows(data: &[f32], width: usize, rows: usize) -> Vec<f32> {
         .collect()
 }
 
+/// How the rows of the query content divide (query selection): the first `queries - fine` are the
+/// kept stride-16 tokens' in rank order, the last `fine` the kept stride-8 cells' in rank order
+/// (`DetrPoseConfig::fine_queries`; crates/model/src/nn/query_selection.rs concatenates them so).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct QueryLayout {
+    /// Rows in all (`DetrPoseConfig::queries`).
+    pub queries: usize,
+    /// Of them, the stride-8 cells' (`DetrPoseConfig::fine_queries`).
+    pub fine: usize,
+}
+
+impl QueryLayout {
+    /// The layout of `config`'s queries.
+    pub fn of(config: &DetrPoseConfig) -> Self {
+        Self {
+            queries: config.queries,
+            fine: config.fine_queries,
+        }
+    }
+}
+
+/// The query content `data` (`[file.queries, width]`, row-major) for the layout `wanted`: each
+/// block resized on its own by [`resize_rows`], the tokens' to `wanted.queries - wanted.fine` rows
+/// and the cells' to `wanted.fine`, so that a cell's content stays a cell's when the token count
+/// changes. A file without cells (`file.fine` 0) is resized as one block, its last row repeated for
+/// every new query (the cells' included), as before the blocks were told apart.
+pub fn resize_query_content(
+    data: &[f32],
+    width: usize,
+    file: QueryLayout,
+    wanted: QueryLayout,
+) -> Vec<f32> {
+    if file.fine == 0 {
+        return resize_rows(data, width, wanted.queries);
+    }
+    let (tokens, cells) = data.split_at((file.queries - file.fine) * width);
+    let mut out = resize_rows(tokens, width, wanted.queries - wanted.fine);
+    if wanted.fine > 0 {
+        out.extend(resize_rows(cells, width, wanted.fine));
+    }
+    out
+}
+
 /// Parts a file may lack, initialised afresh: the pose heads (the polarity head included), the class
 /// head on pixels, the stride-8 proposals' projection and the denoising label embedding (a file
 /// trained without denoising).
@@ -544,14 +589,14 @@ fn may_start_fresh(path: &str) -> bool {
 }
 
 /// Fills `model` from `source` by the key table; returns the report (kind unset). With
-/// `resize_queries`, a `query_embed.weight` of the right width but another row count is resized by
-/// [`resize_rows`] instead of refused.
+/// `resize_queries` (the file's layout and the wanted one), a `query_embed.weight` of the right
+/// width is resized by [`resize_query_content`] where the layouts differ, instead of refused.
 pub fn apply_source(
     model: &mut DetrPose,
     source: &Source,
     naming: Naming,
     fresh_class_head: bool,
-    resize_queries: bool,
+    resize_queries: Option<(QueryLayout, QueryLayout)>,
 ) -> Result<LoadReport, ModelError> {
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
@@ -578,14 +623,18 @@ pub fn apply_source(
             });
         };
         let expected = stored_shape(&shape, reference.layout);
-        let resizable = resize_queries
-            && path == QUERY_CONTENT
-            && stored.shape.len() == 2
-            && stored.shape[0] > 0
-            && stored.shape[1] == shape[1];
-        let values = if resizable && stored.shape != expected {
+        let resize = resize_queries.filter(|(file, wanted)| {
+            path == QUERY_CONTENT
+                && file != wanted
+                && stored.shape.len() == 2
+                && stored.shape[0] == file.queries
+                && file.fine < file.queries
+                && stored.shape[1] == shape[1]
+                && shape[0] == wanted.queries
+        });
+        let values = if let Some((file, wanted)) = resize {
             report.resized.push(path.clone());
-            resize_rows(&stored.data, stored.shape[1], shape[0])
+            resize_query_content(&stored.data, stored.shape[1], file, wanted)
         } else if stored.shape != expected {
             return Err(ModelError::Shape {
                 path: source.path.clone(),
@@ -635,6 +684,48 @@ pub(crate) fn apply_listing_unused<M: ModuleSnapshot>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn query_content_keeps_the_tokens_and_the_cells_in_their_own_blocks() {
+        // Rows of width 2, row r = [r, -r]: 6 tokens' rows then 4 cells'.
+        let data: Vec<f32> = (0..10).flat_map(|r| [r as f32, -(r as f32)]).collect();
+        let rows = |v: Vec<f32>| -> Vec<f32> { v.chunks(2).map(|row| row[0]).collect() };
+        let layout = |queries, fine| QueryLayout { queries, fine };
+        let file = layout(10, 4);
+        // Grown tokens: the last token's row repeated, then the cells' rows as they were.
+        assert_eq!(
+            rows(resize_query_content(&data, 2, file, layout(12, 4))),
+            [0., 1., 2., 3., 4., 5., 5., 5., 6., 7., 8., 9.]
+        );
+        // More cells: the last cell's row repeated; fewer of each: the best-ranked kept.
+        assert_eq!(
+            rows(resize_query_content(&data, 2, file, layout(12, 6))),
+            [0., 1., 2., 3., 4., 5., 6., 7., 8., 9., 9., 9.]
+        );
+        assert_eq!(
+            rows(resize_query_content(&data, 2, file, layout(5, 2))),
+            [0., 1., 2., 6., 7.]
+        );
+        assert_eq!(
+            rows(resize_query_content(&data, 2, file, layout(4, 0))),
+            [0., 1., 2., 3.]
+        );
+        // A file without cells is one block: every new row, a cell's too, repeats its last.
+        let plain = &data[..12];
+        assert_eq!(
+            rows(resize_query_content(plain, 2, layout(6, 0), layout(9, 2))),
+            [0., 1., 2., 3., 4., 5., 5., 5., 5.]
+        );
+        assert_eq!(
+            resize_query_content(plain, 2, layout(6, 0), layout(9, 2)),
+            resize_rows(plain, 2, 9)
+        );
+        // The values travel whole.
+        assert_eq!(
+            resize_query_content(&data, 2, file, layout(7, 1))[12..],
+            [6.0, -6.0]
+        );
+    }
 
     #[test]
     fn transpose_and_in_proj_slices() {
