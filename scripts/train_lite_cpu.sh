@@ -7,7 +7,7 @@
 #   1. generate 2000 training and 200 validation images, 640x480, the paper's mix of 5/10/20/30/50
 #      bottles and cans, from two seeds;
 #   2. fetch the ImageNet EfficientNet-Lite0 weights (scripts/get_efficientnet_lite0.sh);
-#   3. train `--model lite` in nine parts, batch 4, lr 2e-4 (backbone 2e-5) but for (g):
+#   3. train `--model lite` in ten parts, batch 4, lr 2e-4 (backbone 2e-5) but for (g):
 #      a. 2 epochs from the ImageNet backbone with matcher s5 (the paper's best scenario), with the
 #         paper's rotation MLP on the decoder output (`--rotation-roi-grid 0`);
 #      b. 2 epochs from (a)'s last checkpoint with matcher s1 (DETR's box and class cost only), the
@@ -33,21 +33,25 @@
 #      i. EPOCHS_NMS (2) more epochs from (h)'s last checkpoint on the same 4000 images and schedule,
 #         with NMS on the proposals in query selection (`--token-nms-iou 0.6 --fine-nms-iou 0.7`,
 #         chosen on the validation set: docs/training.md, "The tokens' NMS in query selection"),
-#         seed 53; then `detr-pose calibrate` writes the score threshold with the best F1 on the
-#         validation set into the shipped checkpoint;
+#         seed 53;
+#      j. EPOCHS_MORE (2) more epochs from (i)'s last checkpoint on 3000 fresh training images (seed
+#         12) with 256 queries, 64 of them from the stride-8 map (`--queries 256`: the tokens' and the
+#         cells' query content each grown by repeating its last row), the rest as (i) (its proposals'
+#         NMS carried by the file), seed 54; then `detr-pose calibrate` writes the score threshold
+#         with the best F1 on the validation set into the shipped checkpoint;
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
 #      shipped parts (a)-(d) were trained with one replica, (e)-(g) with two (REPLICAS=1 repeats
 #      (a)-(d) bit for bit; two replicas draw other dropout masks, so their runs differ slightly);
-#   4. score (i)'s calibrated checkpoint on a test split (200 images, seed 3) and on
+#   4. score (j)'s calibrated checkpoint on a test split (200 images, seed 3) and on
 #      off-mix bins (42 images of 8/25/40 objects, seed 4), sets never used for training or for
 #      choosing a checkpoint (Table 1 s5, the angle of the objects found at IoU 0.5, Fig. 5/6, COCO
 #      AP, orientation AP, the breakdown by visibility and object count) beside the PCA baseline on
 #      the same images, then the test split again with `--tta flip4` (the image and its three
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
-# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, BATCH, REPLICAS (the figures in
+# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH, REPLICAS (the figures in
 # models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -63,6 +67,7 @@ epochs_roi4="${EPOCHS_ROI4:-4}"
 epochs_low="${EPOCHS_LOW:-5}"
 epochs_last="${EPOCHS_LAST:-2}"
 epochs_nms="${EPOCHS_NMS:-2}"
+epochs_more="${EPOCHS_MORE:-2}"
 train_images_last="${TRAIN_IMAGES_LAST:-4000}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
@@ -143,10 +148,21 @@ stage_nms() {
     "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_nms" --lr-drop $(( epochs_nms > 1 ? epochs_nms - 1 : 1 )) --matcher s1 --seed 53 \
         --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2
+}
+stage_nms
+
+stage_more() {
+    stamp "training lite: $epochs_more more epochs on 3000 fresh images with 256 queries"
+    "$bin" generate --out "$run/train-more" --images 3000 --seed 12 --threads "$threads"
+    local out="$run/model-more" start=(--init "$run/model-nms/last.safetensors" --queries 256)
+    [[ -f "$out/state.json" ]] && start=(--resume)
+    "$bin" train --model lite --train "$run/train-more" --val "$run/val" --out "$out" "${start[@]}" \
+        --epochs "$epochs_more" --lr-drop $(( epochs_more > 1 ? epochs_more - 1 : 1 )) --matcher s1 --seed 54 \
+        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2
     stamp "choosing the score threshold on the validation set"
     "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/detr-pose-lite.safetensors"
 }
-stage_nms
+stage_more
 shipped="$run/detr-pose-lite.safetensors"
 
 # Reported figures come from sets never used for training or for choosing a checkpoint: the test

@@ -117,8 +117,8 @@ fn demo_writes_every_file_it_promises() {
         "shipped model: angle error {found_angle:.2} deg of the objects found at IoU 0.5"
     );
     // The heading confidence means something: the bottles the model is sure of (>= 0.9) are
-    // reversed less often than all it found (measured: 0 of 13 against 9 of 37; part 8 0 of 10
-    // against 10 of 38).
+    // reversed less often than all it found (measured: 0 of 14 against 10 of 39; part 9 0 of 13
+    // against 9 of 37; part 8 0 of 10 against 10 of 38).
     let sure = &model["localised"]["reversed_when_sure"]["bottle"];
     let all = &model["localised"]["reversed"]["bottle"];
     assert!(
@@ -131,21 +131,21 @@ fn demo_writes_every_file_it_promises() {
 }
 
 /// Mean angle error (Table 1, s5) the shipped model must stay under on the demo's images: measured
-/// 10.05 deg (the previous checkpoints 10.65, 13.8, 15.4, 17.2, 21.6 and 22.0, and 34.4 for the one
-/// whose rotation head read only the decoder output).
+/// 8.66 deg (the previous checkpoints 10.05, 10.65, 13.8, 15.4, 17.2, 21.6 and 22.0, and 34.4 for
+/// the one whose rotation head read only the decoder output).
 const SHIPPED_ANGLE_BOUND_DEG: f64 = 18.0;
-/// Mean centre error over the Hungarian pairs: measured 23.0 px (the previous checkpoints 25.2, 29.0,
-/// 30.3, 28.7 and 25.9).
+/// Mean centre error over the Hungarian pairs: measured 19.3 px (the previous checkpoints 23.0,
+/// 25.2, 29.0, 30.3, 28.7 and 25.9).
 const SHIPPED_CENTRE_BOUND_PX: f64 = 31.0;
-/// COCO AP the shipped model must stay above: measured 0.256 (the previous checkpoints 0.216,
-/// 0.163, 0.161, 0.163 and 0.161).
+/// COCO AP the shipped model must stay above: measured 0.275 (the previous checkpoints 0.256,
+/// 0.216, 0.163, 0.161, 0.163 and 0.161).
 const SHIPPED_AP_MIN: f64 = 0.2;
-/// Objects of the demo's 108 found at IoU 0.5: measured 88 (the previous checkpoints 83, 61, 62, 65
-/// and 65).
+/// Objects of the demo's 108 found at IoU 0.5: measured 87 (the previous checkpoints 88, 83, 61,
+/// 62, 65 and 65).
 const SHIPPED_FOUND_MIN: u64 = 78;
-/// Their mean angle error: measured 31.2 deg (the previous checkpoints 31.4, 35.2, 36.7, 30.6, 29.6 and
-/// 41.4, and 66.5, random directions, for the one before). On 4 images it swings with a few reversed
-/// bottles (9 of the 37 found here), so the bound leaves room for that.
+/// Their mean angle error: measured 32.0 deg (the previous checkpoints 31.2, 31.4, 35.2, 36.7,
+/// 30.6, 29.6 and 41.4, and 66.5, random directions, for the one before). On 4 images it swings
+/// with a few reversed bottles (10 of the 39 found here), so the bound leaves room for that.
 const SHIPPED_FOUND_ANGLE_BOUND_DEG: f64 = 45.0;
 
 #[test]
