@@ -51,8 +51,8 @@
 #      the same images, then the test split again with `--tta flip4` (the image and its three
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
-# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH, REPLICAS (the figures in
-# models/lite/README.md are for the defaults).
+# EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
+# REPLICAS (the figures in models/lite/README.md are for the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"

@@ -1249,9 +1249,6 @@ mod tests {
         );
     }
 
-    /// A small selecting model with the rotation head on pixels (seeded), saved, and loaded again
-    /// with `request`: (the file's model, its config, the loaded model, its config, the file).
-    /// Asserts that the parts the load initialised afresh are exactly those under `fresh_prefix`.
     #[test]
     fn more_queries_for_a_model_with_stride8_cells_keep_the_cells_content() {
         use crate::io::checkpoint::save_checkpoint;
@@ -1293,6 +1290,9 @@ mod tests {
         }
     }
 
+    /// A small selecting model with the rotation head on pixels (seeded), saved, and loaded again
+    /// with `request`: (the file's model, its config, the loaded model, its config, the file).
+    /// Asserts that the parts the load initialised afresh are exactly those under `fresh_prefix`.
     fn grown_checkpoint(
         device: &Device,
         seed: u64,
