@@ -3,9 +3,12 @@
 //! scripts/bench_forward.py (which runs PyTorch on the same weights in the same run).
 //!
 //! `cargo run -p detr-pose-model --example bench_forward -- [--weights CKPT] [--sizes 480x640,800x1066]
-//! [--iters 3] [--no-fold]`: without `--weights`, random DETR-R50 weights (seed 0, 91 classes). Prints one
-//! `RESULT` line per size: the median seconds per image over `--iters` timed runs after one warm-up.
-//! Inference form: no autodiff device, so no dropout; frozen batch norms folded unless `--no-fold`.
+//! [--iters 3] [--no-fold] [--every-layer]`: without `--weights`, random DETR-R50 weights (seed 0,
+//! 91 classes). Prints one `RESULT` line per size: the median seconds per image over `--iters` timed
+//! runs after one warm-up. Inference form: no autodiff device, so no dropout; frozen batch norms
+//! folded unless `--no-fold`; the heads on the last decoder layer only (`DetrPose::predict`, as
+//! `predict` and `eval` run it, and as PyTorch's DETR does without auxiliary losses) unless
+//! `--every-layer` (`DetrPose::forward`, training's form).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -63,8 +66,13 @@ fn main() {
         }
     };
     let fold = !args.iter().any(|a| a == "--no-fold");
+    // Inference runs the last decoder layer's heads only (`DetrPose::predict`); `--every-layer`
+    // times training's form, every layer's heads and the kept proposals' (`DetrPose::forward`).
+    let every_layer = args.iter().any(|a| a == "--every-layer");
     let model = if fold { model.fold_batch_norm() } else { model };
-    println!("DEVICE burn {device_name}, batch norm folded: {fold}");
+    println!(
+        "DEVICE burn {device_name}, batch norm folded: {fold}, heads on every layer: {every_layer}"
+    );
     for (h, w) in sizes {
         let images = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
         let mask =
@@ -73,7 +81,11 @@ fn main() {
         let mut backbone_times = Vec::new();
         for it in 0..=iters {
             let start = Instant::now();
-            let out = model.forward(images.clone(), mask.clone());
+            let out = if every_layer {
+                model.forward(images.clone(), mask.clone())
+            } else {
+                model.predict(images.clone(), mask.clone())
+            };
             // Reading a value back forces the whole graph to run.
             let _: f32 = out.logits.sum().into_scalar();
             let seconds = start.elapsed().as_secs_f64();

@@ -373,7 +373,7 @@ pub fn forward_images(
         .collect();
     let batch = ImageBatch::from_images(&views)?;
     let (pixels, mask) = batch_tensors(&batch, device);
-    let raws = RawPredictions::from_output(&model.forward(pixels, mask));
+    let raws = RawPredictions::from_output(&model.predict(pixels, mask));
     if mirrors.len() == 1 {
         return Ok(raws);
     }

@@ -141,14 +141,25 @@ fn tensor_f32(t: Tensor<3>) -> Tensor<3> {
 struct Decoded {
     /// Every decoder layer's predictions for the selected queries, first to last.
     selected: Vec<LayerOutput>,
-    /// The kept encoder proposals' predictions.
-    encoder: LayerOutput,
+    /// The kept encoder proposals' predictions (`None` when only the last layer's heads ran).
+    encoder: Option<LayerOutput>,
     /// Every token's proposal, when asked for.
     encoder_dense: Option<LayerOutput>,
     /// With a denoising plan, every layer's predictions for its slots, first to last.
     denoising: Option<Vec<LayerOutput>>,
     /// The last layer's normalised decoder output for the selected queries.
     last_hidden: Tensor<3>,
+}
+
+/// Which layers a forward pass runs the heads on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Heads {
+    /// Every decoder layer's and, with query selection, the kept proposals' (training: the
+    /// auxiliary losses read them).
+    EveryLayer,
+    /// The last decoder layer's only (inference reads nothing else); the earlier layers still run
+    /// their box heads, which refine the next layer's reference boxes.
+    LastLayer,
 }
 
 /// `logit(p)` with `p` clamped to `[1e-4, 1 - 1e-4]` (the reference boxes' space).
@@ -351,6 +362,19 @@ impl DetrPose {
         self.forward_training(images, padding_mask, None, false).0
     }
 
+    /// [`DetrPose::forward`] for inference: the same last-layer predictions (bit for bit), with
+    /// `aux` empty and `encoder` `None`. The earlier decoder layers' class, rotation, polarity and
+    /// visibility heads and the kept proposals' heads only feed training's auxiliary losses, so
+    /// they are not run; on the shipped `lite` model they were about a sixth of the forward pass
+    /// (docs/benchmarks.md, "Inference runs the last layer's heads only").
+    ///
+    /// # Shapes
+    /// As [`DetrPose::forward`].
+    pub fn predict(&self, images: Tensor<4>, padding_mask: Tensor<3, Bool>) -> DetrPoseOutput {
+        self.run(images, padding_mask, None, false, Heads::LastLayer)
+            .0
+    }
+
     /// [`DetrPose::forward`] with the denoising queries of `plan` beside the selected ones
     /// (training; [`crate::nn::denoising`]): also returns every decoder layer's predictions for the
     /// plan's slots, first to last, each `[batch, slots, ..]`. The selected queries' outputs are
@@ -380,6 +404,25 @@ impl DetrPose {
         plan: Option<&DenoisingPlan>,
         dense_proposals: bool,
     ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
+        self.run(
+            images,
+            padding_mask,
+            plan,
+            dense_proposals,
+            Heads::EveryLayer,
+        )
+    }
+
+    /// The forward pass behind [`DetrPose::forward_training`] and [`DetrPose::predict`], with the
+    /// heads on the layers `heads` names.
+    fn run(
+        &self,
+        images: Tensor<4>,
+        padding_mask: Tensor<3, Bool>,
+        plan: Option<&DenoisingPlan>,
+        dense_proposals: bool,
+        heads: Heads,
+    ) -> (DetrPoseOutput, Option<Vec<LayerOutput>>) {
         let [batch, channels, height, width] = images.dims();
         assert_eq!(channels, 3, "images must be [batch, 3, H, W]");
         assert_eq!(
@@ -405,8 +448,13 @@ impl DetrPose {
                         self.query_embed.weight.val(),
                     );
                     let last_hidden = hidden.last().cloned();
+                    let skipped = match heads {
+                        Heads::EveryLayer => 0,
+                        Heads::LastLayer => hidden.len().saturating_sub(1),
+                    };
                     let layers: Vec<LayerOutput> = hidden
                         .into_iter()
+                        .skip(skipped)
                         .map(|x| self.heads(x, roi).into_f32())
                         .collect();
                     (layers, None, None, None, last_hidden)
@@ -421,10 +469,11 @@ impl DetrPose {
                         roi,
                         plan,
                         dense_proposals,
+                        heads,
                     );
                     (
                         decoded.selected,
-                        Some(decoded.encoder),
+                        decoded.encoder,
                         decoded.encoder_dense,
                         decoded.denoising,
                         Some(decoded.last_hidden),
@@ -512,6 +561,7 @@ impl DetrPose {
         roi: Option<&RoiMap>,
         plan: Option<&DenoisingPlan>,
         dense_proposals: bool,
+        heads: Heads,
     ) -> Decoded {
         let [batch, _, d_model] = src.dims();
         let device = src.device();
@@ -529,15 +579,16 @@ impl DetrPose {
             }
             .into_f32()
         });
-        let encoder = self
-            .layer_output(
+        let encoder = (heads == Heads::EveryLayer).then(|| {
+            self.layer_output(
                 proposals.logits,
                 proposals.box_logits.clone(),
                 proposals.features,
                 roi,
                 false,
             )
-            .into_f32();
+            .into_f32()
+        });
         let mut reference = proposals.box_logits.detach(); // [batch, kept, 4], logit space
         let mut tgt = self
             .query_embed
@@ -573,7 +624,8 @@ impl DetrPose {
         let mut selected = Vec::with_capacity(self.transformer.decoder.layers.len());
         let mut denoising = plan.map(|_| Vec::with_capacity(selected.capacity()));
         let mut last_hidden = None;
-        for layer in &self.transformer.decoder.layers {
+        let layers = self.transformer.decoder.layers.len();
+        for (index, layer) in self.transformer.decoder.layers.iter().enumerate() {
             let query_pos = selection.query_position(reference.clone());
             tgt = layer.forward(
                 tgt,
@@ -586,6 +638,9 @@ impl DetrPose {
             let hidden = self.transformer.decoder.norm.forward(tgt.clone());
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
             reference = box_logits.clone().detach();
+            if heads == Heads::LastLayer && index + 1 < layers {
+                continue;
+            }
             let logits = self.class_embed.forward(hidden.clone());
             last_hidden = Some(hidden.clone());
             let output = self
@@ -1585,6 +1640,69 @@ mod tests {
         assert_eq!(out.aux.len(), config.decoder_layers - 1);
         let boxes: Vec<f32> = out.boxes.into_data().try_to_vec().expect("f32");
         assert!(boxes.iter().all(|b| (0.0..=1.0).contains(b)));
+    }
+
+    /// Every float parameter moved by a draw of N(0, 0.05): the zero-initialised last layers of
+    /// the box, class-on-pixels and polarity heads then change what they read, as trained ones do.
+    fn jittered(model: DetrPose, device: &Device) -> DetrPose {
+        struct Jitter<'a>(&'a Device);
+        impl ModuleMapper for Jitter<'_> {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let device = self.0;
+                param.map(|t| {
+                    let noise = Tensor::random(t.dims(), Distribution::Normal(0.0, 0.05), device);
+                    t + noise
+                })
+            }
+        }
+        model.map(&mut Jitter(device))
+    }
+
+    #[test]
+    fn predict_returns_the_last_layer_of_forward_without_the_earlier_heads() {
+        let device = Device::flex();
+        device.seed(27);
+        let layouts = [
+            // The shipped layout in small: query selection with stride-8 cells, every head on
+            // pixels, the polarity head.
+            DetrPoseConfig {
+                rotation_roi_grid: 3,
+                fine_queries: 4,
+                class_on_pixels: true,
+                polarity_head: true,
+                ..DetrPoseConfig::tiny_lite()
+            },
+            // DETR's layout: learnt queries, the heads on every layer's output.
+            DetrPoseConfig::tiny(),
+        ];
+        for config in layouts {
+            config.validate().expect("valid");
+            let model = jittered(config.init(&device), &device);
+            let (images, mask) = random_images(&device);
+            let full = model.forward(images.clone(), mask.clone());
+            let last = model.predict(images, mask);
+            let data = |t: &Tensor<3>| t.to_data();
+            let optional = |t: &Option<Tensor<3>>| t.as_ref().map(|t| t.to_data());
+            assert_eq!(data(&last.logits), data(&full.logits));
+            assert_eq!(data(&last.boxes), data(&full.boxes));
+            assert!(full.rotation.is_some() && full.visibility.is_some());
+            assert_eq!(optional(&last.rotation), optional(&full.rotation));
+            assert_eq!(optional(&last.visibility), optional(&full.visibility));
+            assert_eq!(optional(&last.polarity), optional(&full.polarity));
+            assert_eq!(config.polarity_head, full.polarity.is_some());
+            assert!(last.aux.is_empty() && last.encoder.is_none());
+            assert_eq!(full.aux.len(), config.decoder_layers - 1);
+            // The earlier layers' boxes differ from the last's: with query selection the last
+            // layer's boxes are refinements of theirs, so leaving their box heads out would show.
+            let moved: f32 = (full.aux[0].boxes.clone() - full.boxes.clone())
+                .abs()
+                .max()
+                .into_scalar();
+            assert!(
+                moved > 1e-4,
+                "the decoder layers' boxes all alike ({moved})"
+            );
+        }
     }
 
     #[test]
