@@ -104,10 +104,11 @@ pub struct DetrPoseOutput {
     pub visibility: Option<Tensor<3>>,
     /// Polarity logit `[batch, queries, 1]` with the polarity head (see [`LayerOutput::polarity`]).
     pub polarity: Option<Tensor<3>>,
-    /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses).
+    /// Earlier decoder layers' predictions, first to last-but-one (for the auxiliary losses);
+    /// empty from [`DetrPose::predict`].
     pub aux: Vec<LayerOutput>,
     /// With query selection, the kept encoder proposals (trained with the same matched losses as a
-    /// decoder layer); `None` otherwise.
+    /// decoder layer); `None` otherwise, and from [`DetrPose::predict`].
     pub encoder: Option<LayerOutput>,
     /// Every encoder token's proposal, kept or not (class logits and boxes only, `[batch, h * w,
     /// ..]`), when training asked for them ([`DetrPose::forward_training`]); `None` otherwise.
