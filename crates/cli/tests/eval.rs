@@ -17,6 +17,20 @@ fn detr_pose(args: &[&str]) -> Output {
         .expect("run detr-pose")
 }
 
+/// Saves a tiny random DETR-POSE-2D drawn from `seed` at `path`. The device generator is one per
+/// process and these tests run in parallel: seeding and drawing under one lock gives each test its
+/// seed's weights, not an interleaving with another test's draws.
+fn save_tiny_checkpoint(seed: u64, path: &Path) {
+    static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _rng = DEVICE_RNG
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    let device = Device::flex();
+    device.seed(seed);
+    let config = DetrPoseConfig::tiny();
+    save_checkpoint(&config.init(&device), &config, path).expect("checkpoint saves");
+}
+
 /// One object: (category, centre x, centre y, half length, half width, angle deg).
 type Rect = (u64, f64, f64, f64, f64, f64);
 
@@ -395,13 +409,10 @@ fn a_run_checkpoint_is_paired_with_the_run_matcher() {
     let dir = tempfile::tempdir().expect("temporary folder");
     let data = dir.path().join("data");
     make_dataset(&data);
-    let device = Device::flex();
-    device.seed(12);
-    let config = DetrPoseConfig::tiny();
     let run = dir.path().join("run");
     std::fs::create_dir_all(run.join("checkpoints/step-00000004")).expect("run folder");
     let weights = run.join("last.safetensors");
-    save_checkpoint(&config.init(&device), &config, &weights).expect("checkpoint saves");
+    save_tiny_checkpoint(12, &weights);
     let in_step = run.join("checkpoints/step-00000004/last.safetensors");
     std::fs::copy(&weights, &in_step).expect("copied");
     let loose = dir.path().join("loose.safetensors");
@@ -470,12 +481,9 @@ fn eval_runs_a_checkpoint_over_every_image() {
     let dir = tempfile::tempdir().expect("temporary folder");
     let data = dir.path().join("data");
     let annotations = make_dataset(&data);
-    let device = Device::flex();
-    device.seed(11);
     let config = DetrPoseConfig::tiny();
-    let model = config.init(&device);
     let weights = dir.path().join("tiny.safetensors");
-    save_checkpoint(&model, &config, &weights).expect("checkpoint saves");
+    save_tiny_checkpoint(11, &weights);
     let report = dir.path().join("report");
     let out = detr_pose(&[
         "eval",

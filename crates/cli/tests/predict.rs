@@ -40,15 +40,20 @@ fn forward(weights: &Path, image: &Path, out: &Path, extra: &[&str], dir: &Path)
     detr_pose(&args, dir)
 }
 
+/// The device generator is one per process and the tests of this file run in parallel: every draw
+/// (a seeded one, and an unseeded one that would advance the generator under it) happens under this
+/// lock, so every test gets the same weights (without it a test's model depended on another test's
+/// draws, and the mirror check once failed with a gap of 2.0e-3).
+fn device_rng() -> std::sync::MutexGuard<'static, ()> {
+    static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    DEVICE_RNG
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// A tiny random DETR-POSE-2D (both pose heads, 20 queries) saved as this project's checkpoint.
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
-    // The device generator is one per process and the tests of this file run in parallel: seed and
-    // draw under one lock, so every test gets the same weights (without it a test's model depended on
-    // another test's draws, and the mirror check once failed with a gap of 2.0e-3).
-    static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _rng = DEVICE_RNG
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    let _rng = device_rng();
     let device = Device::flex();
     device.seed(7);
     let config = DetrPoseConfig::tiny();
@@ -754,6 +759,7 @@ fn bad_inputs_end_in_one_line_naming_the_file() {
 fn overflowing_weights_are_an_error_not_an_empty_bin() {
     let dir = tempfile::tempdir().unwrap();
     let weights = {
+        let _rng = device_rng();
         let device = Device::flex();
         let config = DetrPoseConfig::tiny();
         let mut model = config.init(&device);

@@ -199,6 +199,7 @@ mod tests {
 
     #[test]
     fn tensor_versions_equal_plain_versions() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let a_cxcywh = [
             [0.5, 0.5, 0.4, 0.2],

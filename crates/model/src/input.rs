@@ -38,6 +38,7 @@ mod tests {
 
     #[test]
     fn tensors_keep_values_and_mask() {
+        let _rng = crate::test_rng::lock();
         let image = |height: usize, width: usize, value: f32| NormalizedImage {
             pixels: vec![value; 3 * height * width],
             height,

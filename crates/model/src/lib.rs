@@ -29,3 +29,31 @@ pub mod input;
 pub mod io;
 pub mod loss;
 pub mod nn;
+
+/// The device generator behind `device.seed` and every random draw (`Tensor::random`, a module's
+/// `init`) is one per process, and libtest runs the tests of this crate on parallel threads: every
+/// test that makes a device (or a module or tensor that may draw) holds this lock for its whole body,
+/// so a seeded test's draws are its seed's and no other test's (without it, CI once drew a polarity
+/// head whose ten logits were all below 1e-4, against the one its seed gives).
+#[cfg(test)]
+pub(crate) mod test_rng {
+    use std::sync::{Mutex, MutexGuard};
+
+    use burn::prelude::Device;
+
+    static DEVICE_RNG: Mutex<()> = Mutex::new(());
+
+    /// Holds the generator without reseeding it (a test whose assertions hold for any draw).
+    pub(crate) fn lock() -> MutexGuard<'static, ()> {
+        DEVICE_RNG
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Holds the generator and seeds it: the draws that follow, until the guard drops, are `seed`'s.
+    pub(crate) fn seed(device: &Device, seed: u64) -> MutexGuard<'static, ()> {
+        let guard = lock();
+        device.seed(seed);
+        guard
+    }
+}

@@ -530,6 +530,7 @@ mod tests {
 
     #[test]
     fn from_output_splits_batches() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let logits = Tensor::<3>::from_data(
             TensorData::new(

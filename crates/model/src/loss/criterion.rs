@@ -1249,6 +1249,7 @@ mod tests {
 
     #[test]
     fn denoising_losses_use_the_known_pairs_and_leave_padding_out() {
+        let _rng = crate::test_rng::lock();
         use crate::config::DenoisingConfig;
         let device = Device::flex();
         let two = ImageTargets {
@@ -1331,6 +1332,7 @@ mod tests {
 
     #[test]
     fn huber_at_and_around_delta() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let x = Tensor::<1>::from_floats([0.0, 0.5, -0.999, 1.0, 1.001, 1.5, -2.0], &device);
         let got: Vec<f32> = huber(x, 1.0)
@@ -1352,6 +1354,7 @@ mod tests {
 
     #[test]
     fn can_as_minus_v_costs_nothing_and_a_bottle_does() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let v = [0.6, 0.8];
         let b = [0.5, 0.5, 0.2, 0.3];
@@ -1386,6 +1389,7 @@ mod tests {
 
     #[test]
     fn with_the_polarity_head_the_axis_flips_and_the_sign_is_a_cross_entropy() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let v = [0.6, 0.8];
         let b = [0.5, 0.5, 0.2, 0.3];
@@ -1461,6 +1465,7 @@ mod tests {
 
     #[test]
     fn terms_by_hand_with_eos_weighting() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // Query 0 sits on the target (class 1, box off by L1 0.1); query 1 is far away and so
         // unmatched: its CE target is the no-object class 4 with weight eos_coef.
@@ -1517,6 +1522,7 @@ mod tests {
     /// here in f64 from the formula, independently of the tensor code.
     #[test]
     fn iou_aware_class_targets_by_hand() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex().autodiff();
         let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
         let boxes = [0.5, 0.5, 0.2, 0.2, 0.1, 0.9, 0.05, 0.05];
@@ -1604,6 +1610,7 @@ mod tests {
     /// layer keeps one.
     #[test]
     fn one_to_many_earlier_layers_by_hand() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // Query 0 on the target, query 1 near it (box L1 0.2 off), query 2 far away; all three
         // say bottle with logit 2, no object with logit 1 for query 2.
@@ -1718,6 +1725,7 @@ mod tests {
     /// CE runs over every token, the box terms divide by the pairs, and the total gains the layer.
     #[test]
     fn dense_encoder_tokens_by_hand() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // The final layer: one query on the target (as `one_to_many_earlier_layers_by_hand`).
         let final_layer = output(
@@ -1856,6 +1864,7 @@ mod tests {
 
     #[test]
     fn given_matches_by_hand() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
         let boxes = [0.5, 0.5, 0.2, 0.2, 0.55, 0.45, 0.2, 0.2];
@@ -1905,6 +1914,7 @@ mod tests {
 
     #[test]
     fn empty_targets_leave_only_no_object_ce() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let logits = [0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
         let boxes = [0.5, 0.5, 0.2, 0.2, 0.1, 0.9, 0.05, 0.05];
@@ -1936,6 +1946,7 @@ mod tests {
 
     #[test]
     fn bad_targets_are_errors() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let out = output(
             &[0.0; 5],
@@ -2101,6 +2112,7 @@ mod tests {
 
     #[test]
     fn equals_pytorch_reference() {
+        let _rng = crate::test_rng::lock();
         let (doc, config, targets) = reference_fixture();
         let device = Device::flex().autodiff();
         let num_classes = config.num_classes;
@@ -2194,6 +2206,7 @@ mod tests {
     /// gradient is the whole batch's gradient for its images.
     #[test]
     fn parts_of_a_batch_add_up_to_the_pytorch_whole() {
+        let _rng = crate::test_rng::lock();
         let (doc, config, targets) = reference_fixture();
         let device = Device::flex().autodiff();
         let classes = config.num_classes + 1;
@@ -2278,6 +2291,7 @@ mod tests {
 
     #[test]
     fn a_part_needs_the_whole_batch_counts() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let out = output(
             &[0.0; 10],
@@ -2317,6 +2331,7 @@ mod tests {
 
     #[test]
     fn aux_off_uses_the_final_layer_only() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let b = [0.5, 0.5, 0.2, 0.3];
         let mut out = output(&[0.0, 1.0, 0.0, 0.0, 0.0], &b, &[0.6, 0.8], &[0.5], &device);
@@ -2342,6 +2357,7 @@ mod tests {
 
     #[test]
     fn encoder_proposals_are_scored_after_the_decoder_layers() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let b = [0.5, 0.5, 0.2, 0.3];
         let mut out = output(&[0.0, 1.0, 0.0, 0.0, 0.0], &b, &[0.6, 0.8], &[0.5], &device);

@@ -633,6 +633,7 @@ mod tests {
 
     #[test]
     fn matcher_equals_brute_force_for_every_preset() {
+        let _rng = crate::test_rng::lock();
         let (queries, classes) = (5, 4);
         let mut rng = Rng(7);
         for preset in Preset::ALL {
@@ -742,6 +743,7 @@ mod tests {
 
     #[test]
     fn batched_equals_per_image_with_an_empty_image() {
+        let _rng = crate::test_rng::lock();
         let (queries, classes) = (6, 4);
         let mut rng = Rng(99);
         let images: Vec<Owned> = [3, 0, 4, 1]
@@ -769,6 +771,7 @@ mod tests {
 
     #[test]
     fn errors_name_the_problem() {
+        let _rng = crate::test_rng::lock();
         let o = Owned::random(&mut Rng(1), 3, 2, 4);
         let no_rot = MatchInput {
             rotation: None,
@@ -821,6 +824,7 @@ mod tests {
 
     #[test]
     fn one_to_many_gives_each_target_k_queries_at_least_cost() {
+        let _rng = crate::test_rng::lock();
         let (queries, classes) = (5, 4);
         let mut rng = Rng(11);
         let config = Preset::S2.config();
@@ -896,6 +900,7 @@ mod tests {
 
     #[test]
     fn batch_predictions_from_tensors() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let logits =
             Tensor::<1>::from_floats([0.0, 1.0, 2.0, 0.0, 0.0, 0.0], &device).reshape([1, 2, 3]);

@@ -223,6 +223,7 @@ mod tests {
 
     #[test]
     fn frozen_bn_matches_formula() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let mut bn = Some(FrozenBatchNorm2d::new(2, &device));
         let inner = bn.as_mut().expect("just built");

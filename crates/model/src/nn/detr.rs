@@ -790,6 +790,7 @@ mod tests {
 
     #[test]
     fn nearest_mask_matches_pytorch_indices() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // 1 x 5 x 7 mask with padding from column 5 and row 4; to 2 x 3: rows floor(i * 2.5) = 0, 2;
         // columns floor(j * 7/3) = 0, 2, 4 -> no padding visible in rows/cols picked.
@@ -820,7 +821,7 @@ mod tests {
     fn trains_on_autodiff_device_with_frozen_batch_norm() {
         use burn::optim::GradientsParams;
         let device = Device::flex().autodiff();
-        device.seed(12);
+        let _rng = crate::test_rng::seed(&device, 12);
         let model = DetrPoseConfig::tiny().init(&device);
         let images = Tensor::<4>::random([1, 3, 64, 64], Distribution::Normal(0.0, 1.0), &device);
         let mask = Tensor::<3, Bool>::from_data(
@@ -859,7 +860,7 @@ mod tests {
     #[test]
     fn query_selection_refines_the_kept_proposals() {
         let device = Device::flex();
-        device.seed(21);
+        let _rng = crate::test_rng::seed(&device, 21);
         let config = DetrPoseConfig::tiny_lite();
         config.validate().expect("valid");
         let model = config.init(&device);
@@ -916,7 +917,7 @@ mod tests {
     #[test]
     fn training_forward_adds_every_tokens_proposal_and_changes_nothing_else() {
         let device = Device::flex();
-        device.seed(22);
+        let _rng = crate::test_rng::seed(&device, 22);
         let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         // 70 x 100 -> stride 16: 5 x 7 = 35 tokens.
@@ -950,7 +951,7 @@ mod tests {
     fn query_selection_heads_get_gradients() {
         use burn::optim::GradientsParams;
         let device = Device::flex().autodiff();
-        device.seed(22);
+        let _rng = crate::test_rng::seed(&device, 22);
         let model = DetrPoseConfig::tiny_lite().init(&device);
         let images = Tensor::<4>::random([1, 3, 64, 96], Distribution::Normal(0.0, 1.0), &device);
         let mask = Tensor::<3, Bool>::from_data(
@@ -996,7 +997,7 @@ mod tests {
         use crate::config::DenoisingConfig;
         use crate::nn::denoising::DenoisingPlan;
         let device = Device::flex();
-        device.seed(25);
+        let _rng = crate::test_rng::seed(&device, 25);
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
             denoising: DenoisingConfig::with_queries(8),
@@ -1084,7 +1085,7 @@ mod tests {
         use crate::nn::denoising::DenoisingPlan;
         use burn::optim::GradientsParams;
         let device = Device::flex().autodiff();
-        device.seed(26);
+        let _rng = crate::test_rng::seed(&device, 26);
         let config = DetrPoseConfig {
             denoising: DenoisingConfig::with_queries(8),
             ..DetrPoseConfig::tiny_lite()
@@ -1115,7 +1116,7 @@ mod tests {
     fn rotation_on_pixels_replaces_the_mlp_and_trains_the_backbone() {
         use burn::optim::GradientsParams;
         let device = Device::flex().autodiff();
-        device.seed(23);
+        let _rng = crate::test_rng::seed(&device, 23);
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
             ..DetrPoseConfig::tiny_lite()
@@ -1164,7 +1165,7 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(24);
+        let _rng = crate::test_rng::seed(&device, 24);
         let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
@@ -1214,7 +1215,7 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(5);
+        let _rng = crate::test_rng::seed(&device, 5);
         let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
@@ -1246,7 +1247,7 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(31);
+        let _rng = crate::test_rng::seed(&device, 31);
         let config = DetrPoseConfig::tiny_lite();
         let model = config.init(&device);
         let dir = tempfile::tempdir().expect("tempdir");
@@ -1310,7 +1311,7 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
-        device.seed(32);
+        let _rng = crate::test_rng::seed(&device, 32);
         // 10 queries: 6 tokens', then 4 cells'.
         let config = DetrPoseConfig {
             rotation_roi_grid: 3,
@@ -1397,6 +1398,7 @@ mod tests {
 
     #[test]
     fn a_polarity_head_added_to_a_checkpoint_only_signs_its_rotation_axis() {
+        let _rng = crate::test_rng::lock();
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
@@ -1461,6 +1463,7 @@ mod tests {
 
     #[test]
     fn a_class_head_on_pixels_added_to_a_checkpoint_moves_only_the_decoder_logits() {
+        let _rng = crate::test_rng::lock();
         use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
@@ -1542,6 +1545,7 @@ mod tests {
 
     #[test]
     fn stride8_proposals_added_to_a_checkpoint_start_from_its_tokens_and_learn() {
+        let _rng = crate::test_rng::lock();
         use crate::io::import::{LoadRequest, load_model};
         let device = Device::flex();
         let request = LoadRequest {
@@ -1625,7 +1629,7 @@ mod tests {
     #[test]
     fn tiny_forward_shapes_and_ranges() {
         let device = Device::flex();
-        device.seed(11);
+        let _rng = crate::test_rng::seed(&device, 11);
         let config = DetrPoseConfig::tiny();
         let model = config.init(&device);
         let images = Tensor::<4>::random([2, 3, 96, 128], Distribution::Normal(0.0, 1.0), &device);
@@ -1662,7 +1666,7 @@ mod tests {
     #[test]
     fn predict_returns_the_last_layer_of_forward_without_the_earlier_heads() {
         let device = Device::flex();
-        device.seed(27);
+        let _rng = crate::test_rng::seed(&device, 27);
         let layouts = [
             // The shipped layout in small: query selection with stride-8 cells, every head on
             // pixels, the polarity head.
@@ -1713,7 +1717,7 @@ mod tests {
         // (the paper's score can exceed 1). One model, copied, so no other test's seeding between
         // two inits can make their weights differ.
         let device = Device::flex();
-        device.seed(5);
+        let _rng = crate::test_rng::seed(&device, 5);
         let raw_config = DetrPoseConfig {
             visibility_activation: VisibilityActivation::None,
             ..DetrPoseConfig::tiny()

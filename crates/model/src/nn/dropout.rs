@@ -113,7 +113,7 @@ mod tests {
         let layer = DropoutConfig::new(0.25).init();
         let a = with_mask_seed(7, || values(dropout(&layer, ones(&device))));
         // Another thread, and the device generator reseeded in between: the same mask.
-        device.seed(123);
+        let _rng = crate::test_rng::seed(&device, 123);
         let b = std::thread::spawn({
             let device = device.clone();
             let layer = layer.clone();
@@ -172,6 +172,7 @@ mod tests {
 
     #[test]
     fn identity_off_the_autodiff_device_and_when_frozen() {
+        let _rng = crate::test_rng::lock();
         let layer = DropoutConfig::new(0.5).init();
         let plain = Device::flex();
         assert!(

@@ -331,7 +331,7 @@ mod tests {
     #[test]
     fn lite0_shapes_and_folding() {
         let device = Device::flex();
-        device.seed(3);
+        let _rng = crate::test_rng::seed(&device, 3);
         let mut net = EfficientNetLiteConfig::lite0().init(&device);
         assert_eq!(net.blocks.len(), 16);
         assert!(
@@ -362,6 +362,7 @@ mod tests {
 
     #[test]
     fn freezing_stops_at_stride_four() {
+        let _rng = crate::test_rng::lock();
         // Only parameters on an autodiff device require gradients at all.
         let device = Device::flex().autodiff();
         let net = EfficientNetLiteConfig::lite0()

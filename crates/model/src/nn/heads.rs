@@ -75,6 +75,7 @@ mod tests {
 
     #[test]
     fn relu_between_layers_not_after() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let mut head = MlpHeadConfig {
             d_input: 1,

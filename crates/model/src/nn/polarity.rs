@@ -206,7 +206,7 @@ mod tests {
     #[test]
     fn a_fresh_head_keeps_the_axis_as_it_points() {
         let device = Device::flex();
-        device.seed(2);
+        let _rng = crate::test_rng::seed(&device, 2);
         let fresh = PolarityConfig {
             channels: 3,
             d_model: 4,
@@ -272,7 +272,7 @@ mod tests {
     #[test]
     fn the_logit_is_antisymmetric_in_the_axis() {
         let device = Device::flex();
-        device.seed(7);
+        let _rng = crate::test_rng::seed(&device, 7);
         let map = map(&device, 2);
         let head = head(&device);
         let boxes = Tensor::<3>::random([2, 5, 4], Distribution::Uniform(0.2, 0.6), &device);
@@ -303,7 +303,7 @@ mod tests {
         // Seeded: the query's gradient is the difference of the two ends' ReLU paths, exactly 0
         // where both ends switch the same units on, as an unseeded draw of 4 queries did once.
         let device = Device::flex().autodiff();
-        device.seed(3);
+        let _rng = crate::test_rng::seed(&device, 3);
         let head = head(&device);
         let mask = Tensor::<3, Bool>::from_data(
             TensorData::new(vec![false; 64 * 96], [1, 64, 96]),
@@ -334,6 +334,7 @@ mod tests {
 
     #[test]
     fn the_reported_heading_takes_the_logits_sign() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let axis = Tensor::<3>::from_data(
             TensorData::new(vec![1.0f32, 2.0, -3.0, 0.5, 0.0, 1.0], [1, 3, 2]),

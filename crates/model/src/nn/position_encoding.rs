@@ -59,6 +59,7 @@ mod tests {
 
     #[test]
     fn tiny_mask_by_hand() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // One image, 3x3 feature map, last column padded: 3 real rows, 2 real columns.
         let row = [false, false, true];
@@ -91,6 +92,7 @@ mod tests {
 
     #[test]
     fn frequencies_follow_temperature() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let mask = Tensor::<3, Bool>::from_data(TensorData::from([[[false; 4]; 1]]), &device);
         let pos = sine_position_encoding(mask, 8); // features 4: dim_t = [1, 1, 100, 100]

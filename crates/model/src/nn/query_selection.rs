@@ -552,6 +552,7 @@ mod tests {
 
     #[test]
     fn sine_box_embedding_layout() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let boxes = Tensor::<3>::from_data(
             TensorData::new(vec![0.25f32, 0.5, 0.1, 0.2], [1, 1, 4]),
@@ -573,7 +574,7 @@ mod tests {
     #[test]
     fn fresh_proposals_are_the_anchors_of_the_best_tokens() {
         let device = Device::flex();
-        device.seed(5);
+        let _rng = crate::test_rng::seed(&device, 5);
         let selection = QuerySelectionConfig {
             d_model: 16,
             num_classes: 2,
@@ -654,7 +655,7 @@ mod tests {
     #[test]
     fn fresh_stride8_cells_score_as_their_token_and_start_on_their_own_anchors() {
         let device = Device::flex();
-        device.seed(7);
+        let _rng = crate::test_rng::seed(&device, 7);
         let (selection, memory, mask, map) = fine_setup(&device, 2, 0, None);
         let p = selection.propose(memory.clone(), &mask, 5, false, Some(&map));
         assert_eq!(p.logits.dims(), [1, 5, 3]);
@@ -699,7 +700,7 @@ mod tests {
     #[test]
     fn the_stride8_detail_moves_only_the_cells_and_padded_cells_come_last() {
         let device = Device::flex();
-        device.seed(8);
+        let _rng = crate::test_rng::seed(&device, 8);
         // The right 16 pixel columns are padding: 2 of the map's 6 columns, 1 of the 3 tokens'.
         let (mut selection, memory, mask, map) = fine_setup(&device, 20, 16, None);
         assert_eq!(map.padded.iter().filter(|&&p| p).count(), 8);
@@ -779,7 +780,7 @@ mod tests {
         // Through `propose`: with suppression on, no kept cell overlaps a kept token's proposal
         // above the IoU (24 cells leave enough free of the 2 kept tokens).
         let device = Device::flex();
-        device.seed(9);
+        let _rng = crate::test_rng::seed(&device, 9);
         let (selection, memory, mask, map) = fine_setup(&device, 4, 0, Some(0.5));
         let p = selection.propose(memory, &mask, 6, false, Some(&map));
         let sig = burn::tensor::activation::sigmoid;
@@ -806,7 +807,7 @@ mod tests {
     #[test]
     fn dense_proposals_hold_every_token_and_agree_with_the_kept_ones() {
         let device = Device::flex();
-        device.seed(6);
+        let _rng = crate::test_rng::seed(&device, 6);
         let mut selection = QuerySelectionConfig {
             d_model: 16,
             num_classes: 2,
@@ -861,6 +862,7 @@ mod tests {
 
     #[test]
     fn suppressed_tokens_spread_the_kept_queries_over_the_rows() {
+        let _rng = crate::test_rng::lock();
         // One image of 2 x 3 tokens whose proposals are boxes 0.98 wide and 0.1 high (centres at
         // x = 1/6, 1/2, 5/6 and y = 1/4, 3/4): within a row the IoU is about 0.49 between
         // neighbours and 0.19 between the ends, across the rows 0. The class head is zero, so

@@ -226,7 +226,7 @@ mod tests {
     #[test]
     fn folded_backbone_equals_unfolded() {
         let device = Device::flex();
-        device.seed(7);
+        let _rng = crate::test_rng::seed(&device, 7);
         let config = ResNetConfig {
             stem_width: 8,
             depths: [2, 1, 1, 1],

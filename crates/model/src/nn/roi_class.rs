@@ -90,7 +90,7 @@ mod tests {
     #[test]
     fn a_new_head_changes_no_logit_and_still_learns() {
         let device = Device::flex().autodiff();
-        device.seed(5);
+        let _rng = crate::test_rng::seed(&device, 5);
         let head = config().init(&device);
         let sampled =
             Tensor::<3>::random([2, 5, 18], Distribution::Default, &device).require_grad();
@@ -117,7 +117,7 @@ mod tests {
     #[test]
     fn the_correction_reads_the_samples_and_the_query() {
         let device = Device::flex();
-        device.seed(6);
+        let _rng = crate::test_rng::seed(&device, 6);
         let mut head = config().init(&device);
         head.out.weight = Param::from_tensor(Tensor::ones([8, 3], &device));
         let sampled = Tensor::<3>::random([1, 2, 18], Distribution::Default, &device);

@@ -282,6 +282,7 @@ mod tests {
 
     #[test]
     fn samples_follow_align_corners_false_inside_the_unpadded_image() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         // 64 x 96 input pixels, the right 32 columns padding: 8 x 12 cells at stride 8, 8 x 8 valid.
         let mask_values: Vec<bool> = (0..64 * 96).map(|i| i % 96 >= 64).collect();
@@ -313,6 +314,7 @@ mod tests {
 
     #[test]
     fn points_outside_the_map_repeat_the_border() {
+        let _rng = crate::test_rng::lock();
         let device = Device::flex();
         let mask = Tensor::<3, Bool>::from_data(
             TensorData::new(vec![false; 32 * 32], [1, 32, 32]),
@@ -331,6 +333,7 @@ mod tests {
 
     #[test]
     fn gradients_reach_the_map_and_the_query_but_not_the_box() {
+        let _rng = crate::test_rng::lock();
         use burn::tensor::Distribution;
         let device = Device::flex().autodiff();
         let head = head(3, &device);

@@ -388,7 +388,7 @@ mod tests {
         // score, mask, softmax and product as separate ops; dropout off), with padded keys and a
         // blocked pair.
         let device = Device::flex();
-        device.seed(5);
+        let _rng = crate::test_rng::seed(&device, 5);
         let mha = MultiHeadAttentionConfig::new(16, 4)
             .with_dropout(0.0)
             .with_min_float(-1.0e9)
@@ -433,7 +433,7 @@ mod tests {
     #[test]
     fn returns_every_decoder_layer_and_ignores_padded_tokens() {
         let device = Device::flex();
-        device.seed(3);
+        let _rng = crate::test_rng::seed(&device, 3);
         let transformer = config().init(&device);
         let src = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
@@ -462,7 +462,7 @@ mod tests {
     #[test]
     fn dropout_only_on_autodiff_device() {
         let device = Device::flex();
-        device.seed(4);
+        let _rng = crate::test_rng::seed(&device, 4);
         let transformer = config().init(&device);
         let src = Tensor::<3>::random([1, 4, 16], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::zeros([1, 4, 16], &device);

@@ -229,6 +229,7 @@ fn merging_works_without_the_pose_heads_and_skips_non_finite_outputs() {
 /// back and merged, give.
 #[test]
 fn flip4_runs_the_four_mirrors_in_one_batch() {
+    let _rng = crate::test_rng::lock();
     let device = Device::flex();
     let model = DetrPoseConfig::tiny().init(&device);
     let image = test_image(40, 56);
@@ -375,6 +376,7 @@ fn merging_two_views_is_mirror_equivariant() {
 /// `--tta flip` runs the image and its mirror as one batch and merges their outputs.
 #[test]
 fn flip_runs_the_image_and_its_mirror_in_one_batch() {
+    let _rng = crate::test_rng::lock();
     let device = Device::flex();
     let model = DetrPoseConfig::tiny().init(&device);
     let image = test_image(48, 64);

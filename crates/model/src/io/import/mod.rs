@@ -766,6 +766,7 @@ mod tests {
 
     #[test]
     fn r50_maps_onto_exactly_the_official_key_list() {
+        let _rng = crate::test_rng::lock();
         let listed = include_str!("../../../tests/fixtures/detr-r50-state-dict-keys.tsv");
         let want: BTreeMap<&str, &str> =
             listed.lines().filter_map(|l| l.split_once('\t')).collect();
