@@ -430,6 +430,49 @@ mod tests {
         }
     }
 
+    /// The softmax's gradient on the autodiff device (one node, vendor/burn-autodiff's patch) equals
+    /// that of the composite it replaced (detached max, exp, sum, divide: burn-backend's default),
+    /// along the last dimension as attention takes it and along an inner one.
+    #[test]
+    fn the_softmax_gradient_is_the_composite_ones() {
+        let device = Device::flex().autodiff();
+        let _rng = crate::test_rng::seed(&device, 17);
+        let x = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 3.0), &device);
+        let w = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 1.0), &device);
+        for dim in [3, 1] {
+            let grad_of = |composite: bool| -> (Vec<f32>, Vec<f32>) {
+                let x = x.clone().detach().require_grad();
+                let y = if composite {
+                    let shifted = x.clone() - x.clone().detach().max_dim(dim);
+                    let e = shifted.exp();
+                    e.clone() / e.sum_dim(dim)
+                } else {
+                    softmax(x.clone(), dim)
+                };
+                let values = y.clone().into_data().try_into_vec::<f32>().expect("f32");
+                let grads = (y * w.clone()).sum().backward();
+                let grad = x.grad(&grads).expect("a gradient");
+                (values, grad.into_data().try_into_vec::<f32>().expect("f32"))
+            };
+            let (fused, fused_grad) = grad_of(false);
+            let (composite, composite_grad) = grad_of(true);
+            let gap = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max)
+            };
+            assert!(gap(&fused, &composite) < 1e-6, "dim {dim}: values apart");
+            let scale = composite_grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+            assert!(scale > 1e-2, "dim {dim}: a gradient to compare");
+            assert!(
+                gap(&fused_grad, &composite_grad) < 1e-6 * scale.max(1.0),
+                "dim {dim}: gradients apart by {}",
+                gap(&fused_grad, &composite_grad)
+            );
+        }
+    }
+
     #[test]
     fn returns_every_decoder_layer_and_ignores_padded_tokens() {
         let device = Device::flex();
