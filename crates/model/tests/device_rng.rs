@@ -35,6 +35,17 @@ fn dropout_without_a_seed_draws_the_masks_burn_draws() {
     assert_eq!(floats(dropout(&layer, ones())), burns);
 }
 
+/// Equal within 1e-5 (outputs of order 1), element for element.
+fn assert_close(a: &[f32], b: &[f32]) {
+    assert_eq!(a.len(), b.len());
+    let gap = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(gap < 1e-5, "apart by {gap}");
+}
+
 #[test]
 fn attend_is_burns_multi_head_attention_draw_for_draw() {
     let _rng = DEVICE_RNG.lock().unwrap();
@@ -63,12 +74,13 @@ fn attend_is_burns_multi_head_attention_draw_for_draw() {
         };
         floats(out)
     };
-    // Inference, and training with the device's dropout masks: bit for bit.
+    // Inference, and training with the device's dropout masks: the same masks, the same outputs
+    // at float rounding (attend scales the queries, burn the scores).
     let plain = Device::flex();
     let inferred = run(&inference, &plain, true);
-    assert_eq!(inferred, run(&inference, &plain, false));
+    assert_close(&inferred, &run(&inference, &plain, false));
     let ours = run(&trained, &autodiff, true);
-    assert_eq!(ours, run(&trained, &autodiff, false));
+    assert_close(&ours, &run(&trained, &autodiff, false));
     assert_ne!(ours, inferred, "no dropout while training");
     // Padded keys are ignored: changing them changes nothing.
     let mut changed = memory.clone().try_into_vec::<f32>().unwrap();

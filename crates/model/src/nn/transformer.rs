@@ -57,9 +57,11 @@ fn feed_forward(linear1: &Linear, layer: &Dropout, linear2: &Linear, x: Tensor<3
 }
 
 /// Multi-head scaled dot-product attention with `mha`'s projections: per head
-/// softmax(q k^T / sqrt(d_k)) v, padded keys set to `min_float` before the softmax, the weights'
-/// dropout from [`dropout`]. The same operations, in the same order, as burn's
-/// `MultiHeadAttention::forward`, which draws its dropout masks only from the device.
+/// softmax((q / sqrt(d_k)) k^T) v, padded keys set to `min_float` before the softmax, the weights'
+/// dropout from [`dropout`]. The operations of burn's `MultiHeadAttention::forward` (which draws its
+/// dropout masks only from the device), but for the scale, taken on the queries before the product
+/// as PyTorch's `multi_head_attention_forward` does (the same scores at float rounding), and the
+/// padding fill, skipped when no key of the batch is padding.
 ///
 /// # Shapes
 /// - `query`: `[batch, queries, d_model]`; `key`, `value`: `[batch, keys, d_model]`.
@@ -94,8 +96,13 @@ pub fn attend(
             .reshape([batch, queries, d_model]);
         return mha.output.forward(context);
     }
-    let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
-    if let Some(padding) = padding {
+    // The scale on the queries, as PyTorch's `multi_head_attention_forward` applies it, not on the
+    // scores (burn's `MultiHeadAttention`): a pass over [batch, heads, queries, d_k] instead of one
+    // over [batch, heads, queries, keys], in the forward and in the backward.
+    let mut scores = q.div_scalar((mha.d_k as f32).sqrt()).matmul(k.transpose());
+    // A batch without padding (images of one size, as every training batch of `generate`'s data)
+    // skips the fill: the same scores, without a pass over them and its backward's pass.
+    if let Some(padding) = padding.filter(|padding| padding.clone().any().into_scalar()) {
         scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
     }
     if let Some(blocked) = blocked {
