@@ -13,6 +13,7 @@ pub mod efficientnet;
 pub mod huggingface;
 pub mod keys;
 pub mod pytorch;
+pub mod targets;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::Read;
@@ -601,9 +602,9 @@ pub fn apply_source(
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
     let mut tensors = Vec::new();
-    for target in model.collect(None, None, true) {
-        let path = target.name.clone();
-        let shape = target.shape.as_slice().to_vec();
+    for target in targets::targets(model) {
+        let path = target.name;
+        let shape = target.shape;
         if fresh_class_head && (path.starts_with("class_embed.") || path.starts_with("class_roi."))
         {
             report.initialised.push(path);
@@ -655,6 +656,12 @@ pub fn apply_source(
         used.insert(reference.key);
         report.loaded.push(path);
     }
+    if !report.initialised.is_empty() {
+        // Fresh parameters take their initial values as before the lazy listing: every
+        // parameter's drawn in the order of the visit (what `collect` did), so that a head
+        // started afresh gets the same weights for the same seed as it always has.
+        let _ = model.collect(None, None, true);
+    }
     report.unused = apply_listing_unused(model, tensors, source, &used)?;
     Ok(report)
 }
@@ -684,6 +691,62 @@ pub(crate) fn apply_listing_unused<M: ModuleSnapshot>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A load whose every parameter is in the file draws no random number (the tiny layout, none
+    /// of whose layers draws while it is built); one with a fresh head gives that head the weights
+    /// the seed gave it when every initial value was drawn first.
+    #[test]
+    fn a_full_load_draws_nothing_and_a_fresh_head_keeps_its_seeds_weights() {
+        use crate::io::checkpoint::save_checkpoint;
+        let device = Device::flex();
+        let _rng = crate::test_rng::seed(&device, 1);
+        let draw = |device: &Device| -> Vec<f32> {
+            Tensor::<1>::random([16], burn::tensor::Distribution::Default, device)
+                .into_data()
+                .try_into_vec::<f32>()
+                .expect("f32")
+        };
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let config = DetrPoseConfig::tiny();
+        let path = dir.path().join("tiny.safetensors");
+        save_checkpoint(&config.init(&device), &config, &path).expect("saves");
+
+        let request = LoadRequest {
+            seed: 5,
+            ..LoadRequest::default()
+        };
+        let (_, _, report) = load_model(&path, &request, &device).expect("loads");
+        assert!(report.initialised.is_empty(), "{:?}", report.initialised);
+        let after_load = draw(&device);
+        device.seed(5);
+        assert_eq!(after_load, draw(&device), "the load drew random numbers");
+
+        // Two more classes: a fresh class head, drawn as `collect` drew it on a fresh model.
+        let request = LoadRequest {
+            seed: 5,
+            num_classes: Some(config.num_classes + 2),
+            ..LoadRequest::default()
+        };
+        let (loaded, wider, report) = load_model(&path, &request, &device).expect("loads");
+        assert!(
+            report
+                .initialised
+                .iter()
+                .any(|p| p.starts_with("class_embed."))
+        );
+        device.seed(5);
+        let fresh = wider.init(&device);
+        let _ = fresh.collect(None, None, true);
+        let weights = |m: &DetrPose| -> Vec<f32> {
+            m.class_embed
+                .weight
+                .val()
+                .into_data()
+                .try_into_vec::<f32>()
+                .expect("f32")
+        };
+        assert_eq!(weights(&loaded), weights(&fresh));
+    }
 
     #[test]
     fn query_content_keeps_the_tokens_and_the_cells_in_their_own_blocks() {
