@@ -317,6 +317,39 @@ mod tests {
         assert_eq!(same_padding(7, 5, 2), (2, 2));
     }
 
+    /// ReLU6 is one clamp node on the autodiff device (vendor/burn-autodiff's patch): its values and
+    /// gradients equal those of the two clamps it replaced (`clamp_max` then `clamp_min`, burn's
+    /// default), the gradient kept at the bounds themselves and zero outside them.
+    #[test]
+    fn relu6_gives_the_two_clamps_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        let _rng = crate::test_rng::seed(&device, 4);
+        let mut values = vec![-1.0f32, 0.0, 3.0, 6.0, 7.5, -0.0];
+        values.extend(
+            Tensor::<1>::random([90], Distribution::Uniform(-3.0, 9.0), &device)
+                .into_data()
+                .try_into_vec::<f32>()
+                .expect("f32"),
+        );
+        let x = Tensor::<4>::from_data(TensorData::new(values, [2, 3, 4, 4]), &device);
+        let w = Tensor::<4>::random([2, 3, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let run = |clamp: &dyn Fn(Tensor<4>) -> Tensor<4>| -> (Vec<f32>, Vec<f32>) {
+            let x = x.clone().require_grad();
+            let y = clamp(x.clone());
+            let out = y.clone().into_data().try_into_vec::<f32>().expect("f32");
+            let grads = (y * w.clone()).sum().backward();
+            let grad = x.grad(&grads).expect("a gradient");
+            (out, grad.into_data().try_into_vec::<f32>().expect("f32"))
+        };
+        let (fused, fused_grad) = run(&relu6);
+        let (two, two_grad) = run(&|x| x.clamp_max(6.0).clamp_min(0.0));
+        assert_eq!(fused, two);
+        assert_eq!(fused_grad, two_grad);
+        // The bounds pass the gradient; below 0 and above 6 it is zero.
+        let w0 = w.into_data().try_into_vec::<f32>().expect("f32");
+        assert_eq!(&fused_grad[..5], &[0.0, w0[1], w0[2], w0[3], 0.0]);
+    }
+
     fn randomise(bn: &mut Option<FrozenBatchNorm2d>, device: &Device) {
         if let Some(bn) = bn.as_mut() {
             let [c] = bn.weight.dims();
