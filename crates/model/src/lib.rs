@@ -56,4 +56,13 @@ pub(crate) mod test_rng {
         device.seed(seed);
         guard
     }
+
+    /// The generator's next `count` uniform draws: two calls agree exactly when nothing drew
+    /// between the same seed and them (how a test shows that a step drew nothing).
+    pub(crate) fn next_draws(device: &Device, count: usize) -> Vec<f32> {
+        burn::prelude::Tensor::<1>::random([count], burn::tensor::Distribution::Default, device)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32")
+    }
 }

@@ -700,12 +700,7 @@ mod tests {
         use crate::io::checkpoint::save_checkpoint;
         let device = Device::flex();
         let _rng = crate::test_rng::seed(&device, 1);
-        let draw = |device: &Device| -> Vec<f32> {
-            Tensor::<1>::random([16], burn::tensor::Distribution::Default, device)
-                .into_data()
-                .try_into_vec::<f32>()
-                .expect("f32")
-        };
+        let draw = |device: &Device| crate::test_rng::next_draws(device, 16);
         let dir = tempfile::tempdir().expect("temporary folder");
         let config = DetrPoseConfig::tiny();
         let path = dir.path().join("tiny.safetensors");

@@ -88,12 +88,7 @@ mod tests {
     fn targets_are_collects_names_and_shapes_without_a_draw() {
         let device = Device::flex();
         let _rng = crate::test_rng::seed(&device, 3);
-        let draw = |device: &Device| -> Vec<f32> {
-            Tensor::<1>::random([8], burn::tensor::Distribution::Default, device)
-                .into_data()
-                .try_into_vec::<f32>()
-                .expect("f32")
-        };
+        let draw = |device: &Device| crate::test_rng::next_draws(device, 8);
         for config in [DetrPoseConfig::tiny(), DetrPoseConfig::tiny_lite()] {
             // The generator after building the model (some layers draw eagerly), with and
             // without the listing in between.
