@@ -52,7 +52,8 @@
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
 # EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
-# REPLICAS (the figures in models/lite/README.md are for the defaults).
+# REPLICAS (the figures in models/lite/README.md are for the defaults). BIN=PATH runs that detr-pose
+# binary instead of building target/release/detr-pose (a run that spans sessions keeps one binary).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run="${1:-runs/lite-cpu}"
@@ -73,8 +74,11 @@ batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
 
-cargo build --release -p detr-pose
-bin=target/release/detr-pose
+bin="${BIN:-}"
+if [[ -z "$bin" ]]; then
+    cargo build --release -p detr-pose
+    bin=target/release/detr-pose
+fi
 mkdir -p "$run"
 started=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - started )) s] $*"; }
