@@ -9,12 +9,15 @@
 //! scripts/make_conv_grad_fixture.py) cover a narrow stem, depthwise layers at stride 1 and 2,
 //! channel multipliers, groups, dilation, 1x1 projections and padding on one side only. The
 //! depthwise forward pads by bounds, asymmetric padding included, where the other paths pad a copy
-//! of the input: the last test holds the two to the bit.
+//! of the input: the last test holds the two to the bit. The comparison with PyTorch also runs on
+//! LibTorch (scripts/test_tch.sh).
 
 use burn::prelude::*;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use serde_json::Value;
+
+mod common;
 
 /// A tensor's values, read back to the host.
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -54,11 +57,13 @@ fn relative_error(got: &[f32], want: &[f32]) -> f32 {
         / scale
 }
 
+/// On `$DETR_POSE_TEST_DEVICE` (flex unless scripts/test_tch.sh sets tch, whose convolution
+/// gradients are the vendored burn-tch's aten::convolution_backward).
 #[test]
 fn convolution_gradients_match_pytorch() {
     let doc: Value = serde_json::from_str(include_str!("data/conv_grad_reference.json"))
         .expect("fixture is JSON");
-    let device = Device::flex().autodiff();
+    let device = common::test_device().autodiff();
     let cases = doc["cases"].as_array().expect("cases");
     assert_eq!(cases.len(), 14);
     for case in cases {

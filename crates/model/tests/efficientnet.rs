@@ -15,13 +15,8 @@ use detr_pose_model::nn::backbone::Backbone;
 use detr_pose_model::nn::efficientnet::EfficientNetLite;
 use safetensors::SafeTensors;
 
-/// The device these tests run on: `$DETR_POSE_TEST_DEVICE` (scripts/test_tch.sh sets `tch` in a
-/// `--features tch` build), else flex.
-fn test_device() -> Device {
-    let name = std::env::var("DETR_POSE_TEST_DEVICE").unwrap_or_else(|_| "flex".to_string());
-    detr_pose_model::device::parse_device(&name)
-        .unwrap_or_else(|e| panic!("DETR_POSE_TEST_DEVICE={name}: {e}"))
-}
+mod common;
+use common::test_device;
 
 const TOLERANCE: f32 = 1e-4;
 
