@@ -26,7 +26,8 @@ enum Command {
     /// Run the whole pipeline on a few generated images and write every result.
     Demo(commands::demo::Args),
     /// Train DETR-POSE-2D (the paper's matcher scenarios, losses and recipe) on a generated dataset.
-    Train(commands::train::Args),
+    // Boxed: its flags make it the largest variant by far (clippy::large_enum_variant).
+    Train(Box<commands::train::Args>),
     /// Score predictions against a dataset: Table 1, Fig. 5/6, COCO AP, orientation AP, report.
     Eval(commands::eval::Args),
     /// Choose a checkpoint's pick-list score threshold on a validation split and record it in a copy.
@@ -63,7 +64,7 @@ fn main() {
         Command::Generate(args) => commands::generate::run(args),
         Command::Merge(args) => commands::merge::run(args),
         Command::Demo(args) => commands::demo::run(args),
-        Command::Train(args) => commands::train::run(args),
+        Command::Train(args) => commands::train::run(*args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Export(args) => commands::export::run(args),

@@ -224,6 +224,10 @@ pub struct DetrPoseConfig {
     /// [`crate::nn::roi_class`]. Off for checkpoints written before this field.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub class_on_pixels: bool,
+    /// The heading corrected on a second lattice laid along the predicted axis (needs the rotation
+    /// head on pixels): [`crate::nn::axis_lattice`]. Off for checkpoints written before this field.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub axis_lattice: bool,
     /// How many of the `queries` query selection takes from the backbone's stride-8 map instead of
     /// the stride-16 tokens (0: none; needs query selection and the rotation head on pixels, whose
     /// map it reads). See [`crate::nn::query_selection`]. 0 for checkpoints written before this
@@ -367,6 +371,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 0,
             polarity_head: false,
             class_on_pixels: false,
+            axis_lattice: false,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -404,6 +409,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 0,
             polarity_head: false,
             class_on_pixels: false,
+            axis_lattice: false,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -472,6 +478,7 @@ impl DetrPoseConfig {
             rotation_roi_grid: 7,
             polarity_head: false,
             class_on_pixels: false,
+            axis_lattice: false,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -598,6 +605,12 @@ impl DetrPoseConfig {
             return Err(
                 "the class head on pixels needs the rotation head on pixels (rotation_roi_grid > 0) \
                  and query selection"
+                    .to_string(),
+            );
+        }
+        if self.axis_lattice && self.rotation_roi_grid == 0 {
+            return Err(
+                "the axis lattice needs the rotation head on pixels (rotation_roi_grid > 0)"
                     .to_string(),
             );
         }

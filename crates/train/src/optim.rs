@@ -167,6 +167,7 @@ pub fn train_only(model: DetrPose, parts: &[ModelPart]) -> Result<DetrPose, Stri
     if frozen(ModelPart::Rotation) {
         m.rotation_head = m.rotation_head.map(Module::freeze);
         m.rotation_roi = m.rotation_roi.map(Module::freeze);
+        m.axis_lattice = m.axis_lattice.map(Module::freeze);
     }
     if frozen(ModelPart::Polarity) {
         m.polarity_head = m.polarity_head.map(Module::freeze);

@@ -531,6 +531,8 @@ pub fn train(
                         // The same for the class head on pixels (a file without it gets a
                         // zero correction: the file's predictions, to start from).
                         class_on_pixels: config.model.class_on_pixels.then_some(true),
+                        // And for the axis lattice (a zero correction: the file's headings).
+                        axis_lattice: config.model.axis_lattice.then_some(true),
                         // Asked for: that many stride-8 proposals (a file without them gets a
                         // zero projection); not asked for: as the file.
                         fine_queries: (config.model.fine_queries > 0)

@@ -85,6 +85,12 @@ pub struct Args {
     /// gets a fresh one that starts as a zero correction.
     #[arg(long)]
     pub class_on_pixels: bool,
+    /// The heading corrected on a second lattice laid along the predicted axis (`lite` layouts,
+    /// with the rotation head on pixels): nine points from tail to head by three across, read on the
+    /// object's own strip of the stride-8 map (crates/model/src/nn/axis_lattice.rs). With --init, a
+    /// file without it gets one that starts as a zero correction.
+    #[arg(long)]
+    pub axis_lattice: bool,
     /// Of the --queries, how many query selection takes from the stride-8 map instead of the
     /// stride-16 tokens (`lite` layouts; 0 = none): four cells to a token, for the objects whose
     /// centres share a token with a neighbour's (crates/model/src/nn/query_selection.rs). With
@@ -252,6 +258,12 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--class-on-pixels: {reason}"))?;
+    }
+    if args.axis_lattice {
+        model.axis_lattice = true;
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--axis-lattice: {reason}"))?;
     }
     model.visibility_activation = args.visibility_activation;
     if args.class_head == ClassHead::Coco {

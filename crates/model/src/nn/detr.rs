@@ -15,6 +15,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{DType, FloatDType};
 
 use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE, VisibilityActivation};
+use crate::nn::axis_lattice::{AxisLatticeConfig, AxisLatticeHead};
 use crate::nn::backbone::Backbone;
 use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
@@ -200,6 +201,9 @@ pub struct DetrPose {
     /// The class head's correction from the object's pixels (config `class_on_pixels`;
     /// [`crate::nn::roi_class`]), added to every decoder layer's class logits.
     pub class_roi: Option<RoiClassHead>,
+    /// The heading's correction on a lattice along the predicted axis (config `axis_lattice`;
+    /// [`crate::nn::axis_lattice`]), applied to every layer's rotation head on pixels.
+    pub axis_lattice: Option<AxisLatticeHead>,
     /// Visibility MLP `d_model -> 1` (3 layers), sigmoid applied in `forward` unless
     /// `visibility_raw`.
     pub visibility_head: Option<MlpHead>,
@@ -306,6 +310,17 @@ impl DetrPoseConfig {
                         d_model: d,
                         d_hidden: 2 * d,
                         d_output: self.num_classes + 1,
+                    }
+                    .init(device),
+                ),
+                _ => None,
+            },
+            axis_lattice: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.axis_lattice => Some(
+                    AxisLatticeConfig {
+                        channels: net.channels_at_stride(ROI_STRIDE).expect("validated"),
+                        d_model: d,
+                        d_hidden: 2 * d,
                     }
                     .init(device),
                 ),
@@ -695,6 +710,12 @@ impl DetrPose {
             }
             (None, _, _) => None,
         };
+        let rotation = match (rotation, &self.axis_lattice, roi) {
+            (Some(first), Some(head), Some(map)) => {
+                Some(head.forward(map, &boxes, first, hidden.clone()))
+            }
+            (rotation, _, _) => rotation,
+        };
         // Decoder layers only: the encoder's proposal scores chose the queries and stay its own.
         let logits = match (&self.class_roi, sampled) {
             (Some(head), Some(sampled)) if decoder_layer => {
@@ -736,11 +757,11 @@ impl DetrPose {
         boxes: &Tensor<3>,
     ) -> Option<Tensor<3>> {
         let head = self.rotation_roi.as_ref()?;
-        Some(tensor_f32(head.forward(
-            &inputs.roi,
-            boxes,
-            inputs.hidden.clone(),
-        )))
+        let rotation = head.forward(&inputs.roi, boxes, inputs.hidden.clone());
+        Some(tensor_f32(match &self.axis_lattice {
+            Some(lattice) => lattice.forward(&inputs.roi, boxes, rotation, inputs.hidden.clone()),
+            None => rotation,
+        }))
     }
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are
@@ -1462,6 +1483,52 @@ mod tests {
     }
 
     #[test]
+    fn an_axis_lattice_added_to_a_checkpoint_moves_only_the_headings() {
+        let _rng = crate::test_rng::lock();
+        let device = Device::flex();
+        let request = crate::io::import::LoadRequest {
+            axis_lattice: Some(true),
+            ..crate::io::import::LoadRequest::default()
+        };
+        let (model, config, mut grown, grown_config, _dir) =
+            grown_checkpoint(&device, 47, &request, "axis_lattice.");
+        assert!(grown_config.axis_lattice && grown.axis_lattice.is_some());
+        let (images, mask) = random_images(&device);
+        let plain = model.forward(images.clone(), mask.clone());
+        let rotation = |o: &DetrPoseOutput| o.rotation.as_ref().expect("rotation").to_data();
+        // A fresh head is a zero correction: the file's headings, bit for bit.
+        let fresh = grown.forward(images.clone(), mask.clone());
+        assert_eq!(rotation(&fresh), rotation(&plain));
+        // As training would leave it: the output layer drawn at random.
+        grown.axis_lattice.as_mut().expect("head").mlp.layers[1] =
+            LinearConfig::new(2 * config.d_model, 2).init(&device);
+        let out = grown.forward(images, mask);
+        let moved = (out.rotation.clone().expect("rotation")
+            - plain.rotation.clone().expect("rotation"))
+        .abs()
+        .max()
+        .into_scalar::<f32>();
+        assert!(moved > 1e-4, "the headings move: {moved}");
+        assert!(
+            out.aux.iter().zip(&plain.aux).all(|(a, p)| {
+                let (a, p) = (
+                    a.rotation.clone().expect("r"),
+                    p.rotation.clone().expect("r"),
+                );
+                (a - p).abs().max().into_scalar::<f32>() > 1e-4
+            }),
+            "every decoder layer's headings move"
+        );
+        // Nothing else does.
+        assert_eq!(out.boxes.to_data(), plain.boxes.to_data());
+        assert_eq!(out.logits.to_data(), plain.logits.to_data());
+        assert_eq!(
+            out.visibility.expect("visibility").to_data(),
+            plain.visibility.expect("visibility").to_data()
+        );
+    }
+
+    #[test]
     fn a_class_head_on_pixels_added_to_a_checkpoint_moves_only_the_decoder_logits() {
         let _rng = crate::test_rng::lock();
         use crate::io::checkpoint::save_checkpoint;
@@ -1675,6 +1742,12 @@ mod tests {
                 fine_queries: 4,
                 class_on_pixels: true,
                 polarity_head: true,
+                ..DetrPoseConfig::tiny_lite()
+            },
+            // The heading corrected on the lattice along the axis.
+            DetrPoseConfig {
+                rotation_roi_grid: 3,
+                axis_lattice: true,
                 ..DetrPoseConfig::tiny_lite()
             },
             // DETR's layout: learnt queries, the heads on every layer's output.

@@ -1,6 +1,7 @@
 //! The network: backbones, position encoding, transformer, query selection, heads and the model
 //! that joins them ([`detr::DetrPose`]).
 
+pub mod axis_lattice;
 pub mod backbone;
 pub mod denoising;
 pub mod detr;

@@ -87,11 +87,11 @@ pub struct PolarityHead {
     pub mlp: MlpHead,
 }
 
-/// The points, in pixels of image `b`'s unpadded input, of both ends of the axis `axis` (any
-/// length; a zero or non-finite one counts as pointing right) through the box `(cx, cy, w, h)` in
-/// [0, 1]: the `+axis` end's [`POINTS_PER_END`] points, then the `-axis` end's, each end's in
-/// (along, across) row-major order.
-pub fn end_points(bx: &[f32], axis: [f32; 2], valid_px: (f32, f32)) -> Vec<[f32; 2]> {
+/// The frame of the axis `axis` (any length; a zero or non-finite one counts as pointing right)
+/// through the box `(cx, cy, w, h)` in [0, 1] of an unpadded input `valid_px` (width, height) in
+/// pixels: the box centre in pixels, the unit axis `u`, and `t`, half the box's extent along `u`
+/// (where the line through the centre along `u` leaves the box), in pixels.
+pub fn axis_frame(bx: &[f32], axis: [f32; 2], valid_px: (f32, f32)) -> ([f32; 2], [f32; 2], f32) {
     let (valid_w, valid_h) = valid_px;
     let centre = [bx[0] * valid_w, bx[1] * valid_h];
     let half = [0.5 * bx[2] * valid_w, 0.5 * bx[3] * valid_h];
@@ -101,7 +101,6 @@ pub fn end_points(bx: &[f32], axis: [f32; 2], valid_px: (f32, f32)) -> Vec<[f32;
     } else {
         [1.0, 0.0]
     };
-    // Where the line through the centre along u leaves the box.
     let reach = |half: f32, component: f32| {
         if component.abs() > 1e-6 {
             half / component.abs()
@@ -109,7 +108,14 @@ pub fn end_points(bx: &[f32], axis: [f32; 2], valid_px: (f32, f32)) -> Vec<[f32;
             f32::INFINITY
         }
     };
-    let t = reach(half[0], u[0]).min(reach(half[1], u[1]));
+    (centre, u, reach(half[0], u[0]).min(reach(half[1], u[1])))
+}
+
+/// The points, in pixels of image `b`'s unpadded input, of both ends of the axis `axis` through
+/// the box `bx` ([`axis_frame`]'s arguments): the `+axis` end's [`POINTS_PER_END`] points, then the
+/// `-axis` end's, each end's in (along, across) row-major order.
+pub fn end_points(bx: &[f32], axis: [f32; 2], valid_px: (f32, f32)) -> Vec<[f32; 2]> {
+    let (centre, u, t) = axis_frame(bx, axis, valid_px);
     let mut points = Vec::with_capacity(2 * POINTS_PER_END);
     for s in [1.0f32, -1.0] {
         let d = [s * u[0], s * u[1]];

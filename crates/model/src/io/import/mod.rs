@@ -71,6 +71,9 @@ pub struct LoadRequest {
     /// the file lacks it), applied to models with the rotation head on pixels and query selection
     /// only; `None`: as the file.
     pub class_on_pixels: Option<bool>,
+    /// The axis lattice (`DetrPoseConfig::axis_lattice`; fresh, a zero correction, when the file
+    /// lacks it), applied to models with the rotation head on pixels only; `None`: as the file.
+    pub axis_lattice: Option<bool>,
     /// Queries taken from the stride-8 map (`DetrPoseConfig::fine_queries`; a file without its
     /// projection gets a fresh one, zero, so its cells start as their parent tokens); `None`: as the
     /// file.
@@ -363,6 +366,9 @@ fn build(
     if let Some(iou) = request.token_nms_iou {
         config.token_nms_iou = Some(iou);
     }
+    if let Some(on) = request.axis_lattice {
+        config.axis_lattice = on && config.rotation_roi_grid > 0;
+    }
     if let Some(on) = request.class_on_pixels {
         config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
     }
@@ -576,8 +582,8 @@ pub fn resize_query_content(
     out
 }
 
-/// Parts a file may lack, initialised afresh: the pose heads (the polarity head included), the class
-/// head on pixels, the stride-8 proposals' projection and the denoising label embedding (a file
+/// Parts a file may lack, initialised afresh: the pose heads (the polarity head and the axis lattice
+/// included), the class head on pixels, the stride-8 proposals' projection and the denoising label embedding (a file
 /// trained without denoising).
 fn may_start_fresh(path: &str) -> bool {
     path.starts_with("rotation_head.")
@@ -585,6 +591,7 @@ fn may_start_fresh(path: &str) -> bool {
         || path.starts_with("visibility_head.")
         || path.starts_with("polarity_head.")
         || path.starts_with("class_roi.")
+        || path.starts_with("axis_lattice.")
         || path.starts_with("query_selection.fine_proj.")
         || path.starts_with("denoising_labels.")
 }
