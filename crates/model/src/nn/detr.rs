@@ -452,7 +452,10 @@ impl DetrPose {
         let [_, d_model, h, w] = src.dims();
         let pos = sine_position_encoding(mask.clone(), d_model); // [batch, d, h, w]
         let tokens = |x: Tensor<4>| x.flatten::<3>(2, 3).swap_dims(1, 2); // [batch, h*w, d]
-        let padding = mask.clone().reshape([batch, h * w]);
+        // The tokens' padding, `None` when the batch has none (images of one size): decided here
+        // once, one read back to the host per forward, instead of in each attention.
+        let padding = Some(mask.clone().reshape([batch, h * w]))
+            .filter(|padding| padding.clone().any().into_scalar());
         let (mut layers, encoder, encoder_dense, denoising, last_hidden) =
             match &self.query_selection {
                 None => {
@@ -573,7 +576,7 @@ impl DetrPose {
         src: Tensor<3>,
         pos: Tensor<3>,
         mask: &Tensor<3, Bool>,
-        padding: Tensor<2, Bool>,
+        padding: Option<Tensor<2, Bool>>,
         roi: Option<&RoiMap>,
         plan: Option<&DenoisingPlan>,
         dense_proposals: bool,

@@ -101,8 +101,9 @@ pub fn attend(
     // over [batch, heads, queries, keys], in the forward and in the backward.
     let mut scores = q.div_scalar((mha.d_k as f32).sqrt()).matmul(k.transpose());
     // A batch without padding (images of one size, as every training batch of `generate`'s data)
-    // skips the fill: the same scores, without a pass over them and its backward's pass.
-    if let Some(padding) = padding.filter(|padding| padding.clone().any().into_scalar()) {
+    // comes as `None` (decided once per forward, `DetrPose::forward`): no fill, no pass over the
+    // scores for it, nor in the backward.
+    if let Some(padding) = padding {
         scores = scores.mask_fill(padding.reshape([batch, 1, 1, keys]), mha.min_float);
     }
     if let Some(blocked) = blocked {
@@ -191,18 +192,17 @@ impl EncoderLayer {
     }
 
     /// # Shapes
-    /// - `src`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding.
+    /// - `src`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding
+    ///   (`None`: no token is padding).
     /// - returns `[batch, tokens, d_model]`.
-    pub fn forward(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        src: Tensor<3>,
+        pos: Tensor<3>,
+        padding: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
         let q = src.clone() + pos;
-        let attended = attend(
-            &self.self_attn,
-            q.clone(),
-            q,
-            src.clone(),
-            Some(padding),
-            None,
-        );
+        let attended = attend(&self.self_attn, q.clone(), q, src.clone(), padding, None);
         let src = self.norm1.forward(src + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, src.clone());
         self.norm2.forward(src + dropout(&self.dropout, branch))
@@ -255,7 +255,7 @@ impl DecoderLayer {
         query_pos: Tensor<3>,
         memory: Tensor<3>,
         pos: Tensor<3>,
-        padding: Tensor<2, Bool>,
+        padding: Option<Tensor<2, Bool>>,
         self_blocked: Option<Tensor<4, Bool>>,
     ) -> Tensor<3> {
         let q = tgt.clone() + query_pos.clone();
@@ -273,7 +273,7 @@ impl DecoderLayer {
             tgt.clone() + query_pos,
             memory.clone() + pos,
             memory,
-            Some(padding),
+            padding,
             None,
         );
         let tgt = self.norm2.forward(tgt + dropout(&self.dropout, attended));
@@ -338,7 +338,7 @@ impl Transformer {
         &self,
         src: Tensor<3>,
         pos: Tensor<3>,
-        padding: Tensor<2, Bool>,
+        padding: Option<Tensor<2, Bool>>,
         query_pos: Tensor<2>,
     ) -> Vec<Tensor<3>> {
         let [batch, _, d_model] = src.dims();
@@ -364,7 +364,12 @@ impl Transformer {
     }
 
     /// The encoder alone: `[batch, tokens, d_model]` -> memory of the same shape.
-    pub fn encode(&self, src: Tensor<3>, pos: Tensor<3>, padding: Tensor<2, Bool>) -> Tensor<3> {
+    pub fn encode(
+        &self,
+        src: Tensor<3>,
+        pos: Tensor<3>,
+        padding: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
         let mut x = src;
         for layer in &self.encoder.layers {
             x = layer.forward(x, pos.clone(), padding.clone());
@@ -488,10 +493,10 @@ mod tests {
         let src = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         let query = Tensor::<2>::random([5, 16], Distribution::Normal(0.0, 1.0), &device);
-        let padding = Tensor::<2, Bool>::from_data(
+        let padding = Some(Tensor::<2, Bool>::from_data(
             TensorData::from([[false, false, false, false, true, true]]),
             &device,
-        );
+        ));
         let out = transformer.forward(src.clone(), pos.clone(), padding.clone(), query.clone());
         assert_eq!(out.len(), 3);
         assert_eq!(out[2].dims(), [1, 5, 16]);
@@ -517,7 +522,7 @@ mod tests {
         let src = Tensor::<3>::random([1, 4, 16], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::zeros([1, 4, 16], &device);
         let query = Tensor::<2>::random([3, 16], Distribution::Normal(0.0, 1.0), &device);
-        let padding = Tensor::<2, Bool>::from_data(TensorData::from([[false; 4]]), &device);
+        let padding = None;
         let a = transformer.forward(src.clone(), pos.clone(), padding.clone(), query.clone());
         let b = transformer.forward(src, pos, padding, query);
         let diff: f32 = (a[2].clone() - b[2].clone()).abs().max().into_scalar();
