@@ -7,6 +7,9 @@
 //!   object count** (objects in the object's image): objects, the share found, the mean angle error
 //!   of the found ones with a defined angle, and for directed classes (a bottle) the share of those
 //!   pointing the wrong way (over 90 degrees off);
+//! - **by visible ends**, the objects of directed classes (a bottle) with a defined angle, a pose
+//!   and a visible mask grouped by which of their two ends show ([`crate::visible_ends`]): whether
+//!   the model could see the neck or the base it had to tell apart;
 //! - **recall of the objects at least half visible**, the ones a robot can grasp;
 //! - **duplicates**: of the detections with score at least `score_min` (predict's default
 //!   threshold, 0.7), the share whose box overlaps a higher-scored one's by more than
@@ -24,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::greedy::{iou_xywh, pick_order, ranked_by_image};
 use crate::paper::{angle_error_deg, mean, reversed_share, share};
 use crate::predictions::Detection;
+use crate::visible_ends::{Mask, VisibleEnds, visible_ends};
 
 /// The visibility buckets' upper bounds (the last includes 1).
 const VISIBILITY_EDGES: [(f64, f64, &str); 3] = [
@@ -91,6 +95,10 @@ pub struct Breakdown {
     pub by_visibility: Vec<Bucket>,
     /// By objects in the image, rising.
     pub by_object_count: Vec<Bucket>,
+    /// Directed objects by which of their ends are visible (empty without poses, cameras or
+    /// masks: a dataset not made by `generate`).
+    #[serde(default)]
+    pub by_visible_ends: Vec<Bucket>,
     /// Recall of the objects with visibility at least 0.5.
     pub recall_visible_half: Option<f64>,
     /// Duplicates among the detections above the score threshold.
@@ -179,6 +187,33 @@ pub fn breakdown(
         .iter()
         .map(|(count, members)| bucket(count.to_string(), members))
         .collect();
+    let mut ends: BTreeMap<VisibleEnds, Vec<usize>> = BTreeMap::new();
+    for (a, ann) in annotations.iter().enumerate() {
+        if directed.get(&ann.category_id) != Some(&true) || ann.axis_px < settings.axis_px_min {
+            continue;
+        }
+        let camera = dataset.image(ann.image_id).and_then(|image| image.camera);
+        let mask = ann.segmentation.as_ref().and_then(Mask::decode);
+        if let Some(group) = camera
+            .zip(mask)
+            .and_then(|(camera, mask)| visible_ends(ann, &camera, &mask))
+        {
+            ends.entry(group).or_default().push(a);
+        }
+    }
+    let by_visible_ends = if ends.is_empty() {
+        Vec::new()
+    } else {
+        VisibleEnds::ALL
+            .iter()
+            .map(|group| {
+                bucket(
+                    group.label().to_string(),
+                    ends.get(group).map_or(&[], |m| m),
+                )
+            })
+            .collect()
+    };
     let visible: Vec<usize> = (0..annotations.len())
         .filter(|&a| annotations[a].visibility >= 0.5)
         .collect();
@@ -189,6 +224,7 @@ pub fn breakdown(
     Breakdown {
         by_visibility,
         by_object_count,
+        by_visible_ends,
         recall_visible_half,
         duplicates: duplicates(detections, settings),
         pick_lists: pick_lists(detections, claims, settings),
@@ -293,6 +329,85 @@ mod tests {
         assert_eq!(
             (three.label.as_str(), three.objects, three.found),
             ("3", 3, 2)
+        );
+    }
+
+    #[test]
+    fn directed_objects_are_grouped_by_their_visible_ends() {
+        // Two bottles pointing +x, 60 px long, on a camera with f 100 centred on the 100 x 100
+        // image: A at (50, 50) with its head half visible, B at (50, 20) with only its middle
+        // visible. Both found, B pointing backwards; a can is not directed and stays out.
+        let visible = |x: std::ops::Range<usize>, y: std::ops::Range<usize>| {
+            let mut mask = vec![0u8; 100 * 100];
+            for xx in x {
+                for yy in y.clone() {
+                    mask[xx * 100 + yy] = 1;
+                }
+            }
+            let runs = hotcoco::mask::encode(&mask, 100, 100).expect("encodes");
+            json!({"size": [100, 100], "counts": hotcoco::mask::rle_to_string(&runs)})
+        };
+        let posed = |id: u64, category: u64, bbox: [f64; 4], ty: f64, mask: serde_json::Value| {
+            let mut a = ann(id, category, bbox, [1.0, 0.0], 60.0, 0.5);
+            a["pose"] =
+                json!({"R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "t": [0.0, ty, 1.0]});
+            a["segmentation"] = mask;
+            a
+        };
+        let (dir, _) = dataset_with(json!([
+            posed(1, 1, [20.0, 45.0, 60.0, 10.0], 0.0, visible(50..80, 45..55)),
+            posed(
+                2,
+                1,
+                [20.0, 15.0, 60.0, 10.0],
+                -0.3,
+                visible(35..65, 15..25)
+            ),
+            posed(3, 2, [40.0, 70.0, 20.0, 20.0], 0.2, visible(40..60, 70..90)),
+        ]));
+        // The same file with the camera on image 1.
+        let path = dir.path().join("annotations.json");
+        let mut file: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+        file["images"][0]["camera"] = json!({"fx": 100.0, "fy": 100.0, "cx": 50.0, "cy": 50.0,
+            "width": 100, "height": 100, "depth_scale": 0.1});
+        std::fs::write(&path, file.to_string()).expect("write");
+        let data = detr_pose_dataset::coco::load_dataset(dir.path()).expect("valid dataset");
+        let anns = &data.file.annotations;
+        let mut backwards = perfect(&anns[1]);
+        backwards.rotation = Some([-1.0, 0.0]);
+        let dets = vec![perfect(&anns[0]), backwards, perfect(&anns[2])];
+        let claims = greedy_match(&data, &dets, None, 10.0);
+        let b = breakdown(&data, &dets, &claims, &settings());
+        let got: Vec<(&str, usize, usize, Option<f64>)> = b
+            .by_visible_ends
+            .iter()
+            .map(|k| (k.label.as_str(), k.objects, k.found, k.reversed))
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                ("both ends", 0, 0, None),
+                ("head only", 1, 1, Some(0.0)),
+                ("tail only", 0, 0, None),
+                ("neither end", 1, 1, Some(1.0)),
+            ]
+        );
+        // Without cameras (the dataset of the other tests) there is no grouping.
+        let (_dir, plain) = dataset_with(json!([ann(
+            1,
+            1,
+            [10.0, 10.0, 20.0, 40.0],
+            [0.0, 1.0],
+            35.0,
+            0.9
+        )]));
+        let dets = vec![perfect(&plain.file.annotations[0])];
+        let claims = greedy_match(&plain, &dets, None, 10.0);
+        assert!(
+            breakdown(&plain, &dets, &claims, &settings())
+                .by_visible_ends
+                .is_empty()
         );
     }
 

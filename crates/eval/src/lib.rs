@@ -23,6 +23,7 @@ pub mod report;
 pub mod stage2;
 pub mod threshold;
 pub mod training_curve;
+pub mod visible_ends;
 
 pub use coco_ap::{CocoMetrics, coco_ap};
 pub use error::EvalError;

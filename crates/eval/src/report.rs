@@ -682,6 +682,19 @@ fn breakdown_markdown(md: &mut String, all: &[&Metrics]) {
         "objects in image",
         &|m| m.breakdown.by_object_count.clone(),
     );
+    if all.iter().any(|m| !m.breakdown.by_visible_ends.is_empty()) {
+        table(
+            md,
+            "Directed objects by their visible ends",
+            "ends visible",
+            &|m| m.breakdown.by_visible_ends.clone(),
+        );
+        let _ = writeln!(
+            md,
+            "
+An end (a bottle's neck, its base) is visible when a quarter of 12 points on the outer              part of its half of the projected axis fall in the object's visible mask. With neither              end visible a heading's sign is a guess: that group's share of the found objects,              halved, is a floor under any model's reversed share."
+        );
+    }
     let _ = writeln!(md, "\n## Duplicates and pick lists\n");
     let _ = writeln!(
         md,
