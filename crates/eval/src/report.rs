@@ -691,8 +691,13 @@ fn breakdown_markdown(md: &mut String, all: &[&Metrics]) {
         );
         let _ = writeln!(
             md,
-            "
-An end (a bottle's neck, its base) is visible when a quarter of 12 points on the outer              part of its half of the projected axis fall in the object's visible mask. With neither              end visible a heading's sign is a guess: that group's share of the found objects,              halved, is a floor under any model's reversed share."
+            "\nAn end (a bottle's neck, its base) is visible when at least {share} of the {points} \
+             points on the outer part of its half of the projected axis fall in the object's \
+             visible mask. With \
+             neither end visible a heading's sign is a guess: that group's share of the found \
+             objects, halved, is a floor under any model's reversed share.",
+            share = crate::visible_ends::VISIBLE_SHARE,
+            points = crate::visible_ends::ALONG.len() * crate::visible_ends::ACROSS.len(),
         );
     }
     let _ = writeln!(md, "\n## Duplicates and pick lists\n");
