@@ -68,13 +68,7 @@ impl AxisLatticeConfig {
     /// Builds the head with burn's default Linear init but for the last layer, which starts at
     /// zero (a fresh head is a no-op; see the module doc).
     pub fn init(&self, device: &Device) -> AxisLatticeHead {
-        let mut mlp = MlpHeadConfig {
-            d_input: self.d_hidden,
-            d_hidden: self.d_hidden,
-            d_output: 2,
-            num_layers: 2,
-        }
-        .init(device);
+        let mut mlp = MlpHeadConfig::two_layers(self.d_hidden, 2).init(device);
         zero_last_layer(&mut mlp);
         AxisLatticeHead {
             lattice_proj: LinearConfig::new(POINTS * self.channels, self.d_hidden).init(device),
@@ -130,23 +124,14 @@ impl AxisLatticeHead {
     ) -> (Tensor<3>, Tensor<3>) {
         let [batch, queries, _] = boxes.dims();
         let (boxes_host, axis_host) = (detached_host(boxes), detached_host(rotation));
-        let mut plan = SamplePlan {
-            index: Vec::with_capacity(batch * queries * POINTS * 4),
-            weight: Vec::with_capacity(batch * queries * POINTS * 4),
-        };
         let mut frames = Vec::with_capacity(batch * queries * 4);
-        for b in 0..batch {
-            for q in 0..queries {
-                let i = b * queries + q;
-                let axis = [axis_host[2 * i], axis_host[2 * i + 1]];
-                let (points, frame) =
-                    lattice_points(&boxes_host[4 * i..4 * i + 4], axis, map.valid_px[b]);
-                for [x, y] in points {
-                    plan.push_point(map, b, x, y);
-                }
-                frames.extend(frame);
-            }
-        }
+        let plan = SamplePlan::per_query(map, queries, POINTS, |b, i| {
+            let axis = [axis_host[2 * i], axis_host[2 * i + 1]];
+            let (points, frame) =
+                lattice_points(&boxes_host[4 * i..4 * i + 4], axis, map.valid_px[b]);
+            frames.extend(frame);
+            points
+        });
         let frames = Tensor::<3>::from_data(
             TensorData::new(frames, [batch, queries, 4]),
             &map.rows.device(),

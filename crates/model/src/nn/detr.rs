@@ -713,11 +713,11 @@ impl DetrPose {
             }
             (None, _, _) => None,
         };
-        let rotation = match (rotation, &self.axis_lattice, roi) {
-            (Some(first), Some(head), Some(map)) => {
-                Some(head.forward(map, &boxes, first, hidden.clone()))
+        let rotation = match (rotation, roi) {
+            (Some(first), Some(map)) => {
+                Some(self.axis_lattice_corrected(map, &boxes, first, hidden.clone()))
             }
-            (rotation, _, _) => rotation,
+            (rotation, _) => rotation,
         };
         // Decoder layers only: the encoder's proposal scores chose the queries and stay its own.
         let logits = match (&self.class_roi, sampled) {
@@ -761,10 +761,27 @@ impl DetrPose {
     ) -> Option<Tensor<3>> {
         let head = self.rotation_roi.as_ref()?;
         let rotation = head.forward(&inputs.roi, boxes, inputs.hidden.clone());
-        Some(tensor_f32(match &self.axis_lattice {
-            Some(lattice) => lattice.forward(&inputs.roi, boxes, rotation, inputs.hidden.clone()),
+        Some(tensor_f32(self.axis_lattice_corrected(
+            &inputs.roi,
+            boxes,
+            rotation,
+            inputs.hidden.clone(),
+        )))
+    }
+
+    /// `rotation`, read on `map` in `boxes`, corrected by the axis lattice when the model has one
+    /// ([`crate::nn::axis_lattice`]); as it is otherwise.
+    fn axis_lattice_corrected(
+        &self,
+        map: &RoiMap,
+        boxes: &Tensor<3>,
+        rotation: Tensor<3>,
+        hidden: Tensor<3>,
+    ) -> Tensor<3> {
+        match &self.axis_lattice {
+            Some(lattice) => lattice.forward(map, boxes, rotation, hidden),
             None => rotation,
-        }))
+        }
     }
 
     /// All heads on one decoder layer's output `[batch, queries, d_model]` (DETR's layout: boxes are

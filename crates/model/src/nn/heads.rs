@@ -30,6 +30,16 @@ impl MlpHeadConfig {
         }
     }
 
+    /// Two layers `d_input -> d_input -> d_output` (the heads on pixels' scorers).
+    pub fn two_layers(d_input: usize, d_output: usize) -> Self {
+        Self {
+            d_input,
+            d_hidden: d_input,
+            d_output,
+            num_layers: 2,
+        }
+    }
+
     /// Builds the head with burn's default Linear init.
     pub fn init(&self, device: &Device) -> MlpHead {
         let layers = (0..self.num_layers)

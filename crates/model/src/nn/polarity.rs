@@ -60,13 +60,7 @@ impl PolarityConfig {
     /// own direction (what a checkpoint trained without this head learnt) and the head learns
     /// where to turn it (the same start as query selection's box refinement).
     pub fn init(&self, device: &Device) -> PolarityHead {
-        let mut mlp = MlpHeadConfig {
-            d_input: self.d_hidden,
-            d_hidden: self.d_hidden,
-            d_output: 1,
-            num_layers: 2,
-        }
-        .init(device);
+        let mut mlp = MlpHeadConfig::two_layers(self.d_hidden, 1).init(device);
         zero_last_layer(&mut mlp);
         PolarityHead {
             end_proj: LinearConfig::new(POINTS_PER_END * self.channels, self.d_hidden).init(device),
@@ -146,19 +140,10 @@ impl PolarityHead {
         let [batch, queries, _] = boxes.dims();
         let (boxes_host, axis_host) = (detached_host(boxes), detached_host(axis));
         let points = 2 * POINTS_PER_END;
-        let mut plan = SamplePlan {
-            index: Vec::with_capacity(batch * queries * points * 4),
-            weight: Vec::with_capacity(batch * queries * points * 4),
-        };
-        for b in 0..batch {
-            for q in 0..queries {
-                let i = b * queries + q;
-                let a = [axis_host[2 * i], axis_host[2 * i + 1]];
-                for [x, y] in end_points(&boxes_host[4 * i..4 * i + 4], a, map.valid_px[b]) {
-                    plan.push_point(map, b, x, y);
-                }
-            }
-        }
+        let plan = SamplePlan::per_query(map, queries, points, |b, i| {
+            let a = [axis_host[2 * i], axis_host[2 * i + 1]];
+            end_points(&boxes_host[4 * i..4 * i + 4], a, map.valid_px[b])
+        });
         let channels = map.rows.dims()[1];
         // [batch, queries, 2 ends, POINTS_PER_END * channels]
         let ends = plan.gather(map, batch, queries, points).reshape([

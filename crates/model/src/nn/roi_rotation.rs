@@ -47,13 +47,7 @@ impl RoiRotationConfig {
             roi_proj: LinearConfig::new(self.grid * self.grid * self.channels, self.d_hidden)
                 .init(device),
             query_proj: LinearConfig::new(self.d_model, self.d_hidden).init(device),
-            mlp: MlpHeadConfig {
-                d_input: self.d_hidden,
-                d_hidden: self.d_hidden,
-                d_output: 2,
-                num_layers: 2,
-            }
-            .init(device),
+            mlp: MlpHeadConfig::two_layers(self.d_hidden, 2).init(device),
             grid: self.grid,
         }
     }
@@ -149,29 +143,48 @@ pub fn sample_plan(boxes: &[f32], queries: usize, grid: usize, map: &RoiMap) -> 
         batch * queries * 4,
         "boxes must be [batch, queries, 4]"
     );
-    let points = batch * queries * grid * grid;
-    let mut plan = SamplePlan {
-        index: Vec::with_capacity(points * 4),
-        weight: Vec::with_capacity(points * 4),
-    };
-    for b in 0..batch {
+    SamplePlan::per_query(map, queries, grid * grid, |b, i| {
         let (valid_w, valid_h) = map.valid_px[b];
-        for q in 0..queries {
-            let bx = &boxes[(b * queries + q) * 4..(b * queries + q + 1) * 4];
-            let (x0, y0) = (bx[0] - 0.5 * bx[2], bx[1] - 0.5 * bx[3]);
-            for gy in 0..grid {
-                let y_px = (y0 + (gy as f32 + 0.5) / grid as f32 * bx[3]) * valid_h;
-                for gx in 0..grid {
-                    let x_px = (x0 + (gx as f32 + 0.5) / grid as f32 * bx[2]) * valid_w;
-                    plan.push_point(map, b, x_px, y_px);
-                }
-            }
-        }
-    }
-    plan
+        let bx = &boxes[4 * i..4 * i + 4];
+        let (x0, y0) = (bx[0] - 0.5 * bx[2], bx[1] - 0.5 * bx[3]);
+        (0..grid).flat_map(move |gy| {
+            let y_px = (y0 + (gy as f32 + 0.5) / grid as f32 * bx[3]) * valid_h;
+            (0..grid).map(move |gx| {
+                [
+                    (x0 + (gx as f32 + 0.5) / grid as f32 * bx[2]) * valid_w,
+                    y_px,
+                ]
+            })
+        })
+    })
 }
 
 impl SamplePlan {
+    /// The plan of `per_query` points for each of `queries` queries of every image of `map`, in
+    /// (image, query) order: `points(b, i)` gives the points, in pixels of image `b`'s unpadded
+    /// input, of query `i` (`b * queries + q`, the row of its box and its axis in the heads' host
+    /// copies).
+    pub fn per_query<P: IntoIterator<Item = [f32; 2]>>(
+        map: &RoiMap,
+        queries: usize,
+        per_query: usize,
+        mut points: impl FnMut(usize, usize) -> P,
+    ) -> Self {
+        let taps = map.valid_px.len() * queries * per_query * 4;
+        let mut plan = SamplePlan {
+            index: Vec::with_capacity(taps),
+            weight: Vec::with_capacity(taps),
+        };
+        for b in 0..map.valid_px.len() {
+            for q in 0..queries {
+                for [x, y] in points(b, b * queries + q) {
+                    plan.push_point(map, b, x, y);
+                }
+            }
+        }
+        plan
+    }
+
     /// Appends the four bilinear taps of the point at pixel `(x_px, y_px)` of image `b`'s unpadded
     /// input: cell `(x_px / stride - 0.5, y_px / stride - 0.5)`, clamped to the map.
     pub fn push_point(&mut self, map: &RoiMap, b: usize, x_px: f32, y_px: f32) {
