@@ -228,6 +228,13 @@ pub struct DetrPoseConfig {
     /// head on pixels): [`crate::nn::axis_lattice`]. Off for checkpoints written before this field.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub axis_lattice: bool,
+    /// The decoder's cross-attention as deformable attention with this many points per head and
+    /// level, on the encoder's stride-16 memory and the backbone's stride-8 map, around each
+    /// query's reference box ([`crate::nn::deformable_attention`]; needs query selection and the
+    /// rotation head on pixels, whose map it reads). 0: DETR's attention over every token (every
+    /// checkpoint written before this field).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub deformable_points: usize,
     /// How many of the `queries` query selection takes from the backbone's stride-8 map instead of
     /// the stride-16 tokens (0: none; needs query selection and the rotation head on pixels, whose
     /// map it reads). See [`crate::nn::query_selection`]. 0 for checkpoints written before this
@@ -372,6 +379,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             axis_lattice: false,
+            deformable_points: 0,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -410,6 +418,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             axis_lattice: false,
+            deformable_points: 0,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -479,6 +488,7 @@ impl DetrPoseConfig {
             polarity_head: false,
             class_on_pixels: false,
             axis_lattice: false,
+            deformable_points: 0,
             fine_queries: 0,
             fine_nms_iou: None,
             token_nms_iou: None,
@@ -611,6 +621,13 @@ impl DetrPoseConfig {
         if self.axis_lattice && self.rotation_roi_grid == 0 {
             return Err(
                 "the axis lattice needs the rotation head on pixels (rotation_roi_grid > 0)"
+                    .to_string(),
+            );
+        }
+        if self.deformable_points > 0 && (self.rotation_roi_grid == 0 || !self.query_selection) {
+            return Err(
+                "deformable cross-attention needs query selection (its reference boxes) and the \
+                 rotation head on pixels (rotation_roi_grid > 0, the stride-8 map it samples)"
                     .to_string(),
             );
         }

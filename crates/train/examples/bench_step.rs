@@ -3,7 +3,7 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries] [token-nms-iou] [fine-nms-iou]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries] [token-nms-iou] [fine-nms-iou] [deformable-points]`
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
 //! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
@@ -14,7 +14,8 @@
 //! the class head's correction from the object's pixels (`lite` only, `--class-on-pixels`); `fine-queries`
 //! N of the queries from the stride-8 map (`lite` only, `--fine-queries N`); `token-nms-iou` and
 //! `fine-nms-iou` IOU (0: off) the tokens' and the cells' suppression in query selection
-//! (`--token-nms-iou`, `--fine-nms-iou`). The levers of the
+//! (`--token-nms-iou`, `--fine-nms-iou`); `deformable-points` N the decoder's deformable
+//! cross-attention (`lite` only, `--deformable-points N`). The levers of the
 //! lite ablation, one step each, side by side. `DETR_POSE_MALLOC=system` keeps glibc's allocator
 //! defaults (crates/model/src/allocator.rs), to measure its tuning in one binary.
 
@@ -58,6 +59,7 @@ fn main() {
     config.polarity_head = number(9, 0) == 1;
     config.class_on_pixels = number(13, 0) == 1;
     config.fine_queries = number(14, 0);
+    config.deformable_points = number(17, 0);
     let iou = |i: usize| {
         args.get(i)
             .and_then(|v| v.parse::<f32>().ok())

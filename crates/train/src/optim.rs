@@ -156,6 +156,7 @@ pub fn train_only(model: DetrPose, parts: &[ModelPart]) -> Result<DetrPose, Stri
         m.query_selection = m.query_selection.map(Module::freeze);
         m.transformer = m.transformer.freeze();
         m.denoising_labels = m.denoising_labels.map(Module::freeze);
+        m.deformable_fine = m.deformable_fine.map(Module::freeze);
     }
     if frozen(ModelPart::Class) {
         m.class_embed = m.class_embed.freeze();

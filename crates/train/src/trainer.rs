@@ -533,6 +533,10 @@ pub fn train(
                         class_on_pixels: config.model.class_on_pixels.then_some(true),
                         // And for the axis lattice (a zero correction: the file's headings).
                         axis_lattice: config.model.axis_lattice.then_some(true),
+                        // Asked for: deformable cross-attention (a file with DETR's attention
+                        // lends it its value and output projections); not asked for: as the file.
+                        deformable_points: (config.model.deformable_points > 0)
+                            .then_some(config.model.deformable_points),
                         // Asked for: that many stride-8 proposals (a file without them gets a
                         // zero projection); not asked for: as the file.
                         fine_queries: (config.model.fine_queries > 0)

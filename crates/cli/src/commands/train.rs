@@ -91,6 +91,13 @@ pub struct Args {
     /// file without it gets one that starts as a zero correction.
     #[arg(long)]
     pub axis_lattice: bool,
+    /// The decoder's cross-attention as deformable attention (Deformable DETR) with N points per
+    /// head on each of two maps, the encoder's stride-16 memory and the backbone's stride-8 map,
+    /// around each query's reference box (`lite` layouts; crates/model/src/nn/deformable_attention.rs;
+    /// the paper uses 4). With --init, a file trained with DETR's attention lends each layer that
+    /// attention's value and output projections; the offsets and weights start fresh.
+    #[arg(long, value_name = "N")]
+    pub deformable_points: Option<usize>,
     /// Of the --queries, how many query selection takes from the stride-8 map instead of the
     /// stride-16 tokens (`lite` layouts; 0 = none): four cells to a token, for the objects whose
     /// centres share a token with a neighbour's (crates/model/src/nn/query_selection.rs). With
@@ -264,6 +271,12 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         model
             .validate()
             .map_err(|reason| anyhow::anyhow!("--axis-lattice: {reason}"))?;
+    }
+    if let Some(points) = args.deformable_points {
+        model.deformable_points = points;
+        model
+            .validate()
+            .map_err(|reason| anyhow::anyhow!("--deformable-points {points}: {reason}"))?;
     }
     model.visibility_activation = args.visibility_activation;
     if args.class_head == ClassHead::Coco {

@@ -17,6 +17,7 @@ use burn::tensor::{DType, FloatDType};
 use crate::config::{BackboneConfig, DetrPoseConfig, ROI_STRIDE, VisibilityActivation};
 use crate::nn::axis_lattice::{AxisLatticeConfig, AxisLatticeHead};
 use crate::nn::backbone::Backbone;
+use crate::nn::deformable_attention::Levels;
 use crate::nn::denoising::DenoisingPlan;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 use crate::nn::polarity::{PolarityConfig, PolarityHead, signed_axis};
@@ -26,7 +27,11 @@ use crate::nn::query_selection::{
 };
 use crate::nn::roi_class::{RoiClassConfig, RoiClassHead};
 use crate::nn::roi_rotation::{RoiMap, RoiRotationConfig, RoiRotationHead};
-use crate::nn::transformer::{Transformer, TransformerConfig};
+use crate::nn::transformer::{DeformableLevels, Transformer, TransformerConfig};
+
+/// Maps the deformable cross-attention samples (config `deformable_points`): the encoder's memory
+/// at the token stride and the backbone's stride-8 map.
+pub const DEFORMABLE_LEVELS: usize = 2;
 
 /// One decoder layer's predictions.
 #[derive(Clone, Debug)]
@@ -212,6 +217,10 @@ pub struct DetrPose {
     /// With query denoising (config `denoising`): the content each denoising query starts from,
     /// one row per class index `[num_classes + 1, d_model]`. Training only.
     pub denoising_labels: Option<Embedding>,
+    /// With deformable cross-attention (config `deformable_points`): the stride-8 map's channels
+    /// projected to `d_model`, the second level the decoder samples
+    /// ([`crate::nn::deformable_attention`]).
+    pub deformable_fine: Option<Linear>,
 }
 
 impl DetrPoseConfig {
@@ -224,6 +233,10 @@ impl DetrPoseConfig {
             decoder_layers: self.decoder_layers,
             ffn: self.ffn,
             dropout: self.dropout,
+            deformable: (self.deformable_points > 0).then_some(DeformableLevels {
+                levels: DEFORMABLE_LEVELS,
+                points: self.deformable_points,
+            }),
         }
     }
 
@@ -332,6 +345,13 @@ impl DetrPoseConfig {
             visibility_raw: self.visibility_activation == VisibilityActivation::None,
             denoising_labels: (!self.denoising.is_off())
                 .then(|| EmbeddingConfig::new(self.num_classes + 1, d).init(device)),
+            deformable_fine: match &self.backbone {
+                BackboneConfig::EfficientNetLite(net) if self.deformable_points > 0 => Some(
+                    LinearConfig::new(net.channels_at_stride(ROI_STRIDE).expect("validated"), d)
+                        .init(device),
+                ),
+                _ => None,
+            },
         }
     }
 }
@@ -640,12 +660,14 @@ impl DetrPose {
                 &device,
             ));
         }
+        let levels = self.deformable_levels(&memory, mask, padding.as_ref(), roi);
         let mut selected = Vec::with_capacity(self.transformer.decoder.layers.len());
         let mut denoising = plan.map(|_| Vec::with_capacity(selected.capacity()));
         let mut last_hidden = None;
         let layers = self.transformer.decoder.layers.len();
         for (index, layer) in self.transformer.decoder.layers.iter().enumerate() {
             let query_pos = selection.query_position(reference.clone());
+            let deformable = levels.as_ref().map(|l| (l, sigmoid(reference.clone())));
             tgt = layer.forward(
                 tgt,
                 query_pos,
@@ -653,6 +675,7 @@ impl DetrPose {
                 pos.clone(),
                 padding.clone(),
                 self_blocked.clone(),
+                deformable,
             );
             let hidden = self.transformer.decoder.norm.forward(tgt.clone());
             let box_logits = self.bbox_embed.forward(hidden.clone()) + reference;
@@ -686,6 +709,70 @@ impl DetrPose {
                 0..d_model,
             ]),
         }
+    }
+
+    /// The maps the deformable cross-attention samples (`None` without it): the encoder's memory at
+    /// the token stride and the backbone's stride-8 map projected by `deformable_fine`, each with its
+    /// padding and every image's unpadded extent in its cells.
+    fn deformable_levels(
+        &self,
+        memory: &Tensor<3>,
+        mask: &Tensor<3, Bool>,
+        padding: Option<&Tensor<2, Bool>>,
+        roi: Option<&RoiMap>,
+    ) -> Option<Levels> {
+        let fine = self.deformable_fine.as_ref()?;
+        let map = roi.expect("validated: deformable cross-attention reads the stride-8 map");
+        let [batch, tokens, d_model] = memory.dims();
+        let [_, h, w] = mask.dims();
+        let cells = map.h * map.w;
+        let device = memory.device();
+        let fine_rows = fine
+            .forward(map.rows.clone())
+            .reshape([batch, cells, d_model]);
+        let fine_padding = map.padded.iter().any(|&p| p).then(|| {
+            Tensor::<2, Bool>::from_data(
+                TensorData::new(map.padded.clone(), [batch, cells]),
+                &device,
+            )
+        });
+        let none_padded = |n: usize| {
+            Tensor::<2, Bool>::from_data(
+                TensorData::new(vec![false; batch * n], [batch, n]),
+                &device,
+            )
+        };
+        let padding = match (padding.cloned(), fine_padding) {
+            (None, None) => None,
+            (coarse, fine) => Some(Tensor::cat(
+                vec![
+                    coarse.unwrap_or_else(|| none_padded(tokens)),
+                    fine.unwrap_or_else(|| none_padded(cells)),
+                ],
+                1,
+            )),
+        };
+        let token_stride = if self.input_proj_stride16.is_some() {
+            16.0
+        } else {
+            32.0
+        };
+        let extent = map
+            .valid_px
+            .iter()
+            .flat_map(|&(vw, vh)| {
+                [
+                    [vw / token_stride, vh / token_stride],
+                    [vw / map.stride, vh / map.stride],
+                ]
+            })
+            .collect();
+        Some(Levels {
+            rows: Tensor::cat(vec![memory.clone(), fine_rows], 1),
+            shapes: vec![(h, w), (map.h, map.w)],
+            extent,
+            padding,
+        })
     }
 
     /// One layer's outputs from its class logits, its boxes in logit space and the features the
@@ -1500,6 +1587,101 @@ mod tests {
             ..DetrPoseConfig::tiny_lite()
         };
         assert!(refused.validate().unwrap_err().contains("polarity"));
+    }
+
+    #[test]
+    fn deformable_attention_grown_from_a_checkpoint_borrows_its_value_and_output_projections() {
+        use crate::io::checkpoint::save_checkpoint;
+        use crate::io::import::{LoadRequest, load_model};
+        let _rng = crate::test_rng::lock();
+        let device = Device::flex();
+        device.seed(53);
+        let config = DetrPoseConfig {
+            rotation_roi_grid: 3,
+            ..DetrPoseConfig::tiny_lite()
+        };
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("file.safetensors");
+        save_checkpoint(&model, &config, &path).expect("saved");
+        let request = LoadRequest {
+            deformable_points: Some(2),
+            ..LoadRequest::default()
+        };
+        let (grown, grown_config, report) = load_model(&path, &request, &device).expect("loads");
+        assert_eq!(grown_config.deformable_points, 2);
+        // Fresh: the stride-8 level's projection and each layer's offsets and weights.
+        assert!(
+            report
+                .initialised
+                .iter()
+                .all(|p| p.starts_with("deformable_fine.")
+                    || p.contains(".deformable_attn.sampling_offsets.")
+                    || p.contains(".deformable_attn.attention_weights.")),
+            "{:?}",
+            report.initialised
+        );
+        // Unused: the old attention's query and key projections only.
+        assert!(
+            !report.unused.is_empty()
+                && report
+                    .unused
+                    .iter()
+                    .all(|k| k.contains(".multihead_attn.query.")
+                        || k.contains(".multihead_attn.key.")),
+            "{:?}",
+            report.unused
+        );
+        for (old, new) in model
+            .transformer
+            .decoder
+            .layers
+            .iter()
+            .zip(&grown.transformer.decoder.layers)
+        {
+            let (mha, deformable) = (
+                old.multihead_attn.as_ref().expect("DETR's attention"),
+                new.deformable_attn.as_ref().expect("deformable attention"),
+            );
+            assert!(new.multihead_attn.is_none());
+            assert_eq!(
+                deformable.value_proj.weight.val().to_data(),
+                mha.value.weight.val().to_data()
+            );
+            assert_eq!(
+                deformable.output_proj.weight.val().to_data(),
+                mha.output.weight.val().to_data()
+            );
+        }
+        // It trains: a loss on the boxes reaches the offsets (through the bilinear weights), the
+        // points' weights and the stride-8 level's projection.
+        let ad = device.clone().autodiff();
+        let (grown, _, _) = load_model(&path, &request, &ad).expect("loads for training");
+        let (images, mask) = random_images(&ad);
+        let out = grown.forward(images, mask);
+        assert!(!out.boxes.clone().is_nan().any().into_scalar::<bool>());
+        let grads = (out.boxes.sum() + out.rotation.expect("rotation").sum()).backward();
+        let first = grown.transformer.decoder.layers[0]
+            .deformable_attn
+            .as_ref()
+            .expect("deformable");
+        for (what, grad) in [
+            ("offsets", first.sampling_offsets.weight.val().grad(&grads)),
+            ("weights", first.attention_weights.weight.val().grad(&grads)),
+            (
+                "stride-8 projection",
+                grown
+                    .deformable_fine
+                    .as_ref()
+                    .expect("fine")
+                    .weight
+                    .val()
+                    .grad(&grads),
+            ),
+        ] {
+            let norm: f32 = grad.expect("a gradient").abs().sum().into_scalar();
+            assert!(norm > 0.0, "no gradient reaches the {what}");
+        }
     }
 
     #[test]

@@ -3,6 +3,7 @@
 
 pub mod axis_lattice;
 pub mod backbone;
+pub mod deformable_attention;
 pub mod denoising;
 pub mod detr;
 pub mod dropout;

@@ -17,6 +17,7 @@ use burn::tensor::activation::{quiet_softmax, relu, softmax};
 use burn::tensor::module::attention as fused_attention_op;
 use burn::tensor::ops::AttentionModuleOptions;
 
+use crate::nn::deformable_attention::{DeformableAttention, DeformableAttentionConfig, Levels};
 use crate::nn::dropout::dropout;
 
 /// Sizes of the transformer.
@@ -34,6 +35,18 @@ pub struct TransformerConfig {
     pub ffn: usize,
     /// Dropout while training (DETR 0.1).
     pub dropout: f64,
+    /// The decoder's cross-attention as deformable attention over these levels and points
+    /// ([`crate::nn::deformable_attention`]); `None`: DETR's attention over every memory token.
+    pub deformable: Option<DeformableLevels>,
+}
+
+/// What a deformable cross-attention samples: `levels` maps, `points` per head and level.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DeformableLevels {
+    /// Maps sampled.
+    pub levels: usize,
+    /// Points per head and level.
+    pub points: usize,
 }
 
 fn attention(config: &TransformerConfig, device: &Device) -> MultiHeadAttention {
@@ -214,8 +227,11 @@ impl EncoderLayer {
 pub struct DecoderLayer {
     /// Self-attention among the queries.
     pub self_attn: MultiHeadAttention,
-    /// Cross-attention from the queries to the encoder memory.
-    pub multihead_attn: MultiHeadAttention,
+    /// Cross-attention from the queries to the encoder memory (DETR's; `None` with
+    /// `deformable_attn`).
+    pub multihead_attn: Option<MultiHeadAttention>,
+    /// Deformable cross-attention around each query's reference box (config `deformable`).
+    pub deformable_attn: Option<DeformableAttention>,
     /// Feed-forward in.
     pub linear1: Linear,
     /// Feed-forward out.
@@ -233,7 +249,19 @@ impl DecoderLayer {
     fn new(config: &TransformerConfig, device: &Device) -> Self {
         Self {
             self_attn: attention(config, device),
-            multihead_attn: attention(config, device),
+            multihead_attn: config
+                .deformable
+                .is_none()
+                .then(|| attention(config, device)),
+            deformable_attn: config.deformable.map(|d| {
+                DeformableAttentionConfig {
+                    d_model: config.d_model,
+                    heads: config.heads,
+                    levels: d.levels,
+                    points: d.points,
+                }
+                .init(device)
+            }),
             linear1: LinearConfig::new(config.d_model, config.ffn).init(device),
             linear2: LinearConfig::new(config.ffn, config.d_model).init(device),
             norm1: layer_norm(config.d_model, device),
@@ -248,7 +276,11 @@ impl DecoderLayer {
     /// - `memory`, `pos`: `[batch, tokens, d_model]`; `padding`: `[batch, tokens]`, true = padding.
     /// - `self_blocked`: `[batch, 1, queries, queries]`, true = the row's query may not attend to the
     ///   column's in self-attention (query denoising); `None`: every query sees every other.
+    /// - `deformable`: for a layer with deformable cross-attention, the maps it samples and each
+    ///   query's reference box `[batch, queries, 4]` (`(cx, cy, w, h)` in [0, 1], detached); then
+    ///   `memory`, `pos` and `padding` are not read.
     /// - returns `[batch, queries, d_model]`.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         tgt: Tensor<3>,
@@ -257,6 +289,7 @@ impl DecoderLayer {
         pos: Tensor<3>,
         padding: Option<Tensor<2, Bool>>,
         self_blocked: Option<Tensor<4, Bool>>,
+        deformable: Option<(&Levels, Tensor<3>)>,
     ) -> Tensor<3> {
         let q = tgt.clone() + query_pos.clone();
         let attended = attend(
@@ -268,14 +301,20 @@ impl DecoderLayer {
             self_blocked,
         );
         let tgt = self.norm1.forward(tgt + dropout(&self.dropout, attended));
-        let attended = attend(
-            &self.multihead_attn,
-            tgt.clone() + query_pos,
-            memory.clone() + pos,
-            memory,
-            padding,
-            None,
-        );
+        let attended = match (&self.multihead_attn, &self.deformable_attn, deformable) {
+            (_, Some(layer), Some((levels, reference))) => {
+                layer.forward(tgt.clone() + query_pos, reference, levels)
+            }
+            (Some(mha), None, _) => attend(
+                mha,
+                tgt.clone() + query_pos,
+                memory.clone() + pos,
+                memory,
+                padding,
+                None,
+            ),
+            _ => panic!("a deformable decoder layer needs its levels and reference boxes"),
+        };
         let tgt = self.norm2.forward(tgt + dropout(&self.dropout, attended));
         let branch = feed_forward(&self.linear1, &self.dropout, &self.linear2, tgt.clone());
         self.norm3.forward(tgt + dropout(&self.dropout, branch))
@@ -357,6 +396,7 @@ impl Transformer {
                 pos.clone(),
                 padding.clone(),
                 None,
+                None,
             );
             outputs.push(self.decoder.norm.forward(tgt.clone()));
         }
@@ -391,6 +431,7 @@ mod tests {
             decoder_layers: 3,
             ffn: 32,
             dropout: 0.1,
+            deformable: None,
         }
     }
 

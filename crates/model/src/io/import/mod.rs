@@ -28,7 +28,7 @@ use crate::config::{BackboneConfig, DetrPoseConfig, ResNetConfig};
 use crate::error::ModelError;
 use crate::io::checkpoint;
 use crate::nn::detr::DetrPose;
-use keys::{Layout, Naming, source_ref};
+use keys::{Layout, Naming, SourceRef, source_ref};
 
 /// The kinds of weight file [`load_model`] reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -74,6 +74,12 @@ pub struct LoadRequest {
     /// The axis lattice (`DetrPoseConfig::axis_lattice`; fresh, a zero correction, when the file
     /// lacks it), applied to models with the rotation head on pixels only; `None`: as the file.
     pub axis_lattice: Option<bool>,
+    /// Deformable cross-attention's points per head and level (`DetrPoseConfig::deformable_points`;
+    /// 0 = DETR's attention), applied to models with query selection and the rotation head on
+    /// pixels only. A file trained with DETR's attention gives each layer's deformable attention
+    /// that attention's value and output projections and fresh offsets and weights
+    /// ([`warm_start_key`]); `None`: as the file.
+    pub deformable_points: Option<usize>,
     /// Queries taken from the stride-8 map (`DetrPoseConfig::fine_queries`; a file without its
     /// projection gets a fresh one, zero, so its cells start as their parent tokens); `None`: as the
     /// file.
@@ -369,6 +375,13 @@ fn build(
     if let Some(on) = request.axis_lattice {
         config.axis_lattice = on && config.rotation_roi_grid > 0;
     }
+    if let Some(points) = request.deformable_points {
+        config.deformable_points = if config.rotation_roi_grid > 0 && config.query_selection {
+            points
+        } else {
+            0
+        };
+    }
     if let Some(on) = request.class_on_pixels {
         config.class_on_pixels = on && config.rotation_roi_grid > 0 && config.query_selection;
     }
@@ -594,6 +607,25 @@ fn may_start_fresh(path: &str) -> bool {
         || path.starts_with("axis_lattice.")
         || path.starts_with("query_selection.fine_proj.")
         || path.starts_with("denoising_labels.")
+        || path.starts_with("deformable_fine.")
+        || path.contains(".deformable_attn.")
+}
+
+/// Where a file trained with DETR's cross-attention holds the parameter `path` of a deformable
+/// cross-attention that it lacks: the value and output projections are the same maps in both
+/// (each attention's output is a weighted sum of value-projected memory rows, projected out), so a
+/// layer's deformable attention starts from its trained attention's (own files only; the
+/// offsets and weights start fresh).
+fn warm_start_key(path: &str) -> Option<String> {
+    let (layer, rest) = path.split_once(".deformable_attn.")?;
+    let source = match rest {
+        "value_proj.weight" => "value.weight",
+        "value_proj.bias" => "value.bias",
+        "output_proj.weight" => "output.weight",
+        "output_proj.bias" => "output.bias",
+        _ => return None,
+    };
+    Some(format!("{layer}.multihead_attn.{source}"))
 }
 
 /// Fills `model` from `source` by the key table; returns the report (kind unset). With
@@ -618,7 +650,18 @@ pub fn apply_source(
             continue;
         }
         let found = source_ref(naming, &path, shape.len())
-            .and_then(|r| source.tensors.get(&r.key).map(|t| (r, t)));
+            .and_then(|r| source.tensors.get(&r.key).map(|t| (r, t)))
+            .or_else(|| {
+                let key = warm_start_key(&path).filter(|_| naming == Naming::Own)?;
+                let stored = source.tensors.get(&key)?;
+                Some((
+                    SourceRef {
+                        key,
+                        layout: Layout::Same,
+                    },
+                    stored,
+                ))
+            });
         let Some((reference, stored)) = found else {
             if may_start_fresh(&path) {
                 report.initialised.push(path);
