@@ -96,8 +96,23 @@ fn one_replica() -> usize {
 }
 
 impl TrainConfig {
-    /// Checks the settings that would otherwise fail deep inside the loop.
+    /// Checks the settings that would otherwise fail deep inside the loop, the model's layout
+    /// included.
     pub fn validate(&self) -> Result<(), TrainError> {
+        self.validate_settings()?;
+        self.model
+            .validate()
+            .map_err(|problem| TrainError::InvalidConfig {
+                what: "model",
+                problem,
+            })
+    }
+
+    /// [`TrainConfig::validate`] but for the model's layout: what a run from a file checks before
+    /// loading it, since the layout is then the file's with the run's requests applied (the loader
+    /// validates that one). The recipe's part (i) asks for the stride-8 cells' suppression from a
+    /// file that has the cells while the preset it names has none.
+    pub fn validate_settings(&self) -> Result<(), TrainError> {
         let invalid = |what, problem: &str| {
             Err(TrainError::InvalidConfig {
                 what,
@@ -162,12 +177,7 @@ impl TrainConfig {
                 ),
             );
         }
-        self.model
-            .validate()
-            .map_err(|problem| TrainError::InvalidConfig {
-                what: "model",
-                problem,
-            })
+        Ok(())
     }
 
     /// The augmentation actually used for training: the configured one, or a plain resize to the
@@ -460,7 +470,11 @@ pub fn train(
     stop: &AtomicBool,
     mut on_event: impl FnMut(TrainEvent),
 ) -> Result<TrainSummary, TrainError> {
-    config.validate()?;
+    match start {
+        // The layout is the file's (or the run folder's): the loader validates what it builds.
+        Start::Init { .. } | Start::Resume => config.validate_settings()?,
+        Start::Scratch | Start::PretrainedBackbone(_) => config.validate()?,
+    }
     // The model config actually trained: `--init` takes the architecture from the file, `--resume`
     // from the run folder; it is what config.json and every checkpoint record.
     let mut config = config.clone();

@@ -770,6 +770,52 @@ fn small_lite_config(epochs: usize) -> TrainConfig {
     c
 }
 
+/// Recipe part (i) (scripts/train_lite_cpu.sh, stage `model-nms`): `--init` from a file with
+/// stride-8 proposals, asking for the cells' and the tokens' suppression while the preset it names
+/// has no cells. The run takes the file's cells and the rules (the trainer once validated the
+/// preset's layout before loading and refused it: "fine_nms_iou needs stride-8 proposals"); the
+/// same request from scratch, where nothing supplies the cells, is still refused.
+#[test]
+fn a_run_from_a_file_with_cells_takes_their_suppression_rule() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("temporary folder");
+    datasets(dir.path());
+    let never = AtomicBool::new(false);
+    let device = Device::flex();
+    let mut with_cells = small_lite_config(1);
+    with_cells.model.fine_queries = 2;
+    let base = paths(dir.path(), "base");
+    train(&with_cells, &base, Start::Scratch, &device, &never, |_| {}).expect("base run");
+    let mut part_i = small_lite_config(1);
+    part_i.model.fine_nms_iou = Some(0.7);
+    part_i.model.token_nms_iou = Some(0.6);
+    assert_eq!(part_i.model.fine_queries, 0, "the preset has no cells");
+    let run = paths(dir.path(), "nms");
+    let start = Start::Init {
+        path: base.run.join(files::LAST),
+        queries: None,
+    };
+    train(&part_i, &run, start, &device, &never, |_| {}).expect("part (i)'s start is taken");
+    let saved: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.run.join(files::CONFIG)).expect("config.json"),
+    )
+    .expect("config parses");
+    assert_eq!(saved["model"]["fine_queries"], 2, "the file's cells");
+    let iou = |key: &str| saved["model"][key].as_f64().expect("a rule") as f32;
+    assert_eq!((iou("fine_nms_iou"), iou("token_nms_iou")), (0.7, 0.6));
+    let error = train(
+        &part_i,
+        &paths(dir.path(), "scratch"),
+        Start::Scratch,
+        &device,
+        &never,
+        |_| {},
+    )
+    .expect_err("no file supplies the cells")
+    .to_string();
+    assert!(error.contains("fine_nms_iou"), "{error}");
+}
+
 /// `--init CKPT --class-on-pixels --train-only class`: the file's model gets a fresh class head on
 /// pixels, the phase trains it and the class head and changes no other tensor of the file, and the
 /// checkpoint it writes records the head in its config.
