@@ -295,17 +295,19 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
             .map_err(|reason| anyhow::anyhow!("--token-nms-iou {iou}: {reason}"))?;
     }
     if let Some(iou) = args.fine_nms_iou {
-        // With --init the cells may be the file's: the loader checks that it has them.
+        // With --init the cells may be the file's, with --resume the run's: the loader checks
+        // that it has them.
         anyhow::ensure!(
-            args.fine_queries.is_some() || args.init.is_some(),
+            args.fine_queries.is_some() || args.init.is_some() || args.resume,
             "--fine-nms-iou needs --fine-queries (or --init from a file with stride-8 proposals)"
         );
         model.fine_nms_iou = Some(iou);
     }
     if let Some(fine) = args.fine_queries {
         model.fine_queries = fine;
-        // With --init the count of queries is the file's: the loader checks it there.
-        if args.init.is_none() {
+        // With --init the count of queries is the file's, with --resume the run's: the loader
+        // checks it there.
+        if args.init.is_none() && !args.resume {
             model
                 .validate()
                 .map_err(|reason| anyhow::anyhow!("--fine-queries {fine}: {reason}"))?;
@@ -736,6 +738,12 @@ mod tests {
             (model.fine_nms_iou, model.token_nms_iou),
             (Some(0.7), Some(0.6))
         );
+        // Part (h) rerun to resume (the script drops --init and --queries for --resume, keeps
+        // --fine-queries): the layout is the run's, so the preset's 64 queries do not refuse 64
+        // cells. This line was refused, and a rerun of the recipe stopped at its finished part.
+        let resumed = config(&["--model", "lite", "--resume", "--fine-queries", "64"])
+            .expect("part (h)'s resume line is valid");
+        assert_eq!(resumed.model.fine_queries, 64);
         // Without --init nothing supplies the cells.
         let message = config(&[&flags[..2], &flags[8..]].concat())
             .expect_err("no cells")
