@@ -19,18 +19,7 @@ use serde_json::Value;
 
 mod common;
 
-/// A tensor's values, read back to the host.
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_into_vec::<f32>().expect("f32")
-}
-
-fn floats(v: &Value) -> Vec<f32> {
-    v.as_array()
-        .expect("array")
-        .iter()
-        .map(|x| x.as_f64().expect("number") as f32)
-        .collect()
-}
+use common::{floats, relative_error, values};
 
 fn dims<const D: usize>(v: &Value) -> [usize; D] {
     let d: Vec<usize> = v
@@ -44,17 +33,6 @@ fn dims<const D: usize>(v: &Value) -> [usize; D] {
 
 fn usize_of(v: &Value) -> usize {
     v.as_u64().expect("int") as usize
-}
-
-/// Largest difference relative to the reference's largest magnitude (at least 1).
-fn relative_error(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .map(|(g, w)| (g - w).abs())
-        .fold(0.0f32, f32::max)
-        / scale
 }
 
 /// On `$DETR_POSE_TEST_DEVICE` (flex unless scripts/test_tch.sh sets tch, whose convolution

@@ -14,31 +14,10 @@ use serde_json::Value;
 
 mod common;
 
-fn floats(v: &Value) -> Vec<f32> {
-    v.as_array()
-        .expect("array")
-        .iter()
-        .map(|x| x.as_f64().expect("number") as f32)
-        .collect()
-}
+use common::{floats, relative_error, values};
 
 fn size(v: &Value, key: &str) -> usize {
     v[key].as_u64().expect("int") as usize
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_into_vec::<f32>().expect("f32")
-}
-
-/// Largest difference relative to the reference's largest magnitude (at least 1).
-fn relative_error(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .map(|(g, w)| (g - w).abs())
-        .fold(0.0f32, f32::max)
-        / scale
 }
 
 fn check(name: &str, what: &str, got: &[f32], want: &Value) {

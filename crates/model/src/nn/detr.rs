@@ -1476,18 +1476,18 @@ mod tests {
     }
 
     /// A small selecting model with the rotation head on pixels (seeded), saved, and loaded again
-    /// with `request`: (the file's model, its config, the loaded model, its config, the file).
-    /// Asserts that the parts the load initialised afresh are exactly those under `fresh_prefix`.
-    fn grown_checkpoint(
+    /// with `request`: the file's model and config, the loaded model, its config and the load's
+    /// report, and the folder of the file (`file.safetensors`).
+    fn grow(
         device: &Device,
         seed: u64,
         request: &crate::io::import::LoadRequest,
-        fresh_prefix: &str,
     ) -> (
         DetrPose,
         DetrPoseConfig,
         DetrPose,
         DetrPoseConfig,
+        crate::io::import::LoadReport,
         tempfile::TempDir,
     ) {
         use crate::io::checkpoint::save_checkpoint;
@@ -1502,6 +1502,24 @@ mod tests {
         let path = dir.path().join("file.safetensors");
         save_checkpoint(&model, &config, &path).expect("saved");
         let (grown, grown_config, report) = load_model(&path, request, device).expect("loads");
+        (model, config, grown, grown_config, report, dir)
+    }
+
+    /// [`grow`] without the report, asserting that the parts the load initialised afresh are
+    /// exactly those under `fresh_prefix`.
+    fn grown_checkpoint(
+        device: &Device,
+        seed: u64,
+        request: &crate::io::import::LoadRequest,
+        fresh_prefix: &str,
+    ) -> (
+        DetrPose,
+        DetrPoseConfig,
+        DetrPose,
+        DetrPoseConfig,
+        tempfile::TempDir,
+    ) {
+        let (model, config, grown, grown_config, report, dir) = grow(device, seed, request);
         assert!(
             !report.initialised.is_empty()
                 && report
@@ -1591,24 +1609,15 @@ mod tests {
 
     #[test]
     fn deformable_attention_grown_from_a_checkpoint_borrows_its_value_and_output_projections() {
-        use crate::io::checkpoint::save_checkpoint;
         use crate::io::import::{LoadRequest, load_model};
         let _rng = crate::test_rng::lock();
         let device = Device::flex();
-        device.seed(53);
-        let config = DetrPoseConfig {
-            rotation_roi_grid: 3,
-            ..DetrPoseConfig::tiny_lite()
-        };
-        let model = config.init(&device);
-        let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("file.safetensors");
-        save_checkpoint(&model, &config, &path).expect("saved");
         let request = LoadRequest {
             deformable_points: Some(2),
             ..LoadRequest::default()
         };
-        let (grown, grown_config, report) = load_model(&path, &request, &device).expect("loads");
+        let (model, _, grown, grown_config, report, dir) = grow(&device, 53, &request);
+        let path = dir.path().join("file.safetensors");
         assert_eq!(grown_config.deformable_points, 2);
         // Fresh: the stride-8 level's projection and each layer's offsets and weights.
         assert!(
