@@ -299,7 +299,8 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
         // that it has them.
         anyhow::ensure!(
             args.fine_queries.is_some() || args.init.is_some() || args.resume,
-            "--fine-nms-iou needs --fine-queries (or --init from a file with stride-8 proposals)"
+            "--fine-nms-iou needs --fine-queries (or --init from a file with stride-8 proposals, or \
+             --resume of a run with them)"
         );
         model.fine_nms_iou = Some(iou);
     }
