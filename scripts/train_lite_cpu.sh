@@ -17,7 +17,10 @@
 #      c. EPOCHS_ROI (4) epochs from (b)'s last checkpoint with matcher s1 and the rotation head on
 #         the object's pixels (lite's default, 7x7 samples of the stride-8 map in each box; fresh
 #         here, every other weight from (b)), the lr 10x lower in the last. (b)'s MLP head never
-#         learnt directions (its loss stayed at the value of predicting none);
+#         learnt directions (its loss stayed at the value of predicting none). With
+#         DEFORMABLE_POINTS=N (default 0, the shipped layout) the decoder's cross-attention becomes
+#         deformable attention with N points per head and map from here on (`--deformable-points`;
+#         grown from (b)'s attention; the later parts carry it in their files);
 #      d. EPOCHS_ROI2 (4) more epochs from (c)'s last checkpoint, the same schedule again (the lr back
 #         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      e. EPOCHS_ROI3 (4) more epochs from (d)'s, the same schedule once more (seed 46);
@@ -52,7 +55,7 @@
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
 # EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
-# REPLICAS (the figures in models/lite/README.md are for the defaults). BIN=PATH runs that detr-pose
+# REPLICAS, DEFORMABLE_POINTS (the figures in models/lite/README.md are for the defaults). BIN=PATH runs that detr-pose
 # binary instead of building target/release/detr-pose (a run that spans sessions keeps one binary).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -73,6 +76,9 @@ train_images_last="${TRAIN_IMAGES_LAST:-4000}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
+deformable_points="${DEFORMABLE_POINTS:-0}"
+deformable=()
+(( deformable_points > 0 )) && deformable=(--deformable-points "$deformable_points")
 
 bin="${BIN:-}"
 if [[ -z "$bin" ]]; then
@@ -112,24 +118,24 @@ train_part model-s1 --init "$run/model/last.safetensors" -- \
     --epochs "$epochs_s1" --lr-drop 1 --matcher s1 --seed 43 --lr 2e-4 --lr-backbone 2e-5 \
     --rotation-roi-grid 0
 
-# pixel_part OUT FROM EPOCHS SEED [LR LR_BACKBONE]: parts (c)-(g), matcher s1 with the rotation head
-# on pixels, EPOCHS epochs from FROM's last checkpoint at LR (2e-4; backbone 2e-5), 10x lower in the
-# last epoch.
+# pixel_part OUT FROM EPOCHS SEED LR LR_BACKBONE [FLAGS...]: parts (c)-(g), matcher s1 with the
+# rotation head on pixels, EPOCHS epochs from FROM's last checkpoint at LR (backbone LR_BACKBONE),
+# 10x lower in the last epoch; FLAGS go to train as they are.
 pixel_part() {
     local epochs="$3"
     train_part "$1" --init "$run/$2/last.safetensors" -- \
         --epochs "$epochs" --lr-drop $(( epochs > 1 ? epochs - 1 : 1 )) --matcher s1 --seed "$4" \
-        --lr "${5:-2e-4}" --lr-backbone "${6:-2e-5}"
+        --lr "$5" --lr-backbone "$6" "${@:7}"
 }
 
-stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels"
-pixel_part model-roi model-s1 "$epochs_roi" 44
+stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels${deformable[*]:+ (${deformable[*]})}"
+pixel_part model-roi model-s1 "$epochs_roi" 44 2e-4 2e-5 "${deformable[@]}"
 stamp "training lite: $epochs_roi2 more epochs, the schedule of the last part again"
-pixel_part model-roi2 model-roi "$epochs_roi2" 45
+pixel_part model-roi2 model-roi "$epochs_roi2" 45 2e-4 2e-5
 stamp "training lite: $epochs_roi3 more epochs, the same schedule once more"
-pixel_part model-roi3 model-roi2 "$epochs_roi3" 46
+pixel_part model-roi3 model-roi2 "$epochs_roi3" 46 2e-4 2e-5
 stamp "training lite: $epochs_roi4 more epochs, the same schedule a fourth time"
-pixel_part model-roi4 model-roi3 "$epochs_roi4" 47
+pixel_part model-roi4 model-roi3 "$epochs_roi4" 47 2e-4 2e-5
 stamp "training lite: $epochs_low more epochs at the low rate"
 pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6
 
