@@ -754,4 +754,42 @@ mod tests {
             "{message}"
         );
     }
+    /// Recipe part (c) with `DEFORMABLE_POINTS=4` (scripts/train_lite_cpu.sh): from part (b)'s
+    /// file, which has the paper's rotation MLP, and rerun to resume (`--resume` in place of
+    /// `--init`, the same flags). The preset's layout has what deformable attention needs (query
+    /// selection, the rotation head on pixels), so neither line is refused before loading.
+    #[test]
+    fn recipe_part_c_with_deformable_attention_starts_and_resumes() {
+        let part = [
+            "--epochs",
+            "4",
+            "--lr-drop",
+            "3",
+            "--matcher",
+            "s1",
+            "--deformable-points",
+            "4",
+        ];
+        for start in [
+            &["--init", "model-s1/last.safetensors"][..],
+            &["--resume"][..],
+        ] {
+            let flags = [&["--model", "lite"][..], start, &part[..]].concat();
+            let model = config(&flags).expect("part (c)'s line is valid").model;
+            assert_eq!(model.deformable_points, 4, "{flags:?}");
+            assert!(model.rotation_roi_grid > 0 && model.query_selection);
+        }
+        // Without the head on pixels there are no reference boxes to sample around.
+        let message = config(&[
+            "--model",
+            "lite",
+            "--rotation-roi-grid",
+            "0",
+            "--deformable-points",
+            "4",
+        ])
+        .expect_err("refused")
+        .to_string();
+        assert!(message.contains("deformable"), "{message}");
+    }
 }
