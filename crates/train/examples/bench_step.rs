@@ -130,7 +130,9 @@ fn main() {
             i as u64,
         )
         .expect("loss");
+        let backward_done = Instant::now();
         clip_global_norm(&model, &mut grads, settings.clip_max_norm);
+        let clipped = Instant::now();
         model = step(
             &mut optimizer,
             model,
@@ -139,7 +141,12 @@ fn main() {
             settings.lr_backbone,
         );
         let seconds = started.elapsed().as_secs_f64();
-        println!("step {i}: {seconds:.3} s, loss {loss:.4}");
+        println!(
+            "step {i}: {seconds:.3} s, loss {loss:.4} (forward, loss and backward {:.3} s, clipping {:.3} s, optimizer {:.3} s)",
+            (backward_done - started).as_secs_f64(),
+            (clipped - backward_done).as_secs_f64(),
+            clipped.elapsed().as_secs_f64()
+        );
         if i > 0 {
             times.push(seconds);
         }
