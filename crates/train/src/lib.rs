@@ -4,6 +4,7 @@
 //! folder ([`lock`]); a fixed synthetic batch for benchmarks ([`synthetic`]).
 #![warn(missing_docs)]
 
+pub mod adamw;
 pub mod commit;
 pub mod data;
 pub mod error;

@@ -5,11 +5,16 @@
 //!
 //! Differences from DETR: burn's own clipping clips each tensor on its own, so the global-norm clipping
 //! of `torch.nn.utils.clip_grad_norm_` (one norm over all gradients) is written here ([`clip_global_norm`]).
+//! AdamW's epsilon defaults to burn's 1e-5, not PyTorch's 1e-8 (which DETR keeps): every shipped
+//! checkpoint was trained with it; `train --adam-epsilon 1e-8` is DETR's ([`OptimizerSettings::adam_epsilon`]).
+//! The update itself is [`crate::adamw::FusedAdamW`]: burn's AdamW to the bit, in one pass on a CPU.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use detr_pose_model::nn::detr::DetrPose;
+
+use crate::adamw::FusedAdamW;
 use serde::{Deserialize, Serialize};
 
 /// Optimiser and schedule settings; `Default` is DETR's.
@@ -22,6 +27,12 @@ pub struct OptimizerSettings {
     pub lr_backbone: f64,
     /// AdamW decoupled weight decay (DETR 1e-4).
     pub weight_decay: f32,
+    /// AdamW's epsilon, added to the root of the second moment: burn's default 1e-5, with which
+    /// every run before this field trained (their config files lack it and read 1e-5); DETR's
+    /// (PyTorch's) is 1e-8. With the gradient clipped to a global norm of 0.1, a parameter's
+    /// gradient is often below 1e-5, where the larger epsilon shortens its steps.
+    #[serde(default = "burn_adam_epsilon")]
+    pub adam_epsilon: f32,
     /// Global gradient-norm bound (DETR 0.1; 0 = no clipping).
     pub clip_max_norm: f32,
     /// Epochs between learning-rate drops (DETR 200).
@@ -87,6 +98,7 @@ impl Default for OptimizerSettings {
             lr: 1e-4,
             lr_backbone: 1e-5,
             weight_decay: 1e-4,
+            adam_epsilon: burn_adam_epsilon(),
             clip_max_norm: 0.1,
             lr_drop: 200,
             gamma: 0.1,
@@ -103,12 +115,15 @@ impl OptimizerSettings {
         (self.lr * factor, self.lr_backbone * factor)
     }
 
-    /// AdamW with DETR's betas/eps (PyTorch defaults) and this weight decay.
+    /// AdamW with DETR's betas (PyTorch's defaults), this epsilon and weight decay.
     pub fn optimizer(&self) -> ModuleOptimizer {
-        AdamWConfig::new()
-            .with_weight_decay(self.weight_decay)
-            .init()
+        ModuleOptimizer::from(FusedAdamW::new(self.adam_epsilon, self.weight_decay))
     }
+}
+
+/// burn's `AdamWConfig` default epsilon, the one every run before `adam_epsilon` used.
+fn burn_adam_epsilon() -> f32 {
+    1e-5
 }
 
 /// Marks the parameters DETR never trains as not requiring gradients: the backbone's stem and first

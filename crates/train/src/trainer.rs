@@ -135,10 +135,11 @@ impl TrainConfig {
         // as a NaN matching cost naming no cause.
         let o = &self.optimizer;
         let c = &self.criterion;
-        let numbers: [(&'static str, f64, bool); 13] = [
+        let numbers: [(&'static str, f64, bool); 14] = [
             ("learning rate", o.lr, true),
             ("backbone learning rate", o.lr_backbone, false),
             ("weight decay", f64::from(o.weight_decay), false),
+            ("AdamW epsilon", f64::from(o.adam_epsilon), true),
             ("gradient clipping norm", f64::from(o.clip_max_norm), false),
             ("learning-rate drop factor", o.gamma, true),
             ("no-object weight", f64::from(c.eos_coef), false),
@@ -1358,6 +1359,11 @@ mod tests {
         );
         let message = refused(&|c| c.optimizer.lr = 0.0);
         assert!(message.contains("positive"), "{message}");
+        let message = refused(&|c| c.optimizer.adam_epsilon = 0.0);
+        assert!(
+            message.contains("AdamW epsilon") && message.contains("positive"),
+            "{message}"
+        );
         let message = refused(&|c| c.optimizer.clip_max_norm = -1.0);
         assert!(
             message.contains("clipping") && message.contains("negative"),

@@ -214,6 +214,10 @@ pub struct Args {
     /// AdamW weight decay.
     #[arg(long, default_value_t = 1e-4)]
     pub weight_decay: f32,
+    /// AdamW epsilon: 1e-5 is burn's default, which every shipped checkpoint trained with; DETR's
+    /// (PyTorch's) is 1e-8.
+    #[arg(long, default_value_t = 1e-5)]
+    pub adam_epsilon: f32,
     /// Epochs between 10x learning-rate drops.
     #[arg(long, default_value_t = 200)]
     pub lr_drop: usize,
@@ -401,6 +405,7 @@ pub fn config_from_args(args: &Args) -> anyhow::Result<TrainConfig> {
             lr: args.lr,
             lr_backbone: args.lr_backbone,
             weight_decay: args.weight_decay,
+            adam_epsilon: args.adam_epsilon,
             clip_max_norm: args.clip_max_norm,
             lr_drop: args.lr_drop,
             gamma: 0.1,
@@ -425,6 +430,7 @@ const TRAIN_FLAGS: &[(&str, &str)] = &[
     ("backbone learning rate", "--lr-backbone"),
     ("learning-rate drop epoch", "--lr-drop"),
     ("weight decay", "--weight-decay"),
+    ("AdamW epsilon", "--adam-epsilon"),
     ("gradient clipping norm", "--clip-max-norm"),
     ("rotation loss weight", "--loss-rot"),
     ("visibility loss weight", "--loss-vis"),
