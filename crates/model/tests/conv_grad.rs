@@ -389,3 +389,128 @@ fn short_rows_at_stride_1_equal_the_row_loops_to_the_bit() {
         }
     }
 }
+
+/// The forward of `x [batch, c_in, h, w]` by `w [c_out, c_in / groups, k_h, k_w]` from its
+/// definition, in f64.
+#[allow(clippy::too_many_arguments)]
+fn conv_definition(
+    x: &[f32],
+    w: &[f32],
+    [batch, c_in, in_h, in_w]: [usize; 4],
+    [c_out, k_h, k_w]: [usize; 3],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    dilation: [usize; 2],
+    groups: usize,
+) -> (Vec<f64>, [usize; 2]) {
+    let out = |size: usize, k: usize, s: usize, p: usize, d: usize| {
+        (size + 2 * p - d * (k - 1) - 1) / s + 1
+    };
+    let (out_h, out_w) = (
+        out(in_h, k_h, stride[0], pad[0], dilation[0]),
+        out(in_w, k_w, stride[1], pad[1], dilation[1]),
+    );
+    let (cig, cog) = (c_in / groups, c_out / groups);
+    let mut y = vec![0f64; batch * c_out * out_h * out_w];
+    for b in 0..batch {
+        for co in 0..c_out {
+            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
+                let mut sum = 0f64;
+                for ci in 0..cig {
+                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
+                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
+                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
+                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
+                            continue;
+                        }
+                        let channel = (co / cog) * cig + ci;
+                        sum += f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw])
+                            * f64::from(
+                                x[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize],
+                            );
+                    }
+                }
+                y[((b * c_out + co) * out_h + oh) * out_w + ow] = sum;
+            }
+        }
+    }
+    (y, [out_h, out_w])
+}
+
+/// Flex's general forward (vendor/burn-flex/src/ops/conv_unfolded.rs: im2col in NCHW and one GEMM
+/// per image, group and band of output rows) against the definition in f64, on layouts it takes:
+/// enough input channels and columns that the output rows split into bands (and a last, shorter
+/// band), a strided 1x1 projection, groups with dilation, a 7x7 stem at stride 2 with a bias.
+#[test]
+fn general_forward_matches_its_definition_across_bands() {
+    let device = Device::flex();
+    // (batch, c_in, input h x w, c_out, kernel, stride, padding, dilation, groups, bias)
+    let cases = [
+        (
+            1,
+            512,
+            [23, 100],
+            2,
+            [3, 3],
+            [1, 1],
+            [1, 1],
+            [1, 1],
+            1,
+            false,
+        ),
+        (2, 16, [9, 11], 8, [1, 1], [2, 2], [0, 0], [1, 1], 1, false),
+        (1, 6, [13, 10], 4, [3, 3], [2, 1], [2, 1], [2, 1], 2, false),
+        (1, 3, [31, 40], 5, [7, 7], [2, 2], [3, 3], [1, 1], 1, true),
+    ];
+    for (batch, c_in, [in_h, in_w], c_out, [k_h, k_w], stride, pad, dilation, groups, with_bias) in
+        cases
+    {
+        let w: Vec<f32> = (0..c_out * (c_in / groups) * k_h * k_w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 13.0)
+            .collect();
+        let x: Vec<f32> = (0..batch * c_in * in_h * in_w)
+            .map(|i| ((i * 29 % 17) as f32 - 8.0) / 5.0)
+            .collect();
+        let bias: Vec<f32> = (0..c_out).map(|i| i as f32 * 0.25 - 0.5).collect();
+        let (mut want, [out_h, out_w]) = conv_definition(
+            &x,
+            &w,
+            [batch, c_in, in_h, in_w],
+            [c_out, k_h, k_w],
+            stride,
+            pad,
+            dilation,
+            groups,
+        );
+        if with_bias {
+            for (i, y) in want.iter_mut().enumerate() {
+                *y += f64::from(bias[i / (out_h * out_w) % c_out]);
+            }
+        }
+        let options = ConvOptions::new(stride, pad, dilation, groups);
+        let y = conv2d(
+            Tensor::<4>::from_data(TensorData::new(x, [batch, c_in, in_h, in_w]), &device),
+            Tensor::<4>::from_data(
+                TensorData::new(w, [c_out, c_in / groups, k_h, k_w]),
+                &device,
+            ),
+            with_bias.then(|| Tensor::<1>::from_data(TensorData::new(bias, [c_out]), &device)),
+            options,
+        );
+        assert_eq!(y.dims(), [batch, c_out, out_h, out_w], "case c_in {c_in}");
+        let got = values(y);
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let worst = got
+            .iter()
+            .zip(&want)
+            .fold(0f64, |m, (&g, &w)| m.max((f64::from(g) - w).abs()));
+        println!(
+            "c_in {c_in}, {k_h}x{k_w}/{}: largest error {worst:.2e} of {scale:.2e}",
+            stride[0]
+        );
+        assert!(
+            worst <= 2e-6 * scale,
+            "c_in {c_in}: off by {worst} (outputs up to {scale})"
+        );
+    }
+}
