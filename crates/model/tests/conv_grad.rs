@@ -514,3 +514,126 @@ fn general_forward_matches_its_definition_across_bands() {
         );
     }
 }
+
+/// `dL/dx` of any 2-D convolution from its definition, one term at a time, in f64:
+/// `dx[b, g*cig + ci, ih, iw] += W[co, ci, kh, kw] * dy[b, co, oh, ow]` for each output channel `co`
+/// of group `g`. Padding is read from its beginning (`pad`: top, left).
+#[allow(clippy::too_many_arguments)]
+fn input_grad_definition(
+    w: &[f32],
+    g: &[f32],
+    [batch, c_in, in_h, in_w]: [usize; 4],
+    [c_out, k_h, k_w]: [usize; 3],
+    [out_h, out_w]: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    dilation: [usize; 2],
+    groups: usize,
+) -> Vec<f32> {
+    let (cig, cog) = (c_in / groups, c_out / groups);
+    let mut dx = vec![0f64; batch * c_in * in_h * in_w];
+    for b in 0..batch {
+        for co in 0..c_out {
+            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
+                let dy = f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
+                for ci in 0..cig {
+                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
+                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
+                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
+                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
+                            continue;
+                        }
+                        let channel = (co / cog) * cig + ci;
+                        dx[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize] +=
+                            f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw]) * dy;
+                    }
+                }
+            }
+        }
+    }
+    dx.into_iter().map(|v| v as f32).collect()
+}
+
+/// Flex's input gradient of convolutions with several input channels per group
+/// (vendor/burn-flex/src/ops/conv_unfolded.rs, `input_grad`: one GEMM per image, group and band of
+/// output rows into columns, then col2im; a plain 1x1 as one GEMM into `dx`) against the
+/// definition in f64: bands with a shorter last one, the plain 1x1, a strided 1x1, groups with
+/// dilation and one-sided padding, the 7x7 stem at stride 2.
+#[test]
+fn general_input_gradient_matches_its_definition_across_bands() {
+    let device = Device::flex().autodiff();
+    // (batch, c_in, input h x w, c_out, kernel, stride, padding (top, bottom, left, right),
+    // dilation, groups)
+    let cases = [
+        (
+            1,
+            512,
+            [23, 100],
+            2,
+            [3, 3],
+            [1, 1],
+            [1, 1, 1, 1],
+            [1, 1],
+            1,
+        ),
+        (2, 16, [9, 11], 8, [1, 1], [1, 1], [0, 0, 0, 0], [1, 1], 1),
+        (2, 16, [9, 11], 8, [1, 1], [2, 2], [0, 0, 0, 0], [1, 1], 1),
+        (1, 6, [13, 10], 4, [3, 3], [2, 1], [2, 2, 1, 1], [2, 1], 2),
+        (2, 4, [10, 12], 6, [3, 3], [2, 2], [0, 1, 0, 1], [1, 1], 1),
+        (1, 3, [31, 40], 5, [7, 7], [2, 2], [3, 3, 3, 3], [1, 1], 1),
+    ];
+    for (
+        batch,
+        c_in,
+        [in_h, in_w],
+        c_out,
+        [k_h, k_w],
+        stride,
+        [top, bottom, left, right],
+        dilation,
+        groups,
+    ) in cases
+    {
+        let cig = c_in / groups;
+        let w: Vec<f32> = (0..c_out * cig * k_h * k_w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 13.0)
+            .collect();
+        let x: Vec<f32> = (0..batch * c_in * in_h * in_w)
+            .map(|i| ((i * 29 % 17) as f32 - 8.0) / 5.0)
+            .collect();
+        let options =
+            ConvOptions::new_with_padding(stride, [(top, bottom), (left, right)], dilation, groups);
+        let xt = Tensor::<4>::from_data(TensorData::new(x, [batch, c_in, in_h, in_w]), &device)
+            .require_grad();
+        let wt =
+            Tensor::<4>::from_data(TensorData::new(w.clone(), [c_out, cig, k_h, k_w]), &device);
+        let y = conv2d(xt.clone(), wt, None, options);
+        let [_, _, out_h, out_w] = y.dims();
+        let g: Vec<f32> = (0..batch * c_out * out_h * out_w)
+            .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
+            .collect();
+        let upstream = Tensor::<4>::from_data(
+            TensorData::new(g.clone(), [batch, c_out, out_h, out_w]),
+            &device,
+        );
+        let grads = (y * upstream).sum().backward();
+        let got = values(xt.grad(&grads).expect("gradient"));
+        let want = input_grad_definition(
+            &w,
+            &g,
+            [batch, c_in, in_h, in_w],
+            [c_out, k_h, k_w],
+            [out_h, out_w],
+            stride,
+            [top, left],
+            dilation,
+            groups,
+        );
+        let err = relative_error(&got, &want);
+        let label = format!(
+            "c_in {c_in} {in_h}x{in_w} k{k_h} s{stride:?} p{top}{bottom}{left}{right} g{groups}"
+        );
+        println!("{label}: input gradient, relative error {err:.2e}");
+        assert!(err < 1e-6, "{label}: off by {err} (relative)");
+    }
+}
