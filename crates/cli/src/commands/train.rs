@@ -798,4 +798,40 @@ mod tests {
         .to_string();
         assert!(message.contains("deformable"), "{message}");
     }
+
+    /// The recipe with `ADAM_EPSILON=1e-8` (scripts/train_lite_cpu.sh adds `--adam-epsilon` to
+    /// every part's line, fresh and resumed): the value reaches the optimizer's settings; unset,
+    /// the lines carry no flag and keep burn's 1e-5, with which the shipped parts trained.
+    #[test]
+    fn recipe_lines_with_adam_epsilon_reach_the_optimizer() {
+        for start in [
+            &["--init", "model-s1/last.safetensors"][..],
+            &["--resume"][..],
+            &["--backbone-weights", "lite0.pth"][..],
+        ] {
+            let flags = [
+                &["--model", "lite"][..],
+                start,
+                &["--adam-epsilon", "1e-8"][..],
+            ]
+            .concat();
+            let optimizer = config(&flags)
+                .expect("the recipe's line is valid")
+                .optimizer;
+            assert_eq!(optimizer.adam_epsilon, 1e-8, "{flags:?}");
+            let without = [&["--model", "lite"][..], start].concat();
+            assert_eq!(
+                config(&without).expect("valid").optimizer.adam_epsilon,
+                1e-5
+            );
+        }
+        // The trainer refuses a value that is not positive by its setting's name
+        // (crates/train/src/trainer.rs); the command line names the flag.
+        let message = flag_advice(TrainError::InvalidConfig {
+            what: "AdamW epsilon",
+            problem: "must be positive, got 0".into(),
+        })
+        .to_string();
+        assert!(message.contains("--adam-epsilon"), "{message}");
+    }
 }
