@@ -17,10 +17,11 @@
 #      c. EPOCHS_ROI (4) epochs from (b)'s last checkpoint with matcher s1 and the rotation head on
 #         the object's pixels (lite's default, 7x7 samples of the stride-8 map in each box; fresh
 #         here, every other weight from (b)), the lr 10x lower in the last. (b)'s MLP head never
-#         learnt directions (its loss stayed at the value of predicting none). With
-#         DEFORMABLE_POINTS=N (default 0, the shipped layout) the decoder's cross-attention becomes
-#         deformable attention with N points per head and map from here on (`--deformable-points`;
-#         grown from (b)'s attention; the later parts carry it in their files);
+#         learnt directions (its loss stayed at the value of predicting none). The decoder's
+#         cross-attention becomes deformable attention with DEFORMABLE_POINTS (4, the shipped
+#         layout; 0 keeps DETR's attention, the model shipped before 2026-12-25) points per head and
+#         map from here on (`--deformable-points`; grown from (b)'s attention; the later parts carry
+#         it in their files);
 #      d. EPOCHS_ROI2 (4) more epochs from (c)'s last checkpoint, the same schedule again (the lr back
 #         up, 10x lower in the last; fresh optimizer state): (c)'s rotation loss was still falling;
 #      e. EPOCHS_ROI3 (4) more epochs from (d)'s, the same schedule once more (seed 46);
@@ -41,7 +42,9 @@
 #         12) with 256 queries, 64 of them from the stride-8 map (`--queries 256`: the tokens' and the
 #         cells' query content each grown by repeating its last row), the rest as (i) (its proposals'
 #         NMS carried by the file), seed 54; then `detr-pose calibrate` writes the score threshold
-#         with the best F1 on the validation set into the shipped checkpoint;
+#         with the best F1 on the validation set into the shipped checkpoint, with deformable
+#         attention after setting the proposals' NMS to 0.5 for tokens and cells (chosen on the
+#         validation set: docs/training.md, "The recipe with deformable attention from part (c)");
 #      All parts run on the Flex backend: on these 2 cores it measured faster than LibTorch for this
 #      network, whose depthwise convolutions LibTorch's CPU backward handles slowly. Each step runs on
 #      REPLICAS (2) threads, half the batch each (`--replicas`): Flex alone keeps one core busy. The
@@ -55,7 +58,9 @@
 #      mirrors averaged, 4-5x the inference time).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
 # EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
-# REPLICAS, DEFORMABLE_POINTS (the figures in models/lite/README.md are for the defaults). BIN=PATH runs that detr-pose
+# REPLICAS, DEFORMABLE_POINTS, ADAM_EPSILON (AdamW's epsilon in every part, `--adam-epsilon`; unset,
+# train's default 1e-5, burn's, with which the shipped parts trained; DETR's PyTorch runs use 1e-8) (the figures in
+# models/lite/README.md are for the defaults). BIN=PATH runs that detr-pose
 # binary instead of building target/release/detr-pose (a run that spans sessions keeps one binary).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -76,9 +81,11 @@ train_images_last="${TRAIN_IMAGES_LAST:-4000}"
 batch="${BATCH:-4}"
 replicas="${REPLICAS:-2}"
 threads="${THREADS:-2}"
-deformable_points="${DEFORMABLE_POINTS:-0}"
+deformable_points="${DEFORMABLE_POINTS:-4}"
 deformable=()
 (( deformable_points > 0 )) && deformable=(--deformable-points "$deformable_points")
+adam=()
+[[ -n "${ADAM_EPSILON:-}" ]] && adam=(--adam-epsilon "$ADAM_EPSILON")
 
 bin="${BIN:-}"
 if [[ -z "$bin" ]]; then
@@ -105,7 +112,7 @@ train_part() {
     shift
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
-        --batch-size "$batch" --replicas "$replicas" --workers 2 "$@"
+        --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}" "$@"
 }
 
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
@@ -147,7 +154,7 @@ stage_last() {
     "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_last" --lr-drop $(( epochs_last > 1 ? epochs_last - 1 : 1 )) --matcher s1 --seed 52 \
         --lr 2e-4 --lr-backbone 2e-5 --fine-queries 64 --class-on-pixels --iou-aware \
-        --batch-size "$batch" --replicas "$replicas" --workers 2
+        --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
 }
 stage_last
 
@@ -157,7 +164,7 @@ stage_nms() {
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_nms" --lr-drop $(( epochs_nms > 1 ? epochs_nms - 1 : 1 )) --matcher s1 --seed 53 \
-        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2
+        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
 }
 stage_nms
 
@@ -168,9 +175,12 @@ stage_more() {
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train-more" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_more" --lr-drop $(( epochs_more > 1 ? epochs_more - 1 : 1 )) --matcher s1 --seed 54 \
-        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2
+        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
     stamp "choosing the score threshold on the validation set"
-    "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" --out "$run/detr-pose-lite.safetensors"
+    local nms=()
+    (( deformable_points > 0 )) && nms=(--token-nms-iou 0.5 --fine-nms-iou 0.5)
+    "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" "${nms[@]}" \
+        --out "$run/detr-pose-lite.safetensors"
 }
 stage_more
 shipped="$run/detr-pose-lite.safetensors"
