@@ -95,10 +95,12 @@ fn convolution_gradients_match_pytorch() {
     }
 }
 
-/// `dL/dx` of a depthwise-like convolution (one input channel per group, `m` outputs each) from its
-/// definition, one term at a time, in f64: `dx[b, ci, ih, iw] += W[co, 0, kh, kw] * g[b, co, oh, ow]`.
+/// `dL/dx` of any 2-D convolution from its definition, one term at a time, in f64:
+/// `dx[b, g*cig + ci, ih, iw] += W[co, ci, kh, kw] * dy[b, co, oh, ow]` for each output channel `co`
+/// of group `g` (a depthwise-like convolution is `groups = c_in`, one input channel each). Padding
+/// is read from its beginning (`pad`: top, left).
 #[allow(clippy::too_many_arguments)]
-fn depthwise_input_grad_definition(
+fn input_grad_definition(
     w: &[f32],
     g: &[f32],
     [batch, c_in, in_h, in_w]: [usize; 4],
@@ -107,21 +109,25 @@ fn depthwise_input_grad_definition(
     stride: [usize; 2],
     pad: [usize; 2],
     dilation: [usize; 2],
+    groups: usize,
 ) -> Vec<f32> {
-    let m = c_out / c_in;
+    let (cig, cog) = (c_in / groups, c_out / groups);
     let mut dx = vec![0f64; batch * c_in * in_h * in_w];
     for b in 0..batch {
         for co in 0..c_out {
             for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
-                for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
-                    let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
-                    let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
-                    if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
-                        continue;
+                let dy = f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
+                for ci in 0..cig {
+                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
+                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
+                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
+                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
+                            continue;
+                        }
+                        let channel = (co / cog) * cig + ci;
+                        dx[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize] +=
+                            f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw]) * dy;
                     }
-                    let at = ((b * c_in + co / m) * in_h + ih as usize) * in_w + iw as usize;
-                    dx[at] += f64::from(w[(co * k_h + kh) * k_w + kw])
-                        * f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
                 }
             }
         }
@@ -129,9 +135,37 @@ fn depthwise_input_grad_definition(
     dx.into_iter().map(|v| v as f32).collect()
 }
 
+/// Flex's `dL/dx` of `conv2d(x, w)` through autodiff, with an upstream gradient `g` drawn from a
+/// fixed pattern: returns (dL/dx, g, the output's height and width).
+fn flex_input_grad(
+    x: Vec<f32>,
+    w: Vec<f32>,
+    x_shape: [usize; 4],
+    w_shape: [usize; 4],
+    options: ConvOptions<2>,
+) -> (Vec<f32>, Vec<f32>, [usize; 2]) {
+    let device = Device::flex().autodiff();
+    let xt = Tensor::<4>::from_data(TensorData::new(x, x_shape), &device).require_grad();
+    let wt = Tensor::<4>::from_data(TensorData::new(w, w_shape), &device);
+    let y = conv2d(xt.clone(), wt, None, options);
+    let [batch, c_out, out_h, out_w] = y.dims();
+    let g: Vec<f32> = (0..batch * c_out * out_h * out_w)
+        .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
+        .collect();
+    let upstream = Tensor::<4>::from_data(
+        TensorData::new(g.clone(), [batch, c_out, out_h, out_w]),
+        &device,
+    );
+    let grads = (y * upstream).sum().backward();
+    (
+        values(xt.grad(&grads).expect("gradient")),
+        g,
+        [out_h, out_w],
+    )
+}
+
 #[test]
 fn depthwise_input_gradient_matches_its_definition() {
-    let device = Device::flex().autodiff();
     // (channels in, multiplier, input h x w, kernel, stride, padding (top, bottom, left, right),
     // dilation)
     let cases = [
@@ -155,29 +189,23 @@ fn depthwise_input_gradient_matches_its_definition() {
             .collect();
         let options =
             ConvOptions::new_with_padding(stride, [(top, bottom), (left, right)], dilation, c_in);
-        let xt = Tensor::<4>::from_data(TensorData::new(x, [batch, c_in, in_h, in_w]), &device)
-            .require_grad();
-        let wt = Tensor::<4>::from_data(TensorData::new(w.clone(), [c_out, 1, k_h, k_w]), &device);
-        let y = conv2d(xt.clone(), wt, None, options);
-        let [_, _, out_h, out_w] = y.dims();
-        let g: Vec<f32> = (0..batch * c_out * out_h * out_w)
-            .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
-            .collect();
-        let upstream = Tensor::<4>::from_data(
-            TensorData::new(g.clone(), [batch, c_out, out_h, out_w]),
-            &device,
+        let (got, g, out) = flex_input_grad(
+            x,
+            w.clone(),
+            [batch, c_in, in_h, in_w],
+            [c_out, 1, k_h, k_w],
+            options,
         );
-        let grads = (y * upstream).sum().backward();
-        let got = values(xt.grad(&grads).expect("gradient"));
-        let want = depthwise_input_grad_definition(
+        let want = input_grad_definition(
             &w,
             &g,
             [batch, c_in, in_h, in_w],
             [c_out, k_h, k_w],
-            [out_h, out_w],
+            out,
             stride,
             [top, left],
             dilation,
+            c_in,
         );
         let err = relative_error(&got, &want);
         let label =
@@ -515,45 +543,6 @@ fn general_forward_matches_its_definition_across_bands() {
     }
 }
 
-/// `dL/dx` of any 2-D convolution from its definition, one term at a time, in f64:
-/// `dx[b, g*cig + ci, ih, iw] += W[co, ci, kh, kw] * dy[b, co, oh, ow]` for each output channel `co`
-/// of group `g`. Padding is read from its beginning (`pad`: top, left).
-#[allow(clippy::too_many_arguments)]
-fn input_grad_definition(
-    w: &[f32],
-    g: &[f32],
-    [batch, c_in, in_h, in_w]: [usize; 4],
-    [c_out, k_h, k_w]: [usize; 3],
-    [out_h, out_w]: [usize; 2],
-    stride: [usize; 2],
-    pad: [usize; 2],
-    dilation: [usize; 2],
-    groups: usize,
-) -> Vec<f32> {
-    let (cig, cog) = (c_in / groups, c_out / groups);
-    let mut dx = vec![0f64; batch * c_in * in_h * in_w];
-    for b in 0..batch {
-        for co in 0..c_out {
-            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
-                let dy = f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
-                for ci in 0..cig {
-                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
-                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
-                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
-                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
-                            continue;
-                        }
-                        let channel = (co / cog) * cig + ci;
-                        dx[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize] +=
-                            f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw]) * dy;
-                    }
-                }
-            }
-        }
-    }
-    dx.into_iter().map(|v| v as f32).collect()
-}
-
 /// Flex's input gradient of convolutions with several input channels per group
 /// (vendor/burn-flex/src/ops/conv_unfolded.rs, `input_grad`: one GEMM per image, group and band of
 /// output rows into columns, then col2im; a plain 1x1 as one GEMM into `dx`) against the
@@ -561,7 +550,6 @@ fn input_grad_definition(
 /// dilation and one-sided padding, the 7x7 stem at stride 2.
 #[test]
 fn general_input_gradient_matches_its_definition_across_bands() {
-    let device = Device::flex().autodiff();
     // (batch, c_in, input h x w, c_out, kernel, stride, padding (top, bottom, left, right),
     // dilation, groups)
     let cases = [
@@ -603,27 +591,19 @@ fn general_input_gradient_matches_its_definition_across_bands() {
             .collect();
         let options =
             ConvOptions::new_with_padding(stride, [(top, bottom), (left, right)], dilation, groups);
-        let xt = Tensor::<4>::from_data(TensorData::new(x, [batch, c_in, in_h, in_w]), &device)
-            .require_grad();
-        let wt =
-            Tensor::<4>::from_data(TensorData::new(w.clone(), [c_out, cig, k_h, k_w]), &device);
-        let y = conv2d(xt.clone(), wt, None, options);
-        let [_, _, out_h, out_w] = y.dims();
-        let g: Vec<f32> = (0..batch * c_out * out_h * out_w)
-            .map(|i| ((i * 53 % 31) as f32 - 15.0) / 9.0)
-            .collect();
-        let upstream = Tensor::<4>::from_data(
-            TensorData::new(g.clone(), [batch, c_out, out_h, out_w]),
-            &device,
+        let (got, g, out) = flex_input_grad(
+            x,
+            w.clone(),
+            [batch, c_in, in_h, in_w],
+            [c_out, cig, k_h, k_w],
+            options,
         );
-        let grads = (y * upstream).sum().backward();
-        let got = values(xt.grad(&grads).expect("gradient"));
         let want = input_grad_definition(
             &w,
             &g,
             [batch, c_in, in_h, in_w],
             [c_out, k_h, k_w],
-            [out_h, out_w],
+            out,
             stride,
             [top, left],
             dilation,
