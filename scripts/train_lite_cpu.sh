@@ -56,6 +56,10 @@
 #      AP, orientation AP, the breakdown by visibility and object count) beside the PCA baseline on
 #      the same images, then the test split again with `--tta flip4` (the image and its three
 #      mirrors averaged, 4-5x the inference time).
+# EARLY_LAYOUT=1 moves the layout of (h)-(j) to part (c): (c) grows (b)'s file to 256 queries, 64 of
+# them from the stride-8 map, with the class head on pixels and the proposals' NMS of (i) (tokens
+# 0.6, cells 0.7), and every part from (c) on trains IoU-aware; (h)-(j) keep their data, seeds and
+# schedules and change no layout. Unset or 0, the shipped run's lines (the layout from (h) on).
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
 # EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
 # REPLICAS, DEFORMABLE_POINTS, ADAM_EPSILON (AdamW's epsilon in every part, `--adam-epsilon`; unset,
@@ -86,6 +90,13 @@ deformable=()
 (( deformable_points > 0 )) && deformable=(--deformable-points "$deformable_points")
 adam=()
 [[ -n "${ADAM_EPSILON:-}" ]] && adam=(--adam-epsilon "$ADAM_EPSILON")
+# The layout of (h)-(j) from part (c) on (EARLY_LAYOUT=1), or from (h) on (the shipped run).
+layout_c=() iou_aware=() queries_last=192
+if [[ "${EARLY_LAYOUT:-0}" == 1 ]]; then
+    layout_c=(--queries 256 --fine-queries 64 --class-on-pixels --token-nms-iou 0.6 --fine-nms-iou 0.7)
+    iou_aware=(--iou-aware)
+    queries_last=256
+fi
 
 bin="${BIN:-}"
 if [[ -z "$bin" ]]; then
@@ -136,20 +147,21 @@ pixel_part() {
 }
 
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels${deformable[*]:+ (${deformable[*]})}"
-pixel_part model-roi model-s1 "$epochs_roi" 44 2e-4 2e-5 "${deformable[@]}"
+pixel_part model-roi model-s1 "$epochs_roi" 44 2e-4 2e-5 "${deformable[@]}" "${layout_c[@]}" \
+    "${iou_aware[@]}"
 stamp "training lite: $epochs_roi2 more epochs, the schedule of the last part again"
-pixel_part model-roi2 model-roi "$epochs_roi2" 45 2e-4 2e-5
+pixel_part model-roi2 model-roi "$epochs_roi2" 45 2e-4 2e-5 "${iou_aware[@]}"
 stamp "training lite: $epochs_roi3 more epochs, the same schedule once more"
-pixel_part model-roi3 model-roi2 "$epochs_roi3" 46 2e-4 2e-5
+pixel_part model-roi3 model-roi2 "$epochs_roi3" 46 2e-4 2e-5 "${iou_aware[@]}"
 stamp "training lite: $epochs_roi4 more epochs, the same schedule a fourth time"
-pixel_part model-roi4 model-roi3 "$epochs_roi4" 47 2e-4 2e-5
+pixel_part model-roi4 model-roi3 "$epochs_roi4" 47 2e-4 2e-5 "${iou_aware[@]}"
 stamp "training lite: $epochs_low more epochs at the low rate"
-pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6
+pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6 "${iou_aware[@]}"
 
 stage_last() {
-    stamp "training lite: $epochs_last more epochs on $train_images_last images, 192 queries (64 from the stride-8 map), class on pixels, IoU-aware"
+    stamp "training lite: $epochs_last more epochs on $train_images_last images, $queries_last queries (64 from the stride-8 map), class on pixels, IoU-aware"
     "$bin" generate --out "$run/train-last" --images "$train_images_last" --seed 1 --threads "$threads"
-    local out="$run/model-last" start=(--init "$run/model-low/last.safetensors" --queries 192)
+    local out="$run/model-last" start=(--init "$run/model-low/last.safetensors" --queries "$queries_last")
     [[ -f "$out/state.json" ]] && start=(--resume)
     "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
         --epochs "$epochs_last" --lr-drop $(( epochs_last > 1 ? epochs_last - 1 : 1 )) --matcher s1 --seed 52 \

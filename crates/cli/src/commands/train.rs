@@ -799,6 +799,59 @@ mod tests {
         assert!(message.contains("deformable"), "{message}");
     }
 
+    /// Recipe part (c) with `EARLY_LAYOUT=1` and deformable attention (scripts/train_lite_cpu.sh):
+    /// (b)'s 64-query file grown at once to part (j)'s layout, IoU-aware, and the same line rerun
+    /// to resume. Fresh, the flags set the layout; resumed, the run's layout stands and the same
+    /// flags must not be refused (a refusal would stop the recipe at its first rerun).
+    #[test]
+    fn recipe_part_c_with_the_early_layout_starts_and_resumes() {
+        let part = [
+            "--matcher",
+            "s1",
+            "--deformable-points",
+            "4",
+            "--queries",
+            "256",
+            "--fine-queries",
+            "64",
+            "--class-on-pixels",
+            "--token-nms-iou",
+            "0.6",
+            "--fine-nms-iou",
+            "0.7",
+            "--iou-aware",
+        ];
+        for start in [
+            &["--init", "model-s1/last.safetensors"][..],
+            &["--resume"][..],
+        ] {
+            let flags = [&["--model", "lite"][..], start, &part[..]].concat();
+            let config = config(&flags).expect("part (c)'s early line is valid");
+            let model = &config.model;
+            assert_eq!(
+                (model.queries, model.fine_queries, model.deformable_points),
+                (256, 64, 4),
+                "{flags:?}"
+            );
+            assert!(model.class_on_pixels, "{flags:?}");
+            assert_eq!(
+                (model.token_nms_iou, model.fine_nms_iou),
+                (Some(0.6), Some(0.7))
+            );
+            assert!(config.criterion.iou_aware, "{flags:?}");
+        }
+        // Parts (d)-(g) add only --iou-aware to the file's layout; part (h) asks for the file's
+        // own 256 queries, so its resize is none.
+        for extra in [
+            &["--iou-aware"][..],
+            &["--queries", "256", "--fine-queries", "64", "--class-on-pixels", "--iou-aware"][..],
+        ] {
+            let flags = [&["--model", "lite", "--init", "part.safetensors"][..], extra].concat();
+            let config = config(&flags).expect("the later parts' early lines are valid");
+            assert!(config.criterion.iou_aware, "{flags:?}");
+        }
+    }
+
     /// The recipe with `ADAM_EPSILON=1e-8` (scripts/train_lite_cpu.sh adds `--adam-epsilon` to
     /// every part's line, fresh and resumed): the value reaches the optimizer's settings; unset,
     /// the lines carry no flag and keep burn's 1e-5, with which the shipped parts trained.
