@@ -844,9 +844,20 @@ mod tests {
         // own 256 queries, so its resize is none.
         for extra in [
             &["--iou-aware"][..],
-            &["--queries", "256", "--fine-queries", "64", "--class-on-pixels", "--iou-aware"][..],
+            &[
+                "--queries",
+                "256",
+                "--fine-queries",
+                "64",
+                "--class-on-pixels",
+                "--iou-aware",
+            ][..],
         ] {
-            let flags = [&["--model", "lite", "--init", "part.safetensors"][..], extra].concat();
+            let flags = [
+                &["--model", "lite", "--init", "part.safetensors"][..],
+                extra,
+            ]
+            .concat();
             let config = config(&flags).expect("the later parts' early lines are valid");
             assert!(config.criterion.iou_aware, "{flags:?}");
         }
