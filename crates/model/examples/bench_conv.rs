@@ -58,7 +58,7 @@ fn resnet50(height: usize, width: usize) -> Vec<Conv> {
             weight_grad: trained,
             input_grad: below,
         };
-    let half = |(h, w): (usize, usize)| ((h + 1) / 2, (w + 1) / 2);
+    let half = |(h, w): (usize, usize)| (h.div_ceil(2), w.div_ceil(2));
     let s2 = half((height, width));
     let s4 = half(s2);
     let s8 = half(s4);

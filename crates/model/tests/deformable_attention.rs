@@ -5,6 +5,8 @@
 //! fixture's weights, output and the gradients to the query and the levels' rows. The cases
 //! (tests/data/deformable_reference.json, made in f64 by scripts/make_deformable_fixture.py) put
 //! points past every border, on maps one cell high or wide, and on two levels of different sizes.
+//! The outputs are checked on the autodiff device (the tensor form training runs) and off it (on
+//! Flex, inference's host loop).
 
 use burn::module::Param;
 use burn::nn::{Linear, LinearConfig};
@@ -112,6 +114,15 @@ fn deformable_attention_matches_pytorch() {
                     weights.clone(),
                 );
                 check(name, "output", &values(out.clone()), &case["out"]);
+                // Off the autodiff device Flex samples on the host (`sample_on_host`).
+                let inference = sample(
+                    value.clone().inner(),
+                    &shapes,
+                    &extent,
+                    locations.clone().inner(),
+                    weights.clone().inner(),
+                );
+                check(name, "inference output", &values(inference), &case["out"]);
                 let grads = (out * grad_out).sum().backward();
                 check(
                     name,
@@ -171,8 +182,17 @@ fn deformable_attention_matches_pytorch() {
                     extent,
                     padding: None,
                 };
-                let out = attention.forward(query.clone(), reference, &levels);
+                let out = attention.forward(query.clone(), reference.clone(), &levels);
                 check(name, "output", &values(out.clone()), &case["out"]);
+                let inference = attention.valid().forward(
+                    query.clone().inner(),
+                    reference.clone().inner(),
+                    &Levels {
+                        rows: rows.clone().inner(),
+                        ..levels.clone()
+                    },
+                );
+                check(name, "inference output", &values(inference), &case["out"]);
                 let grads = (out * grad_out).sum().backward();
                 check(
                     name,

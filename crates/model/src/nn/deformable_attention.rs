@@ -34,6 +34,7 @@
 use burn::module::Param;
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
+use burn::tensor::DType;
 use burn::tensor::activation::softmax;
 
 /// Sizes of a [`DeformableAttention`].
@@ -222,8 +223,8 @@ pub fn sample(
     locations: Tensor<6>,
     weights: Tensor<5>,
 ) -> Tensor<3> {
-    let [batch, tokens, heads, head_dim] = value.dims();
-    let [_, queries, _, levels, points, _] = locations.dims();
+    let [batch, tokens, _, _] = value.dims();
+    let [_, _, _, levels, _, _] = locations.dims();
     assert_eq!(shapes.len(), levels, "one shape per level");
     assert_eq!(
         extent.len(),
@@ -235,6 +236,106 @@ pub fn sample(
         tokens,
         "the levels' cells are the value's rows"
     );
+    let device = value.device();
+    let f32s = value.dtype() == DType::F32 && locations.dtype() == DType::F32;
+    if !device.is_autodiff() && device == Device::flex() && f32s && host_sampling_enabled() {
+        return sample_on_host(value, shapes, extent, locations, weights);
+    }
+    sample_as_tensors(value, shapes, extent, locations, weights)
+}
+
+/// Environment variable that turns [`sample_on_host`] off (`0`): inference then samples with
+/// tensor ops, as training does; read once. For measuring the two side by side with one binary.
+pub const HOST_SAMPLING_ENV: &str = "DETR_POSE_HOST_SAMPLING";
+
+/// Whether inference on Flex takes [`sample_on_host`] (unless [`HOST_SAMPLING_ENV`] is `0`).
+fn host_sampling_enabled() -> bool {
+    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENABLED.get_or_init(|| std::env::var(HOST_SAMPLING_ENV).map_or(true, |v| v != "0"))
+}
+
+/// [`sample`] at inference on Flex: one loop over the queries' points on the host, in parallel
+/// over (image, query), instead of [`sample_as_tensors`]'s forty-odd tensor ops over the grid of
+/// points and its gather of four value rows per point. The same arithmetic per tap (cell
+/// `location * extent - 0.5`, bilinear weights `(1 - f)` or `f`, zero outside the map, times the
+/// point's weight); each output sums its taps in the composite's order (level, point, tap), so the
+/// two agree to rounding (tested below). No gradient: training keeps the tensor form.
+///
+/// # Shapes
+/// As [`sample`].
+pub fn sample_on_host(
+    value: Tensor<4>,
+    shapes: &[(usize, usize)],
+    extent: &[[f32; 2]],
+    locations: Tensor<6>,
+    weights: Tensor<5>,
+) -> Tensor<3> {
+    use rayon::prelude::*;
+    let [batch, tokens, heads, head_dim] = value.dims();
+    let [_, queries, _, levels, points, _] = locations.dims();
+    let device = value.device();
+    let host = |t: TensorData| t.try_into_vec::<f32>().expect("f32 values on Flex");
+    let value = host(value.into_data());
+    let locations = host(locations.into_data());
+    let weights = host(weights.into_data());
+    let mut starts = Vec::with_capacity(levels);
+    shapes.iter().fold(0, |start, (h, w)| {
+        starts.push(start);
+        start + h * w
+    });
+    let d_model = heads * head_dim;
+    let mut out = vec![0f32; batch * queries * d_model];
+    out.par_chunks_mut(d_model)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let b = row / queries;
+            for h in 0..heads {
+                let out = &mut out[h * head_dim..(h + 1) * head_dim];
+                for (l, &(height, width)) in shapes.iter().enumerate() {
+                    let [ex, ey] = extent[b * levels + l];
+                    for k in 0..points {
+                        let point = ((row * heads + h) * levels + l) * points + k;
+                        let weight = weights[point];
+                        let x = locations[2 * point] * ex - 0.5;
+                        let y = locations[2 * point + 1] * ey - 0.5;
+                        let (x0, y0) = (x.floor(), y.floor());
+                        let (fx, fy) = (x - x0, y - y0);
+                        for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
+                            let (xc, yc) = (x0 + dx, y0 + dy);
+                            if xc < 0.0 || xc >= width as f32 || yc < 0.0 || yc >= height as f32 {
+                                continue;
+                            }
+                            let wx = if dx == 0.0 { 1.0 - fx } else { fx };
+                            let wy = if dy == 0.0 { 1.0 - fy } else { fy };
+                            let tap = wx * wy * weight;
+                            let cell = yc as usize * width + xc as usize;
+                            let at = ((b * tokens + starts[l] + cell) * heads + h) * head_dim;
+                            for (o, v) in out.iter_mut().zip(&value[at..at + head_dim]) {
+                                *o += v * tap;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    Tensor::from_data(TensorData::new(out, [batch, queries, d_model]), &device)
+}
+
+/// [`sample`] as tensor ops (training, and every device but Flex at inference): each point's four
+/// taps as index and weight tensors over the grid of points, one gather of value rows, a weighted
+/// sum.
+///
+/// # Shapes
+/// As [`sample`].
+pub fn sample_as_tensors(
+    value: Tensor<4>,
+    shapes: &[(usize, usize)],
+    extent: &[[f32; 2]],
+    locations: Tensor<6>,
+    weights: Tensor<5>,
+) -> Tensor<3> {
+    let [batch, tokens, heads, head_dim] = value.dims();
+    let [_, queries, _, levels, points, _] = locations.dims();
     let device = value.device();
     let grid = [batch, queries, heads, levels, points];
     // Per-level and per-image constants, broadcast over the grid.
@@ -370,6 +471,47 @@ mod tests {
         assert!((at(3.75 / 4.0, 1.5 / 3.0) - 0.75 * 13.0).abs() < 1e-5);
         // Far outside: nothing.
         assert_eq!(at(1.5, 0.5), 0.0);
+    }
+
+    /// Inference's host loop against the tensor form on two images with different extents, two
+    /// levels, several heads and points, and locations well past every border.
+    #[test]
+    fn the_host_loop_samples_what_the_tensor_form_samples() {
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        let (batch, queries, heads, head_dim, points) = (2, 7, 3, 5, 3);
+        let shapes = [(4, 6), (2, 3)];
+        let tokens = 24 + 6;
+        let levels = shapes.len();
+        let extent = vec![[6.0, 4.0], [3.0, 2.0], [4.5, 3.0], [2.25, 1.5]];
+        let value = Tensor::<4>::random(
+            [batch, tokens, heads, head_dim],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let locations = Tensor::<6>::random(
+            [batch, queries, heads, levels, points, 2],
+            Distribution::Uniform(-0.3, 1.3),
+            &device,
+        );
+        let weights = Tensor::<5>::random(
+            [batch, queries, heads, levels, points],
+            Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let host = sample_on_host(
+            value.clone(),
+            &shapes,
+            &extent,
+            locations.clone(),
+            weights.clone(),
+        );
+        let tensors = sample_as_tensors(value, &shapes, &extent, locations, weights);
+        assert_eq!(host.dims(), [batch, queries, heads * head_dim]);
+        let scale: f32 = tensors.clone().abs().max().into_scalar();
+        let diff: f32 = (host - tensors).abs().max().into_scalar();
+        assert!(scale > 0.1, "the points read something ({scale})");
+        assert!(diff <= 1e-5 * scale, "host loop {diff} off the tensor form");
     }
 
     #[test]
