@@ -244,12 +244,13 @@ pub fn sample(
     sample_as_tensors(value, shapes, extent, locations, weights)
 }
 
-/// Environment variable that turns [`sample_on_host`] off (`0`): inference then samples with
-/// tensor ops, as training does; read once. For measuring the two side by side with one binary.
+/// Environment variable that turns inference's host sampling off (`0`): [`sample_on_host`] here
+/// and the lattices' [`crate::nn::roi_rotation::SamplePlan::gather`] then sample with tensor ops,
+/// as training does; read once. For measuring the two side by side with one binary.
 pub const HOST_SAMPLING_ENV: &str = "DETR_POSE_HOST_SAMPLING";
 
-/// Whether inference on Flex takes [`sample_on_host`] (unless [`HOST_SAMPLING_ENV`] is `0`).
-fn host_sampling_enabled() -> bool {
+/// Whether inference on Flex samples on the host (unless [`HOST_SAMPLING_ENV`] is `0`).
+pub(crate) fn host_sampling_enabled() -> bool {
     static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ENABLED.get_or_init(|| std::env::var(HOST_SAMPLING_ENV).map_or(true, |v| v != "0"))
 }

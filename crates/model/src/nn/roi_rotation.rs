@@ -21,9 +21,11 @@
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
+use burn::tensor::DType;
 use burn::tensor::activation::relu;
 
 use crate::input::unpadded_sizes;
+use crate::nn::deformable_attention::host_sampling_enabled;
 use crate::nn::detr::nearest_source;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
 
@@ -214,6 +216,13 @@ impl SamplePlan {
         let device = map.rows.device();
         let m = self.index.len();
         assert_eq!(m, batch * queries * points * 4, "four taps per point");
+        if !device.is_autodiff()
+            && device == Device::flex()
+            && map.rows.dtype() == DType::F32
+            && host_sampling_enabled()
+        {
+            return self.gather_on_host(map, batch, queries, points);
+        }
         let index = Tensor::<1, Int>::from_data(TensorData::new(self.index, [m]), &device);
         let weight = Tensor::<2>::from_data(TensorData::new(self.weight, [m, 1]), &device);
         let channels = map.rows.dims()[1];
@@ -221,6 +230,45 @@ impl SamplePlan {
             .reshape([batch * queries * points, 4, channels])
             .sum_dim(1)
             .reshape([batch, queries, points * channels])
+    }
+}
+
+impl SamplePlan {
+    /// [`SamplePlan::gather`] at inference on Flex: each point's four taps summed on the host, in
+    /// parallel over points, into the output rows, instead of gathering four rows per point into
+    /// a tensor four times the output's size, weighting and summing it. The same products summed
+    /// in the same tap order (tested against the tensor form below). No gradient: training keeps
+    /// the tensor form.
+    pub fn gather_on_host(
+        self,
+        map: &RoiMap,
+        batch: usize,
+        queries: usize,
+        points: usize,
+    ) -> Tensor<3> {
+        use rayon::prelude::*;
+        let channels = map.rows.dims()[1];
+        let rows: Vec<f32> = map
+            .rows
+            .clone()
+            .into_data()
+            .try_into_vec()
+            .expect("f32 rows on Flex");
+        let mut out = vec![0f32; batch * queries * points * channels];
+        out.par_chunks_mut(channels)
+            .zip(self.index.par_chunks(4).zip(self.weight.par_chunks(4)))
+            .for_each(|(out, (index, weight))| {
+                for (&row, &w) in index.iter().zip(weight) {
+                    let row = row as usize * channels;
+                    for (o, v) in out.iter_mut().zip(&rows[row..row + channels]) {
+                        *o += v * w;
+                    }
+                }
+            });
+        Tensor::from_data(
+            TensorData::new(out, [batch, queries, points * channels]),
+            &map.rows.device(),
+        )
     }
 }
 
@@ -291,6 +339,46 @@ mod tests {
             d_hidden: 8,
         }
         .init(device)
+    }
+
+    /// Inference's host gather against the tensor form: two images (the second padded on the
+    /// right), boxes that reach past the map, a 3 x 3 lattice on 5 channels.
+    #[test]
+    fn the_host_gather_samples_what_the_tensor_form_samples() {
+        let _rng = crate::test_rng::lock();
+        let device = Device::flex();
+        let (batch, queries, grid) = (2, 6, 3);
+        let mask_values: Vec<bool> = (0..2 * 48 * 80)
+            .map(|i| i >= 48 * 80 && i % 80 >= 56)
+            .collect();
+        let mask = Tensor::<3, Bool>::from_data(TensorData::new(mask_values, [2, 48, 80]), &device);
+        let features = Tensor::<4>::random(
+            [batch, 5, 6, 10],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let map = RoiMap::new(features, &mask, 8);
+        let boxes: Vec<f32> = Tensor::<3>::random(
+            [batch, queries, 4],
+            burn::tensor::Distribution::Uniform(-0.2, 1.2),
+            &device,
+        )
+        .into_data()
+        .try_into_vec()
+        .expect("f32");
+        let plan = sample_plan(&boxes, queries, grid, &map);
+        let host = plan
+            .clone()
+            .gather_on_host(&map, batch, queries, grid * grid);
+        // The tensor form, as training runs it: the same plan on the autodiff device.
+        let autodiff = RoiMap {
+            rows: Tensor::from_data(map.rows.to_data(), &device.autodiff()),
+            ..map.clone()
+        };
+        let tensors = plan.gather(&autodiff, batch, queries, grid * grid).inner();
+        assert_eq!(host.dims(), [batch, queries, grid * grid * 5]);
+        let diff: f32 = (host - tensors).abs().max().into_scalar();
+        assert!(diff < 1e-5, "host gather {diff} off the tensor form");
     }
 
     #[test]
