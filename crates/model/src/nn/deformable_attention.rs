@@ -279,11 +279,7 @@ pub fn sample_on_host(
     let value = host(value.into_data());
     let locations = host(locations.into_data());
     let weights = host(weights.into_data());
-    let mut starts = Vec::with_capacity(levels);
-    shapes.iter().fold(0, |start, (h, w)| {
-        starts.push(start);
-        start + h * w
-    });
+    let starts = level_starts(shapes);
     let d_model = heads * head_dim;
     let mut out = vec![0f32; batch * queries * d_model];
     out.par_chunks_mut(d_model)
@@ -322,6 +318,18 @@ pub fn sample_on_host(
     Tensor::from_data(TensorData::new(out, [batch, queries, d_model]), &device)
 }
 
+/// Each level's first row in the levels' concatenated rows.
+fn level_starts(shapes: &[(usize, usize)]) -> Vec<usize> {
+    shapes
+        .iter()
+        .scan(0, |start, (h, w)| {
+            let here = *start;
+            *start += h * w;
+            Some(here)
+        })
+        .collect()
+}
+
 /// [`sample`] as tensor ops (training, and every device but Flex at inference): each point's four
 /// taps as index and weight tensors over the grid of points, one gather of value rows, a weighted
 /// sum.
@@ -350,14 +358,7 @@ pub fn sample_as_tensors(
         )
         .expand(grid)
     };
-    let starts: Vec<usize> = shapes
-        .iter()
-        .scan(0, |start, (h, w)| {
-            let here = *start;
-            *start += h * w;
-            Some(here)
-        })
-        .collect();
+    let starts = level_starts(shapes);
     let width = along_levels(&|l| shapes[l].1 as f32);
     let height = along_levels(&|l| shapes[l].0 as f32);
     let start = along_levels(&|l| starts[l] as f32);
