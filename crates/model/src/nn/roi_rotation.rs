@@ -231,9 +231,7 @@ impl SamplePlan {
             .sum_dim(1)
             .reshape([batch, queries, points * channels])
     }
-}
 
-impl SamplePlan {
     /// [`SamplePlan::gather`] at inference on Flex: each point's four taps summed on the host, in
     /// parallel over points, into the output rows, instead of gathering four rows per point into
     /// a tensor four times the output's size, weighting and summing it. The same products summed
