@@ -95,6 +95,46 @@ fn convolution_gradients_match_pytorch() {
     }
 }
 
+/// Every term of a 2-D convolution's definition: `tap(x_index, w_index, y_index)` for each output
+/// element `y[b, co, oh, ow]`, input channel `ci` of its group and kernel offset `(kh, kw)` whose
+/// input `x[b, g*cig + ci, ih, iw]` lies inside the image (padding read from its beginning, `pad`:
+/// top, left), in that nesting order; indices into row-major `x [batch, c_in, in_h, in_w]`, `w
+/// [c_out, c_in / groups, k_h, k_w]` and `y [batch, c_out, out_h, out_w]`. The forward and the
+/// input gradient below are this walk with `y += w * x` and `dx += w * dy`.
+fn for_each_tap(
+    ([batch, c_in, in_h, in_w], [c_out, k_h, k_w], [out_h, out_w]): (
+        [usize; 4],
+        [usize; 3],
+        [usize; 2],
+    ),
+    stride: [usize; 2],
+    pad: [usize; 2],
+    dilation: [usize; 2],
+    groups: usize,
+    mut tap: impl FnMut(usize, usize, usize),
+) {
+    let (cig, cog) = (c_in / groups, c_out / groups);
+    for b in 0..batch {
+        for co in 0..c_out {
+            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
+                let yi = ((b * c_out + co) * out_h + oh) * out_w + ow;
+                for ci in 0..cig {
+                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
+                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
+                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
+                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
+                            continue;
+                        }
+                        let channel = (co / cog) * cig + ci;
+                        let xi = ((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize;
+                        tap(xi, ((co * cig + ci) * k_h + kh) * k_w + kw, yi);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// `dL/dx` of any 2-D convolution from its definition, one term at a time, in f64:
 /// `dx[b, g*cig + ci, ih, iw] += W[co, ci, kh, kw] * dy[b, co, oh, ow]` for each output channel `co`
 /// of group `g` (a depthwise-like convolution is `groups = c_in`, one input channel each). Padding
@@ -111,27 +151,11 @@ fn input_grad_definition(
     dilation: [usize; 2],
     groups: usize,
 ) -> Vec<f32> {
-    let (cig, cog) = (c_in / groups, c_out / groups);
     let mut dx = vec![0f64; batch * c_in * in_h * in_w];
-    for b in 0..batch {
-        for co in 0..c_out {
-            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
-                let dy = f64::from(g[((b * c_out + co) * out_h + oh) * out_w + ow]);
-                for ci in 0..cig {
-                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
-                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
-                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
-                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
-                            continue;
-                        }
-                        let channel = (co / cog) * cig + ci;
-                        dx[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize] +=
-                            f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw]) * dy;
-                    }
-                }
-            }
-        }
-    }
+    let taps = ([batch, c_in, in_h, in_w], [c_out, k_h, k_w], [out_h, out_w]);
+    for_each_tap(taps, stride, pad, dilation, groups, |xi, wi, yi| {
+        dx[xi] += f64::from(w[wi]) * f64::from(g[yi]);
+    });
     dx.into_iter().map(|v| v as f32).collect()
 }
 
@@ -438,30 +462,11 @@ fn conv_definition(
         out(in_h, k_h, stride[0], pad[0], dilation[0]),
         out(in_w, k_w, stride[1], pad[1], dilation[1]),
     );
-    let (cig, cog) = (c_in / groups, c_out / groups);
     let mut y = vec![0f64; batch * c_out * out_h * out_w];
-    for b in 0..batch {
-        for co in 0..c_out {
-            for (oh, ow) in (0..out_h).flat_map(|oh| (0..out_w).map(move |ow| (oh, ow))) {
-                let mut sum = 0f64;
-                for ci in 0..cig {
-                    for (kh, kw) in (0..k_h).flat_map(|kh| (0..k_w).map(move |kw| (kh, kw))) {
-                        let ih = (oh * stride[0] + kh * dilation[0]) as isize - pad[0] as isize;
-                        let iw = (ow * stride[1] + kw * dilation[1]) as isize - pad[1] as isize;
-                        if ih < 0 || iw < 0 || ih >= in_h as isize || iw >= in_w as isize {
-                            continue;
-                        }
-                        let channel = (co / cog) * cig + ci;
-                        sum += f64::from(w[((co * cig + ci) * k_h + kh) * k_w + kw])
-                            * f64::from(
-                                x[((b * c_in + channel) * in_h + ih as usize) * in_w + iw as usize],
-                            );
-                    }
-                }
-                y[((b * c_out + co) * out_h + oh) * out_w + ow] = sum;
-            }
-        }
-    }
+    let taps = ([batch, c_in, in_h, in_w], [c_out, k_h, k_w], [out_h, out_w]);
+    for_each_tap(taps, stride, pad, dilation, groups, |xi, wi, yi| {
+        y[yi] += f64::from(w[wi]) * f64::from(x[xi]);
+    });
     (y, [out_h, out_w])
 }
 
