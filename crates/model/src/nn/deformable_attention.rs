@@ -37,6 +37,8 @@ use burn::prelude::*;
 use burn::tensor::DType;
 use burn::tensor::activation::softmax;
 
+use crate::nn::host_sampling_enabled;
+
 /// Sizes of a [`DeformableAttention`].
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct DeformableAttentionConfig {
@@ -242,17 +244,6 @@ pub fn sample(
         return sample_on_host(value, shapes, extent, locations, weights);
     }
     sample_as_tensors(value, shapes, extent, locations, weights)
-}
-
-/// Environment variable that turns inference's host sampling off (`0`): [`sample_on_host`] here
-/// and the lattices' [`crate::nn::roi_rotation::SamplePlan::gather`] then sample with tensor ops,
-/// as training does; read once. For measuring the two side by side with one binary.
-pub const HOST_SAMPLING_ENV: &str = "DETR_POSE_HOST_SAMPLING";
-
-/// Whether inference on Flex samples on the host (unless [`HOST_SAMPLING_ENV`] is `0`).
-pub(crate) fn host_sampling_enabled() -> bool {
-    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ENABLED.get_or_init(|| std::env::var(HOST_SAMPLING_ENV).map_or(true, |v| v != "0"))
 }
 
 /// [`sample`] at inference on Flex: one loop over the queries' points on the host, in parallel

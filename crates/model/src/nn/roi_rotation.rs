@@ -25,9 +25,9 @@ use burn::tensor::DType;
 use burn::tensor::activation::relu;
 
 use crate::input::unpadded_sizes;
-use crate::nn::deformable_attention::host_sampling_enabled;
 use crate::nn::detr::nearest_source;
 use crate::nn::heads::{MlpHead, MlpHeadConfig};
+use crate::nn::host_sampling_enabled;
 
 /// Sizes of a [`RoiRotationHead`].
 #[derive(Clone, Debug, PartialEq, Eq)]
