@@ -134,8 +134,9 @@ pub fn attend(
     mha.output.forward(context)
 }
 
-/// Environment variable that turns [`fused_attention`] off (`0`): inference then runs attention step
-/// by step, as training does; read once. For measuring the two side by side with one binary.
+/// Environment variable that turns the fused attention below (`fused_attention`) off (`0`):
+/// inference then runs attention step by step, as training does; read once. For measuring the two
+/// side by side with one binary.
 pub const FUSED_ATTENTION_ENV: &str = "DETR_POSE_FUSED_ATTENTION";
 
 /// Whether inference on Flex takes [`fused_attention`] (unless [`FUSED_ATTENTION_ENV`] is `0`).

@@ -78,7 +78,7 @@ pub struct LoadRequest {
     /// 0 = DETR's attention), applied to models with query selection and the rotation head on
     /// pixels only. A file trained with DETR's attention gives each layer's deformable attention
     /// that attention's value and output projections and fresh offsets and weights
-    /// ([`warm_start_key`]); `None`: as the file.
+    /// (`warm_start_key` in this file); `None`: as the file.
     pub deformable_points: Option<usize>,
     /// Queries taken from the stride-8 map (`DetrPoseConfig::fine_queries`; a file without its
     /// projection gets a fresh one, zero, so its cells start as their parent tokens); `None`: as the
