@@ -60,6 +60,8 @@
 # them from the stride-8 map, with the class head on pixels and the proposals' NMS of (i) (tokens
 # 0.6, cells 0.7), and every part from (c) on trains IoU-aware; (h)-(j) keep their data, seeds and
 # schedules and change no layout. Unset or 0, the shipped run's lines (the layout from (h) on).
+# Measured end to end (sessions 33-34): the same recall and 2 points less COCO AP on the test split
+# than the shipped run, so not the default (docs/training.md, "The layout of (h)-(j) from part (c)").
 # Override the sizes with TRAIN_IMAGES, TRAIN_IMAGES_LAST, VAL_IMAGES, EPOCHS_S5, EPOCHS_S1, EPOCHS_ROI,
 # EPOCHS_ROI2, EPOCHS_ROI3, EPOCHS_ROI4, EPOCHS_LOW, EPOCHS_LAST, EPOCHS_NMS, EPOCHS_MORE, BATCH,
 # REPLICAS, DEFORMABLE_POINTS, ADAM_EPSILON (AdamW's epsilon in every part, `--adam-epsilon`; unset,
