@@ -115,17 +115,18 @@ stamp "generating $train_images training and $val_images validation images"
 
 weights="$(bash scripts/get_efficientnet_lite0.sh | tail -n 1)"
 
-# train_part OUT START... -- ARGS...: one part of the recipe into $run/OUT. A fresh part starts with
-# START (--backbone-weights PTH or --init CKPT); a part whose state.json exists resumes instead.
-# ARGS carry the part's --lr and --lr-backbone.
+# train_part OUT START... -- ARGS...: one part of the recipe into $run/OUT, on $run/train (or on
+# $part_data when the caller sets it). A fresh part starts with START (--backbone-weights PTH, or
+# --init CKPT and the flags that change the file's layout); a part whose state.json exists resumes
+# instead. ARGS carry the part's --lr and --lr-backbone.
 train_part() {
     local out="$run/$1" start=()
     shift
     while [[ "$1" != "--" ]]; do start+=("$1"); shift; done
     shift
     [[ -f "$out/state.json" ]] && start=(--resume)
-    "$bin" train --model lite --train "$run/train" --val "$run/val" --out "$out" "${start[@]}" \
-        --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}" "$@"
+    "$bin" train --model lite --train "${part_data:-$run/train}" --val "$run/val" --out "$out" \
+        "${start[@]}" --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}" "$@"
 }
 
 stamp "training lite: $epochs_s5 epochs with matcher s5, batch $batch"
@@ -148,6 +149,19 @@ pixel_part() {
         --lr "$5" --lr-backbone "$6" "${@:7}"
 }
 
+# late_part OUT DATA FROM EPOCHS SEED [START...] [-- FLAGS...]: parts (h)-(j), IoU-aware with
+# matcher s1 on $run/DATA, EPOCHS epochs from FROM's last checkpoint at 2e-4 (backbone 2e-5), 10x
+# lower in the last epoch; START (the layout's changes) applies to a fresh start only, FLAGS always.
+late_part() {
+    local out="$1" data="$2" from="$3" epochs="$4" seed="$5" start=()
+    shift 5
+    while (( $# )) && [[ "$1" != "--" ]]; do start+=("$1"); shift; done
+    (( $# )) && shift
+    part_data="$run/$data" train_part "$out" --init "$run/$from/last.safetensors" "${start[@]}" -- \
+        --epochs "$epochs" --lr-drop $(( epochs > 1 ? epochs - 1 : 1 )) --matcher s1 --seed "$seed" \
+        --lr 2e-4 --lr-backbone 2e-5 --iou-aware "$@"
+}
+
 stamp "training lite: $epochs_roi more epochs with matcher s1 and the rotation head on pixels${deformable[*]:+ (${deformable[*]})}"
 pixel_part model-roi model-s1 "$epochs_roi" 44 2e-4 2e-5 "${deformable[@]}" "${layout_c[@]}" \
     "${iou_aware[@]}"
@@ -163,37 +177,25 @@ pixel_part model-low model-roi4 "$epochs_low" 48 2e-5 2e-6 "${iou_aware[@]}"
 stage_last() {
     stamp "training lite: $epochs_last more epochs on $train_images_last images, $queries_last queries (64 from the stride-8 map), class on pixels, IoU-aware"
     "$bin" generate --out "$run/train-last" --images "$train_images_last" --seed 1 --threads "$threads"
-    local out="$run/model-last" start=(--init "$run/model-low/last.safetensors" --queries "$queries_last")
-    [[ -f "$out/state.json" ]] && start=(--resume)
-    "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
-        --epochs "$epochs_last" --lr-drop $(( epochs_last > 1 ? epochs_last - 1 : 1 )) --matcher s1 --seed 52 \
-        --lr 2e-4 --lr-backbone 2e-5 --fine-queries 64 --class-on-pixels --iou-aware \
-        --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
+    late_part model-last train-last model-low "$epochs_last" 52 --queries "$queries_last" -- \
+        --fine-queries 64 --class-on-pixels
 }
 stage_last
 
 stage_nms() {
     stamp "training lite: $epochs_nms more epochs with NMS on the proposals in query selection"
-    local out="$run/model-nms" start=(--init "$run/model-last/last.safetensors" --token-nms-iou 0.6 --fine-nms-iou 0.7)
-    [[ -f "$out/state.json" ]] && start=(--resume)
-    "$bin" train --model lite --train "$run/train-last" --val "$run/val" --out "$out" "${start[@]}" \
-        --epochs "$epochs_nms" --lr-drop $(( epochs_nms > 1 ? epochs_nms - 1 : 1 )) --matcher s1 --seed 53 \
-        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
+    late_part model-nms train-last model-last "$epochs_nms" 53 --token-nms-iou 0.6 --fine-nms-iou 0.7
 }
 stage_nms
 
 stage_more() {
     stamp "training lite: $epochs_more more epochs on 3000 fresh images with 256 queries"
     "$bin" generate --out "$run/train-more" --images 3000 --seed 12 --threads "$threads"
-    local out="$run/model-more" start=(--init "$run/model-nms/last.safetensors" --queries 256)
-    [[ -f "$out/state.json" ]] && start=(--resume)
-    "$bin" train --model lite --train "$run/train-more" --val "$run/val" --out "$out" "${start[@]}" \
-        --epochs "$epochs_more" --lr-drop $(( epochs_more > 1 ? epochs_more - 1 : 1 )) --matcher s1 --seed 54 \
-        --lr 2e-4 --lr-backbone 2e-5 --iou-aware --batch-size "$batch" --replicas "$replicas" --workers 2 "${adam[@]}"
+    late_part model-more train-more model-nms "$epochs_more" 54 --queries 256
     stamp "choosing the score threshold on the validation set"
     local nms=()
     (( deformable_points > 0 )) && nms=(--token-nms-iou 0.5 --fine-nms-iou 0.5)
-    "$bin" calibrate --weights "$out/last.safetensors" --data "$run/val" "${nms[@]}" \
+    "$bin" calibrate --weights "$run/model-more/last.safetensors" --data "$run/val" "${nms[@]}" \
         --out "$run/detr-pose-lite.safetensors"
 }
 stage_more
