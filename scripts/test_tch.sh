@@ -6,6 +6,7 @@
 #   - the convolution's output and gradients against PyTorch (crates/model/tests/conv_grad.rs: the
 #     vendored burn-tch's aten::convolution_backward), 14 cases;
 #   - one tiny model's two training steps on flex and on tch: same losses within 1e-4.
+#   - the fused AdamW on tch (vendor/burn-tch's at::_fused_adamw_) against burn's AdamW, four steps.
 #
 #   bash scripts/test_tch.sh
 set -euo pipefail
@@ -19,4 +20,4 @@ export DETR_POSE_LITE0_WEIGHTS="${DETR_POSE_LITE0_WEIGHTS:-$(bash scripts/get_ef
 args=(--release --target-dir target-tch --features tch)
 DETR_POSE_TEST_DEVICE=tch cargo test "${args[@]}" -p detr-pose-model --test reference --test efficientnet -- --nocapture
 DETR_POSE_TEST_DEVICE=tch cargo test "${args[@]}" -p detr-pose-model --test conv_grad -- --nocapture convolution_gradients_match_pytorch
-cargo test "${args[@]}" -p detr-pose-train --test backends -- --nocapture
+cargo test "${args[@]}" -p detr-pose-train --test backends --test adamw -- --nocapture

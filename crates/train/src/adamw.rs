@@ -18,8 +18,14 @@
 //! do not depend on the thread count. The state is burn's [`AdamWState`], so a checkpoint's
 //! optimizer file is the same either way and a run resumes across the change.
 //!
+//! On LibTorch (cargo feature `tch`) the step is LibTorch's own fused kernel, `at::_fused_adamw_`
+//! (vendor/burn-tch, `fused_adamw::step`), the one `torch.optim.AdamW(fused=True)` runs: one pass
+//! per parameter instead of burn's fifteen LibTorch calls. It computes the bias corrections in f64
+//! and divides by `sqrt(1 - beta2^t)` after the square root, so it agrees with burn's AdamW to about
+//! 1e-7 relative a step, not to the bit (`libtorch_fused_step_matches_burns_adamw` in tests/adamw.rs).
+//!
 //! Differences from burn's AdamW: no AMSGrad and no cautious weight decay (DETR uses neither);
-//! the fused path needs f32 tensors on Flex, anything else takes burn's ops.
+//! the fused paths need f32 tensors on Flex or LibTorch, anything else takes burn's ops.
 
 use burn::optim::{AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, Optimizer};
 use burn::prelude::*;
@@ -72,6 +78,70 @@ impl FusedAdamW {
                     && f32_on_host(&s.momentum.moment_1)
                     && f32_on_host(&s.momentum.moment_2)
             })
+    }
+}
+
+/// Whether LibTorch's fused kernel serves this step: f32 tensors on a LibTorch device, no AMSGrad
+/// state, and a burn-tch build with the kernel.
+#[cfg(feature = "tch")]
+#[allow(deprecated)] // burn 0.22 deprecates LibTorch, still the practical NVIDIA path (issue 8)
+fn on_libtorch<const D: usize>(
+    tensor: &Tensor<D>,
+    grad: &Tensor<D>,
+    state: &Option<AdamWState<D>>,
+) -> bool {
+    use burn::backend::DispatchDevice;
+    let f32_on_libtorch = |t: &Tensor<D>| {
+        matches!(t.device().as_dispatch(), DispatchDevice::LibTorch(_)) && t.dtype() == DType::F32
+    };
+    burn::backend::libtorch::fused_adamw::AVAILABLE
+        && f32_on_libtorch(tensor)
+        && f32_on_libtorch(grad)
+        && state.as_ref().is_none_or(|s| {
+            s.momentum.max_moment_2.is_none()
+                && f32_on_libtorch(&s.momentum.moment_1)
+                && f32_on_libtorch(&s.momentum.moment_2)
+        })
+}
+
+#[cfg(feature = "tch")]
+impl FusedAdamW {
+    /// One step through `at::_fused_adamw_` (see the module's docs); the state stays burn's.
+    #[allow(deprecated)] // burn 0.22 deprecates LibTorch, still the practical NVIDIA path (issue 8)
+    fn step_on_libtorch<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<AdamWState<D>>,
+    ) -> (Tensor<D>, Option<AdamWState<D>>) {
+        use burn::backend::LibTorch;
+        use burn::backend::libtorch::fused_adamw;
+        let primitive = |t: Tensor<D>| {
+            t.try_into_primitive::<LibTorch>()
+                .expect("on_libtorch checked the device")
+        };
+        let (time, moments) = match state {
+            Some(s) => (
+                s.momentum.time + 1,
+                Some((primitive(s.momentum.moment_1), primitive(s.momentum.moment_2))),
+            ),
+            None => (1, None),
+        };
+        let grad = primitive(grad);
+        let (p, m, v) = fused_adamw::step(
+            primitive(tensor),
+            &grad,
+            moments,
+            time,
+            lr,
+            (f64::from(self.beta_1), f64::from(self.beta_2)),
+            f64::from(self.weight_decay),
+            f64::from(self.epsilon),
+        );
+        let tensor = |t| Tensor::<D>::from_primitive::<LibTorch>(t);
+        let momentum = AdaptiveMomentumState::new(time, tensor(m), tensor(v));
+        (tensor(p), Some(AdamWState::new(momentum)))
     }
 }
 
@@ -157,6 +227,10 @@ impl Optimizer for FusedAdamW {
         grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
+        #[cfg(feature = "tch")]
+        if on_libtorch(&tensor, &grad, &state) {
+            return self.step_on_libtorch(lr, tensor, grad, state);
+        }
         if !self.fuses(&tensor, &grad, &state) {
             return self.composite.step(lr, tensor, grad, state);
         }

@@ -214,3 +214,81 @@ fn a_run_saved_by_burns_adamw_resumes_under_the_fused_one() {
         "the step moved nothing"
     );
 }
+
+/// On LibTorch (`--features tch`, scripts/test_tch.sh) the step is LibTorch's fused kernel: four
+/// steps against burn's AdamW on the same device, with the gradients, rates and both epsilons of
+/// the Flex test and a weight decay of 0.1 (its share of a step, 1e-5, far above the tolerance).
+/// The two do not agree to the bit: PyTorch's kernel takes the bias corrections in f64, burn in f32,
+/// where `1 - 0.999^t` at small `t` is off by up to about 3e-5 relative. So each parameter must
+/// agree within 5e-5 of the learning rate (the step's size) plus 4 units in the last place, each
+/// moment within 1e-5 relative plus a millionth of its largest value (the sum `beta m + (1 - beta)
+/// g` cancels to values far below its terms, where the two roundings differ); and a clone of the starting parameter keeps its values (the kernel
+/// writes in place only what the optimizer alone holds).
+#[cfg(feature = "tch")]
+#[test]
+#[allow(deprecated)] // burn 0.22 deprecates LibTorch, still the practical NVIDIA path (issue 8)
+fn libtorch_fused_step_matches_burns_adamw() {
+    let device = Device::libtorch();
+    let on = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
+    let ulp = |x: f32| f32::from_bits(x.abs().to_bits() + 1) - x.abs();
+    assert!(burn::backend::libtorch::fused_adamw::AVAILABLE, "burn-tch built without the kernel");
+    for (n, epsilon) in [(37, 1e-5), (300_001, 1e-5), (300_001, 1e-8)] {
+        let fused = FusedAdamW::new(epsilon, 0.1);
+        let burn = AdamWConfig::new()
+            .with_epsilon(epsilon)
+            .with_weight_decay(0.1)
+            .build();
+        let start = on(&hashed(n, 1, 1.0));
+        let (mut p_fused, mut p_burn) = (start.clone(), start.clone());
+        let (mut s_fused, mut s_burn): (Option<AdamWState<1>>, Option<AdamWState<1>>) =
+            (None, None);
+        let mut differing = 0;
+        for (step, (scale, lr)) in [(1.0f32, 1e-4), (1e-3, 1e-4), (1e-9, 1e-5), (1e-5, 2e-4)]
+            .into_iter()
+            .enumerate()
+        {
+            let grad = on(&hashed(n, 2 + step as u64, scale));
+            let lr: LearningRate = lr;
+            (p_fused, s_fused) = fused.step(lr, p_fused, grad.clone(), s_fused);
+            (p_burn, s_burn) = <AdamW as Optimizer>::step(&burn, lr, p_burn, grad, s_burn);
+            let (a, b) = (
+                s_fused.as_ref().expect("state").momentum.clone(),
+                s_burn.as_ref().expect("state").momentum.clone(),
+            );
+            assert_eq!(a.time, b.time, "n {n}, step {step}");
+            for (i, (x, y)) in values(&p_fused).iter().zip(values(&p_burn)).enumerate() {
+                differing += usize::from(x.to_bits() != y.to_bits());
+                assert!(
+                    (x - y).abs() <= 4.0 * ulp(y) + 5e-5 * lr as f32,
+                    "n {n}, step {step}, parameter {i}: {x} against burn's {y}"
+                );
+            }
+            for (name, fused_m, burn_m) in [
+                ("first", &a.moment_1, &b.moment_1),
+                ("second", &a.moment_2, &b.moment_2),
+            ] {
+                let burn_m = values(burn_m);
+                let largest = burn_m.iter().fold(0f32, |a, y| a.max(y.abs()));
+                for (i, (x, y)) in values(fused_m).iter().zip(burn_m).enumerate() {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * y.abs() + 1e-6 * largest,
+                        "n {n}, step {step}, {name} moment {i}: {x} against burn's {y}"
+                    );
+                }
+            }
+        }
+        // LibTorch's kernel ran, not burn's ops (which would agree to the bit).
+        assert!(differing > 0, "n {n}: every parameter equal to the bit");
+        assert_eq!(
+            bits(&values(&start)),
+            bits(&hashed(n, 1, 1.0)),
+            "n {n}: the clone of the starting parameter changed"
+        );
+        let moved = values(&p_fused)
+            .iter()
+            .zip(hashed(n, 1, 1.0))
+            .filter(|(a, b)| a != &b)
+            .count();
+        assert!(moved > n / 2, "the steps moved {moved} of {n} parameters");
+    }
+}
