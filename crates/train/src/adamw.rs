@@ -124,7 +124,10 @@ impl FusedAdamW {
         let (time, moments) = match state {
             Some(s) => (
                 s.momentum.time + 1,
-                Some((primitive(s.momentum.moment_1), primitive(s.momentum.moment_2))),
+                Some((
+                    primitive(s.momentum.moment_1),
+                    primitive(s.momentum.moment_2),
+                )),
             ),
             None => (1, None),
         };

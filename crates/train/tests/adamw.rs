@@ -231,7 +231,10 @@ fn libtorch_fused_step_matches_burns_adamw() {
     let device = Device::libtorch();
     let on = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
     let ulp = |x: f32| f32::from_bits(x.abs().to_bits() + 1) - x.abs();
-    assert!(burn::backend::libtorch::fused_adamw::AVAILABLE, "burn-tch built without the kernel");
+    assert!(
+        burn::backend::libtorch::fused_adamw::AVAILABLE,
+        "burn-tch built without the kernel"
+    );
     for (n, epsilon) in [(37, 1e-5), (300_001, 1e-5), (300_001, 1e-8)] {
         let fused = FusedAdamW::new(epsilon, 0.1);
         let burn = AdamWConfig::new()
