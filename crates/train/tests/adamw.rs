@@ -5,17 +5,19 @@
 
 use burn::nn::{Linear, LinearConfig};
 use burn::optim::{
-    AdamW, AdamWConfig, AdamWState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer,
+    AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, GradientsParams, LearningRate,
+    ModuleOptimizer, Optimizer,
 };
 use burn::prelude::*;
 use detr_pose_train::adamw::FusedAdamW;
 use serde_json::Value;
 
 fn tensor(values: &[f32]) -> Tensor<1> {
-    Tensor::from_data(
-        TensorData::new(values.to_vec(), [values.len()]),
-        &Device::flex(),
-    )
+    tensor_on(values, &Device::flex())
+}
+
+fn tensor_on(values: &[f32], device: &Device) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
 }
 
 fn values(t: &Tensor<1>) -> Vec<f32> {
@@ -36,57 +38,92 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-/// Steps both optimizers on the same tensor with the same gradients: parameters, moments and
-/// step count identical to the bit after every step. 300 001 elements take the parallel chunks
+/// The steps both comparisons with burn's AdamW take: the fused optimizer and burn's AdamW (this
+/// `epsilon` and decoupled `weight_decay`) each step a tensor of `n` hashed values on `device`
+/// four times with the same gradients (1e-9 to 1) and learning rates (changing between steps as
+/// the schedule changes them); after each step `compare(step, lr, fused, burn, fused momentum,
+/// burn's momentum)`, the step counts checked equal first. Afterwards a clone of the starting
+/// tensor must hold its values and the steps must have moved more than half the parameters.
+fn step_beside_burn(
+    device: &Device,
+    n: usize,
+    epsilon: f32,
+    weight_decay: f32,
+    mut compare: impl FnMut(
+        usize,
+        LearningRate,
+        &Tensor<1>,
+        &Tensor<1>,
+        &AdaptiveMomentumState<1>,
+        &AdaptiveMomentumState<1>,
+    ),
+) {
+    let fused = FusedAdamW::new(epsilon, weight_decay);
+    let burn = AdamWConfig::new()
+        .with_epsilon(epsilon)
+        .with_weight_decay(weight_decay)
+        .build();
+    let start = tensor_on(&hashed(n, 1, 1.0), device);
+    let (mut p_fused, mut p_burn) = (start.clone(), start.clone());
+    let (mut s_fused, mut s_burn): (Option<AdamWState<1>>, Option<AdamWState<1>>) = (None, None);
+    for (step, (scale, lr)) in [(1.0f32, 1e-4), (1e-3, 1e-4), (1e-9, 1e-5), (1e-5, 2e-4)]
+        .into_iter()
+        .enumerate()
+    {
+        let grad = tensor_on(&hashed(n, 2 + step as u64, scale), device);
+        let lr: LearningRate = lr;
+        (p_fused, s_fused) = fused.step(lr, p_fused, grad.clone(), s_fused);
+        (p_burn, s_burn) = <AdamW as Optimizer>::step(&burn, lr, p_burn, grad, s_burn);
+        let (a, b) = (
+            &s_fused.as_ref().expect("state").momentum,
+            &s_burn.as_ref().expect("state").momentum,
+        );
+        assert_eq!(a.time, b.time, "n {n}, step {step}");
+        compare(step, lr, &p_fused, &p_burn, a, b);
+    }
+    assert_eq!(
+        bits(&values(&start)),
+        bits(&hashed(n, 1, 1.0)),
+        "n {n}: the clone of the starting parameter changed"
+    );
+    let moved = values(&p_fused)
+        .iter()
+        .zip(hashed(n, 1, 1.0))
+        .filter(|(a, b)| a != &b)
+        .count();
+    assert!(moved > n / 2, "the steps moved {moved} of {n} parameters");
+}
+
+/// Steps both optimizers on the same tensor with the same gradients (`step_beside_burn`):
+/// parameters, moments and step count identical to the bit after every step. 300 001 elements take the parallel chunks
 /// (and a ragged last one), 37 the serial loop; gradients from 1e-9 to 1, lr and the decay
 /// changing between steps as the schedule changes them.
 #[test]
 fn fused_and_composite_updates_are_identical() {
     for (n, epsilon) in [(37, 1e-5), (300_001, 1e-5), (300_001, 1e-8)] {
-        let fused = FusedAdamW::new(epsilon, 1e-4);
-        let burn = AdamWConfig::new()
-            .with_epsilon(epsilon)
-            .with_weight_decay(1e-4)
-            .build();
-        let start = tensor(&hashed(n, 1, 1.0));
-        let (mut p_fused, mut p_burn) = (start.clone(), start);
-        let (mut s_fused, mut s_burn): (Option<AdamWState<1>>, Option<AdamWState<1>>) =
-            (None, None);
-        for (step, (scale, lr)) in [(1.0f32, 1e-4), (1e-3, 1e-4), (1e-9, 1e-5), (1e-5, 2e-4)]
-            .into_iter()
-            .enumerate()
-        {
-            let grad = tensor(&hashed(n, 2 + step as u64, scale));
-            let lr: LearningRate = lr;
-            (p_fused, s_fused) = fused.step(lr, p_fused, grad.clone(), s_fused);
-            (p_burn, s_burn) = <AdamW as Optimizer>::step(&burn, lr, p_burn, grad, s_burn);
-            let (a, b) = (
-                s_fused.as_ref().expect("state").momentum.clone(),
-                s_burn.as_ref().expect("state").momentum.clone(),
-            );
-            assert_eq!(a.time, b.time, "n {n}, step {step}");
-            assert_eq!(
-                bits(&values(&p_fused)),
-                bits(&values(&p_burn)),
-                "n {n}, step {step}: parameters"
-            );
-            assert_eq!(
-                bits(&values(&a.moment_1)),
-                bits(&values(&b.moment_1)),
-                "n {n}, step {step}: first moment"
-            );
-            assert_eq!(
-                bits(&values(&a.moment_2)),
-                bits(&values(&b.moment_2)),
-                "n {n}, step {step}: second moment"
-            );
-        }
-        let moved = values(&p_fused)
-            .iter()
-            .zip(hashed(n, 1, 1.0))
-            .filter(|(a, b)| a != &b)
-            .count();
-        assert!(moved > n / 2, "the steps moved {moved} of {n} parameters");
+        step_beside_burn(
+            &Device::flex(),
+            n,
+            epsilon,
+            1e-4,
+            |step, _, p_fused, p_burn, a, b| {
+                assert_eq!(
+                    bits(&values(p_fused)),
+                    bits(&values(p_burn)),
+                    "n {n}, step {step}: parameters"
+                );
+                assert_eq!(
+                    bits(&values(&a.moment_1)),
+                    bits(&values(&b.moment_1)),
+                    "n {n}, step {step}: first moment"
+                );
+                assert_eq!(
+                    bits(&values(&a.moment_2)),
+                    bits(&values(&b.moment_2)),
+                    "n {n}, step {step}: second moment"
+                );
+            },
+        );
     }
 }
 
@@ -222,76 +259,49 @@ fn a_run_saved_by_burns_adamw_resumes_under_the_fused_one() {
 /// where `1 - 0.999^t` at small `t` is off by up to about 3e-5 relative. So each parameter must
 /// agree within 5e-5 of the learning rate (the step's size) plus 4 units in the last place, each
 /// moment within 1e-5 relative plus a millionth of its largest value (the sum `beta m + (1 - beta)
-/// g` cancels to values far below its terms, where the two roundings differ); and a clone of the starting parameter keeps its values (the kernel
-/// writes in place only what the optimizer alone holds).
+/// g` cancels to values far below its terms, where the two roundings differ); and (as on Flex) a
+/// clone of the starting parameter keeps its values: the kernel writes in place only what the
+/// optimizer alone holds.
 #[cfg(feature = "tch")]
 #[test]
 #[allow(deprecated)] // burn 0.22 deprecates LibTorch, still the practical NVIDIA path (issue 8)
 fn libtorch_fused_step_matches_burns_adamw() {
-    let device = Device::libtorch();
-    let on = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
     let ulp = |x: f32| f32::from_bits(x.abs().to_bits() + 1) - x.abs();
     assert!(
         burn::backend::libtorch::fused_adamw::AVAILABLE,
         "burn-tch built without the kernel"
     );
     for (n, epsilon) in [(37, 1e-5), (300_001, 1e-5), (300_001, 1e-8)] {
-        let fused = FusedAdamW::new(epsilon, 0.1);
-        let burn = AdamWConfig::new()
-            .with_epsilon(epsilon)
-            .with_weight_decay(0.1)
-            .build();
-        let start = on(&hashed(n, 1, 1.0));
-        let (mut p_fused, mut p_burn) = (start.clone(), start.clone());
-        let (mut s_fused, mut s_burn): (Option<AdamWState<1>>, Option<AdamWState<1>>) =
-            (None, None);
         let mut differing = 0;
-        for (step, (scale, lr)) in [(1.0f32, 1e-4), (1e-3, 1e-4), (1e-9, 1e-5), (1e-5, 2e-4)]
-            .into_iter()
-            .enumerate()
-        {
-            let grad = on(&hashed(n, 2 + step as u64, scale));
-            let lr: LearningRate = lr;
-            (p_fused, s_fused) = fused.step(lr, p_fused, grad.clone(), s_fused);
-            (p_burn, s_burn) = <AdamW as Optimizer>::step(&burn, lr, p_burn, grad, s_burn);
-            let (a, b) = (
-                s_fused.as_ref().expect("state").momentum.clone(),
-                s_burn.as_ref().expect("state").momentum.clone(),
-            );
-            assert_eq!(a.time, b.time, "n {n}, step {step}");
-            for (i, (x, y)) in values(&p_fused).iter().zip(values(&p_burn)).enumerate() {
-                differing += usize::from(x.to_bits() != y.to_bits());
-                assert!(
-                    (x - y).abs() <= 4.0 * ulp(y) + 5e-5 * lr as f32,
-                    "n {n}, step {step}, parameter {i}: {x} against burn's {y}"
-                );
-            }
-            for (name, fused_m, burn_m) in [
-                ("first", &a.moment_1, &b.moment_1),
-                ("second", &a.moment_2, &b.moment_2),
-            ] {
-                let burn_m = values(burn_m);
-                let largest = burn_m.iter().fold(0f32, |a, y| a.max(y.abs()));
-                for (i, (x, y)) in values(fused_m).iter().zip(burn_m).enumerate() {
+        step_beside_burn(
+            &Device::libtorch(),
+            n,
+            epsilon,
+            0.1,
+            |step, lr, p_fused, p_burn, a, b| {
+                for (i, (x, y)) in values(p_fused).iter().zip(values(p_burn)).enumerate() {
+                    differing += usize::from(x.to_bits() != y.to_bits());
                     assert!(
-                        (x - y).abs() <= 1e-5 * y.abs() + 1e-6 * largest,
-                        "n {n}, step {step}, {name} moment {i}: {x} against burn's {y}"
+                        (x - y).abs() <= 4.0 * ulp(y) + 5e-5 * lr as f32,
+                        "n {n}, step {step}, parameter {i}: {x} against burn's {y}"
                     );
                 }
-            }
-        }
+                for (name, fused_m, burn_m) in [
+                    ("first", &a.moment_1, &b.moment_1),
+                    ("second", &a.moment_2, &b.moment_2),
+                ] {
+                    let burn_m = values(burn_m);
+                    let largest = burn_m.iter().fold(0f32, |a, y| a.max(y.abs()));
+                    for (i, (x, y)) in values(fused_m).iter().zip(burn_m).enumerate() {
+                        assert!(
+                            (x - y).abs() <= 1e-5 * y.abs() + 1e-6 * largest,
+                            "n {n}, step {step}, {name} moment {i}: {x} against burn's {y}"
+                        );
+                    }
+                }
+            },
+        );
         // LibTorch's kernel ran, not burn's ops (which would agree to the bit).
         assert!(differing > 0, "n {n}: every parameter equal to the bit");
-        assert_eq!(
-            bits(&values(&start)),
-            bits(&hashed(n, 1, 1.0)),
-            "n {n}: the clone of the starting parameter changed"
-        );
-        let moved = values(&p_fused)
-            .iter()
-            .zip(hashed(n, 1, 1.0))
-            .filter(|(a, b)| a != &b)
-            .count();
-        assert!(moved > n / 2, "the steps moved {moved} of {n} parameters");
     }
 }
