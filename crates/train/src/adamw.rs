@@ -21,8 +21,9 @@
 //! On LibTorch (cargo feature `tch`) the step is LibTorch's own fused kernel, `at::_fused_adamw_`
 //! (vendor/burn-tch, `fused_adamw::step`), the one `torch.optim.AdamW(fused=True)` runs: one pass
 //! per parameter instead of burn's fifteen LibTorch calls. It computes the bias corrections in f64
-//! and divides by `sqrt(1 - beta2^t)` after the square root, so it agrees with burn's AdamW to about
-//! 1e-7 relative a step, not to the bit (`libtorch_fused_step_matches_burns_adamw` in tests/adamw.rs).
+//! (burn in f32, where `1 - 0.999^t` at small `t` is off by up to about 3e-5 relative) and divides
+//! by `sqrt(1 - beta2^t)` after the square root, so it agrees with burn's AdamW within a few 1e-5
+//! of the step's size, not to the bit (`libtorch_fused_step_matches_burns_adamw` in tests/adamw.rs).
 //!
 //! Differences from burn's AdamW: no AMSGrad and no cautious weight decay (DETR uses neither);
 //! the fused paths need f32 tensors on Flex or LibTorch, anything else takes burn's ops.
@@ -70,15 +71,26 @@ impl FusedAdamW {
         state: &Option<AdamWState<D>>,
     ) -> bool {
         let host = Device::flex();
-        let f32_on_host = |t: &Tensor<D>| t.device() == host && t.dtype() == DType::F32;
-        f32_on_host(tensor)
-            && f32_on_host(grad)
-            && state.as_ref().is_none_or(|s| {
-                s.momentum.max_moment_2.is_none()
-                    && f32_on_host(&s.momentum.moment_1)
-                    && f32_on_host(&s.momentum.moment_2)
-            })
+        all_f32_on(tensor, grad, state, |device| *device == host)
     }
+}
+
+/// Whether the parameter, its gradient and its moments (if any, and no AMSGrad's) are f32 tensors
+/// on devices `accepted` takes: the condition of both fused paths, each with its devices.
+fn all_f32_on<const D: usize>(
+    tensor: &Tensor<D>,
+    grad: &Tensor<D>,
+    state: &Option<AdamWState<D>>,
+    accepted: impl Fn(&Device) -> bool,
+) -> bool {
+    let f32_on = |t: &Tensor<D>| accepted(&t.device()) && t.dtype() == DType::F32;
+    f32_on(tensor)
+        && f32_on(grad)
+        && state.as_ref().is_none_or(|s| {
+            s.momentum.max_moment_2.is_none()
+                && f32_on(&s.momentum.moment_1)
+                && f32_on(&s.momentum.moment_2)
+        })
 }
 
 /// Whether LibTorch's fused kernel serves this step: f32 tensors on a LibTorch device, no AMSGrad
@@ -91,16 +103,9 @@ fn on_libtorch<const D: usize>(
     state: &Option<AdamWState<D>>,
 ) -> bool {
     use burn::backend::DispatchDevice;
-    let f32_on_libtorch = |t: &Tensor<D>| {
-        matches!(t.device().as_dispatch(), DispatchDevice::LibTorch(_)) && t.dtype() == DType::F32
-    };
     burn::backend::libtorch::fused_adamw::AVAILABLE
-        && f32_on_libtorch(tensor)
-        && f32_on_libtorch(grad)
-        && state.as_ref().is_none_or(|s| {
-            s.momentum.max_moment_2.is_none()
-                && f32_on_libtorch(&s.momentum.moment_1)
-                && f32_on_libtorch(&s.momentum.moment_2)
+        && all_f32_on(tensor, grad, state, |device| {
+            matches!(device.as_dispatch(), DispatchDevice::LibTorch(_))
         })
 }
 
