@@ -51,6 +51,25 @@ else:
                         auxiliary_loss=True, backbone="resnet50", backbone_config=None)
 model = DetrForObjectDetection(config)
 model.train()
+
+
+def trained_backbone_parameter(name):
+    """Whether the project trains this backbone parameter (crates/train/src/optim.rs, `freeze_untrained`):
+    DETR's `train_backbone` rule, every ResNet stage but the stem and the first (HF names `stages.1..3`),
+    EfficientNet-Lite's blocks past stride 4 (timm's `blocks.2` on; the stem and `blocks.0`, `blocks.1`
+    frozen). Hugging Face's own rule (transformers 4.57, modeling_detr.py `DetrConvEncoder`) looks for
+    `stage.1` in names that read `stages.1`, so it freezes the whole ResNet, and it freezes nothing of a
+    timm EfficientNet; either would time a different step from the project's."""
+    if preset == "lite":
+        return re.match(r"blocks\.[2-9]", name) is not None
+    return re.match(r"encoder\.stages\.[1-3]\.", name) is not None
+
+
+backbone_model = model.model.backbone.conv_encoder.model
+for name, parameter in backbone_model.named_parameters():
+    parameter.requires_grad_(trained_backbone_parameter(name))
+trained = sum(p.numel() for p in backbone_model.parameters() if p.requires_grad)
+everything = sum(p.numel() for p in backbone_model.parameters())
 optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
 pixels = torch.randn(batch, 3, height, width)
 mask = torch.ones(batch, height, width, dtype=torch.long)
@@ -61,7 +80,8 @@ for b in range(batch):
     boxes = torch.stack([0.1 + 0.8 * f, torch.full((n,), 0.5), torch.full((n,), 0.1), torch.full((n,), 0.2)], 1)
     labels.append({"class_labels": torch.tensor([1 + k % 2 for k in range(n)]), "boxes": boxes})
 
-print(f"device cpu ({torch.get_num_threads()} threads); HF DETR {preset}; batch {batch} at {height}x{width}")
+print(f"device cpu ({torch.get_num_threads()} threads); HF DETR {preset}; batch {batch} at {height}x{width}; "
+      f"backbone parameters trained {trained} of {everything}")
 profile = os.environ.get("PROFILE") == "1"
 profiler = None
 # (group, pattern over the op name); the first that matches names the group

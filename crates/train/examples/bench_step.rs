@@ -26,7 +26,9 @@ use detr_pose_model::device::{DEVICE_ENV, parse_device};
 use detr_pose_model::loss::criterion::{Criterion, CriterionConfig};
 use detr_pose_model::loss::matcher::Preset;
 use detr_pose_train::data::TrainBatch;
-use detr_pose_train::optim::{OptimizerSettings, clip_global_norm, freeze_untrained, step};
+use detr_pose_train::optim::{
+    OptimizerSettings, clip_global_norm, freeze_untrained, step, trained_scalars,
+};
 use detr_pose_train::synthetic::synthetic_batch;
 use detr_pose_train::trainer::{StepGradients, forward_backward};
 
@@ -96,8 +98,9 @@ fn main() {
         angle_defined: Vec::new(),
         indices: (0..batch).collect(),
     };
+    let (backbone_trained, backbone_all) = trained_scalars(&model.backbone);
     println!(
-        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}; class on pixels {}; {} stride-8 queries; token NMS {:?}; cell NMS {:?}; IoU-aware {}; one-to-many {}",
+        "device {device_name} (CPU, {} rayon threads); preset {preset}; batch {batch} at {height}x{width}; backbone parameters trained {backbone_trained} of {backbone_all}; {replicas} replica(s); {} denoising queries; {} queries; polarity head {}; class on pixels {}; {} stride-8 queries; token NMS {:?}; cell NMS {:?}; IoU-aware {}; one-to-many {}",
         rayon_threads(),
         denoising.queries,
         config.queries,

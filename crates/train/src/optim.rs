@@ -306,6 +306,30 @@ pub fn step(
     optimizer.step(lr, model, grads.rest)
 }
 
+/// How many scalars of `module`'s float parameters are trained (require a gradient; on an autodiff
+/// device, after [`freeze_untrained`]) and how many there are: what `bench_step` prints beside
+/// scripts/bench_train_step.py's count, so that both sides of the benchmark train the same backbone.
+pub fn trained_scalars<M: Module>(module: &M) -> (usize, usize) {
+    #[derive(Default)]
+    struct Count {
+        trained: usize,
+        all: usize,
+    }
+    impl ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let tensor = param.val();
+            let scalars = tensor.shape().num_elements();
+            self.all += scalars;
+            if tensor.is_require_grad() {
+                self.trained += scalars;
+            }
+        }
+    }
+    let mut count = Count::default();
+    module.visit(&mut count);
+    (count.trained, count.all)
+}
+
 /// The ids of every float parameter in visiting order (saved with a checkpoint so a resumed run can give
 /// the reloaded parameters the ids the optimiser state is keyed by).
 pub fn parameter_ids(model: &DetrPose) -> Vec<u64> {
@@ -364,5 +388,30 @@ mod tests {
         assert!((lr - 1e-5).abs() < 1e-12 && (lr_backbone - 1e-6).abs() < 1e-13);
         let (lr, _) = settings.rates_at(7);
         assert!((lr - 1e-6).abs() < 1e-13);
+    }
+
+    /// The backbone scalars DETR's `train_backbone` rule trains (every stage but the stem and the
+    /// first, no batch norm), as Hugging Face's DETR counts them with the rule applied by hand
+    /// (scripts/bench_train_step.py prints 123648 of 127472 for `tiny`, 2904816 of 2919392 for
+    /// `lite`; this side holds the frozen batch norms as parameters too, so its totals are larger).
+    #[test]
+    fn freeze_untrained_trains_the_backbone_detr_trains() {
+        let device = Device::flex().autodiff();
+        let cases = [
+            (detr_pose_model::config::DetrPoseConfig::tiny(), 123_648),
+            (detr_pose_model::config::DetrPoseConfig::lite(), 2_904_816),
+        ];
+        for (config, expected) in cases {
+            let model = freeze_untrained(config.init(&device), 1e-5);
+            let (trained, all) = trained_scalars(&model.backbone);
+            assert_eq!(trained, expected);
+            assert!(all > trained, "the stem and the batch norms stay frozen");
+            let frozen = freeze_untrained(config.init(&device), 0.0);
+            assert_eq!(
+                trained_scalars(&frozen.backbone).0,
+                0,
+                "lr_backbone 0 trains none"
+            );
+        }
     }
 }
