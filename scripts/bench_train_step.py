@@ -5,7 +5,11 @@ one training step = forward + DETR's Hungarian loss with auxiliary losses + back
 on the same batch shape as `cargo run --release -p detr-pose-train --example bench_step -- r50 B H W`.
 Prints figures; asserts nothing. Run in .venv-ref (scripts/requirements-ref.txt).
 
-    .venv-ref/bin/python scripts/bench_train_step.py [r50|lite|tiny] [batch] [height] [width] [steps]
+    .venv-ref/bin/python scripts/bench_train_step.py [r50|lite|lite-detr|tiny] [batch] [height] [width] [steps]
+
+`lite` and `lite-detr` are one model here, DETR's layout on EfficientNet-Lite0 (stride-32 tokens,
+learnt queries): bench_step's `lite-detr`. bench_step's `lite` is the project's layout (stride-16
+tokens, query selection, the rotation head on the object's pixels), which does more work a step.
     PROFILE=1 .venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 5
 
 With PROFILE=1 the steps after the first run under torch.profiler, and the script prints where the
@@ -32,8 +36,10 @@ height = int(sys.argv[3]) if len(sys.argv) > 3 else 800
 width = int(sys.argv[4]) if len(sys.argv) > 4 else 1066
 steps = int(sys.argv[5]) if len(sys.argv) > 5 else 4
 
-if preset == "lite":
-    # The `lite` preset: timm's tf_efficientnet_lite0 (random weights, frozen batch norm as Hugging Face
+if preset in ("lite", "lite-detr"):
+    # The `lite` preset in DETR's own layout (bench_step's `lite-detr`; its `lite` is the project's
+    # layout, stride-16 tokens, query selection and the rotation head on pixels, which this model does
+    # not have): timm's tf_efficientnet_lite0 (random weights, frozen batch norm as Hugging Face
     # DETR makes every timm backbone), d 128, 8 heads, 3+3 layers, ffn 512, 64 queries.
     config = DetrConfig(use_timm_backbone=True, use_pretrained_backbone=False, backbone="tf_efficientnet_lite0",
                         num_labels=4, auxiliary_loss=True, d_model=128, encoder_layers=3, decoder_layers=3,
@@ -60,7 +66,7 @@ def trained_backbone_parameter(name):
     frozen). Hugging Face's own rule (transformers 4.57, modeling_detr.py `DetrConvEncoder`) looks for
     `stage.1` in names that read `stages.1`, so it freezes the whole ResNet, and it freezes nothing of a
     timm EfficientNet; either would time a different step from the project's."""
-    if preset == "lite":
+    if preset in ("lite", "lite-detr"):
         return re.match(r"blocks\.[2-9]", name) is not None
     return re.match(r"encoder\.stages\.[1-3]\.", name) is not None
 

@@ -3,7 +3,12 @@
 //! matching, the full criterion with auxiliary losses, backward, global-norm clipping, AdamW).
 //! Prints figures; asserts nothing. PyTorch's side of the comparison is `scripts/bench_train_step.py`.
 //!
-//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries] [token-nms-iou] [fine-nms-iou] [deformable-points]`
+//! `cargo run --release -p detr-pose-train --example bench_step -- [tiny|lite|lite-detr|r50] [batch] [height] [width] [steps] [replicas] [denoising] [queries] [polarity] [iou-aware] [one-to-many] [dense-encoder] [class-on-pixels] [fine-queries] [token-nms-iou] [fine-nms-iou] [deformable-points]`
+//!
+//! `lite-detr` is DETR's own layout on the `lite` backbone (stride-32 tokens, learnt query
+//! positions, the paper's heads): the architecture of bench_train_step.py's `lite`, for comparing
+//! like with like; `lite` is the project's (stride-16 tokens, query selection, the rotation head on
+//! pixels), which does more work a step than that PyTorch model.
 //!
 //! `replicas` > 1 runs the step data-parallel, as `detr-pose train --replicas`; `denoising` > 0 adds
 //! that many denoising queries per image (`lite` only, as `detr-pose train --denoising`); `queries`
@@ -43,6 +48,15 @@ fn main() {
     let mut config = match preset {
         "r50" => DetrPoseConfig::r50(),
         "lite" => DetrPoseConfig::lite(),
+        // DETR's own layout on EfficientNet-Lite0, the architecture of bench_train_step.py's
+        // `lite` (Hugging Face DETR on timm's tf_efficientnet_lite0): tokens from the stride-32
+        // map only, learnt query positions, the paper's MLP rotation head.
+        "lite-detr" => DetrPoseConfig {
+            token_stride: 32,
+            query_selection: false,
+            rotation_roi_grid: 0,
+            ..DetrPoseConfig::lite()
+        },
         _ => DetrPoseConfig::tiny(),
     };
     let batch = number(2, 2);
