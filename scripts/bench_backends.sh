@@ -2,7 +2,9 @@
 # Side-by-side CPU benchmark of every compiled backend against PyTorch, in one run (figures, not tests):
 #   - DETR-R50 inference (random weights, batch norm folded) at 480x640: PyTorch, burn flex, burn tch;
 #   - one training step (forward, Hungarian matching, full loss with auxiliary terms, backward,
-#     clipping, AdamW) of the r50, lite and tiny presets: PyTorch, burn flex, burn tch.
+#     clipping, AdamW) of the r50, lite-detr and tiny presets: PyTorch, burn flex, burn tch; and of
+#     the project's own lite layout (stride-16 tokens, query selection, the rotation head on pixels),
+#     which PyTorch's side has no model of: burn only.
 # The tch column needs scripts/setup_tch.sh's .venv-ref (torch 2.9.0); without it only flex and PyTorch run.
 #
 #   bash scripts/bench_backends.sh [STEPS]
@@ -34,11 +36,11 @@ else
 fi
 
 echo "== training step (seconds per step; batch, input)"
-printf '%-6s %-16s %10s %10s %10s\n' preset input pytorch flex tch
-for spec in "r50 1 480 640" "lite 4 320 427" "tiny 2 160 213"; do
+printf '%-9s %-16s %10s %10s %10s\n' preset input pytorch flex tch
+for spec in "r50 1 480 640" "lite-detr 4 320 427" "lite 4 320 427" "tiny 2 160 213"; do
   read -r preset batch h w <<<"$spec"
   py=-
-  if [[ -x .venv-ref/bin/python ]]; then
+  if [[ -x .venv-ref/bin/python && $preset != lite ]]; then
     py=$(.venv-ref/bin/python scripts/bench_train_step.py "$preset" "$batch" "$h" "$w" "$steps" | awk '/^RESULT/{print $7}')
   fi
   cols=()
@@ -49,5 +51,5 @@ for spec in "r50 1 480 640" "lite 4 320 427" "tiny 2 160 213"; do
       cols+=(-)
     fi
   done
-  printf '%-6s %-16s %10s %10s %10s\n' "$preset" "${batch}x${h}x${w}" "$py" "${cols[0]}" "${cols[1]}"
+  printf '%-9s %-16s %10s %10s %10s\n' "$preset" "${batch}x${h}x${w}" "$py" "${cols[0]}" "${cols[1]}"
 done
