@@ -8,12 +8,13 @@ Weights: the random DETR-R50 of `scripts/make_reference_fixtures.py --full` (.ca
 made first if missing. Versions: scripts/requirements-ref.txt.
 
     .venv-ref/bin/python scripts/bench_forward.py [--sizes 480x640,800x1066] [--iters 3] [--rounds 2]
-        [--threads N] [--rust-bin target/debug/examples/bench_forward]
+        [--threads N] [--rust-bin target/release/examples/bench_forward]
         [--backend DEVICE=BINARY ...]   # more burn columns, e.g. tch=target-tch/release/examples/bench_forward
 
-The Rust binary is built with `cargo build -p detr-pose-model --example bench_forward` (dev profile:
-burn and every dependency are compiled at opt-level 3 there, the model crate at 1; its own code only
-orchestrates kernels), unless --rust-bin names another.
+The Rust binary is built with `cargo build --release -p detr-pose-model --example bench_forward` when
+missing, unless --rust-bin names another. (Until session 35 the default was the dev build, which took
+2.2x the release build's time at 480x640 on a Zen 5: 0.98 s against 0.43-0.45 s per image in one
+session, PyTorch 0.47-0.58 s beside them; the model crate's own code is not only orchestration.)
 """
 
 import argparse
@@ -66,14 +67,14 @@ def main():
     parser.add_argument("--weights", default=os.path.join(ROOT, ".cache/reference-full/timm"))
     parser.add_argument("--backend", action="append", default=[],
                         help="DEVICE=BINARY: another burn column (the binary built with that backend)")
-    parser.add_argument("--rust-bin", default=os.path.join(ROOT, "target/debug/examples/bench_forward"))
+    parser.add_argument("--rust-bin", default=os.path.join(ROOT, "target/release/examples/bench_forward"))
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     if not os.path.isdir(args.weights):
         subprocess.run([sys.executable, os.path.join(ROOT, "scripts/make_reference_fixtures.py"), "--full"],
                        check=True)
     if not os.path.exists(args.rust_bin):
-        subprocess.run(["cargo", "build", "-p", "detr-pose-model", "--example", "bench_forward"],
+        subprocess.run(["cargo", "build", "--release", "-p", "detr-pose-model", "--example", "bench_forward"],
                        check=True, cwd=ROOT)
     torch.set_num_threads(args.threads)
     model = DetrForObjectDetection.from_pretrained(args.weights).eval()
