@@ -6,11 +6,11 @@ on the same batch shape as `cargo run --release -p detr-pose-train --example ben
 Prints figures; asserts nothing. Run in .venv-ref (scripts/requirements-ref.txt).
 
     .venv-ref/bin/python scripts/bench_train_step.py [r50|lite|lite-detr|tiny] [batch] [height] [width] [steps]
+    PROFILE=1 .venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 5
 
 `lite` and `lite-detr` are one model here, DETR's layout on EfficientNet-Lite0 (stride-32 tokens,
 learnt queries): bench_step's `lite-detr`. bench_step's `lite` is the project's layout (stride-16
 tokens, query selection, the rotation head on the object's pixels), which does more work a step.
-    PROFILE=1 .venv-ref/bin/python scripts/bench_train_step.py lite 4 320 427 5
 
 With PROFILE=1 the steps after the first run under torch.profiler, and the script prints where the
 step's time went: each ATen op's self time on the calling thread, grouped (convolutions, matrix

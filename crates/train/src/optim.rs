@@ -390,8 +390,9 @@ mod tests {
         assert!((lr - 1e-6).abs() < 1e-13);
     }
 
-    /// The backbone scalars DETR's `train_backbone` rule trains (every stage but the stem and the
-    /// first, no batch norm), as Hugging Face's DETR counts them with the rule applied by hand
+    /// The backbone scalars DETR's `train_backbone` rule trains (ResNet: every stage but the stem and
+    /// the first; EfficientNet-Lite: the blocks past stride 4; no batch norm), as Hugging Face's DETR
+    /// counts them with the rule applied by hand
     /// (scripts/bench_train_step.py prints 123648 of 127472 for `tiny`, 2904816 of 2919392 for
     /// `lite`; this side holds the frozen batch norms as parameters too, so its totals are larger).
     #[test]
