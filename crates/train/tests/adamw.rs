@@ -267,10 +267,11 @@ fn a_run_saved_by_burns_adamw_resumes_under_the_fused_one() {
 #[allow(deprecated)] // burn 0.22 deprecates LibTorch, still the practical NVIDIA path (issue 8)
 fn libtorch_fused_step_matches_burns_adamw() {
     let ulp = |x: f32| f32::from_bits(x.abs().to_bits() + 1) - x.abs();
-    assert!(
-        burn::backend::libtorch::fused_adamw::AVAILABLE,
-        "burn-tch built without the kernel"
-    );
+    // A runtime check, not a `const` assertion: a build without LibTorch's headers should still
+    // compile the file's other tests and fail only this one, saying why.
+    if !burn::backend::libtorch::fused_adamw::AVAILABLE {
+        panic!("burn-tch built without the kernel");
+    }
     for (n, epsilon) in [(37, 1e-5), (300_001, 1e-5), (300_001, 1e-8)] {
         let mut differing = 0;
         step_beside_burn(
